@@ -1,0 +1,171 @@
+"""Discretisations of the descriptor space into cells.
+
+A grid maps a batch of descriptors ``(B, d)`` in ``[0, 1]^d`` to cell ids ``(B,)``
+(``torch.long``), with ``-1`` for a descriptor that belongs to no cell (NaN, outside
+``[0, 1]^d``, outside the polar disk). Grids hold no tensors: they work on whatever
+device and dtype the descriptors come in.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+
+INVALID_CELL = -1
+
+
+def _check_descriptors(descriptors: torch.Tensor, dim: int) -> None:
+    if not isinstance(descriptors, torch.Tensor):
+        raise TypeError(f"descriptors must be a torch.Tensor, got {type(descriptors).__name__}")
+    if descriptors.ndim != 2 or descriptors.shape[1] != dim:
+        raise ValueError(f"descriptors must have shape (B, {dim}), got {tuple(descriptors.shape)}")
+    if not descriptors.is_floating_point():
+        raise TypeError(f"descriptors must be floating point, got {descriptors.dtype}")
+
+
+def _round_half_up(x: torch.Tensor) -> torch.Tensor:
+    # C's round() on non-negative numbers; torch.round rounds half to even.
+    return torch.floor(x + 0.5)
+
+
+class CartesianGrid:
+    """A regular grid over ``[0, 1]^d``; cells are numbered in row-major (C) order.
+
+    ``binning="round"`` is the reference's rule ``index = round(bd * (n - 1))``: cells are
+    centred on the grid nodes ``k / (n - 1)`` and the two edge cells of each axis are half
+    width. ``binning="floor"`` is the usual ``index = min(floor(bd * n), n - 1)`` with
+    equal-width cells centred at ``(k + 0.5) / n``.
+    """
+
+    def __init__(self, shape: Sequence[int], binning: str = "round"):
+        shape = tuple(int(s) for s in shape)
+        if not shape or any(s < 1 for s in shape):
+            raise ValueError(f"grid shape must be a non-empty sequence of positive ints, got {shape}")
+        if binning not in ("round", "floor"):
+            raise ValueError(f"binning must be 'round' or 'floor', got {binning!r}")
+        if binning == "round" and any(s < 2 for s in shape):
+            raise ValueError("binning='round' needs at least 2 cells per axis")
+        self.shape = shape
+        self.binning = binning
+        self.descriptor_dim = len(shape)
+        self.num_cells = math.prod(shape)
+        strides = [math.prod(shape[i + 1:]) for i in range(len(shape))]
+        self._strides = tuple(strides)
+
+    def __repr__(self) -> str:
+        return f"CartesianGrid(shape={self.shape}, binning={self.binning!r})"
+
+    def config(self) -> dict:
+        return {"type": "cartesian", "shape": list(self.shape), "binning": self.binning}
+
+    def index(self, descriptors: torch.Tensor) -> torch.Tensor:
+        """``(B, d)`` descriptors -> ``(B,)`` cell ids, ``-1`` outside ``[0, 1]^d`` or NaN."""
+        _check_descriptors(descriptors, self.descriptor_dim)
+        sizes = torch.tensor(self.shape, device=descriptors.device, dtype=descriptors.dtype)
+        if self.binning == "round":
+            coords = _round_half_up(descriptors * (sizes - 1))
+        else:
+            coords = torch.minimum(torch.floor(descriptors * sizes), sizes - 1)
+        inside = ((descriptors >= 0) & (descriptors <= 1)).all(dim=1)  # False for NaN
+        strides = torch.tensor(self._strides, device=descriptors.device, dtype=torch.long)
+        coords = torch.where(inside[:, None], coords, torch.zeros_like(coords)).long()
+        cells = (coords * strides).sum(dim=1)
+        return torch.where(inside, cells, torch.full_like(cells, INVALID_CELL))
+
+    def centers(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        """``(C, d)`` descriptor at the centre of each cell."""
+        axes = []
+        for n in self.shape:
+            k = torch.arange(n, dtype=torch.float64)
+            axes.append(k / (n - 1) if self.binning == "round" else (k + 0.5) / n)
+        mesh = torch.meshgrid(*axes, indexing="ij")
+        return torch.stack([m.reshape(-1) for m in mesh], dim=1).to(device=device, dtype=dtype)
+
+
+class PolarGrid:
+    """The reference's polar grid on the disk of radius 0.5 centred at (0.5, 0.5).
+
+    ``rings`` rings of width ``0.5 / (rings - 0.5)``; ring ``k`` holds
+    ``round(sectors_outer * (k + 0.5) / (rings - 0.5))`` sectors. The defaults (57 rings,
+    350 outer sectors) give the paper's 10062 cells. A descriptor farther than 0.5 from
+    the centre is invalid. Cells are numbered ring by ring outwards, sectors
+    counter-clockwise from the +x axis.
+    """
+
+    def __init__(self, rings: int = 57, outer_sectors: int = 350):
+        if rings < 1 or outer_sectors < 1:
+            raise ValueError("rings and outer_sectors must be positive")
+        self.rings = int(rings)
+        self.outer_sectors = int(outer_sectors)
+        self.descriptor_dim = 2
+        self.radius = 0.5
+        self.ring_width = self.radius / (self.rings - 0.5)
+        self.sectors_per_ring = tuple(
+            max(1, int(math.floor(self.outer_sectors * (k + 0.5) / (self.rings - 0.5) + 0.5)))
+            for k in range(self.rings)
+        )
+        offsets = [0]
+        for s in self.sectors_per_ring:
+            offsets.append(offsets[-1] + s)
+        self.ring_offsets = tuple(offsets[:-1])
+        self.num_cells = offsets[-1]
+        self._table_cache: dict = {}
+
+    def _tables(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        # Small lookup tables, built once per device rather than on every call.
+        if device not in self._table_cache:
+            self._table_cache[device] = (
+                torch.tensor(self.sectors_per_ring, device=device),
+                torch.tensor(self.ring_offsets, device=device),
+            )
+        return self._table_cache[device]
+
+    def __repr__(self) -> str:
+        return f"PolarGrid(rings={self.rings}, outer_sectors={self.outer_sectors})"
+
+    def config(self) -> dict:
+        return {"type": "polar", "rings": self.rings, "outer_sectors": self.outer_sectors}
+
+    def index(self, descriptors: torch.Tensor) -> torch.Tensor:
+        """``(B, 2)`` descriptors -> ``(B,)`` cell ids, ``-1`` off the disk or NaN."""
+        _check_descriptors(descriptors, 2)
+        dev = descriptors.device
+        offset = descriptors - 0.5
+        r = torch.linalg.vector_norm(offset, dim=1)
+        t = torch.atan2(offset[:, 1], offset[:, 0])
+        t = torch.where(t < 0, t + 2 * math.pi, t)
+        ring = torch.clamp(_round_half_up(r / self.ring_width), max=self.rings - 1)
+        valid = r <= self.radius  # False for NaN
+        ring = torch.where(valid, ring, torch.zeros_like(ring)).long()
+        sectors_table, offsets_table = self._tables(dev)
+        sectors = sectors_table[ring]
+        sector = _round_half_up(t * sectors.to(t.dtype) / (2 * math.pi)).long() % sectors
+        cells = offsets_table[ring] + sector
+        return torch.where(valid, cells, torch.full_like(cells, INVALID_CELL))
+
+    def centers(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        """``(C, 2)`` descriptor at the centre of each cell.
+
+        Ring 0's nominal radius is 0, where all its sectors meet; its centres are placed at a
+        quarter ring width so that each maps back to its own sector.
+        """
+        radii, angles = [], []
+        for k, s in enumerate(self.sectors_per_ring):
+            radius = k * self.ring_width if k > 0 else 0.25 * self.ring_width
+            radii.append(torch.full((s,), radius, dtype=torch.float64))
+            angles.append(torch.arange(s, dtype=torch.float64) * (2 * math.pi / s))
+        r, a = torch.cat(radii), torch.cat(angles)
+        xy = torch.stack([0.5 + r * torch.cos(a), 0.5 + r * torch.sin(a)], dim=1)
+        return xy.to(device=device, dtype=dtype)
+
+
+def grid_from_config(config: dict):
+    """Rebuild a grid from its ``config()`` dict (used by checkpoints)."""
+    kind = config.get("type")
+    if kind == "cartesian":
+        return CartesianGrid(config["shape"], config.get("binning", "round"))
+    if kind == "polar":
+        return PolarGrid(config.get("rings", 57), config.get("outer_sectors", 350))
+    raise ValueError(f"unknown grid type {kind!r}")
