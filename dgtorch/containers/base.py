@@ -1,0 +1,336 @@
+"""Storage shared by the grid containers: cells of fixed depth, as flat tensors.
+
+Every container stores, for ``R`` replications of ``C`` cells of depth ``D``:
+
+- ``genotypes``   ``(C, D, G)``  (``(R, C, D, G)`` when built with ``replications=R``)
+- ``fitness``     ``(C, D)``
+- ``descriptors`` ``(C, D, d)``
+- ``counts``      ``(C,)``  members per cell; slots ``0 .. counts-1`` are occupied.
+
+The public tensors are views of flat buffers that carry one extra "scratch" row at the
+end. Batched inserts write every row of a batch in one indexed store: rows that must not
+land (invalid, or overwritten later in the same batch) are aimed at the scratch row,
+which nothing ever reads. That keeps inserts free of data-dependent shapes, so they never
+synchronise a GPU and always cost the same.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from dgtorch.containers.grouping import first_of_runs
+from dgtorch.grids import grid_from_config
+
+
+@dataclass(frozen=True)
+class AddResult:
+    """What an ``add`` did with each row of the batch, all ``(B,)``.
+
+    ``inserted``: the row was written into the container (valid rows that won their slot
+    at the moment of arrival). ``survived``: the row is still in the container after the
+    whole batch (a later row of the same batch may have overwritten it). ``rejected``: the
+    row was invalid (cell -1, non-finite fitness, descriptor or genotype) and not written.
+    """
+
+    inserted: torch.Tensor
+    survived: torch.Tensor
+    rejected: torch.Tensor
+
+
+class CellContainer:
+    """Base of the grid containers: storage, validation, views and (de)serialisation."""
+
+    kind = "cells"
+
+    def __init__(self, grid, depth: int, genotype_dim: int, replications: int | None = None,
+                 device=None, dtype: torch.dtype = torch.float32):
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
+        if genotype_dim < 1:
+            raise ValueError(f"genotype_dim must be >= 1, got {genotype_dim}")
+        if replications is not None and replications < 1:
+            raise ValueError(f"replications must be >= 1 or None, got {replications}")
+        if not dtype.is_floating_point:
+            raise TypeError(f"dtype must be a floating point dtype, got {dtype}")
+        self.grid = grid
+        self.depth = int(depth)
+        self.genotype_dim = int(genotype_dim)
+        self.descriptor_dim = grid.descriptor_dim
+        self.replications = replications
+        self.num_replications = 1 if replications is None else int(replications)
+        self.num_cells = grid.num_cells
+        self.dtype = dtype
+        self._allocate(torch.device(device) if device is not None else torch.device("cpu"))
+
+    # ----------------------------------------------------------------- storage
+    def _allocate(self, device: torch.device) -> None:
+        slots = self.num_replications * self.num_cells * self.depth + 1  # + scratch row
+        cells = self.num_replications * self.num_cells + 1
+        self._genotypes = torch.zeros(slots, self.genotype_dim, device=device, dtype=self.dtype)
+        self._fitness = torch.full((slots,), float("nan"), device=device, dtype=self.dtype)
+        self._descriptors = torch.zeros(slots, self.descriptor_dim, device=device, dtype=self.dtype)
+        self._counts = torch.zeros(cells, device=device, dtype=torch.long)
+        # Filled cells of each replication, in order of first arrival: entries
+        # [r*C, r*C + num_filled[r]) hold replication r's filled (local) cell ids.
+        self._filled_list = torch.zeros(cells, device=device, dtype=torch.long)
+        self.num_filled = torch.zeros(self.num_replications, device=device, dtype=torch.long)
+        self.num_rejected = torch.zeros(self.num_replications, device=device, dtype=torch.long)
+        self._extra_allocate(device)
+
+    def _extra_allocate(self, device: torch.device) -> None:
+        """Hook for per-individual state of subclasses."""
+
+    @property
+    def device(self) -> torch.device:
+        return self._genotypes.device
+
+    @property
+    def scratch_slot(self) -> int:
+        return self._fitness.shape[0] - 1
+
+    @property
+    def scratch_cell(self) -> int:
+        return self._counts.shape[0] - 1
+
+    def _view(self, flat: torch.Tensor, *trailing: int) -> torch.Tensor:
+        shape = (self.num_cells, self.depth, *trailing)
+        if self.replications is not None:
+            shape = (self.num_replications, *shape)
+        return flat[:-1].view(shape)
+
+    @property
+    def genotypes(self) -> torch.Tensor:
+        """``(C, D, G)`` (or ``(R, C, D, G)``); slots past ``counts`` hold stale values."""
+        return self._view(self._genotypes, self.genotype_dim)
+
+    @property
+    def fitness(self) -> torch.Tensor:
+        """``(C, D)`` (or ``(R, C, D)``); NaN in empty slots."""
+        return self._view(self._fitness)
+
+    @property
+    def descriptors(self) -> torch.Tensor:
+        """``(C, D, d)`` (or ``(R, C, D, d)``)."""
+        return self._view(self._descriptors, self.descriptor_dim)
+
+    @property
+    def counts(self) -> torch.Tensor:
+        """``(C,)`` (or ``(R, C)``) members per cell."""
+        counts = self._counts[:-1]
+        return counts if self.replications is None else counts.view(self.num_replications, self.num_cells)
+
+    # Flat views used by selectors and metrics: cells of all replications in one axis.
+    @property
+    def flat_fitness(self) -> torch.Tensor:
+        """``(R*C, D)``."""
+        return self._fitness[:-1].view(-1, self.depth)
+
+    @property
+    def flat_counts(self) -> torch.Tensor:
+        """``(R*C,)``."""
+        return self._counts[:-1]
+
+    def flat_genotypes(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """Genotypes ``(N, G)`` at flat ``cells (N,)`` and ``slots (N,)``."""
+        return self._genotypes[cells * self.depth + slots]
+
+    def flat_descriptors(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        return self._descriptors[cells * self.depth + slots]
+
+    # -------------------------------------------------------------- sampling
+    def sample(self, n: int, generator: torch.Generator | None = None):
+        """Draw ``n`` parents per replication with this container's selector -> ``Selection``."""
+        return self.selector(self, n, generator)
+
+    def random_filled_cells(self, n: int, generator: torch.Generator | None = None):
+        """``n`` filled cells per replication, uniformly -> flat ids ``(R*n,)``, valid ``(R*n,)``.
+
+        Draws from the list of filled cells, so the cost does not grow with the grid.
+        ``valid`` is False for a replication with no filled cell.
+        """
+        r, c = self.num_replications, self.num_cells
+        u = torch.rand(r, n, generator=generator, device=self.device, dtype=torch.float64)
+        k = torch.floor(u * self.num_filled[:, None]).long()
+        local = torch.gather(self._filled_list[:-1].view(r, c), 1, k.clamp_(0, c - 1))
+        valid = (self.num_filled > 0)[:, None].expand(r, n)
+        offsets = torch.arange(r, device=self.device)[:, None] * c
+        return (local + offsets).reshape(-1), valid.reshape(-1)
+
+    def _register_filled(self, cells: torch.Tensor, new: torch.Tensor, grouped: bool) -> None:
+        """Append flat ``cells (B,)`` flagged ``new`` (newly filled, each cell once) to the
+        filled lists. ``grouped``: rows are already ordered by replication."""
+        c = self.num_cells
+        replication = torch.div(cells, c, rounding_mode="floor").clamp_(max=self.num_replications - 1)
+        if self.num_replications > 1 and not grouped:
+            order = torch.argsort(replication, stable=True)
+            cells, new, replication = cells[order], new[order], replication[order]
+        new_long = new.long()
+        before = torch.cumsum(new_long, 0) - new_long  # new cells earlier in the batch
+        if self.num_replications > 1:
+            start = torch.where(first_of_runs(replication), before, 0).cummax(dim=0).values
+            before = before - start
+        position = replication * c + self.num_filled[replication] + before
+        target = torch.where(new, position, self.scratch_cell)
+        self._filled_list.index_copy_(0, target, cells - replication * c)
+        self.num_filled.index_add_(0, replication, new_long)
+
+    # ------------------------------------------------------------------ views
+    def occupied(self) -> torch.Tensor:
+        """``(..., C, D)`` bool: slot holds a member."""
+        slots = torch.arange(self.depth, device=self.device)
+        return slots < self.counts[..., None]
+
+    def filled(self) -> torch.Tensor:
+        """``(C,)`` (or ``(R, C)``) bool: cell holds at least one member."""
+        return self.counts > 0
+
+    def best_fitness(self) -> torch.Tensor:
+        """``(C,)`` (or ``(R, C)``) best member's fitness per cell, NaN for empty cells."""
+        f = self.fitness.masked_fill(~self.occupied(), float("-inf")).amax(dim=-1)
+        return f.masked_fill(~self.filled(), float("nan"))
+
+    def mean_fitness(self) -> torch.Tensor:
+        """``(C,)`` (or ``(R, C)``) mean member fitness per cell, NaN for empty cells."""
+        occupied = self.occupied()
+        total = self.fitness.masked_fill(~occupied, 0.0).sum(dim=-1)
+        return total / self.counts.to(self.dtype)  # 0/0 = NaN for empty cells
+
+    def best_members(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per cell, the best member's genotype ``(..., C, G)`` and fitness ``(..., C)``."""
+        f = self.fitness.masked_fill(~self.occupied(), float("-inf"))
+        slot = f.argmax(dim=-1, keepdim=True)
+        genotypes = torch.gather(self.genotypes, -2,
+                                 slot[..., None].expand(*slot.shape, self.genotype_dim)).squeeze(-2)
+        return genotypes, self.best_fitness()
+
+    def size(self) -> torch.Tensor:
+        """Number of individuals stored, ``()`` (or ``(R,)``)."""
+        return self.counts.sum(dim=-1)
+
+    # -------------------------------------------------------------- checking
+    def _check_batch(self, genotypes, fitness, descriptors, replication):
+        """Validate shapes, dtypes and devices of an ``add`` batch; returns ``replication``."""
+        for name, value in (("genotypes", genotypes), ("fitness", fitness), ("descriptors", descriptors)):
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+            if not value.is_floating_point():
+                raise TypeError(f"{name} must be floating point, got {value.dtype}")
+            if value.device != self.device:
+                raise ValueError(f"{name} is on {value.device} but the container is on {self.device}")
+        b = fitness.shape[0] if fitness.ndim == 1 else None
+        if b is None:
+            raise ValueError(f"fitness must have shape (B,), got {tuple(fitness.shape)}")
+        if genotypes.shape != (b, self.genotype_dim):
+            raise ValueError(f"genotypes must have shape ({b}, {self.genotype_dim}), got {tuple(genotypes.shape)}")
+        if descriptors.shape != (b, self.descriptor_dim):
+            raise ValueError(f"descriptors must have shape ({b}, {self.descriptor_dim}), "
+                             f"got {tuple(descriptors.shape)}")
+        if replication is None:
+            if self.replications is not None:
+                raise ValueError("this container holds several replications: pass replication=(B,) indices")
+            return torch.zeros(b, dtype=torch.long, device=self.device)
+        if self.replications is None:
+            raise ValueError("this container has no replications: call add without replication")
+        if not isinstance(replication, torch.Tensor) or replication.dtype != torch.long or replication.shape != (b,):
+            raise ValueError(f"replication must be a long tensor of shape ({b},)")
+        if replication.device != self.device:
+            raise ValueError(f"replication is on {replication.device} but the container is on {self.device}")
+        return replication
+
+    def _cells_and_validity(self, genotypes, fitness, descriptors, replication):
+        """Flat cell ids ``(B,)`` (scratch cell for invalid rows) and validity ``(B,)``."""
+        cells = self.grid.index(descriptors)
+        valid = (cells >= 0) & torch.isfinite(fitness) & torch.isfinite(genotypes).all(dim=1)
+        if self.replications is not None and bool(
+                ((replication < 0) | (replication >= self.num_replications)).any()):
+            raise ValueError(f"replication indices must lie in [0, {self.num_replications})")
+        flat = replication * self.num_cells + cells
+        flat = torch.where(valid, flat, self.scratch_cell)
+        self.num_rejected.index_add_(0, replication, (~valid).long())
+        return flat, valid
+
+    def _write(self, targets: torch.Tensor, genotypes, fitness, descriptors) -> None:
+        """Store each row at flat slot ``targets (B,)``; losers point at the scratch slot."""
+        self._genotypes.index_copy_(0, targets, genotypes.to(self.dtype))
+        self._fitness.index_copy_(0, targets, fitness.to(self.dtype))
+        self._descriptors.index_copy_(0, targets, descriptors.to(self.dtype))
+
+    # -------------------------------------------------------- serialisation
+    def config(self) -> dict:
+        return {"kind": self.kind, "grid": self.grid.config(), "depth": self.depth,
+                "genotype_dim": self.genotype_dim, "replications": self.replications,
+                "dtype": str(self.dtype).removeprefix("torch.")}
+
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        """The tensors that make up the state, as views (without the scratch rows)."""
+        return {"genotypes": self._genotypes[:-1], "fitness": self._fitness[:-1],
+                "descriptors": self._descriptors[:-1], "counts": self._counts[:-1],
+                "filled_list": self._filled_list[:-1], "num_filled": self.num_filled,
+                "num_rejected": self.num_rejected}
+
+    def state_dict(self) -> dict:
+        """Plain tensors and a config dict; safe for ``torch.load(weights_only=True)``."""
+        return {"config": self.config(),
+                "tensors": {k: v.detach().clone() for k, v in self._state_tensors().items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore from ``state_dict()``; refuses a state of another shape or kind."""
+        if not isinstance(state, dict) or "config" not in state or "tensors" not in state:
+            raise ValueError("not a container state_dict (expected keys 'config' and 'tensors')")
+        if state["config"] != self.config():
+            raise ValueError(f"container state does not match this container:\n"
+                             f"  state:     {state['config']}\n  container: {self.config()}")
+        own = self._state_tensors()
+        tensors = state["tensors"]
+        if set(tensors) != set(own):
+            raise ValueError(f"container state has tensors {sorted(tensors)}, expected {sorted(own)}")
+        for name, target in own.items():
+            value = tensors[name]
+            if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
+                raise ValueError(f"container state tensor {name!r} has the wrong shape or dtype")
+        _check_cell_state(tensors["counts"], tensors["filled_list"], tensors["num_filled"],
+                          self.depth, self.num_replications, self.num_cells)
+        for name, target in own.items():
+            target.copy_(tensors[name])
+
+    @classmethod
+    def from_state_dict(cls, state: dict, device=None):
+        """Build a container of the right shape from ``state_dict()`` and load it."""
+        config = state["config"]
+        container = cls(grid_from_config(config["grid"]), depth=config["depth"],
+                        genotype_dim=config["genotype_dim"], replications=config["replications"],
+                        device=device, dtype=getattr(torch, config["dtype"]))
+        container.load_state_dict(state)
+        return container
+
+    def to(self, device) -> "CellContainer":
+        """Move every tensor to ``device`` (in place); returns ``self``."""
+        device = torch.device(device)
+        for name, value in vars(self).items():
+            if isinstance(value, torch.Tensor):
+                setattr(self, name, value.to(device))
+        return self
+
+    def __repr__(self) -> str:
+        reps = "" if self.replications is None else f", replications={self.replications}"
+        return (f"{type(self).__name__}({self.grid!r}, depth={self.depth}, "
+                f"genotype_dim={self.genotype_dim}{reps}, device={self.device})")
+
+
+def _check_cell_state(counts, filled_list, num_filled, depth, replications, cells) -> None:
+    """Refuse container states whose counts and filled lists disagree."""
+    counts = counts.view(replications, cells)
+    if (counts < 0).any() or (counts > depth).any():
+        raise ValueError("container state has cell counts outside [0, depth]")
+    filled = counts > 0
+    if not torch.equal(num_filled, filled.sum(dim=1)):
+        raise ValueError("container state: num_filled does not match the filled cells")
+    lists = filled_list.view(replications, cells)
+    for r in range(replications):
+        listed = lists[r, : int(num_filled[r])]
+        if listed.numel() and (listed.min() < 0 or listed.max() >= cells):
+            raise ValueError("container state: filled list holds cell ids out of range")
+        if listed.unique().numel() != listed.numel() or not bool(filled[r, listed].all()):
+            raise ValueError("container state: filled list does not match the filled cells")

@@ -1,0 +1,354 @@
+"""An experiment: one variant on one task for a budget of evaluations, R replications,
+with metrics, TensorBoard output, progress, checkpoints and resume.
+
+``train.py`` is a thin command line over ``Experiment``. The search trajectory depends only
+on the settings in ``TRAJECTORY_KEYS`` and the seed: metrics draw from their own random
+stream, so how often they (or checkpoints) are taken never changes the run, and a run
+resumed from a checkpoint ends bit-identical to one that was never interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dgtorch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from dgtorch.logging import Progress, TensorBoardLog, format_count, format_duration
+from dgtorch.metrics import corrected_container, corrected_metrics, estimate_cells, raw_metrics
+from dgtorch.plots import colourise, rasterise
+from dgtorch.variants import build_loop, variant_spec
+
+DEFAULTS = {
+    "task": {"name": "rastrigin"},
+    "algo": "deep-grid",
+    "evals": 1_000_000,
+    "seed": 0,
+    "replications": 1,
+    "device": "cpu",
+    "batch_size": 100,
+    "init_size": 200,
+    "metrics_every": None,  # evaluations; None: 20 points over the run
+    "checkpoint_every": None,  # evaluations; None: 10 over the run
+    "n_repeat": 50,
+    "fitness_noise": 0.05,
+    "descriptor_noise": 0.01,
+    "mutation": "polynomial",
+    "eta": 10.0,
+    "sigma": 0.05,
+    "depth": None,  # None: the variant's own
+    "mutation_rate": None,
+    "selector": None,
+    "images": True,
+}
+# Settings that shape the search itself: a checkpoint only resumes a run that agrees on all.
+TRAJECTORY_KEYS = ("task", "algo", "seed", "replications", "device", "batch_size", "init_size",
+                   "n_repeat", "fitness_noise", "descriptor_noise", "mutation", "eta", "sigma",
+                   "depth", "mutation_rate", "selector")
+METRIC_NAMES = ("correct_bd", "corrected_size", "corrected_quality", "coverage", "qd_score",
+                "max_fitness", "size", "rejected", "evaluations")
+
+
+def make_config(**settings) -> dict:
+    """``DEFAULTS`` updated with ``settings``; unknown keys and bad values raise ``ValueError``."""
+    unknown = set(settings) - set(DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown experiment settings: {sorted(unknown)}")
+    config = {**DEFAULTS, **settings}
+    config["evals"] = int(config["evals"])
+    for key in ("evals", "replications", "batch_size", "init_size", "n_repeat"):
+        if int(config[key]) < 1:
+            raise ValueError(f"{key} must be >= 1, got {config[key]}")
+        config[key] = int(config[key])
+    for key in ("metrics_every", "checkpoint_every"):
+        if config[key] is not None:
+            config[key] = int(config[key])
+            if config[key] < 1:
+                raise ValueError(f"{key} must be >= 1 evaluations, got {config[key]}")
+    for key in ("fitness_noise", "descriptor_noise"):
+        if not (float(config[key]) >= 0 and math.isfinite(float(config[key]))):
+            raise ValueError(f"{key} must be a finite number >= 0, got {config[key]}")
+    if not isinstance(config["task"], dict) or "name" not in config["task"]:
+        raise ValueError("task must be a dict with a 'name'")
+    variant_spec(config["algo"], depth=config["depth"], mutation_rate=config["mutation_rate"],
+                 selector=config["selector"])  # validates the algorithm name and overrides
+    return config
+
+
+def metric_steps(config: dict) -> list[int]:
+    """Evaluation counts at which metrics are taken: every ``metrics_every``, and the end."""
+    budget = config["evals"]
+    every = config["metrics_every"] or max(1, budget // 20)
+    steps = list(range(every, budget, every))
+    return steps + [budget]
+
+
+class Experiment:
+    """Build (or restore) a run and drive it to its budget.
+
+    ``task``: a task object (see ``dgtorch.task``) matching ``config["task"]``.
+    ``logdir``: where TensorBoard events, ``config.json``, ``checkpoint.pt`` and
+    ``summary.json`` go.
+    """
+
+    def __init__(self, config: dict, task, logdir, state: dict | None = None):
+        self.config = config
+        self.task = task
+        self.logdir = Path(logdir)
+        self.spec = variant_spec(config["algo"], depth=config["depth"],
+                                 mutation_rate=config["mutation_rate"], selector=config["selector"])
+        self.loop = build_loop(
+            config["algo"], task, replications=config["replications"], device=config["device"],
+            seed=config["seed"], batch_size=config["batch_size"], init_size=config["init_size"],
+            fitness_noise=config["fitness_noise"], descriptor_noise=config["descriptor_noise"],
+            mutation=config["mutation"], eta=config["eta"], sigma=config["sigma"],
+            depth=config["depth"], mutation_rate=config["mutation_rate"], selector=config["selector"])
+        self.steps = metric_steps(config)
+        r = config["replications"]
+        self.next_metric = [0] * r  # per replication: index into self.steps
+        self.history: dict[int, dict] = {}  # step -> {"values": {metric: [per rep]}, ...}
+        self.logged_through = 0
+        self.pending_images: dict[int, dict[str, torch.Tensor]] = {}
+        self.search_seconds = 0.0
+        self.metric_seconds = 0.0
+        self.checkpoint_path = self.logdir / "checkpoint.pt"
+        self.resumed = state is not None
+        if state is not None:
+            self._restore(state)
+
+    # ------------------------------------------------------------ resume
+    @classmethod
+    def resume(cls, path, task_factory, overrides: dict | None = None, logdir=None) -> "Experiment":
+        """Continue the run saved at ``path`` (a checkpoint file or its run folder).
+
+        ``task_factory(task_config)`` rebuilds the task. ``overrides`` may raise the budget
+        (``evals``) or change how often metrics/checkpoints are taken; any setting that
+        shapes the search must match the checkpoint.
+        """
+        state = load_checkpoint(path)
+        try:
+            saved = state["config"]
+        except KeyError as error:
+            raise CheckpointError(f"checkpoint {path} has no config") from error
+        config = dict(saved)
+        for key, value in (overrides or {}).items():
+            if value is None:
+                continue
+            if key in TRAJECTORY_KEYS and value != saved.get(key):
+                raise CheckpointError(f"checkpoint {path} was made with {key}={saved.get(key)!r}; "
+                                      f"cannot resume it with {key}={value!r}")
+            config[key] = value
+        config = make_config(**config)
+        folder = Path(path) if Path(path).is_dir() else Path(path).parent
+        return cls(config, task_factory(config["task"]), logdir or folder, state=state)
+
+    def _restore(self, state: dict) -> None:
+        try:
+            self.loop.load_state_dict(state["loop"])
+            self.next_metric = [int(i) for i in state["next_metric"]]
+            self.history = {int(k): v for k, v in state["history"].items()}
+            self.logged_through = int(state["logged_through"])
+            self.pending_images = {int(k): v for k, v in state["pending_images"].items()}
+            self.search_seconds = float(state["search_seconds"])
+            self.metric_seconds = float(state["metric_seconds"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"checkpoint does not match this run: {error}") from error
+        if len(self.next_metric) != self.config["replications"]:
+            raise CheckpointError("checkpoint has a different number of replications")
+        # The budget may have been raised, which changes the metric steps: restart each
+        # replication's schedule after the last step it recorded.
+        for r in range(len(self.next_metric)):
+            recorded = [s for s, entry in self.history.items()
+                        if entry["values"]["evaluations"][r] is not None]
+            last = max(recorded, default=0)
+            self.next_metric[r] = sum(1 for s in self.steps if s <= last)
+
+    def state_dict(self) -> dict:
+        return {
+            "config": self.config,
+            "loop": self.loop.state_dict(),
+            "next_metric": list(self.next_metric),
+            "history": dict(self.history),
+            "logged_through": self.logged_through,
+            "pending_images": dict(self.pending_images),
+            "search_seconds": self.search_seconds,
+            "metric_seconds": self.metric_seconds,
+        }
+
+    def save(self) -> Path:
+        return save_checkpoint(self.checkpoint_path, self.state_dict())
+
+    # ---------------------------------------------------------- metrics
+    def _due(self) -> list[int]:
+        evals = self.loop.evaluations.tolist()
+        return [r for r, i in enumerate(self.next_metric) if i < len(self.steps) and evals[r] >= self.steps[i]]
+
+    def _take_metrics(self, due: list[int]) -> None:
+        start = time.perf_counter()
+        loop, container = self.loop, self.loop.container
+        mask = torch.zeros(loop.num_replications, dtype=torch.bool, device=loop.device)
+        mask[due] = True
+        estimates = estimate_cells(container, loop.selector, loop.evaluator, self.config["n_repeat"],
+                                   loop.metrics_generator, replications=mask)
+        values = {**raw_metrics(container), **corrected_metrics(container, estimates)}
+        values["rejected"] = container.num_rejected
+        values["evaluations"] = loop.evaluations
+        values = {k: v.tolist() for k, v in values.items()}
+        images = self._images(estimates) if (0 in due and self.config["images"]) else None
+        for r in due:
+            evals = values["evaluations"][r]
+            while self.next_metric[r] < len(self.steps) and evals >= self.steps[self.next_metric[r]]:
+                step = self.steps[self.next_metric[r]]
+                entry = self.history.setdefault(
+                    step, {"values": {k: [None] * loop.num_replications for k in METRIC_NAMES}})
+                for k in METRIC_NAMES:
+                    entry["values"][k][r] = values[k][r]
+                if images is not None and r == 0:
+                    self.pending_images[step] = images
+                self.next_metric[r] += 1
+        self.metric_seconds += time.perf_counter() - start
+
+    def _images(self, estimates) -> dict[str, torch.Tensor]:
+        container, grid = self.loop.container, self.task.grid
+        c = container.num_cells
+        panels = {"best": container.best_fitness().reshape(-1, c)[0],
+                  "corrected": corrected_container(container, estimates)[0]}
+        if container.depth > 1:
+            panels["mean"] = container.mean_fitness().reshape(-1, c)[0]
+        return {name: torch.from_numpy(colourise(rasterise(grid, values))) for name, values in panels.items()}
+
+    def _write_complete(self, log: TensorBoardLog) -> None:
+        """Write every metric point that all replications have reached, in order."""
+        for step in sorted(s for s in self.history if s > self.logged_through):
+            values = self.history[step]["values"]
+            if any(v is None for v in values["evaluations"]):
+                return
+            log.scalars(step, values)
+            for name, image in self.pending_images.pop(step, {}).items():
+                log.image(f"container/{name}", image.numpy(), step)
+            self.logged_through = step
+
+    # -------------------------------------------------------------- run
+    def run(self, progress: bool = True, stop_after_evals: int | None = None) -> dict:
+        """Run to the budget (or, for interruption rehearsals, until every replication has
+        spent ``stop_after_evals``); returns the summary (also in ``summary.json``).
+
+        SIGINT/SIGTERM stop the run after the current generation with a checkpoint.
+        """
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        (self.logdir / "config.json").write_text(json.dumps(self.config, indent=2, sort_keys=True) + "\n")
+        log = TensorBoardLog(self.logdir, purge_step=self.logged_through + 1 if self.resumed else None)
+        if not self.resumed:
+            log.config(self.config)
+        loop, budget, r = self.loop, self.config["evals"], self.config["replications"]
+        label = f"{self.task.name}/{self.config['algo']}" + (f" x{r}" if r > 1 else "")
+        start_count = int(loop.evaluations.sum())
+        bar = Progress(budget * r, label, start=start_count, enabled=progress)
+        every = self.config["checkpoint_every"] or max(1, budget // 10)
+        next_checkpoint = (int(loop.evaluations.min()) // every + 1) * every
+        stop = {"signal": None}
+        previous = {s: signal.signal(s, lambda num, frame: stop.update(signal=num))
+                    for s in (signal.SIGINT, signal.SIGTERM)} if _main_thread() else {}
+        limit = budget if stop_after_evals is None else min(budget, int(stop_after_evals))
+        status = "finished"
+        try:
+            while True:
+                active = loop.evaluations < limit
+                if not bool(active.any()):
+                    break
+                tick = time.perf_counter()
+                loop.step(active if loop.generation > 0 else None)
+                self.search_seconds += time.perf_counter() - tick
+                due = self._due()
+                if due:
+                    self._take_metrics(due)
+                    self._write_complete(log)
+                    bar.note = self._note()
+                done = int(loop.evaluations.min())
+                if done >= next_checkpoint:
+                    self.save()
+                    next_checkpoint = (done // every + 1) * every
+                bar.update(int(loop.evaluations.sum()))
+                if stop["signal"] is not None:
+                    status = "interrupted"
+                    break
+        except BaseException:
+            # The generation in flight may be half applied: keep the last good checkpoint.
+            bar.close(int(loop.evaluations.sum()))
+            log.close()
+            raise
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        if status == "finished" and int(loop.evaluations.min()) < budget:
+            status = "stopped"
+        bar.close(int(loop.evaluations.sum()))
+        self.save()
+        log.flush()
+        summary = self._summary(status)
+        if status == "finished":
+            log.hparams(self.config, {k: v for k, v in summary["median"].items() if v is not None})
+        log.close()
+        (self.logdir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+    def _note(self) -> str:
+        last = max(self.history)
+        values = self.history[last]["values"]
+        parts = []
+        for key, label in (("coverage", "cov"), ("correct_bd", "correct"), ("corrected_quality", "quality")):
+            vals = [v for v in values[key] if v is not None]
+            if vals:
+                parts.append(f"{label} {np.median(vals):.3g}")
+        return " ".join(parts)
+
+    def _summary(self, status: str) -> dict:
+        final_step = max((s for s in self.history if s <= self.logged_through), default=None)
+        median = {}
+        per_replication = {}
+        if final_step is not None:
+            values = self.history[final_step]["values"]
+            for key, vals in values.items():
+                finite = [v for v in vals if v is not None and math.isfinite(v)]
+                median[key] = float(np.median(finite)) if finite else None
+                per_replication[key] = vals
+        total = int(self.loop.evaluations.sum())
+        return {
+            "status": status,
+            "logdir": str(self.logdir),
+            "checkpoint": str(self.checkpoint_path),
+            "evaluations": self.loop.evaluations.tolist(),
+            "generations": self.loop.generation,
+            "metric_step": final_step,
+            "median": median,
+            "per_replication": per_replication,
+            "search_seconds": self.search_seconds,
+            "metric_seconds": self.metric_seconds,
+            "search_evals_per_second": total / self.search_seconds if self.search_seconds > 0 else None,
+        }
+
+
+def describe_summary(summary: dict) -> str:
+    """A few human lines about a finished (or stopped) run."""
+    lines = [f"{summary['status']}: {format_count(sum(summary['evaluations']))} evaluations in "
+             f"{format_duration(summary['search_seconds'])} of search "
+             f"({format_count(summary['search_evals_per_second'] or 0)} evals/s) + "
+             f"{format_duration(summary['metric_seconds'])} of metrics"]
+    if summary["median"]:
+        shown = ", ".join(f"{k} {v:.4g}" for k, v in summary["median"].items()
+                          if v is not None and k not in ("evaluations",))
+        lines.append(f"metrics at {format_count(summary['metric_step'])} evals (median): {shown}")
+    lines.append(f"output: {summary['logdir']}  (tensorboard --logdir {summary['logdir']})")
+    lines.append(f"checkpoint: {summary['checkpoint']}")
+    return "\n".join(lines)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()

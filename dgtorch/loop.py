@@ -1,0 +1,146 @@
+"""The MAP-Elites loop: select, mutate, evaluate, insert; R replications in one program.
+
+Every tensor op of a generation works on the rows of all replications at once, so 50
+replications cost one (bigger) program per generation rather than 50. Replications share
+one random generator: each gets its own independent draws, distributed exactly like a
+lone run (they are not bit-identical to lone runs with other seeds).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from dgtorch.protocols import SingleEvaluation, evaluations_per_replication
+
+SEED_MIX = 0x9E3779B97F4A7C15  # decorrelates the metrics stream from the search stream
+
+
+def make_generator(seed: int, device) -> torch.Generator:
+    generator = torch.Generator(device=torch.device(device))
+    generator.manual_seed(int(seed) % (2**63))
+    return generator
+
+
+class MapElitesLoop:
+    """One QD algorithm run (or ``R`` of them): container + selector + mutation + evaluator.
+
+    - ``container``: a grid container (``DeepGrid``, ``MapElitesGrid``, ...), possibly
+      with ``replications=R``.
+    - ``evaluator``: ``NoisyEvaluator`` (or any ``(B, G) -> Evaluation`` callable taking a
+      generator).
+    - ``mutation``: ``(B, G) -> (B, G)`` callable taking a generator.
+    - ``selector``: defaults to the container's own (``container.selector``).
+    - ``protocol``: how offspring are evaluated and inserted (default one evaluation each).
+    - ``batch_size``: offspring per generation per replication (reference: 100).
+    - ``init_size``: uniform random genotypes evaluated first (reference: 200).
+
+    ``evaluations`` ``(R,)`` counts every evaluation of the search, re-evaluations made by
+    a protocol included (metric re-evaluations are not counted).
+    """
+
+    def __init__(self, container, evaluator, mutation, selector=None, protocol=None,
+                 batch_size: int = 100, init_size: int = 200, seed: int = 0):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if init_size < 1:
+            raise ValueError(f"init_size must be >= 1, got {init_size}")
+        self.container = container
+        self.evaluator = evaluator
+        self.mutation = mutation
+        self.selector = selector if selector is not None else container.selector
+        self.protocol = protocol if protocol is not None else SingleEvaluation()
+        self.batch_size = int(batch_size)
+        self.init_size = int(init_size)
+        self.seed = int(seed)
+        device = container.device
+        self.generator = make_generator(seed, device)
+        self.metrics_generator = make_generator(seed ^ SEED_MIX, device)
+        self.evaluations = torch.zeros(container.num_replications, dtype=torch.long, device=device)
+        self.generation = 0  # 0: not initialised; 1: initial population done
+
+    @property
+    def num_replications(self) -> int:
+        return self.container.num_replications
+
+    @property
+    def device(self) -> torch.device:
+        return self.container.device
+
+    def _replication_ids(self, per_replication: int) -> torch.Tensor:
+        return torch.arange(self.num_replications, device=self.device).repeat_interleave(per_replication)
+
+    def _random_genotypes(self, n: int) -> torch.Tensor:
+        return torch.rand(n, self.container.genotype_dim, generator=self.generator,
+                          device=self.device, dtype=self.container.dtype)
+
+    def initialise(self) -> None:
+        """Evaluate ``init_size`` uniform genotypes per replication and insert them."""
+        if self.generation != 0:
+            raise RuntimeError("the loop is already initialised")
+        genotypes = self._random_genotypes(self.num_replications * self.init_size)
+        replication = self._replication_ids(self.init_size)
+        self.evaluations += self.protocol(self.container, genotypes, replication, self.evaluator,
+                                          self.generator)
+        self.generation = 1
+
+    def step(self, active: torch.Tensor | None = None) -> None:
+        """One generation: ``batch_size`` offspring per replication.
+
+        ``active (R,)`` bool restricts the generation to some replications (the others
+        draw nothing and spend nothing); by default all take part. A replication whose
+        container is empty draws uniform random genotypes instead of parents.
+        """
+        if self.generation == 0:
+            self.initialise()
+            return
+        selection = self.selector(self.container, self.batch_size, self.generator)
+        offspring = self.mutation(selection.genotypes, self.generator)
+        if not bool(selection.valid.all()):  # rare: some replication has an empty container
+            fresh = self._random_genotypes(offspring.shape[0])
+            offspring = torch.where(selection.valid[:, None], offspring, fresh)
+        replication = selection.replication
+        if active is not None and not bool(active.all()):
+            keep = active[replication]
+            offspring, replication = offspring[keep], replication[keep]
+        self.evaluations += self.protocol(self.container, offspring, replication, self.evaluator,
+                                          self.generator)
+        self.generation += 1
+
+    def run(self, budget: int, callback=None) -> None:
+        """Step until every replication has spent ``budget`` evaluations.
+
+        Replications that reach the budget stop; ``callback(loop)`` runs after each step.
+        """
+        while True:
+            active = self.evaluations < budget
+            if not bool(active.any()):
+                return
+            self.step(active if self.generation > 0 else None)
+            if callback is not None:
+                callback(self)
+
+    # --------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        return {
+            "container": self.container.state_dict(),
+            "generator": self.generator.get_state(),
+            "metrics_generator": self.metrics_generator.get_state(),
+            "evaluations": self.evaluations.clone(),
+            "generation": self.generation,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("container", "generator", "metrics_generator", "evaluations", "generation"):
+            if key not in state:
+                raise ValueError(f"loop state lacks {key!r}")
+        evaluations = state["evaluations"]
+        if not isinstance(evaluations, torch.Tensor) or evaluations.shape != self.evaluations.shape:
+            raise ValueError("loop state has evaluation counters of the wrong shape")
+        self.container.load_state_dict(state["container"])
+        self.generator.set_state(state["generator"])
+        self.metrics_generator.set_state(state["metrics_generator"])
+        self.evaluations.copy_(evaluations)
+        self.generation = int(state["generation"])
+
+
+__all__ = ["MapElitesLoop", "make_generator", "evaluations_per_replication"]

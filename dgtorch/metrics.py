@@ -1,0 +1,125 @@
+"""Metrics of a container: raw QD figures and the paper's corrected-container metrics.
+
+All functions return ``(R,)`` tensors (one value per replication; ``R = 1`` for a lone
+container) on the container's device.
+
+Corrected metrics (paper, "Metrics"; REFERENCE.md): every filled cell is re-sampled
+``n_repeat`` times with the variant's own in-cell selector, each draw evaluated once with
+noise. The cell's quality is the mean fitness, its corrected descriptor the mean
+descriptor. Cells then move to the cell of their corrected descriptor (dropped if it is
+invalid); when several land in one cell, the highest quality is kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+CORRECTED_METRICS = ("correct_bd", "corrected_size", "corrected_quality")
+RAW_METRICS = ("coverage", "qd_score", "max_fitness", "size")
+
+
+def raw_metrics(container) -> dict[str, torch.Tensor]:
+    """Coverage (fraction of cells filled), QD-score (sum over filled cells of the best
+    member's stored normalised fitness), max fitness and number of individuals; ``(R,)``."""
+    r, c = container.num_replications, container.num_cells
+    best = container.best_fitness().reshape(r, c)
+    filled = container.filled().reshape(r, c)
+    return {
+        "coverage": filled.sum(dim=1).to(container.dtype) / c,
+        "qd_score": torch.where(filled, best, torch.zeros_like(best)).sum(dim=1),
+        "max_fitness": torch.where(filled, best, torch.full_like(best, float("-inf"))).amax(dim=1),
+        "size": container.counts.reshape(r, c).sum(dim=1),
+    }
+
+
+@dataclass(frozen=True)
+class CellEstimates:
+    """Re-sampled cells of a container, flat over replications (F filled cells).
+
+    ``cells (F,)`` flat ids, ``quality (F,)`` mean fitness, ``descriptors (F, d)`` mean
+    descriptor, ``corrected_cells (F,)`` flat id of the cell the mean descriptor maps to
+    (-1 when it is invalid).
+    """
+
+    cells: torch.Tensor
+    quality: torch.Tensor
+    descriptors: torch.Tensor
+    corrected_cells: torch.Tensor
+
+
+def estimate_cells(container, selector, evaluator, n_repeat: int = 50,
+                   generator: torch.Generator | None = None, replications: torch.Tensor | None = None,
+                   chunk_rows: int = 1 << 18) -> CellEstimates:
+    """Draw ``n_repeat`` members of every filled cell with ``selector.in_cell`` and
+    evaluate each once; evaluations are made ``chunk_rows`` genotypes at a time.
+    ``replications (R,)`` bool restricts the estimate to some replications."""
+    if n_repeat < 1:
+        raise ValueError(f"n_repeat must be >= 1, got {n_repeat}")
+    counts = container.flat_counts
+    filled = counts > 0
+    if replications is not None:
+        filled = filled & replications.repeat_interleave(container.num_cells)
+    cells = torch.nonzero(filled).squeeze(1)
+    quality, descriptors = [], []
+    per_chunk = max(1, chunk_rows // n_repeat)
+    for start in range(0, cells.shape[0], per_chunk):
+        block = cells[start:start + per_chunk]
+        repeated = block.repeat_interleave(n_repeat)
+        slots = selector.in_cell(container.flat_fitness[repeated], counts[repeated], generator)
+        evaluation = evaluator(container.flat_genotypes(repeated, slots), generator)
+        f = evaluation.fitness.view(-1, n_repeat)
+        bd = evaluation.descriptors.view(-1, n_repeat, container.descriptor_dim)
+        ok = evaluation.valid.view(-1, n_repeat)
+        # An invalid draw (e.g. a dead robot) makes the cell's estimate invalid.
+        quality.append(torch.where(ok.all(dim=1), f.mean(dim=1), torch.full_like(f[:, 0], float("nan"))))
+        descriptors.append(bd.mean(dim=1))
+    dtype = container.dtype
+    quality = torch.cat(quality) if quality else torch.zeros(0, device=counts.device, dtype=dtype)
+    descriptors = (torch.cat(descriptors) if descriptors else
+                   torch.zeros(0, container.descriptor_dim, device=counts.device, dtype=dtype))
+    local = container.grid.index(descriptors)
+    replication = cells // container.num_cells
+    ok = (local >= 0) & torch.isfinite(quality)
+    corrected = torch.where(ok, replication * container.num_cells + local, torch.full_like(local, -1))
+    return CellEstimates(cells, quality, descriptors, corrected)
+
+
+def corrected_metrics(container, estimates: CellEstimates) -> dict[str, torch.Tensor]:
+    """The paper's three metrics from ``estimate_cells``, ``(R,)`` each.
+
+    ``correct_bd``: cells whose corrected descriptor maps back to their own cell.
+    ``corrected_size``: filled cells of the corrected container.
+    ``corrected_quality``: sum of the corrected container's qualities.
+    """
+    r, c = container.num_replications, container.num_cells
+    device = estimates.cells.device
+    replication = estimates.cells // c
+    correct = estimates.corrected_cells == estimates.cells
+    correct_bd = torch.zeros(r, dtype=torch.long, device=device).index_add_(0, replication, correct.long())
+    corrected = corrected_container(container, estimates)
+    landed = torch.isfinite(corrected)
+    return {
+        "correct_bd": correct_bd,
+        "corrected_size": landed.sum(dim=1),
+        "corrected_quality": torch.where(landed, corrected, torch.zeros_like(corrected)).sum(dim=1),
+    }
+
+
+def corrected_container(container, estimates: CellEstimates) -> torch.Tensor:
+    """``(R, C)`` quality of the corrected container, NaN where no cell landed."""
+    r, c = container.num_replications, container.num_cells
+    ok = estimates.corrected_cells >= 0
+    target = estimates.corrected_cells[ok]
+    out = torch.full((r * c,), float("-inf"), device=estimates.quality.device, dtype=estimates.quality.dtype)
+    out.scatter_reduce_(0, target, estimates.quality[ok], reduce="amax")
+    out = torch.where(torch.isinf(out), torch.full_like(out, float("nan")), out)
+    return out.view(r, c)
+
+
+def all_metrics(container, selector, evaluator, n_repeat: int = 50,
+                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """Raw and corrected metrics together, ``(R,)`` each."""
+    estimates = estimate_cells(container, selector, evaluator, n_repeat, generator)
+    return {**raw_metrics(container), **corrected_metrics(container, estimates)}

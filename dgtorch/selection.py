@@ -1,0 +1,170 @@
+"""Parent selection: a uniformly random filled cell, then a member drawn inside it.
+
+A selector is a callable ``selector(container, n, generator) -> Selection`` drawing ``n``
+parents per replication. Its ``in_cell(fitness_rows, counts_rows, generator)`` is the
+in-cell rule alone; metrics reuse it to re-sample cells as the variant itself would.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Parents drawn from a container, all with leading size ``N``.
+
+    ``genotypes (N, G)``; ``cells (N,)`` flat cell ids (replication ``r``'s cells are
+    ``r*C .. r*C + C - 1``); ``slots (N,)``; ``replication (N,)``; ``valid (N,)`` is False
+    for rows drawn from a replication whose container is empty (their genotype is zero).
+    """
+
+    genotypes: torch.Tensor
+    cells: torch.Tensor
+    slots: torch.Tensor
+    replication: torch.Tensor
+    valid: torch.Tensor
+
+
+def uniform_filled_cells(counts: torch.Tensor, n: int,
+                         generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Draw ``n`` filled cells per replication, uniformly among the filled ones.
+
+    ``counts (R, C)`` -> flat cell ids ``(R*n,)`` (replication ``r``'s draws first) and
+    ``valid (R*n,)``, False for replications with no filled cell (their id points at that
+    replication's cell 0). The draw is ``floor(u * filled)`` with ``u`` a float64 uniform,
+    so its bias is of order ``filled / 2^53``.
+    """
+    r, c = counts.shape
+    cumulative = (counts > 0).cumsum(dim=1)  # (R, C)
+    filled = cumulative[:, -1:]  # (R, 1)
+    u = torch.rand(r, n, generator=generator, device=counts.device, dtype=torch.float64)
+    k = torch.floor(u * filled).long().clamp_(max=c - 1)  # k-th filled cell, 0-based
+    index = torch.searchsorted(cumulative, k + 1)  # first position holding k+1 filled cells
+    valid = (filled > 0).expand(r, n)
+    index = torch.where(valid, index, torch.zeros_like(index))
+    offsets = torch.arange(r, device=counts.device)[:, None] * c
+    return (index + offsets).reshape(-1), valid.reshape(-1)
+
+
+def _occupied(counts_rows: torch.Tensor, depth: int) -> torch.Tensor:
+    return torch.arange(depth, device=counts_rows.device) < counts_rows[:, None]
+
+
+def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
+                   generator: torch.Generator | None = None, method: str = "inverse-cdf") -> torch.Tensor:
+    """Deep-Grid's in-cell roulette: ``P(i) = (f_i - min f) / sum_j (f_j - min f)``.
+
+    ``fitness_rows (N, D)``, ``counts_rows (N,)`` (slots ``0..count-1`` occupied) -> slots
+    ``(N,)``. The worst member has probability 0; a cell whose members all have the same
+    fitness (one member included) is sampled uniformly. ``method="inverse-cdf"`` draws
+    ``u * total`` against the float64 cumulative weights (cumsum + searchsorted), one
+    float64 uniform per row; ``"multinomial"`` calls ``torch.multinomial``. Both are exact
+    categorical draws. A row with count 0 returns slot 0.
+    """
+    n, depth = fitness_rows.shape
+    empty = torch.arange(depth, device=counts_rows.device) >= counts_rows[:, None]
+    f = fitness_rows.masked_fill(empty, float("inf"))
+    weights = (f - f.amin(dim=1, keepdim=True)).masked_fill_(empty, 0.0)
+    if method == "multinomial":
+        weights = weights.to(torch.float64)
+        flat = weights.sum(dim=1, keepdim=True) <= 0
+        weights = torch.where(flat, (~empty).to(weights.dtype), weights)
+        weights[:, 0].masked_fill_(counts_rows == 0, 1.0)
+        return torch.multinomial(weights, 1, generator=generator).squeeze(1)
+    if method != "inverse-cdf":
+        raise ValueError(f"unknown roulette method {method!r}; use 'inverse-cdf' or 'multinomial'")
+    cdf = weights.cumsum(dim=1, dtype=torch.float64)
+    total = cdf[:, -1:].contiguous()
+    u = torch.rand(n, 1, generator=generator, device=cdf.device, dtype=torch.float64)
+    # x < total always (u * total can round up to total), so the first cdf entry above x
+    # belongs to a member of positive weight.
+    x = torch.minimum(u * total, torch.nextafter(total, torch.zeros_like(total)))
+    slot = torch.searchsorted(cdf, x, right=True).squeeze(1)
+    uniform = torch.floor(u.squeeze(1) * counts_rows).long()
+    return torch.where(total.squeeze(1) > 0, slot, uniform)
+
+
+def best_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+    """The best member of each cell (lowest slot on ties): ``(N, D), (N,) -> (N,)``."""
+    occupied = _occupied(counts_rows, fitness_rows.shape[1])
+    f = torch.where(occupied, fitness_rows, torch.full_like(fitness_rows, float("-inf")))
+    return f.argmax(dim=1)
+
+
+def uniform_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
+                  generator: torch.Generator | None = None) -> torch.Tensor:
+    """A uniformly random member of each cell: ``(N, D), (N,) -> (N,)``."""
+    u = torch.rand(counts_rows.shape[0], generator=generator, device=counts_rows.device,
+                   dtype=torch.float64)
+    return torch.floor(u * counts_rows).long()
+
+
+class CellSelector:
+    """Uniform filled cell, then ``in_cell`` inside it."""
+
+    name = "cell"
+
+    def in_cell(self, fitness_rows, counts_rows, generator=None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def __call__(self, container, n: int, generator: torch.Generator | None = None) -> Selection:
+        """Draw ``n`` parents per replication from ``container``."""
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        cells, valid = container.random_filled_cells(n, generator)
+        slots = self.in_cell(container.flat_fitness[cells], container.flat_counts[cells], generator)
+        genotypes = container.flat_genotypes(cells, slots)
+        genotypes = torch.where(valid[:, None], genotypes, 0.0)
+        replication = torch.arange(container.num_replications, device=cells.device).repeat_interleave(n)
+        return Selection(genotypes, cells, slots, replication, valid)
+
+    def config(self) -> dict:
+        return {"name": self.name}
+
+
+class RouletteSelector(CellSelector):
+    """Deep-Grid's selector: uniform filled cell, then roulette on ``f - min f``."""
+
+    name = "roulette"
+
+    def __init__(self, method: str = "inverse-cdf"):
+        if method not in ("inverse-cdf", "multinomial"):
+            raise ValueError(f"unknown roulette method {method!r}; use 'inverse-cdf' or 'multinomial'")
+        self.method = method
+
+    def in_cell(self, fitness_rows, counts_rows, generator=None):
+        return roulette_slots(fitness_rows, counts_rows, generator, self.method)
+
+    def config(self) -> dict:
+        return {"name": self.name, "method": self.method}
+
+
+class EliteSelector(CellSelector):
+    """Uniform filled cell, then its best member (MAP-Elites, adaptive sampling)."""
+
+    name = "elite"
+
+    def in_cell(self, fitness_rows, counts_rows, generator=None):
+        return best_slots(fitness_rows, counts_rows)
+
+
+class UniformSelector(CellSelector):
+    """Uniform filled cell, then a uniformly random member."""
+
+    name = "uniform"
+
+    def in_cell(self, fitness_rows, counts_rows, generator=None):
+        return uniform_slots(fitness_rows, counts_rows, generator)
+
+
+SELECTORS = {"roulette": RouletteSelector, "elite": EliteSelector, "uniform": UniformSelector}
+
+
+def make_selector(name: str, **options) -> CellSelector:
+    if name not in SELECTORS:
+        raise ValueError(f"unknown selector {name!r}; choose from {sorted(SELECTORS)}")
+    return SELECTORS[name](**options)

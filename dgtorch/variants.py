@@ -1,0 +1,112 @@
+"""The algorithm variants of the paper's Table 1, by name, with the reference's settings.
+
+``build_loop(name, task, ...)`` returns a ready ``MapElitesLoop``. Variant names:
+
+================  ============================================  =====  ========  ============
+name              algorithm                                     depth  mutation  in-cell
+================  ============================================  =====  ========  ============
+deep-grid         Deep-Grid MAP-Elites                          50     0.05      roulette
+map-elites        MAP-Elites, one noisy sample ("Naive 1")      1      0.1       elite
+noise-free        MAP-Elites on the task without noise          1      0.1       elite
+naive-N           explicit averaging over N samples (N=50)      1      0.1       elite
+================  ============================================  =====  ========  ============
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass, replace
+
+from dgtorch.containers import DeepGrid, MapElitesGrid
+from dgtorch.loop import MapElitesLoop
+from dgtorch.noise import NoisyEvaluator
+from dgtorch.protocols import ExplicitAveraging, SingleEvaluation
+from dgtorch.selection import make_selector
+from dgtorch.variation import make_mutation
+
+
+@dataclass(frozen=True)
+class VariantSpec:
+    """Settings of one variant; any field can be overridden in ``build_loop``."""
+
+    name: str
+    container: str  # "deep-grid" | "map-elites"
+    depth: int
+    mutation_rate: float
+    selector: str  # in-cell selector name, see dgtorch.selection
+    noisy: bool = True
+    samples: int = 1  # evaluations per offspring (explicit averaging when > 1)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+VARIANTS = {
+    "deep-grid": VariantSpec("deep-grid", "deep-grid", 50, 0.05, "roulette"),
+    "map-elites": VariantSpec("map-elites", "map-elites", 1, 0.1, "elite"),
+    "noise-free": VariantSpec("noise-free", "map-elites", 1, 0.1, "elite", noisy=False),
+}
+NAIVE = re.compile(r"naive-(\d+)$")
+VARIANT_NAMES = (*VARIANTS, "naive-N")
+
+
+def variant_spec(name: str, **overrides) -> VariantSpec:
+    """The spec of variant ``name`` (``naive-N`` for any N >= 1), with ``overrides``
+    (``None`` values are ignored)."""
+    match = NAIVE.match(name)
+    if match:
+        samples = int(match.group(1))
+        if samples < 1:
+            raise ValueError("naive-N needs N >= 1")
+        spec = VariantSpec(name, "map-elites", 1, 0.1, "elite", samples=samples)
+    elif name in VARIANTS:
+        spec = VARIANTS[name]
+    else:
+        raise ValueError(f"unknown algorithm {name!r}; choose from {', '.join(VARIANT_NAMES)}")
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    unknown = set(overrides) - set(VariantSpec.__dataclass_fields__)
+    if unknown:
+        raise ValueError(f"unknown variant settings: {sorted(unknown)}")
+    spec = replace(spec, **overrides)
+    if spec.container == "map-elites" and spec.depth != 1:
+        raise ValueError(f"{name} uses a depth-1 MAP-Elites grid; depth {spec.depth} is not possible")
+    return spec
+
+
+def build_container(spec: VariantSpec, task, replications=None, device=None, dtype=None):
+    import torch
+
+    dtype = dtype or torch.float32
+    if spec.container == "deep-grid":
+        return DeepGrid(task.grid, spec.depth, task.genotype_dim, replications, device, dtype)
+    if spec.container == "map-elites":
+        return MapElitesGrid(task.grid, task.genotype_dim, replications, device, dtype)
+    raise ValueError(f"unknown container {spec.container!r}")
+
+
+def build_evaluator(spec: VariantSpec, task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01):
+    if not spec.noisy:
+        return NoisyEvaluator(task, 0.0, 0.0)
+    return NoisyEvaluator(task, fitness_noise, descriptor_noise)
+
+
+def build_protocol(spec: VariantSpec):
+    return ExplicitAveraging(spec.samples) if spec.samples > 1 else SingleEvaluation()
+
+
+def build_loop(name: str, task, replications=None, device=None, seed: int = 0, batch_size: int = 100,
+               init_size: int = 200, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
+               mutation: str = "polynomial", eta: float = 10.0, sigma: float = 0.05,
+               dtype=None, **overrides) -> MapElitesLoop:
+    """A ``MapElitesLoop`` for variant ``name`` on ``task``; ``overrides`` change fields of
+    the variant's ``VariantSpec`` (``depth``, ``mutation_rate``, ``selector``, ...)."""
+    spec = variant_spec(name, **overrides)
+    container = build_container(spec, task, replications, device, dtype)
+    container.selector = make_selector(spec.selector)
+    return MapElitesLoop(
+        container=container,
+        evaluator=build_evaluator(spec, task, fitness_noise, descriptor_noise),
+        mutation=make_mutation(mutation, spec.mutation_rate, eta=eta, sigma=sigma),
+        protocol=build_protocol(spec),
+        batch_size=batch_size, init_size=init_size, seed=seed,
+    )

@@ -1,0 +1,137 @@
+"""Mutation operators and the noise model against closed forms."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from dgtorch.noise import NoisyEvaluator
+from dgtorch.task import Evaluation
+from dgtorch.variation import GaussianMutation, PolynomialMutation, make_mutation, polynomial_mutation
+
+
+def test_polynomial_mutation_matches_the_formula_for_given_draws():
+    g = torch.Generator().manual_seed(0)
+    genotypes = torch.rand(200, 5, generator=g)
+    twin = torch.Generator().set_state(g.get_state())
+    mask = torch.rand(genotypes.shape, generator=twin) < 0.3
+    u = torch.rand(genotypes.shape, generator=twin)
+    out = polynomial_mutation(genotypes, 0.3, eta=10.0, generator=g)
+    for value, gene, m, uu in zip(out.view(-1).tolist(), genotypes.view(-1).tolist(),
+                                  mask.view(-1).tolist(), u.view(-1).tolist()):
+        if not m:
+            assert value == gene
+            continue
+        delta = (2 * uu) ** (1 / 11) - 1 if uu < 0.5 else 1 - (2 * (1 - uu)) ** (1 / 11)
+        assert value == pytest.approx(min(1.0, max(0.0, gene + delta)), abs=1e-6)
+
+
+def test_polynomial_mutation_distribution_closed_form():
+    # At g = 0.5 the mutated gene has CDF (y+0.5)^11/2 below 0.5 and 1-(1.5-y)^11/2 above.
+    n = 40000
+    out = polynomial_mutation(torch.full((n, 1), 0.5), 1.0, 10.0, torch.Generator().manual_seed(1)).squeeze(1)
+
+    def cdf(y):
+        y = np.clip(y, 0.0, 1.0)
+        return np.where(y < 0.5, (y + 0.5) ** 11 / 2, 1 - (1.5 - y) ** 11 / 2)
+
+    assert stats.kstest(out.double().numpy(), cdf).pvalue > 1e-3
+    assert out.min() >= 0 and out.max() <= 1
+
+
+def test_mutation_rate_is_the_per_gene_probability():
+    g = torch.Generator().manual_seed(2)
+    genotypes = torch.full((4000, 6), 0.5)
+    changed = (PolynomialMutation(0.05)(genotypes, g) != genotypes).sum().item()
+    assert stats.binomtest(changed, 24000, 0.05).pvalue > 1e-3
+    assert torch.equal(PolynomialMutation(0.0)(genotypes, g), genotypes)
+
+
+def test_gaussian_mutation():
+    g = torch.Generator().manual_seed(3)
+    out = GaussianMutation(0.01)(torch.full((20000, 1), 0.5), g)
+    assert out.mean().item() == pytest.approx(0.5, abs=5e-4)
+    assert out.std().item() == pytest.approx(0.01, rel=0.03)
+    wide = GaussianMutation(10.0)(torch.rand(1000, 3, generator=g), g)
+    assert wide.min() == 0.0 and wide.max() == 1.0  # clipped to the genotype box
+    half = GaussianMutation(0.1, rate=0.5)(torch.full((10000, 1), 0.5), g)
+    assert stats.binomtest(int((half != 0.5).sum()), 10000, 0.5).pvalue > 1e-3
+
+
+def test_mutation_errors():
+    with pytest.raises(ValueError, match="rate"):
+        PolynomialMutation(1.5)
+    with pytest.raises(ValueError, match="sigma"):
+        GaussianMutation(-1)
+    with pytest.raises(ValueError, match="unknown mutation"):
+        make_mutation("cauchy", 0.1)
+
+
+class ConstantTask:
+    """f = -225 (normalises to 0.5 on (-450, 0)), descriptors (0.3, 0.999)."""
+
+    name = "constant"
+    genotype_dim = 2
+    descriptor_dim = 2
+    fitness_range = (-450.0, 0.0)
+
+    def phenotype(self, genotypes):
+        return genotypes
+
+    def evaluate(self, x):
+        n = x.shape[0]
+        bd = torch.tensor([0.3, 0.999], dtype=x.dtype).repeat(n, 1)
+        return Evaluation(torch.full((n,), -225.0, dtype=x.dtype), bd, torch.ones(n, dtype=torch.bool))
+
+
+def test_noise_model_normalises_then_adds_the_paper_noise():
+    g = torch.Generator().manual_seed(4)
+    evaluator = NoisyEvaluator(ConstantTask(), fitness_noise=0.05, descriptor_noise=0.01)
+    ev = evaluator(torch.zeros(50000, 2), g)
+    assert ev.fitness.mean().item() == pytest.approx(0.5, abs=1e-3)
+    assert ev.fitness.std().item() == pytest.approx(0.05, rel=0.02)
+    assert stats.kstest(((ev.fitness - 0.5) / 0.05).numpy(), "norm").pvalue > 1e-3
+    x = ev.descriptors[:, 0]
+    assert x.std().item() == pytest.approx(0.01, rel=0.02)
+    y = ev.descriptors[:, 1]
+    assert y.max().item() == 1.0  # clipped to [0, 1]
+    assert (y == 1.0).float().mean().item() == pytest.approx(1 - stats.norm.cdf(0.1), abs=0.01)
+
+
+def test_noise_free_evaluator_is_deterministic():
+    evaluator = NoisyEvaluator(ConstantTask(), 0.0, 0.0)
+    ev = evaluator(torch.zeros(10, 2))
+    assert torch.all(ev.fitness == 0.5) and torch.all(ev.descriptors[:, 0] == 0.3)
+    assert not evaluator.noisy
+
+
+class BrokenTask(ConstantTask):
+    def __init__(self, mode):
+        self.mode = mode
+
+    def evaluate(self, x):
+        ev = super().evaluate(x)
+        if self.mode == "nan":
+            f = ev.fitness.clone()
+            f[0] = math.nan
+            bd = ev.descriptors.clone()
+            bd[1, 0] = math.inf
+            return Evaluation(f, bd, ev.valid)
+        if self.mode == "shape":
+            return Evaluation(ev.fitness[:, None], ev.descriptors, ev.valid)
+        return (ev.fitness, ev.descriptors)
+
+
+def test_bad_task_output():
+    ev = NoisyEvaluator(BrokenTask("nan"))(torch.zeros(4, 2), torch.Generator().manual_seed(0))
+    assert ev.valid.tolist() == [False, False, True, True]
+    with pytest.raises(ValueError, match=r"constant fitness must be a float tensor of shape \(4,\)"):
+        NoisyEvaluator(BrokenTask("shape"))(torch.zeros(4, 2))
+    with pytest.raises(TypeError, match="must return an Evaluation"):
+        NoisyEvaluator(BrokenTask("tuple"))(torch.zeros(4, 2))
+    with pytest.raises(ValueError, match=r"genotypes must have shape \(B, 2\)"):
+        NoisyEvaluator(ConstantTask())(torch.zeros(4, 3))
+    with pytest.raises(ValueError, match=">= 0"):
+        NoisyEvaluator(ConstantTask(), fitness_noise=-1)

@@ -1,0 +1,159 @@
+"""Run a Quality-Diversity experiment: one variant on one task, logged to TensorBoard.
+
+    python train.py                                   # Deep-Grid on noisy Rastrigin, 1M evals
+    python train.py --task arm --algo map-elites --evals 2e7 --replications 10
+    python train.py --resume runs/NAME                # continue an interrupted run
+
+Output goes to --logdir (default: a new folder under runs/): TensorBoard events,
+config.json, checkpoint.pt and summary.json. Watch it with `tensorboard --logdir runs`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from dgtorch.checkpoint import CheckpointError
+from dgtorch.experiment import DEFAULTS, Experiment, describe_summary, make_config
+from dgtorch.variants import VARIANT_NAMES
+from tasks import TASK_NAMES, make_task
+
+
+def count(text: str) -> int:
+    """A count written as an integer or in scientific notation (2e7)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value.is_integer() or value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text!r}")
+    return int(value)
+
+
+def non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def parser() -> argparse.ArgumentParser:
+    d = DEFAULTS
+    p = argparse.ArgumentParser(
+        description="Deep-Grid MAP-Elites and its comparison variants on the paper's noisy tasks.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Variants: deep-grid (depth 50, mutation 0.05, roulette), map-elites (1 noisy sample), "
+               "noise-free (map-elites without noise), naive-N (explicit averaging over N samples).\n"
+               "Counts accept scientific notation: --evals 2e7.")
+    run = p.add_argument_group("experiment")
+    run.add_argument("--task", choices=TASK_NAMES, help="benchmark task (default: rastrigin)")
+    run.add_argument("--algo", metavar="NAME",
+                     help=f"variant: {', '.join(VARIANT_NAMES)} (default: {d['algo']})")
+    run.add_argument("--evals", type=count, help=f"evaluation budget per replication (default: {d['evals']:.0e})")
+    run.add_argument("--seed", type=int, help=f"random seed (default: {d['seed']})")
+    run.add_argument("--replications", type=count,
+                     help="independent runs advanced together in one batched program (default: 1)")
+    run.add_argument("--device", help="torch device, e.g. cpu, cuda, cuda:1 (default: cpu)")
+    run.add_argument("--logdir", type=Path, help="output folder (default: runs/TASK_ALGO_TIME)")
+    run.add_argument("--resume", type=Path, metavar="PATH",
+                     help="continue the run saved in PATH (a run folder or its checkpoint.pt); "
+                          "--evals may raise its budget, settings that shape the search must match")
+
+    algo = p.add_argument_group("algorithm (defaults follow the reference code)")
+    algo.add_argument("--batch-size", type=count, help=f"offspring per generation (default: {d['batch_size']})")
+    algo.add_argument("--init-size", type=count, help=f"initial random genotypes (default: {d['init_size']})")
+    algo.add_argument("--depth", type=count, help="cell depth (default: the variant's; deep-grid 50)")
+    algo.add_argument("--mutation", choices=("polynomial", "gaussian"), help="mutation operator (default: polynomial)")
+    algo.add_argument("--mutation-rate", type=non_negative,
+                      help="per-gene mutation probability (default: the variant's; deep-grid 0.05, others 0.1)")
+    algo.add_argument("--eta", type=non_negative, help=f"polynomial mutation eta (default: {d['eta']:g})")
+    algo.add_argument("--sigma", type=non_negative, help=f"gaussian mutation sigma (default: {d['sigma']:g})")
+    algo.add_argument("--selector", choices=("roulette", "elite", "uniform"),
+                      help="in-cell selector (default: the variant's; deep-grid roulette, others elite)")
+    algo.add_argument("--fitness-noise", type=non_negative,
+                      help=f"std of the noise on normalised fitness (default: {d['fitness_noise']})")
+    algo.add_argument("--descriptor-noise", type=non_negative,
+                      help=f"std of the noise on descriptors (default: {d['descriptor_noise']})")
+
+    out = p.add_argument_group("metrics and output")
+    out.add_argument("--metrics-every", type=count,
+                     help="evaluations between metric points (default: budget/20; the paper: 4e5)")
+    out.add_argument("--n-repeat", type=count,
+                     help=f"re-evaluations per cell for the corrected metrics (default: {d['n_repeat']})")
+    out.add_argument("--checkpoint-every", type=count, help="evaluations between checkpoints (default: budget/10)")
+    out.add_argument("--no-images", action="store_true", help="do not log container images")
+    out.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    tasks = p.add_argument_group("task options")
+    tasks.add_argument("--hexapod-backend", choices=("torch", "dart"),
+                       help="hexapod simulator: the batched torch approximation or DART (default: torch)")
+    tasks.add_argument("--workers", type=count, help="worker processes for the DART hexapod (default: CPU cores)")
+    return p
+
+
+SETTING_FLAGS = ("algo", "evals", "seed", "replications", "device", "batch_size", "init_size", "depth",
+                 "mutation", "mutation_rate", "eta", "sigma", "selector", "fitness_noise",
+                 "descriptor_noise", "metrics_every", "n_repeat", "checkpoint_every")
+
+
+def task_config(args) -> dict | None:
+    if args.task is None and args.hexapod_backend is None and args.workers is None:
+        return None
+    name = args.task or "rastrigin"
+    config = {"name": name}
+    if name == "hexapod":
+        config["backend"] = args.hexapod_backend or "torch"
+        if args.workers is not None:
+            config["workers"] = args.workers
+    elif args.hexapod_backend is not None or args.workers is not None:
+        raise ValueError("--hexapod-backend and --workers apply to --task hexapod only")
+    return config
+
+
+def build_task(config: dict):
+    options = {k: v for k, v in config.items() if k != "name"}
+    return make_task(config["name"], **options)
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    settings = {k: getattr(args, k) for k in SETTING_FLAGS if getattr(args, k) is not None}
+    if args.no_images:
+        settings["images"] = False
+    try:
+        task = task_config(args)
+        if task is not None:
+            settings["task"] = task
+        if args.resume is not None:
+            experiment = Experiment.resume(args.resume, build_task, overrides=settings, logdir=args.logdir)
+            print(f"resuming {args.resume} at {experiment.loop.evaluations.min().item():,} evaluations",
+                  file=sys.stderr)
+        else:
+            config = make_config(**settings)
+            logdir = args.logdir or Path("runs") / (
+                f"{config['task']['name']}_{config['algo']}_{time.strftime('%Y%m%d-%H%M%S')}")
+            if (Path(logdir) / "checkpoint.pt").exists():
+                raise ValueError(f"{logdir} already holds a run; use --resume {logdir} or another --logdir")
+            experiment = Experiment(config, build_task(config["task"]), logdir)
+    except (ValueError, CheckpointError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    config = experiment.config
+    print(f"{config['algo']} on {config['task']['name']}: {config['evals']:,} evaluations x "
+          f"{config['replications']} replication(s) on {config['device']}, seed {config['seed']}; "
+          f"output in {experiment.logdir}", file=sys.stderr)
+    summary = experiment.run(progress=not args.quiet)
+    print(describe_summary(summary), file=sys.stderr)
+    if summary["status"] == "interrupted":
+        print(f"interrupted: resume with  python train.py --resume {experiment.logdir}", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
