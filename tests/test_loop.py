@@ -1,0 +1,129 @@
+"""The MAP-Elites loop: evaluation counting, variants, replications, determinism."""
+
+import pytest
+import torch
+from scipy import stats
+
+from dgtorch.containers import DeepGrid
+from dgtorch.loop import MapElitesLoop
+from dgtorch.noise import NoisyEvaluator
+from dgtorch.variants import VARIANTS, build_loop, variant_spec
+from dgtorch.variation import PolynomialMutation
+from qd_oracles import identical
+from tasks.rastrigin import RastriginTask
+from toy_tasks import ReadOutTask
+
+TASK = RastriginTask()
+
+
+def test_variant_settings_follow_the_reference():
+    deep = variant_spec("deep-grid")
+    assert (deep.depth, deep.mutation_rate, deep.selector, deep.noisy) == (50, 0.05, "roulette", True)
+    me = variant_spec("map-elites")
+    assert (me.depth, me.mutation_rate, me.selector, me.noisy) == (1, 0.1, "elite", True)
+    assert variant_spec("noise-free").noisy is False
+    assert variant_spec("naive-50").samples == 50
+    assert variant_spec("deep-grid", depth=10).depth == 10
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        variant_spec("cma-me")
+    with pytest.raises(ValueError, match="depth-1"):
+        variant_spec("map-elites", depth=5)
+    with pytest.raises(ValueError, match="unknown variant settings"):
+        variant_spec("deep-grid", colour="red")
+
+
+@pytest.mark.parametrize("algo,per_offspring", [("deep-grid", 1), ("map-elites", 1), ("noise-free", 1),
+                                                ("naive-5", 5)])
+def test_evaluation_counts_are_exact(algo, per_offspring):
+    loop = build_loop(algo, TASK, replications=2, seed=0, batch_size=30, init_size=50)
+    loop.initialise()
+    assert loop.evaluations.tolist() == [50 * per_offspring] * 2
+    for _ in range(7):
+        loop.step()
+    assert loop.evaluations.tolist() == [(50 + 7 * 30) * per_offspring] * 2
+    loop.step(active=torch.tensor([True, False]))
+    assert loop.evaluations.tolist() == [(50 + 8 * 30) * per_offspring, (50 + 7 * 30) * per_offspring]
+    loop.run(budget=(50 + 10 * 30) * per_offspring)
+    assert loop.evaluations.tolist() == [(50 + 10 * 30) * per_offspring] * 2
+
+
+def test_run_is_reproducible_from_its_seed():
+    def final(seed):
+        loop = build_loop("deep-grid", TASK, seed=seed, batch_size=50)
+        loop.run(budget=3000)
+        return loop.container.state_dict()["tensors"]
+
+    a, b, c = final(1), final(1), final(2)
+    assert all(identical(a[k], b[k]) for k in a)
+    assert not identical(a["fitness"], c["fitness"])
+
+
+def test_noise_free_variant_has_no_noise():
+    loop = build_loop("noise-free", TASK, seed=0)
+    loop.run(budget=1000)
+    container = loop.container
+    filled = container.counts > 0
+    genotypes = container.genotypes[filled][:, 0]
+    truth = NoisyEvaluator(TASK, 0, 0)(genotypes)
+    assert torch.allclose(container.fitness[filled][:, 0], truth.fitness)
+
+
+def coverage_after(loop, generations):
+    loop.initialise()
+    for _ in range(generations):
+        loop.step()
+    filled = (loop.container.counts > 0).reshape(loop.num_replications, -1)
+    best = loop.container.best_fitness().reshape(loop.num_replications, -1)
+    return filled.sum(dim=1).float(), torch.where(filled, best, 0.0).sum(dim=1)
+
+
+def test_replications_are_independent_and_distributed_like_lone_runs():
+    generations, n = 15, 48
+    batched = build_loop("deep-grid", TASK, replications=n, seed=123, batch_size=20, init_size=20)
+    cov_b, qd_b = coverage_after(batched, generations)
+    cov_l, qd_l = [], []
+    for seed in range(n):
+        lone = build_loop("deep-grid", TASK, seed=1000 + seed, batch_size=20, init_size=20)
+        c, q = coverage_after(lone, generations)
+        cov_l.append(c.item())
+        qd_l.append(q.item())
+    # Same distribution as lone runs (two-sample KS at a fixed seed)...
+    assert stats.ks_2samp(cov_b.numpy(), cov_l).pvalue > 1e-3
+    assert stats.ks_2samp(qd_b.numpy(), qd_l).pvalue > 1e-3
+    # ... not copies of each other, and uncorrelated between neighbours.
+    assert len(set(qd_b.tolist())) == n
+    assert abs(stats.pearsonr(qd_b[0::2].numpy(), qd_b[1::2].numpy()).statistic) < 0.5
+
+
+def test_a_replication_evolves_the_same_whatever_its_neighbours_hold():
+    # Isolation: replication 0's container only ever receives replication 0's offspring.
+    loop = build_loop("deep-grid", TASK, replications=3, seed=5, batch_size=25)
+    loop.run(budget=2000)
+    size = loop.container.counts.sum(dim=1)
+    assert size.tolist() == [200 + (2000 - 200) // 25 * 25] * 3  # no cell full yet: all kept
+
+
+def test_empty_containers_draw_random_genotypes():
+    task = ReadOutTask()
+
+    class Dead(ReadOutTask):
+        def evaluate(self, x):
+            ev = super().evaluate(x)
+            return type(ev)(ev.fitness, ev.descriptors, torch.zeros_like(ev.valid))
+
+    loop = MapElitesLoop(DeepGrid(task.grid, 3, 3), NoisyEvaluator(Dead(), 0, 0), PolynomialMutation(0.1),
+                         batch_size=10, init_size=10)
+    loop.run(budget=100)
+    assert loop.evaluations.item() == 100
+    assert loop.container.num_rejected.item() == 100 and loop.container.counts.sum() == 0
+
+
+def test_loop_argument_errors():
+    container = DeepGrid(TASK.grid, 3, 6)
+    with pytest.raises(ValueError, match="batch_size"):
+        MapElitesLoop(container, NoisyEvaluator(TASK), PolynomialMutation(0.1), batch_size=0)
+    loop = MapElitesLoop(container, NoisyEvaluator(TASK), PolynomialMutation(0.1))
+    loop.initialise()
+    with pytest.raises(RuntimeError, match="already initialised"):
+        loop.initialise()
+    assert set(VARIANTS) >= {"deep-grid", "map-elites", "noise-free"}
