@@ -1,0 +1,202 @@
+"""Experiments end to end: TensorBoard output, checkpoints, resume, train.py options."""
+
+import json
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import train
+from dgtorch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from dgtorch.experiment import Experiment, make_config, metric_steps
+from qd_oracles import identical
+from tasks.rastrigin import RastriginTask
+
+SMALL = dict(evals=3000, batch_size=50, init_size=100, metrics_every=1000, n_repeat=4, checkpoint_every=1000)
+
+
+def run(tmp_path, name, progress=False, **settings):
+    config = make_config(**{**SMALL, **settings})
+    experiment = Experiment(config, RastriginTask(), tmp_path / name)
+    return experiment, experiment.run(progress=progress)
+
+
+def events(logdir):
+    accumulator = EventAccumulator(str(logdir), size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+    accumulator.Reload()
+    return accumulator
+
+
+def loop_state(experiment):
+    return experiment.loop.state_dict()
+
+
+def assert_same_run(a, b):
+    sa, sb = loop_state(a), loop_state(b)
+    for name, tensor in sa["container"]["tensors"].items():
+        assert identical(tensor, sb["container"]["tensors"][name]), name
+    assert torch.equal(sa["generator"], sb["generator"])
+    assert torch.equal(sa["metrics_generator"], sb["metrics_generator"])
+    assert sa["evaluations"].tolist() == sb["evaluations"].tolist()
+    assert a.history == b.history
+
+
+def test_metric_steps():
+    assert metric_steps(make_config(evals=1000, metrics_every=300)) == [300, 600, 900, 1000]
+    assert metric_steps(make_config(evals=2000)) == list(range(100, 2001, 100))
+
+
+def test_run_logs_every_metric_per_replication_and_median(tmp_path):
+    experiment, summary = run(tmp_path, "tb", replications=2)
+    assert summary["status"] == "finished"
+    assert summary["evaluations"] == [3000, 3000]
+    acc = events(tmp_path / "tb")
+    tags = acc.Tags()
+    for metric in ("correct_bd", "corrected_size", "corrected_quality", "coverage", "qd_score", "max_fitness"):
+        for suffix in ("median", "rep_00", "rep_01"):
+            steps = [e.step for e in acc.Scalars(f"{metric}/{suffix}")]
+            assert steps == [1000, 2000, 3000], (metric, suffix)
+    median = [e.value for e in acc.Scalars("coverage/median")]
+    reps = [[e.value for e in acc.Scalars(f"coverage/rep_0{r}")] for r in range(2)]
+    assert median == pytest.approx([(a + b) / 2 for a, b in zip(*reps)])
+    assert {"container/best", "container/corrected", "container/mean"} <= set(tags["images"])
+    assert [e.step for e in acc.Images("container/best")] == [1000, 2000, 3000]
+    assert "config/text_summary" in tags["tensors"]
+    saved = json.loads((tmp_path / "tb" / "summary.json").read_text())
+    assert saved["median"]["coverage"] == pytest.approx(median[-1])
+    assert json.loads((tmp_path / "tb" / "config.json").read_text())["evals"] == 3000
+
+
+@pytest.mark.parametrize("algo,replications", [("deep-grid", 1), ("map-elites", 3)])
+def test_interrupted_and_resumed_run_is_bit_identical(tmp_path, algo, replications):
+    whole, _ = run(tmp_path, "whole", algo=algo, replications=replications)
+    config = make_config(**{**SMALL, "algo": algo, "replications": replications})
+    first = Experiment(config, RastriginTask(), tmp_path / "parts")
+    stopped = first.run(progress=False, stop_after_evals=1700)
+    assert stopped["status"] == "stopped"
+    resumed = Experiment.resume(tmp_path / "parts", lambda task: RastriginTask())
+    assert resumed.loop.evaluations.tolist() == [1700] * replications
+    final = resumed.run(progress=False)
+    assert final["status"] == "finished"
+    assert_same_run(whole, resumed)
+    # TensorBoard holds each metric point once, as an uninterrupted run does.
+    # (Event files are read in name order, so sort by step.)
+    acc = events(tmp_path / "parts")
+    logged = sorted((e.step, e.value) for e in acc.Scalars("coverage/median"))
+    expected = [(e.step, e.value) for e in events(tmp_path / "whole").Scalars("coverage/median")]
+    assert logged == expected and [s for s, _ in logged] == [1000, 2000, 3000]
+
+
+def test_resume_can_raise_the_budget_but_not_change_the_search(tmp_path):
+    run(tmp_path, "r")
+    longer = Experiment.resume(tmp_path / "r", lambda task: RastriginTask(), overrides={"evals": 4000})
+    assert longer.run(progress=False)["evaluations"] == [4000]
+    with pytest.raises(CheckpointError, match="seed"):
+        Experiment.resume(tmp_path / "r", lambda task: RastriginTask(), overrides={"seed": 3})
+    with pytest.raises(CheckpointError, match="algo"):
+        Experiment.resume(tmp_path / "r" / "checkpoint.pt", lambda task: RastriginTask(),
+                          overrides={"algo": "map-elites"})
+
+
+def test_corrupt_foreign_and_missing_checkpoints(tmp_path):
+    run(tmp_path, "c")
+    path = tmp_path / "c" / "checkpoint.pt"
+    data = path.read_bytes()
+    (tmp_path / "truncated.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_checkpoint(tmp_path / "truncated.pt")
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_checkpoint(tmp_path / "garbage.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a dgtorch checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "nowhere.pt")
+    state = load_checkpoint(path)
+    state["loop"]["container"]["tensors"]["counts"] = state["loop"]["container"]["tensors"]["counts"][:-1]
+    save_checkpoint(tmp_path / "mismatch" / "checkpoint.pt", state)
+    with pytest.raises(CheckpointError, match="does not match"):
+        Experiment.resume(tmp_path / "mismatch", lambda task: RastriginTask())
+
+
+def test_checkpoint_is_written_atomically(tmp_path, monkeypatch):
+    path = save_checkpoint(tmp_path / "ck.pt", {"a": torch.ones(2)})
+    good = path.read_bytes()
+
+    def explode(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", explode)
+    with pytest.raises(OSError):
+        save_checkpoint(path, {"a": torch.zeros(2)})
+    assert path.read_bytes() == good  # the previous checkpoint survives a failed write
+    assert [p.name for p in tmp_path.iterdir()] == ["ck.pt"]  # no temporary left behind
+
+
+def test_train_cli_runs_and_resumes(tmp_path, capsys):
+    logdir = tmp_path / "cli"
+    args = ["--evals", "1500", "--batch-size", "50", "--metrics-every", "500", "--n-repeat", "3",
+            "--logdir", str(logdir), "--quiet", "--seed", "3"]
+    assert train.main(args) == 0
+    err = capsys.readouterr().err
+    assert "finished" in err and str(logdir) in err
+    assert (logdir / "checkpoint.pt").exists()
+    assert train.main(args) == 2  # refuses to overwrite a run
+    assert "already holds a run" in capsys.readouterr().err
+    assert train.main(["--resume", str(logdir), "--evals", "2000", "--quiet"]) == 0
+    assert json.loads((logdir / "summary.json").read_text())["evaluations"] == [2000]
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--algo", "cma-me"], "unknown algorithm"),
+    (["--evals", "-5"], "positive whole number"),
+    (["--evals", "1.5"], "positive whole number"),
+    (["--task", "chess"], "invalid choice"),
+    (["--fitness-noise", "-0.1"], "must be >= 0"),
+    (["--hexapod-backend", "dart"], "--task hexapod only"),
+    (["--resume", "/nonexistent/run"], "does not exist"),
+    (["--algo", "map-elites", "--depth", "3"], "depth-1"),
+])
+def test_train_cli_rejects_bad_options(argv, message, capsys):
+    try:
+        code = train.main(argv + ["--quiet"])
+    except SystemExit as exit:  # argparse errors
+        code = exit.code
+    assert code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bad_settings():
+    with pytest.raises(ValueError, match="unknown experiment settings"):
+        make_config(budget=10)
+    with pytest.raises(ValueError, match="replications"):
+        make_config(replications=0)
+
+
+def test_crashed_run_resumes_from_its_last_checkpoint(tmp_path):
+    import time
+
+    whole, _ = run(tmp_path, "whole", metrics_every=500)
+    config = make_config(**{**SMALL, "metrics_every": 500})
+    crashing = Experiment(config, RastriginTask(), tmp_path / "crash")
+    evaluate = crashing.loop.evaluator.task.evaluate
+    calls = {"n": 0}
+
+    def flaky(x):  # the task dies during the generation that would reach 2700 evaluations
+        calls["n"] += 1
+        if crashing.loop.evaluations.item() >= 2650 and x.shape[0] == 50:
+            raise RuntimeError("simulator crashed")
+        return evaluate(x)
+
+    crashing.loop.evaluator.task.evaluate = flaky
+    with pytest.raises(RuntimeError, match="simulator crashed"):
+        crashing.run(progress=False)
+    time.sleep(1.1)  # event files are named by the second they were opened
+    resumed = Experiment.resume(tmp_path / "crash", lambda task: RastriginTask())
+    assert resumed.loop.evaluations.item() == 2000  # the last checkpoint, not the crash point
+    resumed.run(progress=False)
+    assert_same_run(whole, resumed)
+    acc = events(tmp_path / "crash")
+    logged = [(e.step, e.value) for e in acc.Scalars("coverage/median")]
+    assert logged == [(e.step, e.value) for e in events(tmp_path / "whole").Scalars("coverage/median")]
