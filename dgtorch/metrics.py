@@ -52,7 +52,7 @@ class CellEstimates:
 def estimate_cells(container, selector, evaluator, n_repeat: int = 50,
                    generator: torch.Generator | None = None, replications: torch.Tensor | None = None,
                    chunk_rows: int = 1 << 18) -> CellEstimates:
-    """Draw ``n_repeat`` members of every filled cell with ``selector.in_cell`` and
+    """Draw ``n_repeat`` members of every filled cell with ``selector.in_cell_draws`` and
     evaluate each once; evaluations are made ``chunk_rows`` genotypes at a time.
     ``replications (R,)`` bool restricts the estimate to some replications."""
     if n_repeat < 1:
@@ -66,9 +66,9 @@ def estimate_cells(container, selector, evaluator, n_repeat: int = 50,
     per_chunk = max(1, chunk_rows // n_repeat)
     for start in range(0, cells.shape[0], per_chunk):
         block = cells[start:start + per_chunk]
+        slots = selector.in_cell_draws(container.flat_fitness[block], counts[block], n_repeat, generator)
         repeated = block.repeat_interleave(n_repeat)
-        slots = selector.in_cell(container.flat_fitness[repeated], counts[repeated], generator)
-        evaluation = evaluator(container.flat_genotypes(repeated, slots), generator)
+        evaluation = evaluator(container.flat_genotypes(repeated, slots.reshape(-1)), generator)
         f = evaluation.fitness.view(-1, n_repeat)
         bd = evaluation.descriptors.view(-1, n_repeat, container.descriptor_dim)
         ok = evaluation.valid.view(-1, n_repeat)

@@ -53,38 +53,49 @@ def _occupied(counts_rows: torch.Tensor, depth: int) -> torch.Tensor:
     return torch.arange(depth, device=counts_rows.device) < counts_rows[:, None]
 
 
-def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
-                   generator: torch.Generator | None = None, method: str = "inverse-cdf") -> torch.Tensor:
-    """Deep-Grid's in-cell roulette: ``P(i) = (f_i - min f) / sum_j (f_j - min f)``.
-
-    ``fitness_rows (N, D)``, ``counts_rows (N,)`` (slots ``0..count-1`` occupied) -> slots
-    ``(N,)``. The worst member has probability 0; a cell whose members all have the same
-    fitness (one member included) is sampled uniformly. ``method="inverse-cdf"`` draws
-    ``u * total`` against the float64 cumulative weights (cumsum + searchsorted), one
-    float64 uniform per row; ``"multinomial"`` calls ``torch.multinomial``. Both are exact
-    categorical draws. A row with count 0 returns slot 0.
-    """
-    n, depth = fitness_rows.shape
+def _roulette_cdf(fitness_rows: torch.Tensor, counts_rows: torch.Tensor):
+    """Cumulative roulette weights ``(N, D)`` (float64) and the ``(N, D)`` empty-slot mask."""
+    depth = fitness_rows.shape[1]
     empty = torch.arange(depth, device=counts_rows.device) >= counts_rows[:, None]
     f = fitness_rows.masked_fill(empty, float("inf"))
     weights = (f - f.amin(dim=1, keepdim=True)).masked_fill_(empty, 0.0)
+    return weights.cumsum(dim=1, dtype=torch.float64), weights, empty
+
+
+def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
+                   generator: torch.Generator | None = None, method: str = "inverse-cdf",
+                   draws: int | None = None) -> torch.Tensor:
+    """Deep-Grid's in-cell roulette: ``P(i) = (f_i - min f) / sum_j (f_j - min f)``.
+
+    ``fitness_rows (N, D)``, ``counts_rows (N,)`` (slots ``0..count-1`` occupied) -> slots
+    ``(N,)``, or ``(N, draws)`` independent draws per row when ``draws`` is given. The
+    worst member has probability 0; a cell whose members all have the same fitness (one
+    member included) is sampled uniformly. ``method="inverse-cdf"`` draws ``u * total``
+    against the float64 cumulative weights (cumsum + searchsorted), one float64 uniform per
+    draw; ``"multinomial"`` calls ``torch.multinomial``. Both are exact categorical draws.
+    A row with count 0 returns slot 0.
+    """
+    if method not in ("inverse-cdf", "multinomial"):
+        raise ValueError(f"unknown roulette method {method!r}; use 'inverse-cdf' or 'multinomial'")
+    n = fitness_rows.shape[0]
+    k = 1 if draws is None else int(draws)
+    cdf, weights, empty = _roulette_cdf(fitness_rows, counts_rows)
     if method == "multinomial":
         weights = weights.to(torch.float64)
         flat = weights.sum(dim=1, keepdim=True) <= 0
         weights = torch.where(flat, (~empty).to(weights.dtype), weights)
         weights[:, 0].masked_fill_(counts_rows == 0, 1.0)
-        return torch.multinomial(weights, 1, generator=generator).squeeze(1)
-    if method != "inverse-cdf":
-        raise ValueError(f"unknown roulette method {method!r}; use 'inverse-cdf' or 'multinomial'")
-    cdf = weights.cumsum(dim=1, dtype=torch.float64)
-    total = cdf[:, -1:].contiguous()
-    u = torch.rand(n, 1, generator=generator, device=cdf.device, dtype=torch.float64)
-    # x < total always (u * total can round up to total), so the first cdf entry above x
-    # belongs to a member of positive weight.
-    x = torch.minimum(u * total, torch.nextafter(total, torch.zeros_like(total)))
-    slot = torch.searchsorted(cdf, x, right=True).squeeze(1)
-    uniform = torch.floor(u.squeeze(1) * counts_rows).long()
-    return torch.where(total.squeeze(1) > 0, slot, uniform)
+        slots = torch.multinomial(weights, k, replacement=True, generator=generator)
+    else:
+        total = cdf[:, -1:].contiguous()
+        u = torch.rand(n, k, generator=generator, device=cdf.device, dtype=torch.float64)
+        # x < total always (u * total can round up to total), so the first cdf entry above
+        # x belongs to a member of positive weight.
+        x = torch.minimum(u * total, torch.nextafter(total, torch.zeros_like(total)))
+        slots = torch.searchsorted(cdf, x, right=True)
+        uniform = torch.floor(u * counts_rows[:, None]).long()
+        slots = torch.where(total > 0, slots, uniform)
+    return slots.squeeze(1) if draws is None else slots
 
 
 def best_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
@@ -96,11 +107,13 @@ def best_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
 
 
 def uniform_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
-                  generator: torch.Generator | None = None) -> torch.Tensor:
-    """A uniformly random member of each cell: ``(N, D), (N,) -> (N,)``."""
-    u = torch.rand(counts_rows.shape[0], generator=generator, device=counts_rows.device,
+                  generator: torch.Generator | None = None, draws: int | None = None) -> torch.Tensor:
+    """A uniformly random member of each cell: ``(N, D), (N,) -> (N,)`` (or ``(N, draws)``)."""
+    k = 1 if draws is None else int(draws)
+    u = torch.rand(counts_rows.shape[0], k, generator=generator, device=counts_rows.device,
                    dtype=torch.float64)
-    return torch.floor(u * counts_rows).long()
+    slots = torch.floor(u * counts_rows[:, None]).long()
+    return slots.squeeze(1) if draws is None else slots
 
 
 class CellSelector:
@@ -109,7 +122,15 @@ class CellSelector:
     name = "cell"
 
     def in_cell(self, fitness_rows, counts_rows, generator=None) -> torch.Tensor:
+        """One member per cell: ``(N, D), (N,) -> (N,)`` slots."""
         raise NotImplementedError
+
+    def in_cell_draws(self, fitness_rows, counts_rows, draws: int, generator=None) -> torch.Tensor:
+        """``draws`` independent members per cell: ``(N, D), (N,) -> (N, draws)`` slots."""
+        n = counts_rows.shape[0]
+        slots = self.in_cell(fitness_rows.repeat_interleave(draws, 0), counts_rows.repeat_interleave(draws),
+                             generator)
+        return slots.view(n, draws)
 
     def __call__(self, container, n: int, generator: torch.Generator | None = None) -> Selection:
         """Draw ``n`` parents per replication from ``container``."""
@@ -139,6 +160,9 @@ class RouletteSelector(CellSelector):
     def in_cell(self, fitness_rows, counts_rows, generator=None):
         return roulette_slots(fitness_rows, counts_rows, generator, self.method)
 
+    def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
+        return roulette_slots(fitness_rows, counts_rows, generator, self.method, draws=draws)
+
     def config(self) -> dict:
         return {"name": self.name, "method": self.method}
 
@@ -151,6 +175,9 @@ class EliteSelector(CellSelector):
     def in_cell(self, fitness_rows, counts_rows, generator=None):
         return best_slots(fitness_rows, counts_rows)
 
+    def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
+        return best_slots(fitness_rows, counts_rows)[:, None].expand(-1, draws)
+
 
 class UniformSelector(CellSelector):
     """Uniform filled cell, then a uniformly random member."""
@@ -159,6 +186,9 @@ class UniformSelector(CellSelector):
 
     def in_cell(self, fitness_rows, counts_rows, generator=None):
         return uniform_slots(fitness_rows, counts_rows, generator)
+
+    def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
+        return uniform_slots(fitness_rows, counts_rows, generator, draws=draws)
 
 
 SELECTORS = {"roulette": RouletteSelector, "elite": EliteSelector, "uniform": UniformSelector}

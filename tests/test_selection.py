@@ -115,3 +115,21 @@ def test_selector_errors():
         make_selector("tournament")
     with pytest.raises(ValueError, match="roulette method"):
         RouletteSelector("alias")
+
+
+@pytest.mark.parametrize("method", ["inverse-cdf", "multinomial"])
+def test_many_draws_per_cell_match_the_probabilities(method):
+    fitness = [[0.1, 0.5, 0.3, 0.9], [1.0, 1.0, NAN, NAN]]
+    rows, counts = torch.tensor(fitness), torch.tensor([4, 2])
+    slots = roulette_slots(rows, counts, torch.Generator().manual_seed(9), method, draws=40000)
+    assert slots.shape == (2, 40000)
+    first = torch.bincount(slots[0], minlength=4).tolist()
+    expected = roulette_probabilities(fitness[0])
+    assert first[0] == 0
+    assert stats.chisquare(first[1:], [p * 40000 for p in expected[1:]]).pvalue > 1e-3
+    second = torch.bincount(slots[1], minlength=4).tolist()
+    assert second[2:] == [0, 0] and stats.chisquare(second[:2]).pvalue > 1e-3
+    elite = EliteSelector().in_cell_draws(rows, counts, 5)
+    assert elite.tolist() == [[3] * 5, [0] * 5]
+    uniform = UniformSelector().in_cell_draws(rows, counts, 30000, torch.Generator().manual_seed(1))
+    assert stats.chisquare(torch.bincount(uniform[0], minlength=4).tolist()).pvalue > 1e-3

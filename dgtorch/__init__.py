@@ -1,0 +1,34 @@
+"""dgtorch: Deep-Grid MAP-Elites and noisy Quality-Diversity on PyTorch tensors.
+
+The pieces, each usable on its own on any torch device:
+
+- grids: ``CartesianGrid``, ``PolarGrid``
+- containers: ``DeepGrid``, ``MapElitesGrid``
+- selection: ``RouletteSelector``, ``EliteSelector``, ``UniformSelector``
+- variation: ``polynomial_mutation``, ``gaussian_mutation`` (and callables)
+- noise: ``NoisyEvaluator``; tasks return an ``Evaluation``
+- the loop: ``MapElitesLoop``; variants by name: ``build_loop``
+- metrics: ``raw_metrics``, ``estimate_cells``, ``corrected_metrics``, ``all_metrics``
+"""
+
+from dgtorch.containers import AddResult, CellContainer, DeepGrid, MapElitesGrid
+from dgtorch.grids import CartesianGrid, PolarGrid
+from dgtorch.loop import MapElitesLoop
+from dgtorch.metrics import all_metrics, corrected_container, corrected_metrics, estimate_cells, raw_metrics
+from dgtorch.noise import NoisyEvaluator
+from dgtorch.protocols import ExplicitAveraging, SingleEvaluation
+from dgtorch.selection import EliteSelector, RouletteSelector, Selection, UniformSelector
+from dgtorch.task import Evaluation
+from dgtorch.variants import VARIANTS, build_loop, variant_spec
+from dgtorch.variation import GaussianMutation, PolynomialMutation, gaussian_mutation, polynomial_mutation
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AddResult", "CartesianGrid", "CellContainer", "DeepGrid", "EliteSelector", "Evaluation",
+    "ExplicitAveraging", "GaussianMutation", "MapElitesGrid", "MapElitesLoop", "NoisyEvaluator",
+    "PolarGrid", "PolynomialMutation", "RouletteSelector", "Selection", "SingleEvaluation",
+    "UniformSelector", "VARIANTS", "all_metrics", "build_loop", "corrected_container",
+    "corrected_metrics", "estimate_cells", "gaussian_mutation", "polynomial_mutation", "raw_metrics",
+    "variant_spec",
+]
