@@ -53,6 +53,16 @@ class CartesianGrid:
         self.num_cells = math.prod(shape)
         strides = [math.prod(shape[i + 1:]) for i in range(len(shape))]
         self._strides = tuple(strides)
+        self._table_cache: dict = {}
+
+    def _tables(self, device: torch.device, dtype: torch.dtype):
+        # Scale and strides, built once per device and dtype rather than on every call.
+        key = (device, dtype)
+        if key not in self._table_cache:
+            sizes = torch.tensor(self.shape, device=device, dtype=dtype)
+            scale = sizes - 1 if self.binning == "round" else sizes
+            self._table_cache[key] = (scale, sizes - 1, torch.tensor(self._strides, device=device))
+        return self._table_cache[key]
 
     def __repr__(self) -> str:
         return f"CartesianGrid(shape={self.shape}, binning={self.binning!r})"
@@ -63,16 +73,15 @@ class CartesianGrid:
     def index(self, descriptors: torch.Tensor) -> torch.Tensor:
         """``(B, d)`` descriptors -> ``(B,)`` cell ids, ``-1`` outside ``[0, 1]^d`` or NaN."""
         _check_descriptors(descriptors, self.descriptor_dim)
-        sizes = torch.tensor(self.shape, device=descriptors.device, dtype=descriptors.dtype)
+        scale, last, strides = self._tables(descriptors.device, descriptors.dtype)
+        scaled = descriptors * scale
         if self.binning == "round":
-            coords = _round_half_up(descriptors * (sizes - 1))
+            coords = scaled.add_(0.5).floor_()  # C's round() for x >= 0
         else:
-            coords = torch.minimum(torch.floor(descriptors * sizes), sizes - 1)
+            coords = torch.minimum(scaled.floor_(), last)
         inside = ((descriptors >= 0) & (descriptors <= 1)).all(dim=1)  # False for NaN
-        strides = torch.tensor(self._strides, device=descriptors.device, dtype=torch.long)
-        coords = torch.where(inside[:, None], coords, torch.zeros_like(coords)).long()
-        cells = (coords * strides).sum(dim=1)
-        return torch.where(inside, cells, torch.full_like(cells, INVALID_CELL))
+        cells = (coords.long() * strides).sum(dim=1)  # garbage where outside: masked below
+        return cells.masked_fill_(~inside, INVALID_CELL)
 
     def centers(self, device=None, dtype=torch.float32) -> torch.Tensor:
         """``(C, d)`` descriptor at the centre of each cell."""

@@ -16,16 +16,13 @@ def evaluations_per_replication(replication: torch.Tensor, per_row: int | torch.
                                 num_replications: int) -> torch.Tensor:
     """``(B,)`` replication ids -> ``(R,)`` evaluations, ``per_row`` each (int or ``(B,)``)."""
     if isinstance(per_row, int):
-        weights = torch.full(replication.shape, per_row, dtype=torch.long, device=replication.device)
-    else:
-        weights = per_row.long()
+        return torch.bincount(replication, minlength=num_replications) * per_row
     counts = torch.zeros(num_replications, dtype=torch.long, device=replication.device)
-    return counts.index_add_(0, replication, weights)
+    return counts.index_add_(0, replication, per_row.long())
 
 
 def _insert(container, genotypes, evaluation: Evaluation, replication, generator):
-    fitness = torch.where(evaluation.valid, evaluation.fitness,
-                          torch.full_like(evaluation.fitness, float("nan")))
+    fitness = evaluation.fitness.masked_fill(~evaluation.valid, float("nan"))
     rep = replication if container.replications is not None else None
     return container.add(genotypes, fitness, evaluation.descriptors, rep, generator=generator)
 

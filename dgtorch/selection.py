@@ -49,6 +49,33 @@ def uniform_filled_cells(counts: torch.Tensor, n: int,
     return (index + offsets).reshape(-1), valid.reshape(-1)
 
 
+class _Zero:
+    """A float64 zero per device, for torch.nextafter (which takes no Python scalar)."""
+
+    def __init__(self):
+        self.cache = {}
+
+    def get(self, device):
+        if device not in self.cache:
+            self.cache[device] = torch.zeros((), dtype=torch.float64, device=device)
+        return self.cache[device]
+
+
+_ZERO = _Zero()
+_REPLICATION_IDS: dict = {}
+
+
+def _replication_ids(replications: int, n: int, device) -> torch.Tensor:
+    """``(R*n,)`` replication of each row, cached: the same every generation."""
+    key = (replications, n, device)
+    ids = _REPLICATION_IDS.get(key)
+    if ids is None:
+        if len(_REPLICATION_IDS) > 64:
+            _REPLICATION_IDS.clear()
+        ids = _REPLICATION_IDS[key] = torch.arange(replications, device=device).repeat_interleave(n)
+    return ids
+
+
 def _occupied(counts_rows: torch.Tensor, depth: int) -> torch.Tensor:
     return torch.arange(depth, device=counts_rows.device) < counts_rows[:, None]
 
@@ -91,10 +118,11 @@ def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
         u = torch.rand(n, k, generator=generator, device=cdf.device, dtype=torch.float64)
         # x < total always (u * total can round up to total), so the first cdf entry above
         # x belongs to a member of positive weight.
-        x = torch.minimum(u * total, torch.nextafter(total, torch.zeros_like(total)))
+        x = torch.minimum(u * total, torch.nextafter(total, _ZERO.get(cdf.device)))
         slots = torch.searchsorted(cdf, x, right=True)
-        uniform = torch.floor(u * counts_rows[:, None]).long()
-        slots = torch.where(total > 0, slots, uniform)
+        flat = total <= 0  # all members equal (or none): uniform member
+        if cdf.device.type != "cpu" or bool(flat.any()):
+            slots = torch.where(flat, (u * counts_rows[:, None]).long(), slots)
     return slots.squeeze(1) if draws is None else slots
 
 
@@ -139,9 +167,10 @@ class CellSelector:
         cells, valid = container.random_filled_cells(n, generator)
         slots = self.in_cell(container.flat_fitness[cells], container.flat_counts[cells], generator)
         genotypes = container.flat_genotypes(cells, slots)
-        genotypes = torch.where(valid[:, None], genotypes, 0.0)
-        replication = torch.arange(container.num_replications, device=cells.device).repeat_interleave(n)
-        return Selection(genotypes, cells, slots, replication, valid)
+        if container.device.type != "cpu" or not bool(valid.all()):
+            genotypes = genotypes.masked_fill_(~valid[:, None], 0.0)
+        return Selection(genotypes, cells, slots, _replication_ids(container.num_replications, n, cells.device),
+                         valid)
 
     def config(self) -> dict:
         return {"name": self.name}

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import torch
 
+from dgtorch.checks import finite, finite_rows
+
 
 @dataclass(frozen=True)
 class Evaluation:
@@ -54,8 +56,7 @@ def check_evaluation(evaluation: Evaluation, batch_size: int, descriptor_dim: in
     if not (isinstance(valid, torch.Tensor) and valid.shape == (batch_size,) and valid.dtype == torch.bool):
         raise ValueError(f"{source} validity must be a bool tensor of shape ({batch_size},), got "
                          f"{_describe(valid)}")
-    finite = torch.isfinite(f) & torch.isfinite(bd).all(dim=1)
-    return Evaluation(f, bd, valid & finite)
+    return Evaluation(f, bd, valid & finite(f) & finite_rows(bd))
 
 
 def _describe(x) -> str:

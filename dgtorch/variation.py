@@ -17,11 +17,11 @@ def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
     mask = torch.rand(genotypes.shape, generator=generator, device=genotypes.device,
                       dtype=genotypes.dtype) < rate
     u = torch.rand(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
-    power = 1.0 / (eta + 1.0)
-    low = torch.pow(2.0 * u, power) - 1.0
-    high = 1.0 - torch.pow(2.0 * (1.0 - u), power)
-    delta = torch.where(u < 0.5, low, high)
-    return torch.where(mask, torch.clamp(genotypes + delta, 0.0, 1.0), genotypes)
+    # Both branches at once: with a = 2u - 1, 2u = 1 - |a| below 0.5 and 2(1 - u) = 1 - |a|
+    # above, so delta = sign(a) * (1 - (1 - |a|)^(1/(eta+1))).
+    a = u.mul_(2.0).sub_(1.0)
+    delta = torch.copysign(torch.rsub(torch.rsub(a.abs(), 1.0).pow_(1.0 / (eta + 1.0)), 1.0), a)
+    return torch.clamp(genotypes + delta * mask, 0.0, 1.0)
 
 
 def gaussian_mutation(genotypes: torch.Tensor, sigma: float, rate: float = 1.0,

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dgtorch.checks import finite, finite_rows
 from dgtorch.containers.grouping import first_of_runs
 from dgtorch.grids import grid_from_config
 
@@ -152,26 +153,34 @@ class CellContainer:
         """
         r, c = self.num_replications, self.num_cells
         u = torch.rand(r, n, generator=generator, device=self.device, dtype=torch.float64)
-        k = torch.floor(u * self.num_filled[:, None]).long()
-        local = torch.gather(self._filled_list[:-1].view(r, c), 1, k.clamp_(0, c - 1))
+        k = (u * self.num_filled[:, None]).long()  # truncation == floor for u >= 0
+        cells = torch.gather(self._filled_list[:-1].view(r, c), 1, k.clamp_(max=c - 1))
+        if r > 1:
+            cells += torch.arange(0, r * c, c, device=self.device)[:, None]
         valid = (self.num_filled > 0)[:, None].expand(r, n)
-        offsets = torch.arange(r, device=self.device)[:, None] * c
-        return (local + offsets).reshape(-1), valid.reshape(-1)
+        return cells.view(-1), valid.reshape(-1)
 
     def _register_filled(self, cells: torch.Tensor, new: torch.Tensor, grouped: bool) -> None:
         """Append flat ``cells (B,)`` flagged ``new`` (newly filled, each cell once) to the
         filled lists. ``grouped``: rows are already ordered by replication."""
+        if self.device.type == "cpu" and not bool(new.any()):
+            return  # the common case once the grid has filled up: skip the bookkeeping
         c = self.num_cells
-        replication = torch.div(cells, c, rounding_mode="floor").clamp_(max=self.num_replications - 1)
-        if self.num_replications > 1 and not grouped:
-            order = torch.argsort(replication, stable=True)
-            cells, new, replication = cells[order], new[order], replication[order]
         new_long = new.long()
         before = torch.cumsum(new_long, 0) - new_long  # new cells earlier in the batch
-        if self.num_replications > 1:
-            start = torch.where(first_of_runs(replication), before, 0).cummax(dim=0).values
-            before = before - start
-        position = replication * c + self.num_filled[replication] + before
+        if self.num_replications == 1:
+            target = torch.where(new, before + self.num_filled, self.scratch_cell)
+            self._filled_list.index_copy_(0, target, cells)
+            self.num_filled += new_long.sum()
+            return
+        replication = torch.div(cells, c, rounding_mode="floor").clamp_(max=self.num_replications - 1)
+        if not grouped:
+            order = torch.argsort(replication, stable=True)
+            cells, new, replication = cells[order], new[order], replication[order]
+            new_long = new.long()
+            before = torch.cumsum(new_long, 0) - new_long
+        start = torch.where(first_of_runs(replication), before, 0).cummax(dim=0).values
+        position = replication * c + self.num_filled[replication] + (before - start)
         target = torch.where(new, position, self.scratch_cell)
         self._filled_list.index_copy_(0, target, cells - replication * c)
         self.num_filled.index_add_(0, replication, new_long)
@@ -230,32 +239,37 @@ class CellContainer:
         if replication is None:
             if self.replications is not None:
                 raise ValueError("this container holds several replications: pass replication=(B,) indices")
-            return torch.zeros(b, dtype=torch.long, device=self.device)
+            return None
         if self.replications is None:
             raise ValueError("this container has no replications: call add without replication")
         if not isinstance(replication, torch.Tensor) or replication.dtype != torch.long or replication.shape != (b,):
             raise ValueError(f"replication must be a long tensor of shape ({b},)")
         if replication.device != self.device:
             raise ValueError(f"replication is on {replication.device} but the container is on {self.device}")
+        if bool(((replication < 0) | (replication >= self.num_replications)).any()):
+            raise ValueError(f"replication indices must lie in [0, {self.num_replications})")
         return replication
 
     def _cells_and_validity(self, genotypes, fitness, descriptors, replication):
-        """Flat cell ids ``(B,)`` (scratch cell for invalid rows) and validity ``(B,)``."""
+        """Flat cell ids ``(B,)`` (scratch cell for invalid rows) and validity ``(B,)``.
+
+        ``replication`` is None for a container without replications."""
         cells = self.grid.index(descriptors)
-        valid = (cells >= 0) & torch.isfinite(fitness) & torch.isfinite(genotypes).all(dim=1)
-        if self.replications is not None and bool(
-                ((replication < 0) | (replication >= self.num_replications)).any()):
-            raise ValueError(f"replication indices must lie in [0, {self.num_replications})")
-        flat = replication * self.num_cells + cells
-        flat = torch.where(valid, flat, self.scratch_cell)
-        self.num_rejected.index_add_(0, replication, (~valid).long())
-        return flat, valid
+        valid = (cells >= 0) & finite(fitness) & finite_rows(genotypes)
+        invalid = ~valid
+        if replication is None:
+            flat = cells
+            self.num_rejected += invalid.sum()
+        else:
+            flat = replication * self.num_cells + cells
+            self.num_rejected.index_add_(0, replication, invalid.long())
+        return flat.masked_fill_(invalid, self.scratch_cell), valid
 
     def _write(self, targets: torch.Tensor, genotypes, fitness, descriptors) -> None:
         """Store each row at flat slot ``targets (B,)``; losers point at the scratch slot."""
-        self._genotypes.index_copy_(0, targets, genotypes.to(self.dtype))
-        self._fitness.index_copy_(0, targets, fitness.to(self.dtype))
-        self._descriptors.index_copy_(0, targets, descriptors.to(self.dtype))
+        self._genotypes.index_copy_(0, targets, _as(genotypes, self.dtype))
+        self._fitness.index_copy_(0, targets, _as(fitness, self.dtype))
+        self._descriptors.index_copy_(0, targets, _as(descriptors, self.dtype))
 
     # -------------------------------------------------------- serialisation
     def config(self) -> dict:
@@ -334,3 +348,7 @@ def _check_cell_state(counts, filled_list, num_filled, depth, replications, cell
             raise ValueError("container state: filled list holds cell ids out of range")
         if listed.unique().numel() != listed.numel() or not bool(filled[r, listed].all()):
             raise ValueError("container state: filled list does not match the filled cells")
+
+
+def _as(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    return values if values.dtype == dtype else values.to(dtype)

@@ -56,26 +56,25 @@ class DeepGrid(CellContainer):
         order = torch.argsort(cells, stable=True)  # stable: arrival order inside a cell
         sorted_cells = cells[order]
         sorted_valid = valid[order]
-        before = self._counts[sorted_cells]
         first = first_of_runs(sorted_cells)
-        slot = before + rank_in_runs(sorted_cells)
+        before = self._counts[sorted_cells]
+        slot = before + rank_in_runs(sorted_cells, first)
         slot = torch.where(slot < depth, slot, random_slots[order])
 
         # Latest arrival per (cell, slot) wins. Positions in sorted order grow with arrival
         # inside a cell, so the winner holds the largest position: a scatter-max on a
         # batch-local key (run number, slot) finds it without a second sort.
         position = torch.arange(n, device=self.device)
-        key = (torch.cumsum(first.long(), 0) - 1) * depth + slot
+        key = (first.cumsum(0) - 1).mul_(depth).add_(slot)
         if self._writer.shape[0] < n * depth:
             self._writer = torch.full((n * depth,), -1, dtype=torch.long, device=self.device)
         self._writer.scatter_reduce_(0, key, position, reduce="amax")
         survived = (self._writer[key] == position) & sorted_valid
-        self._writer[key] = -1
+        self._writer.index_fill_(0, key, -1)
 
         target = torch.where(survived, sorted_cells * depth + slot, self.scratch_slot)
         self._write(target, genotypes[order], fitness[order], descriptors[order])
         self._counts.index_add_(0, cells, valid.long())
-        self._counts[cells] = self._counts[cells].clamp_(max=depth)
-        self._counts[self.scratch_cell] = 0
+        self._counts.index_put_((cells,), self._counts[cells].clamp_(max=depth))  # scratch stays 0
         self._register_filled(sorted_cells, first & sorted_valid & (before == 0), grouped=True)
         return AddResult(inserted=valid, survived=unpermute(survived, order), rejected=~valid)

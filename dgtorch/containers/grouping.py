@@ -9,20 +9,21 @@ from __future__ import annotations
 import torch
 
 
-def rank_in_runs(sorted_keys: torch.Tensor) -> torch.Tensor:
-    """``(B,)`` sorted keys -> ``(B,)`` position of each row inside its run of equal keys."""
-    n = sorted_keys.shape[0]
-    position = torch.arange(n, device=sorted_keys.device)
-    starts = torch.ones(n, dtype=torch.bool, device=sorted_keys.device)
-    starts[1:] = sorted_keys[1:] != sorted_keys[:-1]
-    run_start = torch.where(starts, position, torch.zeros_like(position)).cummax(dim=0).values
+def rank_in_runs(sorted_keys: torch.Tensor, first: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B,)`` sorted keys -> ``(B,)`` position of each row inside its run of equal keys.
+
+    ``first`` (``first_of_runs(sorted_keys)``) can be passed when already computed."""
+    if first is None:
+        first = first_of_runs(sorted_keys)
+    position = torch.arange(sorted_keys.shape[0], device=sorted_keys.device)
+    run_start = (position * first).cummax(dim=0).values
     return position - run_start
 
 
 def first_of_runs(sorted_keys: torch.Tensor) -> torch.Tensor:
     """``(B,)`` bool: row opens a run of equal keys."""
-    first = torch.ones(sorted_keys.shape[0], dtype=torch.bool, device=sorted_keys.device)
-    first[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    first = sorted_keys != sorted_keys.roll(1)
+    first[:1] = True  # row 0 opens a run even when all keys are equal
     return first
 
 

@@ -56,7 +56,6 @@ class MapElitesGrid(CellContainer):
         wins = first_best & (empty | (key > self._fitness[cells]))  # depth 1: slot id == cell id
         target = torch.where(wins, cells, self.scratch_slot)
         self._write(target, genotypes, fitness, descriptors)
-        self._counts[target] = 1
-        self._counts[self.scratch_cell] = 0
+        self._counts.scatter_reduce_(0, cells, wins.long(), reduce="amax")  # scratch stays 0
         self._register_filled(cells, wins & empty, grouped=False)
         return AddResult(inserted=wins, survived=wins, rejected=~valid)
