@@ -50,15 +50,16 @@ def uniform_filled_cells(counts: torch.Tensor, n: int,
 
 
 class _Zero:
-    """A float64 zero per device, for torch.nextafter (which takes no Python scalar)."""
+    """A zero per device and dtype, for torch.nextafter (which takes no Python scalar)."""
 
     def __init__(self):
         self.cache = {}
 
-    def get(self, device):
-        if device not in self.cache:
-            self.cache[device] = torch.zeros((), dtype=torch.float64, device=device)
-        return self.cache[device]
+    def get(self, device, dtype):
+        key = (device, dtype)
+        if key not in self.cache:
+            self.cache[key] = torch.zeros((), dtype=dtype, device=device)
+        return self.cache[key]
 
 
 _ZERO = _Zero()
@@ -80,47 +81,44 @@ def _occupied(counts_rows: torch.Tensor, depth: int) -> torch.Tensor:
     return torch.arange(depth, device=counts_rows.device) < counts_rows[:, None]
 
 
-def _roulette_cdf(fitness_rows: torch.Tensor, counts_rows: torch.Tensor):
-    """Cumulative roulette weights ``(N, D)`` (float64) and the ``(N, D)`` empty-slot mask."""
-    depth = fitness_rows.shape[1]
-    empty = torch.arange(depth, device=counts_rows.device) >= counts_rows[:, None]
-    f = fitness_rows.masked_fill(empty, float("inf"))
-    weights = (f - f.amin(dim=1, keepdim=True)).masked_fill_(empty, 0.0)
-    return weights.cumsum(dim=1, dtype=torch.float64), weights, empty
-
-
 def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
                    generator: torch.Generator | None = None, method: str = "inverse-cdf",
                    draws: int | None = None) -> torch.Tensor:
     """Deep-Grid's in-cell roulette: ``P(i) = (f_i - min f) / sum_j (f_j - min f)``.
 
-    ``fitness_rows (N, D)``, ``counts_rows (N,)`` (slots ``0..count-1`` occupied) -> slots
-    ``(N,)``, or ``(N, draws)`` independent draws per row when ``draws`` is given. The
-    worst member has probability 0; a cell whose members all have the same fitness (one
-    member included) is sampled uniformly. ``method="inverse-cdf"`` draws ``u * total``
-    against the float64 cumulative weights (cumsum + searchsorted), one float64 uniform per
-    draw; ``"multinomial"`` calls ``torch.multinomial``. Both are exact categorical draws.
-    A row with count 0 returns slot 0.
+    ``fitness_rows (N, D)`` with slots ``0..count-1`` occupied and NaN in the others (the
+    containers keep empty slots at NaN), ``counts_rows (N,)`` -> slots ``(N,)``, or
+    ``(N, draws)`` independent draws per row when ``draws`` is given. The worst member has
+    probability 0; a cell whose members all have the same fitness (one member included)
+    is sampled uniformly; a row with count 0 gives slot 0.
+
+    ``method="inverse-cdf"`` compares ``u * total`` with the cumulative weights (cumsum +
+    searchsorted, in the rows' dtype, as ``torch.multinomial`` accumulates), one uniform
+    per draw; ``"multinomial"`` calls ``torch.multinomial``. Both are exact categorical
+    draws up to the dtype's rounding.
     """
     if method not in ("inverse-cdf", "multinomial"):
         raise ValueError(f"unknown roulette method {method!r}; use 'inverse-cdf' or 'multinomial'")
     n = fitness_rows.shape[0]
     k = 1 if draws is None else int(draws)
-    cdf, weights, empty = _roulette_cdf(fitness_rows, counts_rows)
+    # Empty slots become +inf: ignored by the min, and the cumulative sum turns +inf at the
+    # first empty slot, past every draw.
+    f = torch.nan_to_num(fitness_rows, nan=float("inf"))
+    cdf = f.sub_(f.amin(dim=1, keepdim=True)).cumsum_(dim=1)
+    total = torch.gather(cdf, 1, (counts_rows - 1).clamp_(min=0)[:, None])
+    flat = ~(total > 0)  # all members equal, or none (NaN): a uniform member
     if method == "multinomial":
-        weights = weights.to(torch.float64)
-        flat = weights.sum(dim=1, keepdim=True) <= 0
-        weights = torch.where(flat, (~empty).to(weights.dtype), weights)
+        occupied = torch.arange(fitness_rows.shape[1], device=f.device) < counts_rows[:, None]
+        weights = torch.where(occupied, torch.diff(cdf, dim=1, prepend=torch.zeros_like(cdf[:, :1])), 0.0)
+        weights = torch.where(flat, occupied.to(weights.dtype), weights)
         weights[:, 0].masked_fill_(counts_rows == 0, 1.0)
         slots = torch.multinomial(weights, k, replacement=True, generator=generator)
     else:
-        total = cdf[:, -1:].contiguous()
-        u = torch.rand(n, k, generator=generator, device=cdf.device, dtype=torch.float64)
+        u = torch.rand(n, k, generator=generator, device=cdf.device, dtype=cdf.dtype)
         # x < total always (u * total can round up to total), so the first cdf entry above
         # x belongs to a member of positive weight.
-        x = torch.minimum(u * total, torch.nextafter(total, _ZERO.get(cdf.device)))
+        x = torch.minimum(u * total, torch.nextafter(total, _ZERO.get(cdf.device, cdf.dtype)))
         slots = torch.searchsorted(cdf, x, right=True)
-        flat = total <= 0  # all members equal (or none): uniform member
         if cdf.device.type != "cpu" or bool(flat.any()):
             slots = torch.where(flat, (u * counts_rows[:, None]).long(), slots)
     return slots.squeeze(1) if draws is None else slots

@@ -258,3 +258,13 @@ def test_views_best_and_mean():
     genotypes, fitness = container.best_members()
     assert genotypes[5, 0] == 4 and fitness[5] == 4
     assert container.filled().sum() == 2 and container.size() == 4
+
+
+def test_state_with_stale_values_in_empty_slots_is_refused():
+    container = DeepGrid(GRID, 3, genotype_dim=1)
+    add_items(container, [0], [1], torch.Generator().manual_seed(0))
+    state = container.state_dict()
+    state["tensors"]["fitness"] = state["tensors"]["fitness"].clone()
+    state["tensors"]["fitness"][1] = 5.0  # slot 1 of cell 0 is empty
+    with pytest.raises(ValueError, match="empty slots NaN"):
+        container.load_state_dict(state)

@@ -48,10 +48,17 @@ def test_roulette_single_member_and_empty_cells(method):
     assert (slots == 0).all()
 
 
-def test_roulette_ignores_stale_values_past_the_count():
-    rows = torch.tensor([[0.0, 1.0, 100.0]]).repeat(1000, 1)  # slot 2 is stale (count 2)
-    slots = roulette_slots(rows, torch.full((1000,), 2), torch.Generator().manual_seed(0))
-    assert (slots == 1).all()
+def test_containers_keep_empty_slots_at_nan():
+    # roulette_slots relies on it: the slots past a cell's count are NaN.
+    grid = CartesianGrid((2, 2), binning="floor")
+    g = torch.Generator().manual_seed(0)
+    container = DeepGrid(grid, 4, genotype_dim=1)
+    for _ in range(20):
+        container.add(torch.rand(3, 1, generator=g), torch.rand(3, generator=g), torch.rand(3, 2, generator=g),
+                      generator=g)
+        occupied = container.occupied()
+        assert torch.isnan(container.fitness[~occupied]).all()
+        assert torch.isfinite(container.fitness[occupied]).all()
 
 
 def test_best_slots_prefers_the_lowest_slot_on_ties():

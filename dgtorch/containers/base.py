@@ -305,7 +305,7 @@ class CellContainer:
             if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
                 raise ValueError(f"container state tensor {name!r} has the wrong shape or dtype")
         _check_cell_state(tensors["counts"], tensors["filled_list"], tensors["num_filled"],
-                          self.depth, self.num_replications, self.num_cells)
+                          tensors["fitness"], self.depth, self.num_replications, self.num_cells)
         for name, target in own.items():
             target.copy_(tensors[name])
 
@@ -333,11 +333,15 @@ class CellContainer:
                 f"genotype_dim={self.genotype_dim}{reps}, device={self.device})")
 
 
-def _check_cell_state(counts, filled_list, num_filled, depth, replications, cells) -> None:
-    """Refuse container states whose counts and filled lists disagree."""
+def _check_cell_state(counts, filled_list, num_filled, fitness, depth, replications, cells) -> None:
+    """Refuse container states whose counts, fitness and filled lists disagree."""
     counts = counts.view(replications, cells)
     if (counts < 0).any() or (counts > depth).any():
         raise ValueError("container state has cell counts outside [0, depth]")
+    occupied = torch.arange(depth) < counts.reshape(-1, 1).cpu()
+    fitness = fitness.view(-1, depth).cpu()
+    if not bool(torch.isfinite(fitness[occupied]).all()) or not bool(torch.isnan(fitness[~occupied]).all()):
+        raise ValueError("container state: members must have finite fitness and empty slots NaN")
     filled = counts > 0
     if not torch.equal(num_filled, filled.sum(dim=1)):
         raise ValueError("container state: num_filled does not match the filled cells")

@@ -1,0 +1,261 @@
+"""Benchmarks: evaluations per second, with ratios against baselines measured in the same run.
+
+    python -m dgtorch.bench                       # core suite (run from the repository root)
+    python -m dgtorch.bench --suite all --threads 1
+    python -m dgtorch.bench --suite paper --full  # time a whole paper-configuration replication
+
+Suites: ``core`` (deep-grid and map-elites on noisy 6-D Rastrigin at batch 100 and 4096,
+against a bare vectorised torch MAP-Elites loop and, when installed, pyribs), ``replications``
+(R runs in one batched program against R lone runs), ``metrics`` (one corrected-metrics
+point), ``paper`` (projected cost of the paper's Rastrigin protocol), ``variants`` (every
+variant at batch 100 and 4096), ``arm`` and ``hexapod`` (the robot tasks' own benchmarks).
+
+Each figure is the best of ``--repeats`` timed windows after a warm-up; the machine's other
+load makes single timings noisy, ratios within one run are what to compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import torch
+
+from dgtorch.logging import format_count
+
+
+def _rastrigin():
+    from tasks.rastrigin import RastriginTask
+
+    return RastriginTask()
+
+
+def best_rate(step, evals_per_step: int, seconds: float, repeats: int) -> float:
+    """Evaluations per second of ``step()``: best of ``repeats`` windows of ~``seconds``."""
+    step()
+    start = time.perf_counter()
+    calls = 0
+    while time.perf_counter() - start < 0.2 * seconds or calls < 3:  # warm-up, and size a window
+        step()
+        calls += 1
+    per_call = (time.perf_counter() - start) / calls
+    n = max(3, int(seconds / per_call))
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(n):
+            step()
+        best = min(best, (time.perf_counter() - start) / n)
+    return evals_per_step / best
+
+
+def loop_rate(algo: str, batch: int, replications=None, seconds=1.0, repeats=3, device="cpu",
+              warm_evals: int = 200_000, task=None) -> float:
+    from dgtorch.variants import build_loop
+
+    task = task or _rastrigin()
+    loop = build_loop(algo, task, replications=replications, device=device, seed=0, batch_size=batch)
+    loop.initialise()
+    r = loop.num_replications
+    while int(loop.evaluations.min()) < warm_evals:  # a realistically filled container
+        loop.step()
+    before = loop.evaluations.clone()
+    loop.step()
+    per_step = int((loop.evaluations - before).sum())
+    return best_rate(loop.step, per_step, seconds, repeats) if per_step else 0.0 * r
+
+
+class BareMapElites:
+    """The baseline: MAP-Elites on noisy Rastrigin as a bare vectorised torch loop, no
+    library around it (uniform parents, polynomial mutation, scatter-max insertion)."""
+
+    def __init__(self, batch: int, device="cpu", seed=0):
+        self.task = _rastrigin()
+        self.g = torch.Generator(device=device).manual_seed(seed)
+        self.batch, self.device = batch, device
+        c = self.task.grid.num_cells
+        self.genotypes = torch.zeros(c, 6, device=device)
+        self.fitness = torch.full((c,), -math.inf, device=device)
+        self._insert(torch.rand(200, 6, generator=self.g, device=device))
+
+    def _insert(self, x):
+        phen = self.task.phenotype(x)
+        ev = self.task.evaluate(phen)
+        f = (ev.fitness + 450) / 450 + 0.05 * torch.randn(x.shape[0], generator=self.g, device=self.device)
+        bd = (ev.descriptors + 0.01 * torch.randn(x.shape[0], 2, generator=self.g, device=self.device)).clamp(0, 1)
+        cells = self.task.grid.index(bd)
+        best = torch.full_like(self.fitness, -math.inf).scatter_reduce_(0, cells, f, "amax")
+        win = (f == best[cells]) & (f > self.fitness[cells])
+        self.fitness[cells[win]] = f[win]
+        self.genotypes[cells[win]] = x[win]
+
+    def step(self):
+        filled = torch.nonzero(self.fitness > -math.inf).squeeze(1)
+        pick = filled[torch.randint(0, filled.shape[0], (self.batch,), generator=self.g, device=self.device)]
+        parents = self.genotypes[pick]
+        mask = torch.rand(parents.shape, generator=self.g, device=self.device) < 0.1
+        u = torch.rand(parents.shape, generator=self.g, device=self.device)
+        delta = torch.where(u < 0.5, (2 * u) ** (1 / 11) - 1, 1 - (2 * (1 - u)) ** (1 / 11))
+        self._insert(torch.where(mask, (parents + delta).clamp(0, 1), parents))
+
+
+def pyribs_rate(batch: int, seconds: float, repeats: int) -> float | None:
+    """pyribs (GridArchive + GaussianEmitter + Scheduler) on the same noisy Rastrigin, if
+    installed (``pip install ribs``); None otherwise."""
+    try:
+        import numpy as np
+        from ribs.archives import GridArchive
+        from ribs.emitters import GaussianEmitter
+        from ribs.schedulers import Scheduler
+    except ImportError:
+        return None
+    rng = np.random.default_rng(0)
+    archive = GridArchive(solution_dim=6, dims=[100, 100], ranges=[(0, 1), (0, 1)], seed=0)
+    emitter = GaussianEmitter(archive, sigma=0.05, x0=np.full(6, 0.5), batch_size=batch, seed=0,
+                              bounds=[(0, 1)] * 6)
+    scheduler = Scheduler(archive, [emitter])
+
+    def step():
+        x = scheduler.ask()
+        p = -5.12 + 10.24 * x
+        z = p - 2.048
+        f = -60 - (z * z - 10 * np.cos(2 * np.pi * z)).sum(axis=1)
+        f = (f + 450) / 450 + rng.normal(0, 0.05, len(f))
+        bd = np.clip(np.clip(p[:, :2] / 5.12 + 0.5, 0, 1) + rng.normal(0, 0.01, (len(f), 2)), 0, 1)
+        scheduler.tell(f, bd)
+
+    return best_rate(step, batch, seconds, repeats)
+
+
+def _row(label: str, rate: float, baseline: float | None, extra: str = "") -> str:
+    ratio = f"{rate / baseline:6.2f}x" if baseline else "      -"
+    return f"  {label:<38} {format_count(rate):>9} evals/s   {ratio}  {extra}"
+
+
+def suite_core(args) -> None:
+    print("core: noisy 6-D Rastrigin, 100x100 grid (ratio: against the bare torch loop, same batch)")
+    for batch in (100, 4096):
+        bare = BareMapElites(batch, args.device)
+        base = best_rate(bare.step, batch, args.seconds, args.repeats)
+        print(_row(f"bare torch MAP-Elites, batch {batch}", base, base))
+        ribs = pyribs_rate(batch, args.seconds, args.repeats) if args.device == "cpu" else None
+        if ribs is not None:
+            print(_row(f"pyribs GridArchive, batch {batch}", ribs, base))
+        for algo in ("map-elites", "deep-grid"):
+            rate = loop_rate(algo, batch, seconds=args.seconds, repeats=args.repeats, device=args.device)
+            print(_row(f"dgtorch {algo}, batch {batch}", rate, base))
+        if ribs is None and batch == 100 and args.device == "cpu":
+            print("  (pyribs not installed: `pip install ribs` adds it to this table)")
+
+
+def suite_replications(args) -> None:
+    print("replications: deep-grid, batch 100 per replication (ratio: against R lone runs in sequence)")
+    lone = loop_rate("deep-grid", 100, seconds=args.seconds, repeats=args.repeats, device=args.device)
+    print(_row("R = 1", lone, lone))
+    for r in (10, 50):
+        rate = loop_rate("deep-grid", 100, replications=r, seconds=args.seconds, repeats=args.repeats,
+                         device=args.device, warm_evals=50_000)
+        print(_row(f"R = {r} in one batched program", rate, lone))
+
+
+def metric_seconds(algo: str, replications, device, n_repeat=50, warm_evals=400_000) -> float:
+    from dgtorch.metrics import all_metrics
+    from dgtorch.variants import build_loop
+
+    loop = build_loop(algo, _rastrigin(), replications=replications, device=device, seed=0, batch_size=4096)
+    loop.run(budget=warm_evals)
+    start = time.perf_counter()
+    all_metrics(loop.container, loop.selector, loop.evaluator, n_repeat, loop.metrics_generator)
+    return time.perf_counter() - start
+
+
+def suite_metrics(args) -> None:
+    print("metrics: one corrected-metrics point (N_repeat = 50 re-evaluations per filled cell)")
+    for algo in ("deep-grid", "map-elites"):
+        seconds = metric_seconds(algo, None, args.device)
+        print(f"  {algo:<38} {seconds * 1e3:9.1f} ms per metric point")
+
+
+def suite_paper(args) -> None:
+    print("paper protocol, Rastrigin: 2e7 evaluations at batch 100, metrics every 4000 generations (50 points)")
+    generations, points = 200_000, 50
+    for replications in (None, 50):
+        r = replications or 1
+        rate = loop_rate("deep-grid", 100, replications=replications, seconds=args.seconds,
+                         repeats=args.repeats, device=args.device, warm_evals=50_000 if r > 1 else 200_000)
+        search = generations * 100 * r / rate
+        metric = metric_seconds("deep-grid", replications, args.device, warm_evals=50_000 if r > 1 else 400_000)
+        total = search + points * metric
+        label = "1 replication" if r == 1 else f"{r} replications batched"
+        print(f"  {label:<24} projected {total / 60:6.1f} min (search {search / 60:.1f} min + "
+              f"{points} metric points x {metric:.2f} s)")
+    if args.full:
+        import tempfile
+
+        from dgtorch.experiment import Experiment, make_config
+
+        config = make_config(evals=20_000_000, metrics_every=400_000, checkpoint_every=5_000_000,
+                             device=args.device)
+        with tempfile.TemporaryDirectory() as folder:
+            start = time.perf_counter()
+            summary = Experiment(config, _rastrigin(), folder).run(progress=False)
+            wall = time.perf_counter() - start
+        print(f"  measured: one full replication took {wall / 60:.1f} min "
+              f"(search {summary['search_seconds'] / 60:.1f} min, metrics {summary['metric_seconds'] / 60:.1f} min)")
+
+
+def suite_variants(args) -> None:
+    from dgtorch.variants import VARIANTS
+
+    print("variants on noisy Rastrigin (ratio: against deep-grid at the same batch)")
+    names = [*VARIANTS, "naive-50"]
+    for batch in (100, 4096):
+        reference = None
+        for algo in ["deep-grid"] + [n for n in names if n != "deep-grid"]:
+            rate = loop_rate(algo, batch, seconds=args.seconds, repeats=args.repeats, device=args.device,
+                             warm_evals=200_000 if not algo.startswith("naive") else 2_000_000)
+            reference = reference or rate
+            print(_row(f"{algo}, batch {batch}", rate, reference))
+
+
+def suite_task(name: str, args) -> None:
+    import importlib
+
+    module = {"arm": "tasks.arm_bench", "hexapod": "tasks.hexapod.bench"}[name]
+    try:
+        bench = importlib.import_module(module)
+    except ImportError as error:
+        print(f"{name}: benchmark unavailable ({error})")
+        return
+    bench.main([])
+
+
+SUITES = {"core": suite_core, "replications": suite_replications, "metrics": suite_metrics,
+          "paper": suite_paper, "variants": suite_variants}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--suite", default="core",
+                        help=f"comma-separated: {', '.join([*SUITES, 'arm', 'hexapod'])}, or all (default: core)")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    parser.add_argument("--seconds", type=float, default=1.0, help="length of one timed window (default: 1)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed windows per figure; the best counts")
+    parser.add_argument("--full", action="store_true", help="paper suite: also run a whole replication")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    names = [*SUITES, "arm", "hexapod"] if args.suite == "all" else args.suite.split(",")
+    unknown = [n for n in names if n not in SUITES and n not in ("arm", "hexapod")]
+    if unknown:
+        parser.error(f"unknown suite(s): {', '.join(unknown)}")
+    print(f"dgtorch bench: torch {torch.__version__}, device {args.device}, {torch.get_num_threads()} thread(s)")
+    for name in names:
+        (SUITES[name](args) if name in SUITES else suite_task(name, args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
