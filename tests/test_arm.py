@@ -235,9 +235,11 @@ def test_pickles_without_its_chains(arm):
     arm.evaluate(torch.zeros(2, 8))
     clone = pickle.loads(pickle.dumps(arm))
     assert clone._kinematics == {}
-    assert torch.equal(clone.evaluate(torch.zeros(2, 8)).descriptors, arm.evaluate(torch.zeros(2, 8)).descriptors)
+    pose = torch.zeros(2, 8)
+    assert torch.equal(clone.evaluate(pose).descriptors, arm.evaluate(pose).descriptors)
 
 
+@pytest.mark.slow  # compiling takes 3 to 15 s
 @pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
                     reason="torch.compile on CPU needs a C++ compiler")
 def test_compiled_fk_matches_closed_form():
@@ -338,7 +340,8 @@ def test_reach_counts_rigid_segments_between_joints():
     task = ArmTask.from_urdf(urdf, "tip")
     assert task.reach == pytest.approx(0.7) and task.planar
     q = random_angles(500, dof=2, dtype=torch.float64, seed=18)
-    first = torch.stack([0.3 * q[:, 0].cos() - 0.4 * q[:, 0].sin(), 0.3 * q[:, 0].sin() + 0.4 * q[:, 0].cos()], 1)
+    c, s = q[:, 0].cos(), q[:, 0].sin()
+    first = torch.stack([0.3 * c - 0.4 * s, 0.3 * s + 0.4 * c], 1)
     h = q[:, 0] + PI / 2 + q[:, 1]
     expected = first + 0.2 * torch.stack([h.cos(), h.sin()], 1)
     assert torch.allclose(task.evaluate(q.float()).descriptors.double(), expected / 1.4 + 0.5, atol=1e-5)
@@ -406,7 +409,8 @@ def test_bad_urdfs_are_rejected(urdf, end_link, match):
 def test_fixed_branches_are_allowed_and_dof_must_match():
     urdf = _chain(REV.format(n="j0", p="base", c="a"),
                   '<joint name="cam" type="fixed"><parent link="base"/><child link="b"/></joint>',
-                  '<joint name="t" type="fixed"><parent link="a"/><child link="tip"/><origin xyz="1 0 0"/></joint>')
+                  '<joint name="t" type="fixed"><parent link="a"/><child link="tip"/>'
+                  '<origin xyz="1 0 0"/></joint>')
     assert ArmTask.from_urdf(urdf, "tip").genotype_dim == 1
     assert ArmTask.from_urdf(urdf, "tip", dof=1).genotype_dim == 1
     with pytest.raises(ValueError, match="1 revolute"):
@@ -419,4 +423,5 @@ def test_generated_urdf_is_the_papers_arm():
     assert len(chain.get_joint_parameter_names()) == 8
     angles = random_angles(300, seed=20)
     expected = closed_form(angles.double(), [1 / 8] * 8)
-    assert torch.allclose(chain.forward_kinematics(angles).get_matrix()[:, :2, 3].double(), expected, atol=1e-5)
+    positions = chain.forward_kinematics(angles).get_matrix()[:, :2, 3]
+    assert torch.allclose(positions.double(), expected, atol=1e-5)
