@@ -80,9 +80,10 @@ class _PathJoint:
 def _serial_path(urdf_text: str, end_link: str) -> tuple[str, list[_PathJoint]]:
     """Parse ``urdf_text`` and return (root link, joints from the root to ``end_link``).
 
-    Raises ``ValueError`` when the end link is missing, when some revolute joint is not on the
-    root-to-end path (branches of fixed joints, e.g. sensor frames, are ignored), or for joint
-    types other than revolute, continuous and fixed.
+    Raises ``ValueError`` for malformed XML, a missing end link, a link with two parents, a
+    moving joint that is not on the root-to-end path (branches of fixed joints, e.g. sensor
+    frames, are ignored), a path joint that is not revolute, continuous or fixed, or a mimic
+    joint.
     """
     try:
         robot = URDF.from_xml_string(urdf_text)
@@ -192,6 +193,7 @@ def _build_chain(root: str, joints: list[_PathJoint], device, dtype) -> pk.Seria
 
 
 def _matmul_4x4(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for broadcastable ``(..., 4, 4)`` operands, as a multiply and a sum."""
     return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
 
 
@@ -267,12 +269,15 @@ class ArmTask:
 
     ``ArmTask()`` is the paper's arm: ``dof`` (default 8) links of length ``1/dof`` (reach 1),
     or ``link_lengths`` if given. ``ArmTask(urdf=text, end_link=name)`` (or ``from_urdf``) uses
-    any serial revolute chain; ``dof``, if given, must match its number of revolute joints.
-    ``device``/``dtype`` only say where to build the first chain eagerly (so URDF errors show at construction); evaluation follows its inputs, and each
-    (device, dtype) seen gets its own chain, built once and reused.
+    any serial revolute chain; ``dof``, if given, must match its number of revolute joints, and
+    ``reach``, if given, replaces the chain's (ends beyond it are invalid). ``device`` and
+    ``dtype`` only say where to build the first chain (so that URDF errors show at
+    construction); evaluation follows its inputs, and each (device, dtype) seen gets its own
+    chain, built once and reused.
 
-    ``compile_fk=True`` runs the chain's FK through ``torch.compile`` (about 10x faster on CPU;
-    the first call compiles for 10 to 30 s, and results differ from eager by float rounding).
+    ``compile_fk=True`` evaluates through ``torch.compile`` (fitness and descriptor included in
+    the graph): 4 to 7 times faster on CPU (docs/arm.md), for a one-off compile of several
+    seconds per (device, dtype) at the first call; results differ from eager by float rounding.
     Batches are evaluated in chunks of ``chunk_size`` configurations, which keeps
     pytorch-kinematics' per-frame 4x4 intermediates in cache.
     """
@@ -287,10 +292,11 @@ class ArmTask:
                 raise ValueError("end_link is only meaningful with urdf")
             if dof is None:
                 dof = 8 if link_lengths is None else len(link_lengths)
+            if int(dof) < 1:
+                raise ValueError(f"dof must be a positive int, got {dof}")
             lengths = [1.0 / int(dof)] * int(dof) if link_lengths is None else list(link_lengths)
-            if int(dof) < 1 or len(lengths) != int(dof):
-                raise ValueError(f"dof must be a positive int matching link_lengths, got dof={dof}, "
-                                 f"link_lengths={link_lengths}")
+            if len(lengths) != int(dof):
+                raise ValueError(f"dof={dof} does not match link_lengths={link_lengths}")
             self.link_lengths = tuple(float(length) for length in lengths)
             self.urdf, self.end_link = planar_arm_urdf(self.link_lengths), "end_effector"
         else:

@@ -219,6 +219,8 @@ def test_bad_options_are_rejected():
         ArmTask(dof=3, link_lengths=[0.5, 0.5])
     with pytest.raises(ValueError, match="positive"):
         ArmTask(link_lengths=[0.5, -0.5])
+    with pytest.raises(ValueError, match="positive"):
+        ArmTask(dof=0)
     with pytest.raises(ValueError, match="end_link"):
         ArmTask(urdf=planar_arm_urdf([1.0]))
 
