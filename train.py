@@ -90,6 +90,11 @@ def parser() -> argparse.ArgumentParser:
     out.add_argument("--quiet", action="store_true", help="no progress bar")
 
     tasks = p.add_argument_group("task options")
+    tasks.add_argument("--compile-fk", action="store_true",
+                       help="arm: evaluate the pytorch-kinematics chain through torch.compile (faster, "
+                            "needs a C++ compiler, compiles for a few seconds at start)")
+    tasks.add_argument("--urdf", type=Path, help="arm: illuminate this serial-chain URDF instead of the paper's arm")
+    tasks.add_argument("--end-link", help="arm: the URDF link whose planar position is the descriptor")
     tasks.add_argument("--hexapod-backend", choices=("torch", "dart"),
                        help="hexapod simulator: the batched torch approximation or DART (default: torch)")
     tasks.add_argument("--workers", type=count, help="worker processes for the DART hexapod (default: CPU cores)")
@@ -102,16 +107,31 @@ SETTING_FLAGS = ("algo", "evals", "seed", "replications", "device", "batch_size"
 
 
 def task_config(args) -> dict | None:
-    if args.task is None and args.hexapod_backend is None and args.workers is None:
+    """The task's settings from the command line (None: none given, keep the default)."""
+    arm_flags = args.compile_fk or args.urdf is not None or args.end_link is not None
+    hexapod_flags = args.hexapod_backend is not None or args.workers is not None
+    if args.task is None and not (arm_flags or hexapod_flags):
         return None
     name = args.task or "rastrigin"
+    if arm_flags and name != "arm":
+        raise ValueError("--compile-fk, --urdf and --end-link apply to --task arm only")
+    if hexapod_flags and name != "hexapod":
+        raise ValueError("--hexapod-backend and --workers apply to --task hexapod only")
     config = {"name": name}
+    if name == "arm":
+        if (args.urdf is None) != (args.end_link is None):
+            raise ValueError("--urdf and --end-link go together")
+        if args.urdf is not None:
+            try:
+                config.update(urdf=args.urdf.read_text(), end_link=args.end_link)
+            except OSError as error:
+                raise ValueError(f"cannot read --urdf {args.urdf}: {error}") from None
+        if args.compile_fk:
+            config["compile_fk"] = True
     if name == "hexapod":
         config["backend"] = args.hexapod_backend or "torch"
         if args.workers is not None:
             config["workers"] = args.workers
-    elif args.hexapod_backend is not None or args.workers is not None:
-        raise ValueError("--hexapod-backend and --workers apply to --task hexapod only")
     return config
 
 
@@ -140,7 +160,7 @@ def main(argv=None) -> int:
             if (Path(logdir) / "checkpoint.pt").exists():
                 raise ValueError(f"{logdir} already holds a run; use --resume {logdir} or another --logdir")
             experiment = Experiment(config, build_task(config["task"]), logdir)
-    except (ValueError, CheckpointError) as error:
+    except (ValueError, TypeError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     config = experiment.config

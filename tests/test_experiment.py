@@ -157,6 +157,9 @@ def test_train_cli_runs_and_resumes(tmp_path, capsys):
     (["--hexapod-backend", "dart"], "--task hexapod only"),
     (["--resume", "/nonexistent/run"], "does not exist"),
     (["--algo", "map-elites", "--depth", "3"], "depth-1"),
+    (["--compile-fk"], "--task arm only"),
+    (["--task", "arm", "--urdf", "/nonexistent.urdf"], "go together"),
+    (["--task", "arm", "--urdf", "/nonexistent.urdf", "--end-link", "tip"], "cannot read --urdf"),
 ])
 def test_train_cli_rejects_bad_options(argv, message, capsys):
     try:
