@@ -1,10 +1,64 @@
-"""The paper's noise model: fitness normalisation, then Gaussian descriptor and fitness noise."""
+"""The paper's noise model: fitness normalisation, then Gaussian descriptor and fitness noise.
+
+Noise comes from a ``torch.Generator`` (the usual case), or from integer keys: a keyed
+draw is a fixed function of its key (a counter-based generator, splitmix64 + Box-Muller),
+so the same (individual, sample number) always gets the same noise, whatever order the
+samples are computed in. The adaptive-sampling protocols rely on that to process many
+offspring at once and still equal the one-at-a-time protocol exactly.
+"""
 
 from __future__ import annotations
+
+import math
 
 import torch
 
 from dgtorch.task import Evaluation, check_evaluation
+
+
+def _signed(value: int) -> int:
+    """A 64-bit constant as the signed int64 torch stores."""
+    return value - (1 << 64) if value >= 1 << 63 else value
+
+
+_GOLDEN = _signed(0x9E3779B97F4A7C15)
+_MIX1 = _signed(0xBF58476D1CE4E5B9)
+_MIX2 = _signed(0x94D049BB133111EB)
+
+
+def _shift_right(x: torch.Tensor, bits: int) -> torch.Tensor:
+    """Logical right shift of int64 (torch's >> is arithmetic)."""
+    return (x >> bits) & ((1 << (64 - bits)) - 1)
+
+
+def splitmix64(x: torch.Tensor) -> torch.Tensor:
+    """The splitmix64 finaliser on int64 tensors (wrapping arithmetic), elementwise."""
+    z = x + _GOLDEN
+    z = (z ^ _shift_right(z, 30)) * _MIX1
+    z = (z ^ _shift_right(z, 27)) * _MIX2
+    return z ^ _shift_right(z, 31)
+
+
+SAMPLE_BITS = 24  # a key holds the sample number in its low 24 bits
+
+
+def key_of(seed: int, uids: torch.Tensor, samples: torch.Tensor | int) -> torch.Tensor:
+    """The noise key of sample ``samples`` (< 2^24) of individuals ``uids`` (< 2^39) under
+    ``seed``: distinct (uid, sample) pairs get distinct keys; ``keyed_normal`` mixes them."""
+    return ((uids << SAMPLE_BITS) + samples) ^ int(seed)
+
+
+def keyed_normal(keys: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
+    """``(B,)`` int64 keys -> ``(B, count)`` standard normals, a fixed function of each key."""
+    pairs = (count + 1) // 2
+    lanes = torch.arange(2 * pairs, device=keys.device, dtype=torch.long)
+    bits = splitmix64(keys[:, None] * (2 * pairs + 1) + lanes)
+    uniform = _shift_right(bits, 11).to(torch.float64) * (1.0 / (1 << 53))  # [0, 1)
+    u1, u2 = 1.0 - uniform[:, 0::2], uniform[:, 1::2]  # u1 in (0, 1]
+    radius = torch.sqrt(-2.0 * torch.log(u1))
+    angle = (2 * math.pi) * u2
+    normals = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], dim=2).reshape(-1, 2 * pairs)
+    return normals[:, :count].to(dtype)
 
 
 class NoisyEvaluator:
@@ -35,10 +89,14 @@ class NoisyEvaluator:
     def config(self) -> dict:
         return {"fitness_noise": self.fitness_noise, "descriptor_noise": self.descriptor_noise}
 
-    def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> Evaluation:
+    def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None,
+                 keys: torch.Tensor | None = None) -> Evaluation:
         """``(B, G)`` genotypes -> ``Evaluation`` with normalised, noisy fitness ``(B,)`` and
         noisy descriptors ``(B, d)``. Rows the task marks invalid or returns non-finite
-        values for have ``valid`` False."""
+        values for have ``valid`` False.
+
+        With ``keys (B,)`` (int64) the noise of each row is ``keyed_normal(keys)`` and the
+        generator is not used."""
         if genotypes.ndim != 2 or genotypes.shape[1] != self.task.genotype_dim:
             raise ValueError(f"genotypes must have shape (B, {self.task.genotype_dim}), "
                              f"got {tuple(genotypes.shape)}")
@@ -46,6 +104,10 @@ class NoisyEvaluator:
         raw = check_evaluation(raw, genotypes.shape[0], self.task.descriptor_dim, source=self.task.name)
         fitness = (raw.fitness - self.fitness_min) / self.fitness_scale
         descriptors = raw.descriptors
+        if keys is not None and self.noisy:
+            noise = keyed_normal(keys, descriptors.shape[1] + 1, descriptors.dtype)
+            descriptors = torch.clamp(descriptors + self.descriptor_noise * noise[:, 1:], 0.0, 1.0)
+            return Evaluation(fitness + self.fitness_noise * noise[:, 0], descriptors, raw.valid)
         if self.descriptor_noise > 0:
             noise = torch.randn(descriptors.shape, generator=generator, device=descriptors.device,
                                 dtype=descriptors.dtype)

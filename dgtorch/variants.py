@@ -9,6 +9,8 @@ deep-grid         Deep-Grid MAP-Elites                          50     0.05     
 map-elites        MAP-Elites, one noisy sample ("Naive 1")      1      0.1       elite
 noise-free        MAP-Elites on the task without noise          1      0.1       elite
 naive-N           explicit averaging over N samples (N=50)      1      0.1       elite
+adaptive          adaptive sampling (Justesen et al. 2019)      1      0.1       elite
+adaptive-drift    adaptive sampling with drifting elites        10     0.1       best member
 ================  ============================================  =====  ========  ============
 """
 
@@ -17,7 +19,8 @@ from __future__ import annotations
 import re
 from dataclasses import asdict, dataclass, replace
 
-from dgtorch.containers import DeepGrid, MapElitesGrid
+from dgtorch.adaptive import AdaptiveSampling
+from dgtorch.containers import AdaptiveGrid, DeepGrid, MapElitesGrid
 from dgtorch.loop import MapElitesLoop
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.protocols import ExplicitAveraging, SingleEvaluation
@@ -30,12 +33,13 @@ class VariantSpec:
     """Settings of one variant; any field can be overridden in ``build_loop``."""
 
     name: str
-    container: str  # "deep-grid" | "map-elites"
+    container: str  # "deep-grid" | "map-elites" | "adaptive"
     depth: int
     mutation_rate: float
     selector: str  # in-cell selector name, see dgtorch.selection
     noisy: bool = True
     samples: int = 1  # evaluations per offspring (explicit averaging when > 1)
+    drift: bool = False  # adaptive sampling: cells follow the mean descriptor
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -45,9 +49,11 @@ VARIANTS = {
     "deep-grid": VariantSpec("deep-grid", "deep-grid", 50, 0.05, "roulette"),
     "map-elites": VariantSpec("map-elites", "map-elites", 1, 0.1, "elite"),
     "noise-free": VariantSpec("noise-free", "map-elites", 1, 0.1, "elite", noisy=False),
+    "adaptive": VariantSpec("adaptive", "adaptive", 1, 0.1, "elite"),
+    "adaptive-drift": VariantSpec("adaptive-drift", "adaptive", 10, 0.1, "elite", drift=True),
 }
 NAIVE = re.compile(r"naive-(\d+)$")
-VARIANT_NAMES = (*VARIANTS, "naive-N")
+VARIANT_NAMES = ("deep-grid", "map-elites", "noise-free", "naive-N", "adaptive", "adaptive-drift")
 
 
 def variant_spec(name: str, **overrides) -> VariantSpec:
@@ -81,6 +87,8 @@ def build_container(spec: VariantSpec, task, replications=None, device=None, dty
         return DeepGrid(task.grid, spec.depth, task.genotype_dim, replications, device, dtype)
     if spec.container == "map-elites":
         return MapElitesGrid(task.grid, task.genotype_dim, replications, device, dtype)
+    if spec.container == "adaptive":
+        return AdaptiveGrid(task.grid, spec.depth, task.genotype_dim, replications, device, dtype, drift=spec.drift)
     raise ValueError(f"unknown container {spec.container!r}")
 
 
@@ -91,6 +99,8 @@ def build_evaluator(spec: VariantSpec, task, fitness_noise: float = 0.05, descri
 
 
 def build_protocol(spec: VariantSpec):
+    if spec.container == "adaptive":
+        return AdaptiveSampling()
     return ExplicitAveraging(spec.samples) if spec.samples > 1 else SingleEvaluation()
 
 

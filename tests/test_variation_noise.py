@@ -135,3 +135,31 @@ def test_bad_task_output():
         NoisyEvaluator(ConstantTask())(torch.zeros(4, 3))
     with pytest.raises(ValueError, match=">= 0"):
         NoisyEvaluator(ConstantTask(), fitness_noise=-1)
+
+
+def test_keyed_noise_is_a_fixed_function_of_its_key_and_standard_normal():
+    from dgtorch.noise import key_of, keyed_normal, splitmix64
+
+    assert splitmix64(torch.tensor([0])).item() == -2152535657050944081  # splitmix64(0) = 0xE220A8397B1DCDAF
+    uids = torch.arange(60000)
+    first = keyed_normal(key_of(99, uids, 0), 3, torch.float64)
+    again = keyed_normal(key_of(99, uids.flip(0), 0), 3, torch.float64).flip(0)
+    assert torch.equal(first, again)  # the order of computation does not matter
+    for column in range(3):
+        assert stats.kstest(first[:, column].numpy(), "norm").pvalue > 1e-3
+    second = keyed_normal(key_of(99, uids, 1), 3, torch.float64)
+    other_seed = keyed_normal(key_of(98, uids, 0), 3, torch.float64)
+    for a, b in ((first[:, 0], second[:, 0]), (first[:, 0], first[:, 1]), (first[:, 0], other_seed[:, 0]),
+                 (first[:-1, 2], first[1:, 2])):
+        assert abs(stats.pearsonr(a.numpy(), b.numpy()).statistic) < 0.02
+
+
+def test_evaluator_with_keys_uses_keyed_noise():
+    from dgtorch.noise import key_of
+
+    evaluator = NoisyEvaluator(ConstantTask(), 0.05, 0.01)
+    keys = key_of(5, torch.arange(8), 3)
+    a = evaluator(torch.zeros(8, 2), torch.Generator().manual_seed(0), keys=keys)
+    b = evaluator(torch.zeros(8, 2), torch.Generator().manual_seed(1), keys=keys)
+    assert torch.equal(a.fitness, b.fitness) and torch.equal(a.descriptors, b.descriptors)
+    assert len(set(a.fitness.tolist())) == 8

@@ -44,6 +44,7 @@ class CellContainer:
     """Base of the grid containers: storage, validation, views and (de)serialisation."""
 
     kind = "cells"
+    uses_filled_list = True  # False where cells can empty again (counts are then the truth)
 
     def __init__(self, grid, depth: int, genotype_dim: int, replications: int | None = None,
                  device=None, dtype: torch.dtype = torch.float32):
@@ -305,7 +306,8 @@ class CellContainer:
             if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
                 raise ValueError(f"container state tensor {name!r} has the wrong shape or dtype")
         _check_cell_state(tensors["counts"], tensors["filled_list"], tensors["num_filled"],
-                          tensors["fitness"], self.depth, self.num_replications, self.num_cells)
+                          tensors["fitness"], self.depth, self.num_replications, self.num_cells,
+                          self.uses_filled_list)
         for name, target in own.items():
             target.copy_(tensors[name])
 
@@ -333,7 +335,8 @@ class CellContainer:
                 f"genotype_dim={self.genotype_dim}{reps}, device={self.device})")
 
 
-def _check_cell_state(counts, filled_list, num_filled, fitness, depth, replications, cells) -> None:
+def _check_cell_state(counts, filled_list, num_filled, fitness, depth, replications, cells,
+                      uses_filled_list: bool = True) -> None:
     """Refuse container states whose counts, fitness and filled lists disagree."""
     counts = counts.view(replications, cells)
     if (counts < 0).any() or (counts > depth).any():
@@ -342,6 +345,8 @@ def _check_cell_state(counts, filled_list, num_filled, fitness, depth, replicati
     fitness = fitness.view(-1, depth).cpu()
     if not bool(torch.isfinite(fitness[occupied]).all()) or not bool(torch.isnan(fitness[~occupied]).all()):
         raise ValueError("container state: members must have finite fitness and empty slots NaN")
+    if not uses_filled_list:
+        return
     filled = counts > 0
     if not torch.equal(num_filled, filled.sum(dim=1)):
         raise ValueError("container state: num_filled does not match the filled cells")

@@ -1,0 +1,88 @@
+"""The adaptive-sampling container (Justesen et al. 2019): members carry running means.
+
+Each member keeps its number of samples ``n``, the sums of its sampled fitness and
+descriptors (``fitness``/``descriptors`` are their means) and a unique id that keys its
+noise. Cells are sorted by mean fitness, best first; cells can empty again (a member whose
+re-evaluations turn invalid is dropped, a drifting one moves). Inserting needs
+re-evaluations, so offspring enter through ``dgtorch.adaptive.AdaptiveSampling``, not
+``add``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from dgtorch.containers.base import CellContainer
+from dgtorch.selection import EliteSelector, uniform_filled_cells
+
+
+class AdaptiveGrid(CellContainer):
+    """Cells of up to ``depth`` members sorted by mean fitness (depth 1: adaptive sampling;
+    10 with ``drift=True``: adaptive sampling with drifting elites).
+
+    Extra tensors, flat over slots (``R*C*D``): ``samples`` (n), ``sum_fitness`` and
+    ``sum_descriptors`` (float64) and ``uids``. ``fitness``/``descriptors`` hold the means.
+    """
+
+    kind = "adaptive"
+    uses_filled_list = False
+
+    def __init__(self, grid, depth: int, genotype_dim: int, replications: int | None = None,
+                 device=None, dtype: torch.dtype = torch.float32, drift: bool = False):
+        self.drift = bool(drift)
+        super().__init__(grid, depth, genotype_dim, replications, device, dtype)
+        self.selector = EliteSelector()
+
+    def _extra_allocate(self, device) -> None:
+        slots = self._fitness.shape[0]
+        self._samples = torch.zeros(slots, dtype=torch.long, device=device)
+        self._uids = torch.full((slots,), -1, dtype=torch.long, device=device)
+        # Sums in float64: means of hundreds of samples stay exact enough to compare.
+        self._sum_fitness = torch.zeros(slots, dtype=torch.float64, device=device)
+        self._sum_descriptors = torch.zeros(slots, self.descriptor_dim, dtype=torch.float64, device=device)
+        self.next_uid = torch.zeros((), dtype=torch.long, device=device)
+
+    @property
+    def samples(self) -> torch.Tensor:
+        """``(C, D)`` (or ``(R, C, D)``) samples per member (0 in empty slots)."""
+        return self._view(self._samples)
+
+    def add(self, *args, **kwargs):
+        raise TypeError("an AdaptiveGrid fills through re-evaluations: insert offspring with "
+                        "dgtorch.adaptive.AdaptiveSampling()(container, genotypes, replication, evaluator)")
+
+    def random_filled_cells(self, n: int, generator: torch.Generator | None = None):
+        # Cells can empty again here, so draw from the counts rather than an append-only list.
+        counts = self.flat_counts.view(self.num_replications, self.num_cells)
+        return uniform_filled_cells(counts, n, generator)
+
+    def allocate_uids(self, n: int) -> torch.Tensor:
+        """``n`` fresh individual ids ``(n,)``: they key each individual's noise."""
+        uids = self.next_uid + torch.arange(n, device=self.device)
+        self.next_uid += n
+        return uids
+
+    def config(self) -> dict:
+        return {**super().config(), "drift": self.drift}
+
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        return {**super()._state_tensors(), "samples": self._samples[:-1], "uids": self._uids[:-1],
+                "sum_fitness": self._sum_fitness[:-1], "sum_descriptors": self._sum_descriptors[:-1],
+                "next_uid": self.next_uid}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        occupied = self.occupied().reshape(-1)
+        if not bool((self._samples[:-1][occupied] >= 1).all()):
+            raise ValueError("container state: every member needs at least one sample")
+
+    @classmethod
+    def from_state_dict(cls, state: dict, device=None):
+        from dgtorch.grids import grid_from_config
+
+        config = state["config"]
+        container = cls(grid_from_config(config["grid"]), depth=config["depth"],
+                        genotype_dim=config["genotype_dim"], replications=config["replications"],
+                        device=device, dtype=getattr(torch, config["dtype"]), drift=config["drift"])
+        container.load_state_dict(state)
+        return container
