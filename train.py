@@ -59,6 +59,9 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--replications", type=count,
                      help="independent runs advanced together in one batched program (default: 1)")
     run.add_argument("--device", help="torch device, e.g. cpu, cuda, cuda:1 (default: cpu)")
+    run.add_argument("--threads", type=count, default=1,
+                     help="torch intra-op CPU threads (default: 1, fastest for the paper's batches of "
+                          "100; more can pay for large batches)")
     run.add_argument("--logdir", type=Path, help="output folder (default: runs/TASK_ALGO_TIME)")
     run.add_argument("--resume", type=Path, metavar="PATH",
                      help="continue the run saved in PATH (a run folder or its checkpoint.pt); "
@@ -142,6 +145,9 @@ def build_task(config: dict):
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
     settings = {k: getattr(args, k) for k in SETTING_FLAGS if getattr(args, k) is not None}
     if args.no_images:
         settings["images"] = False

@@ -13,46 +13,53 @@ are run in rounds, many at once, each on a private copy of the cells it touches:
 - without drift an offspring only ever touches the cell of its first descriptor, so each
   round runs the earliest pending offspring of every cell and all of them commit;
 - with drift the cells an offspring touches are only known once it has run: a round runs
-  every pending offspring, then commits, per replication, the longest arrival-order prefix
-  whose touched cells are pairwise disjoint. Those ran exactly as they would have one by
-  one; the rest run again next round (their samples, being keyed, come out the same).
+  the earliest pending offspring of each replication (all of them at first, then about
+  twice what the last round committed), then commits, per replication, the longest
+  arrival-order prefix whose touched cells are pairwise disjoint. Those ran exactly as
+  they would have one by one; the rest run again (their samples, being keyed, come out
+  the same). The commit stops at the first conflict, so with drift a replication advances
+  by about sqrt(cells / cells touched) offspring per round: it is the variant that
+  batches least within one replication (replications run side by side all the same).
 
-Inside a round offspring advance in lock-step "micro-steps", one protocol action each.
-Runs of plain re-evaluations are taken in bursts (1, 2, 4, ... samples at once) cut at the
-first sample that changes the course of the protocol; samples past the cut are discarded,
-not counted, and drawn again identically when needed. Evaluation counts are exact: every
-sample the sequential protocol takes is counted once.
+Inside a round offspring advance in lock-step "micro-steps": each takes as many protocol
+actions as it can with at most one evaluation call. Runs of plain re-evaluations are taken
+in bursts (``first_burst`` samples, doubling up to ``max_burst``) cut at the first sample
+that changes the course of the protocol; a burst into a full cell also samples the cell's
+members, for the challenge it may end with. Samples past a cut, or for a challenge that
+did not happen, are discarded, not counted, and drawn again identically when needed.
+Evaluation counts are exact: every sample the sequential protocol takes is counted once.
 """
 
 from __future__ import annotations
 
 import torch
 
+from dgtorch.containers.grouping import first_of_runs, rank_in_runs
 from dgtorch.noise import key_of
 from dgtorch.protocols import evaluations_per_replication
 from dgtorch.task import Evaluation
 
-START, LOOP, CHECK, CHALLENGE, AFTER = range(5)
-_FIELDS = ("geno", "uid", "n", "sumf", "sumbd", "dead", "first", "phase", "burst", "total")
+START, LOOP, CHALLENGE, AFTER = range(4)  # protocol phases of a frame
 
 
 class AdaptiveSampling:
     """The insertion protocol of adaptive sampling; ``container`` is an ``AdaptiveGrid``
     (its ``drift`` flag selects the drifting-elites variant).
 
-    ``max_burst``: the most plain re-evaluations of one offspring computed in one go.
+    ``first_burst``/``max_burst``: how many plain re-evaluations of one offspring are
+    computed in one go (speculation: more samples per call, some of them discarded).
     """
 
     name = "adaptive-sampling"
 
-    def __init__(self, max_burst: int = 64):
-        if max_burst < 1:
-            raise ValueError(f"max_burst must be >= 1, got {max_burst}")
-        self.max_burst = int(max_burst)
+    def __init__(self, max_burst: int = 64, first_burst: int = 4):
+        if not 1 <= first_burst <= max_burst:
+            raise ValueError(f"need 1 <= first_burst <= max_burst, got {first_burst} and {max_burst}")
+        self.max_burst, self.first_burst = int(max_burst), int(first_burst)
         self.last_rounds = 0  # rounds the last call needed (diagnostics)
 
     def config(self) -> dict:
-        return {"name": self.name, "max_burst": self.max_burst}
+        return {"name": self.name, "max_burst": self.max_burst, "first_burst": self.first_burst}
 
     def __call__(self, container, genotypes, replication, evaluator, generator=None) -> torch.Tensor:
         if getattr(container, "kind", None) != "adaptive":
@@ -63,7 +70,7 @@ class AdaptiveSampling:
             replication = torch.zeros(n, dtype=torch.long, device=device)
         seed = int(torch.randint(-(2 ** 62), 2 ** 62, (1,), generator=generator, device=device).item())
         uids = container.allocate_uids(n)
-        first = _evaluate(evaluator, genotypes, key_of(seed, uids, 0), container)
+        first = _evaluate(evaluator, genotypes, key_of(seed, uids, 0))
         evals = evaluations_per_replication(replication, 1, container.num_replications)
         mean_bd = first.descriptors.to(torch.float64)
         local = container.grid.index(mean_bd)
@@ -73,22 +80,32 @@ class AdaptiveSampling:
             "first": torch.where(local >= 0, replication * container.num_cells + local, -1),
         }
         pending = torch.arange(n, device=device)
+        # drift: per replication, how many of the earliest pending offspring to run (about
+        # twice what the last round could commit: committing stops at the first conflict)
+        window = torch.full((container.num_replications,), n, dtype=torch.long, device=device)
         rounds = 0
         while pending.numel():
             rounds += 1
             if container.drift:
-                active = pending
+                rep = replication[pending]
+                order = torch.argsort(rep, stable=True)
+                rank = torch.empty_like(order)
+                rank[order] = rank_in_runs(rep[order])
+                active = pending[rank < window[rep]]
             else:  # the earliest pending offspring of each cell (all with no valid cell)
                 cells = offspring["first"][pending]
                 key = torch.where(cells >= 0, cells, container.scratch_cell + pending)
                 earliest = torch.full((int(key.max()) + 1,), n, dtype=torch.long, device=device)
                 earliest.scatter_reduce_(0, key, pending, reduce="amin")
                 active = pending[earliest[key] == pending]
-            batch = _Round(container, evaluator, seed, self.max_burst,
+            batch = _Round(container, evaluator, seed, self.max_burst, self.first_burst,
                            {k: v[active] for k, v in offspring.items()}, replication[active])
             batch.run()
             committed = batch.committable()
             batch.commit(committed)
+            committed_per_replication = torch.bincount(replication[active][committed],
+                                                       minlength=container.num_replications)
+            window = (2 * committed_per_replication).clamp(min=16)
             evals += evaluations_per_replication(replication[active][committed], batch.evals[committed],
                                                  container.num_replications)
             done = torch.zeros(n, dtype=torch.bool, device=device)
@@ -98,82 +115,81 @@ class AdaptiveSampling:
         return evals
 
 
-def _evaluate(evaluator, genotypes, keys, container) -> Evaluation:
+def _evaluate(evaluator, genotypes, keys) -> Evaluation:
+    """Keyed evaluation; non-finite values make a sample invalid."""
     evaluation = evaluator(genotypes, keys=keys)
     valid = evaluation.valid & torch.isfinite(evaluation.fitness) & torch.isfinite(evaluation.descriptors).all(1)
     return Evaluation(evaluation.fitness, evaluation.descriptors, valid)
 
 
+class _Layout:
+    """Column layout of the packed float64 rows: an individual is
+    ``[genotype (G) | uid | n | sum_f | sum_bd (d)]``; a frame adds
+    ``[dead | first | phase | burst | total]``. Integers up to 2^53 are exact in float64."""
+
+    def __init__(self, g: int, d: int):
+        self.geno = slice(0, g)
+        self.uid, self.n, self.sumf = g, g + 1, g + 2
+        self.sumbd = slice(g + 3, g + 3 + d)
+        self.member = g + 3 + d  # width of a member row
+        self.dead, self.first, self.phase, self.burst, self.total = range(self.member, self.member + 5)
+        self.frame = self.member + 5
+
+
 class _Round:
     """A set of offspring ("jobs") run together, each on a private workspace of cells.
 
-    Jobs ``(J,)``; frames ``(J, S)``: a stack of individuals being added (the offspring,
-    then drifted members re-added on top); workspace ``(J, W, D)``: copies of the cells a
-    job has touched, ``ws_cell (J, W)`` their flat ids.
+    Jobs ``(J,)``; frames ``(J, S, P)``: a stack of individuals being added (the offspring,
+    then drifted members re-added on top), one packed row each; workspace
+    ``(J, W, D, Q)``: copies of the cells a job has touched, ``ws_cell (J, W)`` their flat
+    ids, ``ws_count (J, W)`` their member counts. A micro-step moves every job through as
+    many protocol phases as it can without a second evaluation.
     """
 
-    def __init__(self, container, evaluator, seed, max_burst, offspring, replication):
-        self.c, self.evaluator, self.seed, self.max_burst = container, evaluator, seed, max_burst
+    def __init__(self, container, evaluator, seed, max_burst, first_burst, offspring, replication):
+        self.c, self.evaluator, self.seed = container, evaluator, seed
+        self.max_burst, self.first_burst = max_burst, first_burst
         self.drift, self.depth, self.cells = container.drift, container.depth, container.num_cells
         self.rep = replication
         device, j = container.device, replication.shape[0]
         self.device, self.J = device, j
+        self.L = L = _Layout(container.genotype_dim, container.descriptor_dim)
         self.evals = torch.zeros(j, dtype=torch.long, device=device)
         self.rejected = torch.zeros(j, dtype=torch.long, device=device)
-        # frames (J, S, ...)
-        self.f = {k: v[:, None].clone() for k, v in offspring.items()}
-        self.f["phase"] = torch.full((j, 1), START, dtype=torch.long, device=device)
-        self.f["burst"] = torch.ones(j, 1, dtype=torch.long, device=device)
-        self.f["total"] = torch.zeros(j, 1, dtype=torch.long, device=device)
+        rows = torch.zeros(j, 1, L.frame, dtype=torch.float64, device=device)
+        rows[:, 0, L.geno] = offspring["geno"].to(torch.float64)
+        rows[:, 0, L.uid] = offspring["uid"].to(torch.float64)
+        rows[:, 0, L.n] = offspring["n"].to(torch.float64)
+        rows[:, 0, L.sumf] = offspring["sumf"]
+        rows[:, 0, L.sumbd] = offspring["sumbd"]
+        rows[:, 0, L.dead] = offspring["dead"].to(torch.float64)
+        rows[:, 0, L.first] = offspring["first"].to(torch.float64)
+        rows[:, 0, L.phase] = START
+        rows[:, 0, L.burst] = 1
+        self.F = rows
+        self.sp = torch.zeros(j, dtype=torch.long, device=device)
         self.hist_cell = torch.full((j, 1, 4), -2, dtype=torch.long, device=device)
         self.hist_count = torch.zeros(j, 1, 4, dtype=torch.long, device=device)
-        self.sp = torch.zeros(j, dtype=torch.long, device=device)
-        # workspace (J, W, D, ...)
-        d, g, dd = self.depth, container.genotype_dim, container.descriptor_dim
         self.ws_cell = torch.full((j, 1), -1, dtype=torch.long, device=device)
         self.ws_used = torch.zeros(j, dtype=torch.long, device=device)
         self.ws_count = torch.zeros(j, 1, dtype=torch.long, device=device)
-        self.w = {
-            "geno": torch.zeros(j, 1, d, g, dtype=container.dtype, device=device),
-            "uid": torch.full((j, 1, d), -1, dtype=torch.long, device=device),
-            "n": torch.zeros(j, 1, d, dtype=torch.long, device=device),
-            "sumf": torch.zeros(j, 1, d, dtype=torch.float64, device=device),
-            "sumbd": torch.zeros(j, 1, d, dd, dtype=torch.float64, device=device),
-        }
+        self.Wk = torch.zeros(j, 1, self.depth, L.member, dtype=torch.float64, device=device)
+        self.arange_d = torch.arange(self.depth, device=device)
 
     # ------------------------------------------------------------ storage
+    def _grow(self, name: str, dim: int, size: int, fill) -> None:
+        tensor = getattr(self, name)
+        if size <= tensor.shape[dim]:
+            return
+        shape = list(tensor.shape)
+        shape[dim] = max(size, 2 * tensor.shape[dim]) - tensor.shape[dim]
+        pad = torch.full(shape, fill, dtype=tensor.dtype, device=self.device)
+        setattr(self, name, torch.cat([tensor, pad], dim=dim))
+
     def _grow_frames(self, size: int) -> None:
-        s = self.f["phase"].shape[1]
-        if size <= s:
-            return
-        extra = max(size, 2 * s) - s
-        for k, v in self.f.items():
-            pad = torch.zeros((self.J, extra, *v.shape[2:]), dtype=v.dtype, device=self.device)
-            self.f[k] = torch.cat([v, pad], dim=1)
-        self.hist_cell = torch.cat([self.hist_cell, torch.full(
-            (self.J, extra, self.hist_cell.shape[2]), -2, dtype=torch.long, device=self.device)], dim=1)
-        self.hist_count = torch.cat([self.hist_count, torch.zeros(
-            (self.J, extra, self.hist_count.shape[2]), dtype=torch.long, device=self.device)], dim=1)
-
-    def _grow_history(self) -> None:
-        h = self.hist_cell.shape[2]
-        self.hist_cell = torch.cat([self.hist_cell, torch.full_like(self.hist_cell, -2)], dim=2)
-        self.hist_count = torch.cat([self.hist_count, torch.zeros_like(self.hist_count)], dim=2)
-        assert self.hist_cell.shape[2] == 2 * h
-
-    def _grow_workspace(self, size: int) -> None:
-        w = self.ws_cell.shape[1]
-        if size <= w:
-            return
-        extra = max(size, 2 * w) - w
-        self.ws_cell = torch.cat([self.ws_cell, torch.full((self.J, extra), -1, dtype=torch.long,
-                                                           device=self.device)], dim=1)
-        self.ws_count = torch.cat([self.ws_count, torch.zeros((self.J, extra), dtype=torch.long,
-                                                             device=self.device)], dim=1)
-        for k, v in self.w.items():
-            fill = -1 if k == "uid" else 0
-            pad = torch.full((self.J, extra, *v.shape[2:]), fill, dtype=v.dtype, device=self.device)
-            self.w[k] = torch.cat([v, pad], dim=1)
+        self._grow("F", 1, size, 0)
+        self._grow("hist_cell", 1, size, -2)
+        self._grow("hist_count", 1, size, 0)
 
     def _slots(self, jobs: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """Workspace slot of flat ``cells (k,)`` for ``jobs (k,)``, loading missing ones.
@@ -185,20 +201,15 @@ class _Round:
         slot = match.long().argmax(dim=1)
         if not bool(found.all()):
             miss = torch.nonzero(~found).squeeze(1)
-            # several frames of one job may ask for the same missing cell: load it once
-            mj, mc = jobs[miss], cells[miss]
-            key = mj * (self.c.scratch_cell + 1) + mc
-            unique, inverse = torch.unique(key, return_inverse=True)
-            uj = torch.div(unique, self.c.scratch_cell + 1, rounding_mode="floor")
-            uc = unique - uj * (self.c.scratch_cell + 1)
-            order = torch.argsort(uj, stable=True)
-            uj_sorted = uj[order]
-            from dgtorch.containers.grouping import rank_in_runs
-
-            rank = torch.empty_like(order)
-            rank[order] = rank_in_runs(uj_sorted)
-            new_slot = self.ws_used[uj] + rank
-            self._grow_workspace(int(new_slot.max()) + 1)
+            # distinct (job, cell) pairs; a job loads its new cells into consecutive slots
+            span = self.c.scratch_cell + 1
+            unique, inverse = torch.unique(jobs[miss] * span + cells[miss], return_inverse=True)
+            uj = torch.div(unique, span, rounding_mode="floor")
+            uc = unique - uj * span
+            new_slot = self.ws_used[uj] + rank_in_runs(uj)  # unique keys come sorted by job
+            self._grow("ws_cell", 1, int(new_slot.max()) + 1, -1)
+            self._grow("ws_count", 1, self.ws_cell.shape[1], 0)
+            self._grow("Wk", 1, self.ws_cell.shape[1], 0.0)
             self._load(uj, new_slot, uc)
             self.ws_used.index_add_(0, uj, torch.ones_like(uj))
             slot[miss] = new_slot[inverse]
@@ -206,41 +217,14 @@ class _Round:
 
     def _load(self, jobs, slots, cells) -> None:
         """Copy flat ``cells`` of the shared container into workspace ``(jobs, slots)``."""
-        c, d = self.c, self.depth
-        index = (cells[:, None] * d + torch.arange(d, device=self.device)).reshape(-1)
+        c, d, L = self.c, self.depth, self.L
+        index = (cells[:, None] * d + self.arange_d).reshape(-1)
+        rows = torch.cat([c._genotypes[index].to(torch.float64), c._uids[index, None].to(torch.float64),
+                          c._samples[index, None].to(torch.float64), c._sum_fitness[index, None],
+                          c._sum_descriptors[index]], dim=1)
         self.ws_cell[jobs, slots] = cells
         self.ws_count[jobs, slots] = c._counts[cells]
-        self.w["geno"][jobs, slots] = c._genotypes[index].view(-1, d, c.genotype_dim)
-        self.w["uid"][jobs, slots] = c._uids[index].view(-1, d)
-        self.w["n"][jobs, slots] = c._samples[index].view(-1, d)
-        self.w["sumf"][jobs, slots] = c._sum_fitness[index].view(-1, d)
-        self.w["sumbd"][jobs, slots] = c._sum_descriptors[index].view(-1, d, c.descriptor_dim)
-
-    # ------------------------------------------------------------- frames
-    def _top(self, jobs):
-        frame = self.sp[jobs]
-        return frame, {k: v[jobs, frame] for k, v in self.f.items()}
-
-    def _set(self, jobs, frame, **values) -> None:
-        for k, v in values.items():
-            self.f[k][jobs, frame] = v
-
-    def _target(self, jobs, x) -> torch.Tensor:
-        """Flat cell each top-frame individual is aiming at (-1: none)."""
-        if not self.drift:
-            return x["first"]
-        local = self.c.grid.index(x["sumbd"] / x["n"][:, None])
-        return torch.where(local >= 0, self.rep[jobs] * self.cells + local, -1)
-
-    def _valid(self, x) -> torch.Tensor:
-        return ~x["dead"] & (self.c.grid.index(x["sumbd"] / x["n"][:, None]) >= 0)
-
-    def _cell_view(self, jobs, slot):
-        count = self.ws_count[jobs, slot]
-        n = self.w["n"][jobs, slot]
-        mean = self.w["sumf"][jobs, slot] / n.clamp(min=1)
-        worst = mean.gather(1, (count - 1).clamp(min=0)[:, None]).squeeze(1)
-        return count, n[:, 0], worst
+        self.Wk[jobs, slots] = rows.view(-1, d, L.member)
 
     # --------------------------------------------------------------- run
     def run(self) -> None:
@@ -250,253 +234,312 @@ class _Round:
                 return
             self._micro_step(running)
 
+    def _local(self, sumbd, n) -> torch.Tensor:
+        return self.c.grid.index(sumbd / n[..., None])
+
+    def _target(self, jobs, local, first) -> torch.Tensor:
+        if not self.drift:
+            return first
+        return torch.where(local >= 0, self.rep[jobs] * self.cells + local, -1)
+
     def _micro_step(self, jobs) -> None:
-        frame, x = self._top(jobs)
-        phase = x["phase"]
-        groups = {p: torch.nonzero(phase == p).squeeze(1) for p in range(5)}
-        if groups[START].numel():
-            self._start(jobs[groups[START]], frame[groups[START]], _pick(x, groups[START]))
-        # the rest need the target cell in the workspace
-        rest = torch.nonzero(phase != START).squeeze(1)
-        if rest.numel() == 0:
-            return
-        rj, rf, rx = jobs[rest], frame[rest], _pick(x, rest)
-        target = self._target(rj, rx)
-        slot = self._slots(rj, target)
-        rphase = phase[rest]
-        count, n_best, worst = self._cell_view(rj, slot)
-        mean = rx["sumf"] / rx["n"]
-        loop = rphase == LOOP
-        wants_eval = loop & ((count == 0) | (rx["n"] < n_best))
-        final = loop & ~wants_eval
-        challenge = rphase == CHALLENGE
-        # one evaluator call for the bursts and the challenges of this micro-step
-        burst_ids = torch.nonzero(wants_eval).squeeze(1)
-        challenge_ids = torch.nonzero(challenge).squeeze(1)
-        samples = torch.where(count == 0, 1, (n_best - rx["n"]).clamp(min=1).minimum(rx["burst"]))
-        b_rows, c_rows = self._evaluate(rj, rx, slot, count, samples, burst_ids, challenge_ids)
-        if burst_ids.numel():
-            self._burst(rj[burst_ids], rf[burst_ids], _pick(rx, burst_ids), target[burst_ids],
-                        count[burst_ids], worst[burst_ids], samples[burst_ids], b_rows)
-        if challenge_ids.numel():
-            self._challenge(rj[challenge_ids], rf[challenge_ids], slot[challenge_ids], target[challenge_ids],
-                            count[challenge_ids], c_rows)
-        for ids, handler in ((torch.nonzero(rphase == CHECK).squeeze(1), self._check),
-                             (torch.nonzero(rphase == AFTER).squeeze(1), self._after)):
-            if ids.numel():
-                handler(rj[ids], rf[ids], _pick(rx, ids), slot[ids], count[ids], worst[ids], mean[ids])
-        final_ids = torch.nonzero(final).squeeze(1)
-        if final_ids.numel():
-            self._final(rj[final_ids], rf[final_ids], _pick(rx, final_ids), slot[final_ids], target[final_ids],
-                        count[final_ids], mean[final_ids])
+        L, d, k = self.L, self.depth, jobs.shape[0]
+        frame = self.sp[jobs]
+        X = self.F[jobs, frame]  # (k, P)
+        phase = X[:, L.phase].long()
+        n_x = X[:, L.n].long()
+        mean_x = X[:, L.sumf] / X[:, L.n]
+        local = self._local(X[:, L.sumbd], X[:, L.n])
+        valid_x = (X[:, L.dead] == 0) & (local >= 0)
+        target = self._target(jobs, local, X[:, L.first].long())
+        done = torch.zeros(k, dtype=torch.bool, device=self.device)  # frame finishes this step
+        rejected = torch.zeros(k, dtype=torch.bool, device=self.device)
+        insert = torch.zeros(k, dtype=torch.bool, device=self.device)
+
+        # START: validity, then straight into the loop
+        start = phase == START
+        if bool(start.any()):
+            rejected |= start & ~valid_x
+            s = torch.nonzero(start).squeeze(1)
+            self.hist_cell[jobs[s], frame[s]] = -2
+            self.hist_count[jobs[s], frame[s]] = 0
+            self.hist_cell[jobs[s], frame[s], 0] = target[s]
+            self.hist_count[jobs[s], frame[s], 0] = 1
+            X[s, L.total] = 0
+            X[s, L.burst] = self.first_burst
+            phase = torch.where(start, LOOP, phase)
+        done |= rejected
+
+        slot = self._slots(jobs, torch.where(done, -1, target))
+        M = self.Wk[jobs, slot]  # (k, D, Q)
+        count = self.ws_count[jobs, slot]
+        n_m = M[:, :, L.n]
+        members = M[:, :, L.sumf] / n_m.clamp(min=1)
+        worst = members.gather(1, (count - 1).clamp(min=0)[:, None]).squeeze(1)
+        full = count == d
+        beaten = full & ~(mean_x > worst)  # x no better than the worst of a full cell
+
+        # AFTER: a challenge's re-adds are done; settle an emptied cell, give up, or go on
+        after = (phase == AFTER) & ~done
+        if bool(after.any()):
+            settle = after & (count == 0)
+            lost = after & ~settle & beaten
+            insert |= settle
+            done |= settle | lost
+            phase = torch.where(after, LOOP, phase)
+
+        # LOOP: evaluate x again, or it has as many samples as the best member: insert
+        loop = (phase == LOOP) & ~done
+        wants = loop & ((count == 0) | (n_x < n_m[:, 0].long()))
+        final = loop & ~wants
+        challenge = (phase == CHALLENGE) & ~done
+        samples = torch.where(count == 0, 1, (n_m[:, 0].long() - n_x).clamp(min=1)).minimum(X[:, L.burst].long())
+        # A burst into a full cell may end with a challenge: its members' next samples are
+        # drawn with the burst (keyed, so unused ones cost time only) to run it at once.
+        needs_members = challenge | (wants & full)
+        b_ids = torch.nonzero(wants).squeeze(1)
+        m_ids = torch.nonzero(needs_members).squeeze(1)
+        b_rows, m_rows = self._evaluate(X, M, count, samples, b_ids, m_ids)
+        next_phase = phase.clone()
+
+        if b_ids.numel():
+            moved, reject_b, settle_b, challenge_b = self._burst(
+                jobs, frame, X, b_ids, target, count, worst, samples, b_rows)
+            rejected[b_ids] |= reject_b
+            insert[b_ids] |= settle_b
+            done[b_ids] |= reject_b | settle_b
+            next_phase[b_ids] = LOOP
+            challenge[b_ids] |= challenge_b
+            # a plain burst that brought x level with the best member: insert it now
+            level = ~(moved | reject_b | settle_b | challenge_b) & (X[b_ids, L.n].long() >= n_m[b_ids, 0].long())
+            final[b_ids] |= level
+            if bool(moved.any()):
+                self._check_moved(jobs, frame, X, b_ids[moved], rejected, done, next_phase)
+        c_ids = torch.nonzero(challenge).squeeze(1)
+        if c_ids.numel():
+            owner = torch.repeat_interleave(m_ids, count[m_ids])  # the member rows' jobs
+            rows = _slice(m_rows, 0, owner.shape[0], challenge[owner])
+            pushed, settle_c, lost_c = self._challenge(jobs, X, M, count, c_ids, target, rows)
+            insert[c_ids] |= settle_c
+            done[c_ids] |= settle_c | lost_c
+            next_phase[c_ids] = torch.where(pushed, AFTER, LOOP)
+        if bool(final.any()):
+            accept = final.clone()
+            if self.drift:  # more than half of the visits in the target cell
+                f = torch.nonzero(final).squeeze(1)
+                visits = (self.hist_count[jobs[f], frame[f]] * (self.hist_cell[jobs[f], frame[f]] == target[f, None])).sum(1)
+                accept[f] = visits > torch.div(X[f, L.total].long(), 2, rounding_mode="floor")
+            insert |= accept
+            done |= final
+
+        # inserts: by mean fitness (an empty cell: position 0); a full cell drops its last
+        if bool(insert.any()):
+            self._insert(M, count, X, insert)
+        X[:, L.phase] = next_phase.to(torch.float64)
+        self.F[jobs, frame] = X
+        self.Wk[jobs, slot] = M
+        self.ws_count[jobs, slot] = count
+        if bool(rejected.any()):
+            self.rejected.index_add_(0, jobs, rejected.long())
+        if bool(done.any()):
+            self.sp.index_add_(0, jobs, -done.long())
+        if c_ids.numel() and bool(pushed.any()):
+            self._push(jobs[c_ids][pushed])
+
+    def _check_moved(self, jobs, frame, X, ids, rejected, done, next_phase) -> None:
+        """After a burst took x to another cell: the checks of that cell, at once."""
+        L = self.L
+        x = X[ids]
+        local = self._local(x[:, L.sumbd], x[:, L.n])
+        valid = (x[:, L.dead] == 0) & (local >= 0)
+        target = self._target(jobs[ids], local, x[:, L.first].long())
+        slot = self._slots(jobs[ids], torch.where(valid, target, -1))
+        count = self.ws_count[jobs[ids], slot]
+        cell = self.Wk[jobs[ids], slot]
+        members = cell[..., L.sumf] / cell[..., L.n].clamp(min=1)
+        worst = members.gather(1, (count - 1).clamp(min=0)[:, None]).squeeze(1)
+        settle = valid & (count == 0)
+        beaten = valid & ~settle & (count == self.depth) & ~(x[:, L.sumf] / x[:, L.n] > worst)
+        rejected[ids] |= ~valid
+        done[ids] |= ~valid | settle
+        next_phase[ids] = torch.where(beaten, CHALLENGE, LOOP)
+        if bool(settle.any()):  # an empty cell: x is its first member
+            s = torch.nonzero(settle).squeeze(1)
+            new = torch.zeros_like(cell[s])
+            new[:, 0] = x[s, : L.member]
+            self.Wk[jobs[ids][s], slot[s]] = new
+            self.ws_count[jobs[ids][s], slot[s]] = 1
 
     # ------------------------------------------------------------ phases
-    def _start(self, jobs, frame, x) -> None:
-        valid = self._valid(x)
-        bad = ~valid
-        if bool(bad.any()):
-            self.rejected.index_add_(0, jobs[bad], torch.ones_like(jobs[bad]))
-        target = self._target(jobs, x)
-        self.hist_cell[jobs, frame] = -2
-        self.hist_count[jobs, frame] = 0
-        self.hist_cell[jobs, frame, 0] = target
-        self.hist_count[jobs, frame, 0] = 1
-        self._set(jobs, frame, phase=torch.full_like(frame, LOOP), total=torch.zeros_like(frame),
-                  burst=torch.ones_like(frame))
-        self._pop(jobs[bad])
-
-    def _evaluate(self, jobs, x, slot, count, samples, burst_ids, challenge_ids):
-        """Samples of the bursting individuals and of the challenged cells' members."""
-        d = self.depth
-        parts_g, parts_k = [], []
-        if burst_ids.numel():
-            k = samples[burst_ids]
-            owner = torch.repeat_interleave(burst_ids, k)
-            offset = torch.arange(owner.numel(), device=self.device) - torch.repeat_interleave(
-                torch.cumsum(k, 0) - k, k)
-            parts_g.append(x["geno"][owner])
-            parts_k.append(key_of(self.seed, x["uid"][owner], x["n"][owner] + offset))
-        if challenge_ids.numel():
-            cj, cs = jobs[challenge_ids], slot[challenge_ids]
-            occupied = torch.arange(d, device=self.device) < count[challenge_ids][:, None]
-            rows = torch.nonzero(occupied)
-            mj, ms = cj[rows[:, 0]], cs[rows[:, 0]]
-            parts_g.append(self.w["geno"][mj, ms, rows[:, 1]])
-            parts_k.append(key_of(self.seed, self.w["uid"][mj, ms, rows[:, 1]], self.w["n"][mj, ms, rows[:, 1]]))
-        if not parts_g:
+    def _evaluate(self, X, M, count, samples, b_ids, c_ids):
+        """Samples of the bursting individuals and of the members of ``c_ids``' cells."""
+        L = self.L
+        genotypes, keys = [], []
+        if b_ids.numel():
+            k = samples[b_ids]
+            owner = torch.repeat_interleave(b_ids, k)
+            offset = torch.arange(owner.numel(), device=self.device) - torch.repeat_interleave(torch.cumsum(k, 0) - k, k)
+            genotypes.append(X[owner, L.geno])
+            keys.append(key_of(self.seed, X[owner, L.uid].long(), X[owner, L.n].long() + offset))
+        if c_ids.numel():
+            occupied = self.arange_d < count[c_ids][:, None]
+            rows = M[c_ids][occupied]  # (members, Q), row-major over challenged jobs
+            genotypes.append(rows[:, L.geno])
+            keys.append(key_of(self.seed, rows[:, L.uid].long(), rows[:, L.n].long()))
+        if not genotypes:
             return None, None
-        evaluation = _evaluate(self.evaluator, torch.cat(parts_g), torch.cat(parts_k), self.c)
-        split = parts_g[0].shape[0] if burst_ids.numel() else 0
-        b_rows = _slice(evaluation, 0, split) if burst_ids.numel() else None
-        c_rows = _slice(evaluation, split, evaluation.fitness.shape[0]) if challenge_ids.numel() else None
-        return b_rows, c_rows
+        evaluation = _evaluate(self.evaluator, torch.cat(genotypes).to(self.c.dtype), torch.cat(keys))
+        split = genotypes[0].shape[0] if b_ids.numel() else 0
+        total = evaluation.fitness.shape[0]
+        return (_slice(evaluation, 0, split) if b_ids.numel() else None,
+                _slice(evaluation, split, total) if c_ids.numel() else None)
 
-    def _burst(self, jobs, frame, x, target, count, worst, samples, rows) -> None:
-        """Apply a burst up to its first eventful sample."""
-        e, kmax = jobs.shape[0], int(samples.max())
+    def _burst(self, jobs, frame, X, ids, target, count, worst, samples, rows):
+        """Apply each burst up to its first eventful sample, then decide what comes next.
+
+        Returns, per burst: x moved to another cell, rejected, settles an empty cell,
+        challenges its cell."""
+        L = self.L
+        x = X[ids]
+        e, kmax = ids.shape[0], int(samples[ids].max())
         position = torch.arange(kmax, device=self.device)
-        inside = position < samples[:, None]
-        f = torch.zeros(e, kmax, dtype=torch.float64, device=self.device)
-        bd = torch.zeros(e, kmax, x["sumbd"].shape[1], dtype=torch.float64, device=self.device)
+        inside = position < samples[ids][:, None]
+        dd = self.c.descriptor_dim
+        values = torch.zeros(e, kmax, 1 + dd, dtype=torch.float64, device=self.device)
         ok = torch.ones(e, kmax, dtype=torch.bool, device=self.device)
-        f[inside] = rows.fitness.to(torch.float64)
-        bd[inside] = rows.descriptors.to(torch.float64)
+        values[inside] = torch.cat([rows.fitness[:, None], rows.descriptors], dim=1).to(torch.float64)
         ok[inside] = rows.valid
-        # running sums, accumulated in order from the individual's own sums
-        sumf = torch.cumsum(torch.cat([x["sumf"][:, None], f], dim=1), dim=1)[:, 1:]
-        sumbd = torch.cumsum(torch.cat([x["sumbd"][:, None], bd], dim=1), dim=1)[:, 1:]
-        n = x["n"][:, None] + position + 1
-        mean_f = sumf / n
-        mean_bd = sumbd / n[..., None]
-        dead = x["dead"][:, None] | (~ok).cumsum(dim=1).bool()
-        local = self.c.grid.index(mean_bd.reshape(-1, mean_bd.shape[2])).view(e, kmax)
+        start = torch.cat([x[:, L.sumf, None], x[:, L.sumbd]], dim=1)[:, None]
+        sums = torch.cumsum(torch.cat([start, values], dim=1), dim=1)[:, 1:]  # in order, from x's sums
+        n = x[:, L.n, None] + position + 1
+        mean_f = sums[..., 0] / n
+        dead = (x[:, L.dead, None] > 0) | (~ok).cumsum(dim=1).bool()
+        local = self.c.grid.index((sums[..., 1:] / n[..., None]).reshape(-1, dd)).view(e, kmax)
         valid = ~dead & (local >= 0)
+        t = target[ids]
         if self.drift:
-            cell = torch.where(local >= 0, self.rep[jobs][:, None] * self.cells + local, -1)
+            cell = torch.where(local >= 0, self.rep[jobs[ids]][:, None] * self.cells + local, -1)
         else:
-            cell = target[:, None].expand(e, kmax)
-        full = (count == self.depth)[:, None]
-        event = (~valid | (cell != target[:, None]) | (count == 0)[:, None]
-                 | (full & ~(mean_f > worst[:, None]))) & inside
+            cell = t[:, None].expand(e, kmax)
+        c_count, c_worst = count[ids], worst[ids]
+        beaten = (c_count == self.depth)[:, None] & ~(mean_f > c_worst[:, None])
+        event = (~valid | (cell != t[:, None]) | (c_count == 0)[:, None] | beaten) & inside
         has_event = event.any(dim=1)
-        last = torch.where(has_event, event.long().argmax(dim=1), samples - 1)
-        taken = last + 1
+        last = torch.where(has_event, event.long().argmax(dim=1), samples[ids] - 1)
         pick = last[:, None]
-        self._set(jobs, frame, n=x["n"] + taken, sumf=sumf.gather(1, pick).squeeze(1),
-                  sumbd=sumbd.gather(1, pick[..., None].expand(-1, 1, sumbd.shape[2])).squeeze(1),
-                  dead=dead.gather(1, pick).squeeze(1), total=x["total"] + taken,
-                  phase=torch.where(has_event, CHECK, LOOP),
-                  burst=torch.where(has_event, 1, (2 * x["burst"]).clamp(max=self.max_burst)))
-        self.evals.index_add_(0, jobs, taken)
+        taken = last + 1
+        x[:, L.n] += taken
+        x[:, L.sumf] = sums[..., 0].gather(1, pick).squeeze(1)
+        x[:, L.sumbd] = sums[..., 1:].gather(1, pick[..., None].expand(-1, 1, dd)).squeeze(1)
+        x[:, L.dead] = dead.gather(1, pick).squeeze(1).to(torch.float64)
+        x[:, L.total] += taken
+        x[:, L.burst] = torch.where(has_event, float(self.first_burst), (2 * x[:, L.burst]).clamp(max=self.max_burst))
+        X[ids] = x
+        self.evals.index_add_(0, jobs[ids], taken)
+        final_cell = cell.gather(1, pick).squeeze(1)
+        moved = final_cell != t
         if self.drift:  # visits: every sample before the cut stayed in the target
-            final_cell = cell.gather(1, pick).squeeze(1)
-            same = final_cell == target
-            self._visit(jobs, frame, target, last + same.long())
-            moved = torch.nonzero(~same).squeeze(1)
-            if moved.numel():
-                self._visit(jobs[moved], frame[moved], final_cell[moved], torch.ones_like(moved))
+            self._visit(jobs[ids], frame[ids], t, last + (~moved).long())
+            m = torch.nonzero(moved).squeeze(1)
+            if m.numel():
+                self._visit(jobs[ids][m], frame[ids][m], final_cell[m], torch.ones_like(m))
+        # what the event means, when x is still aiming at the same cell
+        still = has_event & ~moved
+        ok_last = valid.gather(1, pick).squeeze(1)
+        reject = still & ~ok_last
+        settle = still & ok_last & (c_count == 0)
+        challenge = still & ok_last & ~settle & beaten.gather(1, pick).squeeze(1)
+        return has_event & moved, reject, settle, challenge
 
     def _visit(self, jobs, frame, cells, counts) -> None:
         """Add ``counts`` visits of ``cells`` to the frames' visit histograms."""
         table = self.hist_cell[jobs, frame]
         match = table == cells[:, None]
         found = match.any(dim=1)
-        slot = torch.where(found, match.long().argmax(dim=1), (table == -2).long().argmax(dim=1))
-        full = ~found & ~(table == -2).any(dim=1)
-        if bool(full.any()):
-            self._grow_history()
+        free = table == -2
+        if bool((~found & ~free.any(dim=1)).any()):
+            self._grow("hist_cell", 2, 2 * table.shape[1], -2)
+            self._grow("hist_count", 2, 2 * table.shape[1], 0)
             return self._visit(jobs, frame, cells, counts)
+        slot = torch.where(found, match.long().argmax(dim=1), free.long().argmax(dim=1))
         self.hist_cell[jobs, frame, slot] = cells
         self.hist_count[jobs, frame, slot] += counts
 
-    def _check(self, jobs, frame, x, slot, count, worst, mean) -> None:
-        """After a burst's eventful sample: reject, settle an empty cell, or challenge."""
-        invalid = ~self._valid(x)
-        if bool(invalid.any()):
-            self.rejected.index_add_(0, jobs[invalid], torch.ones_like(jobs[invalid]))
-        empty = ~invalid & (count == 0)
-        challenge = ~invalid & ~empty & (count == self.depth) & ~(mean > worst)
-        self._insert(jobs[empty], slot[empty], _pick(x, torch.nonzero(empty).squeeze(1)),
-                     torch.zeros_like(jobs[empty]))
-        self._set(jobs, frame, phase=torch.where(challenge, CHALLENGE, LOOP))
-        self._pop(jobs[invalid | empty])
+    def _challenge(self, jobs, X, M, count, ids, target, rows):
+        """Re-evaluate every member of the cell, drop the invalid, move the drifted, re-sort.
 
-    def _challenge(self, jobs, frame, slot, target, count, rows) -> None:
-        """Re-evaluate every member of the cell, drop the invalid, move the drifted, re-sort."""
-        d, k = self.depth, jobs.shape[0]
-        occupied = torch.arange(d, device=self.device) < count[:, None]
-        n = self.w["n"][jobs, slot].clone()
-        sumf = self.w["sumf"][jobs, slot].clone()
-        sumbd = self.w["sumbd"][jobs, slot].clone()
-        ok = torch.ones(k, d, dtype=torch.bool, device=self.device)
-        sumf[occupied] += rows.fitness.to(torch.float64)
-        sumbd[occupied] += rows.descriptors.to(torch.float64)
+        Returns, per challenge: drifted members were pushed (x waits for them), the cell
+        emptied (x settles it), x lost (still no better than the worst of a full cell)."""
+        L, d = self.L, self.depth
+        cell = M[ids]  # (e, D, Q)
+        c_count = count[ids]
+        occupied = self.arange_d < c_count[:, None]
+        ok = torch.ones(occupied.shape, dtype=torch.bool, device=self.device)
         ok[occupied] = rows.valid
-        n = n + occupied.long()
-        self.evals.index_add_(0, jobs, count)
-        local = self.c.grid.index((sumbd / n.clamp(min=1)[..., None]).reshape(-1, sumbd.shape[2])).view(k, d)
+        cell[..., L.sumf][occupied] += rows.fitness.to(torch.float64)
+        cell[..., L.sumbd][occupied] += rows.descriptors.to(torch.float64)
+        cell[..., L.n] += occupied.to(torch.float64)
+        self.evals.index_add_(0, jobs[ids], c_count)
+        n = cell[..., L.n].clamp(min=1)
+        local = self.c.grid.index((cell[..., L.sumbd] / n[..., None]).reshape(-1, self.c.descriptor_dim))
+        local = local.view(occupied.shape)
         valid = occupied & ok & (local >= 0)
         if self.drift:
-            drifted = valid & (self.rep[jobs][:, None] * self.cells + local != target[:, None])
+            drifted = valid & (self.rep[jobs[ids]][:, None] * self.cells + local != target[ids, None])
         else:
             drifted = torch.zeros_like(valid)
         kept = valid & ~drifted
-        mean = torch.where(kept, sumf / n.clamp(min=1), float("-inf"))
+        mean = torch.where(kept, cell[..., L.sumf] / n, float("-inf"))
         order = torch.argsort(mean, dim=1, descending=True, stable=True)
         new_count = kept.sum(dim=1)
-        keep = torch.arange(d, device=self.device) < new_count[:, None]
-        geno = self.w["geno"][jobs, slot]
-        uid = self.w["uid"][jobs, slot]
-        g = geno.gather(1, order[..., None].expand_as(geno))
-        self.w["geno"][jobs, slot] = torch.where(keep[..., None], g, 0.0)
-        self.w["uid"][jobs, slot] = torch.where(keep, uid.gather(1, order), -1)
-        self.w["n"][jobs, slot] = torch.where(keep, n.gather(1, order), 0)
-        self.w["sumf"][jobs, slot] = torch.where(keep, sumf.gather(1, order), 0.0)
-        self.w["sumbd"][jobs, slot] = torch.where(keep[..., None], sumbd.gather(
-            1, order[..., None].expand_as(sumbd)), 0.0)
-        self.ws_count[jobs, slot] = new_count
-        self._set(jobs, frame, phase=torch.full_like(frame, AFTER))
-        if bool(drifted.any()):  # re-add drifted members, first-ranked first (top of stack)
-            per_job = drifted.sum(dim=1)
-            self._grow_frames(int((self.sp[jobs] + per_job).max()) + 1)
-            rows_d = torch.nonzero(drifted)  # row-major: rank order within each job
-            owner, rank = rows_d[:, 0], rows_d[:, 1]
-            before = torch.cumsum(drifted.long(), dim=1)[owner, rank] - 1
-            depth_in_stack = self.sp[jobs][owner] + per_job[owner] - before  # first drifted on top
-            dj = jobs[owner]
-            self._set(dj, depth_in_stack, geno=geno[owner, rank], uid=uid[owner, rank], n=n[owner, rank],
-                      sumf=sumf[owner, rank], sumbd=sumbd[owner, rank],
-                      dead=torch.zeros_like(owner, dtype=torch.bool), first=torch.full_like(owner, -1),
-                      phase=torch.full_like(owner, START), burst=torch.ones_like(owner),
-                      total=torch.zeros_like(owner))
-            self.sp.index_add_(0, jobs, per_job)
+        sorted_cell = cell.gather(1, order[..., None].expand_as(cell))
+        sorted_cell[self.arange_d >= new_count[:, None]] = 0.0
+        M[ids] = sorted_cell
+        count[ids] = new_count
+        pushed = drifted.any(dim=1)
+        if bool(pushed.any()):
+            self._pending_push = cell, drifted, pushed
+        # no re-adds to wait for: settle an emptied cell, or give up, now
+        worst = (sorted_cell[..., L.sumf] / sorted_cell[..., L.n].clamp(min=1)).gather(
+            1, (new_count - 1).clamp(min=0)[:, None]).squeeze(1)
+        mean_x = X[ids, L.sumf] / X[ids, L.n]
+        settle = ~pushed & (new_count == 0)
+        lost = ~pushed & ~settle & (new_count == d) & ~(mean_x > worst)
+        return pushed, settle, lost
 
-    def _after(self, jobs, frame, x, slot, count, worst, mean) -> None:
-        """After a challenge (and any re-adds): settle an emptied cell, give up, or go on."""
-        empty = count == 0
-        lost = ~empty & (count == self.depth) & ~(mean > worst)
-        self._insert(jobs[empty], slot[empty], _pick(x, torch.nonzero(empty).squeeze(1)),
-                     torch.zeros_like(jobs[empty]))
-        self._set(jobs, frame, phase=torch.full_like(frame, LOOP))
-        self._pop(jobs[empty | lost])
+    def _push(self, jobs) -> None:
+        """Stack the drifted members of the challenges just run (first-ranked on top)."""
+        cell, drifted, pushed = self._pending_push
+        cell, drifted = cell[pushed], drifted[pushed]
+        per_job = drifted.sum(dim=1)
+        self._grow_frames(int((self.sp[jobs] + per_job).max()) + 1)
+        owner, rank = torch.nonzero(drifted, as_tuple=True)
+        before = torch.cumsum(drifted.long(), dim=1)[owner, rank] - 1
+        depth = self.sp[jobs][owner] + per_job[owner] - before
+        L = self.L
+        rows = torch.zeros(owner.shape[0], L.frame, dtype=torch.float64, device=self.device)
+        rows[:, : L.member] = cell[owner, rank]
+        rows[:, L.first] = -1
+        rows[:, L.phase] = START
+        rows[:, L.burst] = 1
+        self.F[jobs[owner], depth] = rows
+        self.sp.index_add_(0, jobs, per_job)
 
-    def _final(self, jobs, frame, x, slot, target, count, mean) -> None:
-        """As many samples as the best member: insert by mean fitness, drop the worst."""
-        accept = torch.ones_like(jobs, dtype=torch.bool)
-        if self.drift:  # more than half of the visits in the target cell
-            visits = (self.hist_count[jobs, frame] * (self.hist_cell[jobs, frame] == target[:, None])).sum(1)
-            accept = visits > torch.div(x["total"], 2, rounding_mode="floor")
-        members = self.w["sumf"][jobs, slot] / self.w["n"][jobs, slot].clamp(min=1)
-        occupied = torch.arange(self.depth, device=self.device) < count[:, None]
-        position = (occupied & ~(mean[:, None] > members)).sum(dim=1)
-        ids = torch.nonzero(accept).squeeze(1)
-        self._insert(jobs[ids], slot[ids], _pick(x, ids), position[ids])
-        self._pop(jobs)
-
-    # ----------------------------------------------------------- helpers
-    def _insert(self, jobs, slot, x, position) -> None:
-        """Insert individuals into workspace cells at ``position``; a full cell drops its last."""
-        if jobs.numel() == 0:
-            return
-        d = self.depth
-        s = torch.arange(d, device=self.device)[None, :]
-        src = torch.where(s < position[:, None], s, s - 1)  # -1 marks the newcomer's slot
-        newcomer = s == position[:, None]
-        for key, value in (("geno", x["geno"]), ("uid", x["uid"]), ("n", x["n"]), ("sumf", x["sumf"]),
-                           ("sumbd", x["sumbd"])):
-            cell = self.w[key][jobs, slot]
-            index = src.clamp(min=0)
-            if cell.ndim == 3:
-                shifted = cell.gather(1, index[..., None].expand_as(cell))
-                cell = torch.where(newcomer[..., None], value[:, None, :].expand_as(cell), shifted)
-            else:
-                cell = torch.where(newcomer, value[:, None].expand_as(cell), cell.gather(1, index))
-            self.w[key][jobs, slot] = cell
-        self.ws_count[jobs, slot] = (self.ws_count[jobs, slot] + 1).clamp(max=d)
-
-    def _pop(self, jobs) -> None:
-        if jobs.numel():
-            self.sp.index_add_(0, jobs, torch.full_like(jobs, -1))
+    def _insert(self, M, count, X, rows) -> None:
+        """Insert the top-frame individuals of ``rows`` into their cells by mean fitness."""
+        L, d = self.L, self.depth
+        ids = torch.nonzero(rows).squeeze(1)
+        mean_x = X[:, L.sumf] / X[:, L.n]
+        cell = M[ids]
+        c_count = count[ids]
+        members = cell[..., L.sumf] / cell[..., L.n].clamp(min=1)
+        occupied = self.arange_d < c_count[:, None]
+        position = (occupied & ~(mean_x[ids, None] > members)).sum(dim=1)
+        s = self.arange_d[None, :]
+        shifted = cell.gather(1, torch.where(s < position[:, None], s, s - 1).clamp(min=0)[..., None].expand_as(cell))
+        newcomer = (s == position[:, None])[..., None]
+        M[ids] = torch.where(newcomer, X[ids, None, : L.member], shifted)
+        count[ids] = (c_count + 1).clamp(max=d)
 
     # ------------------------------------------------------------ commit
     def committable(self) -> torch.Tensor:
@@ -507,8 +550,6 @@ class _Round:
         owner = torch.nonzero(used)[:, 0]
         cells = self.ws_cell[used]
         order = torch.argsort(cells * self.J + owner)  # by cell, then by arrival
-        from dgtorch.containers.grouping import first_of_runs
-
         later = ~first_of_runs(cells[order])
         conflict = torch.zeros(self.J, dtype=torch.bool, device=self.device)
         conflict[owner[order][later]] = True
@@ -519,34 +560,31 @@ class _Round:
 
     def commit(self, committed: torch.Tensor) -> None:
         """Write the committed jobs' workspace cells into the shared container."""
-        c, d = self.c, self.depth
+        c, d, L = self.c, self.depth, self.L
         used = (torch.arange(self.ws_cell.shape[1], device=self.device) < self.ws_used[:, None]) & committed[:, None]
         jobs, slots = torch.nonzero(used, as_tuple=True)
         if jobs.numel():
             cells = self.ws_cell[jobs, slots]
             count = self.ws_count[jobs, slots]
-            index = (cells[:, None] * d + torch.arange(d, device=self.device)).reshape(-1)
-            occupied = (torch.arange(d, device=self.device) < count[:, None]).reshape(-1)
-            n = self.w["n"][jobs, slots].reshape(-1)
-            sumf = self.w["sumf"][jobs, slots].reshape(-1)
-            sumbd = self.w["sumbd"][jobs, slots].reshape(-1, c.descriptor_dim)
-            safe_n = n.clamp(min=1).to(torch.float64)
-            c._genotypes[index] = self.w["geno"][jobs, slots].reshape(-1, c.genotype_dim)
-            c._uids[index] = self.w["uid"][jobs, slots].reshape(-1)
-            c._samples[index] = n
-            c._sum_fitness[index] = sumf
-            c._sum_descriptors[index] = sumbd
-            c._fitness[index] = torch.where(occupied, sumf / safe_n, float("nan")).to(c.dtype)
-            c._descriptors[index] = torch.where(occupied[:, None], sumbd / safe_n[:, None], 0.0).to(c.dtype)
+            rows = self.Wk[jobs, slots].reshape(-1, L.member)
+            index = (cells[:, None] * d + self.arange_d).reshape(-1)
+            occupied = (self.arange_d < count[:, None]).reshape(-1)
+            n = rows[:, L.n]
+            safe_n = n.clamp(min=1)
+            c._genotypes[index] = rows[:, L.geno].to(c.dtype)
+            c._uids[index] = torch.where(occupied, rows[:, L.uid], -1.0).long()
+            c._samples[index] = n.long()
+            c._sum_fitness[index] = rows[:, L.sumf]
+            c._sum_descriptors[index] = rows[:, L.sumbd]
+            c._fitness[index] = torch.where(occupied, rows[:, L.sumf] / safe_n, float("nan")).to(c.dtype)
+            c._descriptors[index] = torch.where(occupied[:, None], rows[:, L.sumbd] / safe_n[:, None], 0.0).to(c.dtype)
             c._counts[cells] = count
-        rejected = torch.where(committed, self.rejected, 0)
-        c.num_rejected.index_add_(0, self.rep, rejected)
+        c.num_rejected.index_add_(0, self.rep, torch.where(committed, self.rejected, 0))
 
 
-def _pick(fields: dict, ids: torch.Tensor) -> dict:
-    return {k: v[ids] for k, v in fields.items()}
-
-
-def _slice(evaluation: Evaluation, start: int, stop: int) -> Evaluation:
-    return Evaluation(evaluation.fitness[start:stop], evaluation.descriptors[start:stop],
-                      evaluation.valid[start:stop])
+def _slice(evaluation: Evaluation, start: int, stop: int, keep: torch.Tensor | None = None) -> Evaluation:
+    """Rows ``start:stop`` of an evaluation, optionally only those flagged in ``keep``."""
+    parts = (evaluation.fitness[start:stop], evaluation.descriptors[start:stop], evaluation.valid[start:stop])
+    if keep is not None:
+        parts = tuple(p[keep] for p in parts)
+    return Evaluation(*parts)

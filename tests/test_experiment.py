@@ -67,7 +67,8 @@ def test_run_logs_every_metric_per_replication_and_median(tmp_path):
     assert json.loads((tmp_path / "tb" / "config.json").read_text())["evals"] == 3000
 
 
-@pytest.mark.parametrize("algo,replications", [("deep-grid", 1), ("map-elites", 3)])
+@pytest.mark.parametrize("algo,replications", [("deep-grid", 1), ("map-elites", 3), ("naive-3", 1),
+                                               ("adaptive", 2), ("adaptive-drift", 1)])
 def test_interrupted_and_resumed_run_is_bit_identical(tmp_path, algo, replications):
     whole, _ = run(tmp_path, "whole", algo=algo, replications=replications)
     config = make_config(**{**SMALL, "algo": algo, "replications": replications})
@@ -75,7 +76,8 @@ def test_interrupted_and_resumed_run_is_bit_identical(tmp_path, algo, replicatio
     stopped = first.run(progress=False, stop_after_evals=1700)
     assert stopped["status"] == "stopped"
     resumed = Experiment.resume(tmp_path / "parts", lambda task: RastriginTask())
-    assert resumed.loop.evaluations.tolist() == [1700] * replications
+    assert resumed.loop.evaluations.tolist() == stopped["evaluations"]
+    assert min(stopped["evaluations"]) >= 1700
     final = resumed.run(progress=False)
     assert final["status"] == "finished"
     assert_same_run(whole, resumed)
