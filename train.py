@@ -3,6 +3,7 @@
     python train.py                                   # Deep-Grid on noisy Rastrigin, 1M evals
     python train.py --task arm --algo map-elites --evals 2e7 --replications 10
     python train.py --resume runs/NAME                # continue an interrupted run
+    python train.py --algo all --replications 5       # the paper's six variants, compared
 
 Output goes to --logdir (default: a new folder under runs/): TensorBoard events,
 config.json, checkpoint.pt and summary.json. Watch it with `tensorboard --logdir runs`.
@@ -18,6 +19,8 @@ from pathlib import Path
 from dgtorch.checkpoint import CheckpointError
 from dgtorch.experiment import DEFAULTS, Experiment, describe_summary, make_config
 from dgtorch.variants import VARIANT_NAMES
+
+PAPER_VARIANTS = ("noise-free", "map-elites", "naive-50", "adaptive", "adaptive-drift", "deep-grid")
 from tasks import TASK_NAMES, make_task
 
 
@@ -53,7 +56,8 @@ def parser() -> argparse.ArgumentParser:
     run = p.add_argument_group("experiment")
     run.add_argument("--task", choices=TASK_NAMES, help="benchmark task (default: rastrigin)")
     run.add_argument("--algo", metavar="NAME",
-                     help=f"variant: {', '.join(VARIANT_NAMES)} (default: {d['algo']})")
+                     help=f"variant: {', '.join(VARIANT_NAMES)}, or all (the paper's six, one after the "
+                          f"other, then compared) (default: {d['algo']})")
     run.add_argument("--evals", type=count, help=f"evaluation budget per replication (default: {d['evals']:.0e})")
     run.add_argument("--seed", type=int, help=f"random seed (default: {d['seed']})")
     run.add_argument("--replications", type=count,
@@ -151,6 +155,8 @@ def main(argv=None) -> int:
     settings = {k: getattr(args, k) for k in SETTING_FLAGS if getattr(args, k) is not None}
     if args.no_images:
         settings["images"] = False
+    if args.algo == "all":
+        return compare_all(args, settings)
     try:
         task = task_config(args)
         if task is not None:
@@ -160,24 +166,59 @@ def main(argv=None) -> int:
             print(f"resuming {args.resume} at {experiment.loop.evaluations.min().item():,} evaluations",
                   file=sys.stderr)
         else:
-            config = make_config(**settings)
-            logdir = args.logdir or Path("runs") / (
-                f"{config['task']['name']}_{config['algo']}_{time.strftime('%Y%m%d-%H%M%S')}")
-            if (Path(logdir) / "checkpoint.pt").exists():
-                raise ValueError(f"{logdir} already holds a run; use --resume {logdir} or another --logdir")
-            experiment = Experiment(config, build_task(config["task"]), logdir)
+            experiment = new_experiment(settings, args.logdir)
     except (ValueError, TypeError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    return run_experiment(experiment, args.quiet)
+
+
+def new_experiment(settings: dict, logdir: Path | None) -> Experiment:
+    config = make_config(**settings)
+    logdir = logdir or Path("runs") / f"{config['task']['name']}_{config['algo']}_{time.strftime('%Y%m%d-%H%M%S')}"
+    if (Path(logdir) / "checkpoint.pt").exists():
+        raise ValueError(f"{logdir} already holds a run; use --resume {logdir} or another --logdir")
+    return Experiment(config, build_task(config["task"]), logdir)
+
+
+def run_experiment(experiment: Experiment, quiet: bool) -> int:
     config = experiment.config
     print(f"{config['algo']} on {config['task']['name']}: {config['evals']:,} evaluations x "
           f"{config['replications']} replication(s) on {config['device']}, seed {config['seed']}; "
           f"output in {experiment.logdir}", file=sys.stderr)
-    summary = experiment.run(progress=not args.quiet)
+    summary = experiment.run(progress=not quiet)
     print(describe_summary(summary), file=sys.stderr)
     if summary["status"] == "interrupted":
         print(f"interrupted: resume with  python train.py --resume {experiment.logdir}", file=sys.stderr)
         return 130
+    return 0
+
+
+def compare_all(args, settings: dict) -> int:
+    """Run the paper's six variants with the same settings into LOGDIR/VARIANT, then compare."""
+    from dgtorch.report import load_run, plot_curves, summary_table
+
+    if args.resume is not None:
+        print("error: --algo all does not resume; resume each run: --resume LOGDIR/VARIANT", file=sys.stderr)
+        return 2
+    try:
+        task = task_config(args)
+        if task is not None:
+            settings["task"] = task
+        base = args.logdir or Path("runs") / f"compare_{(task or {'name': 'rastrigin'})['name']}_" \
+                                              f"{time.strftime('%Y%m%d-%H%M%S')}"
+        experiments = [new_experiment({**settings, "algo": algo}, base / algo) for algo in PAPER_VARIANTS]
+    except (ValueError, TypeError, CheckpointError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    for experiment in experiments:
+        code = run_experiment(experiment, args.quiet)
+        if code:
+            return code
+    runs = [load_run(e.logdir) for e in experiments]
+    print(summary_table(runs, "deep-grid"))
+    plot = plot_curves(runs, base / "comparison.png", title=f"{runs[0]['task']}: median and quartiles")
+    print(f"curves: {plot}")
     return 0
 
 

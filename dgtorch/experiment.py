@@ -181,7 +181,18 @@ class Experiment:
         }
 
     def save(self) -> Path:
-        return save_checkpoint(self.checkpoint_path, self.state_dict())
+        path = save_checkpoint(self.checkpoint_path, self.state_dict())
+        self.write_metrics()
+        return path
+
+    def write_metrics(self) -> None:
+        """``metrics.json``: every metric point written so far, one value per replication
+        (what ``python -m dgtorch.report`` reads)."""
+        points = {str(step): self.history[step]["values"] for step in sorted(self.history)
+                  if step <= self.logged_through}
+        record = {"task": self.config["task"]["name"], "algo": self.config["algo"],
+                  "replications": self.config["replications"], "evals": self.config["evals"], "points": points}
+        _write_json(self.logdir / "metrics.json", record)
 
     # ---------------------------------------------------------- metrics
     def _due(self) -> list[int]:
@@ -241,7 +252,7 @@ class Experiment:
         SIGINT/SIGTERM stop the run after the current generation with a checkpoint.
         """
         self.logdir.mkdir(parents=True, exist_ok=True)
-        (self.logdir / "config.json").write_text(json.dumps(self.config, indent=2, sort_keys=True) + "\n")
+        _write_json(self.logdir / "config.json", self.config)
         log = TensorBoardLog(self.logdir, purge_step=self.logged_through + 1 if self.resumed else None)
         if not self.resumed:
             log.config(self.config)
@@ -294,7 +305,7 @@ class Experiment:
         if status == "finished":
             log.hparams(self.config, {k: v for k, v in summary["median"].items() if v is not None})
         log.close()
-        (self.logdir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        _write_json(self.logdir / "summary.json", summary)
         return summary
 
     def _note(self) -> str:
@@ -346,6 +357,13 @@ def describe_summary(summary: dict) -> str:
     lines.append(f"output: {summary['logdir']}  (tensorboard --logdir {summary['logdir']})")
     lines.append(f"checkpoint: {summary['checkpoint']}")
     return "\n".join(lines)
+
+
+def _write_json(path: Path, data) -> None:
+    """Write JSON atomically (temporary file, then rename): readers never see half a file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.replace(path)
 
 
 def _main_thread() -> bool:

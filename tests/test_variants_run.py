@@ -22,3 +22,29 @@ def test_variant_runs_with_metrics(tmp_path, task, algo):
     for metric in ("correct_bd", "corrected_size", "corrected_quality"):
         assert summary["median"][metric] is not None
     assert summary["median"]["corrected_size"] > 0
+
+
+def test_algo_all_runs_the_paper_comparison(tmp_path, capsys):
+    base = tmp_path / "compare"
+    assert train.main(["--algo", "all", "--evals", "600", "--batch-size", "50", "--replications", "2",
+                       "--metrics-every", "300", "--n-repeat", "2", "--logdir", str(base), "--quiet"]) == 0
+    table = capsys.readouterr().out
+    for algo in train.PAPER_VARIANTS:
+        assert algo in table and (base / algo / "metrics.json").exists()
+    assert "rank-sum" in table and (base / "comparison.png").stat().st_size > 10_000
+
+
+def test_report_reads_runs_and_tests_them(tmp_path, capsys):
+    from dgtorch import report
+
+    for algo, seed in (("deep-grid", 1), ("map-elites", 2)):
+        assert train.main(["--algo", algo, "--evals", "800", "--batch-size", "50", "--replications", "4",
+                           "--n-repeat", "2", "--seed", str(seed), "--logdir", str(tmp_path / algo),
+                           "--quiet"]) == 0
+    capsys.readouterr()
+    assert report.main([str(tmp_path / "deep-grid"), str(tmp_path / "map-elites"),
+                        "--plot", str(tmp_path / "c.png")]) == 0
+    out = capsys.readouterr().out
+    assert "p=" in out and (tmp_path / "c.png").exists()
+    run = report.load_run(tmp_path / "map-elites")
+    assert sorted(run["points"])[-1] == 800 and len(report.final_values(run, "correct_bd")) == 4

@@ -1,0 +1,113 @@
+"""The paper's comparison from finished runs: final metrics side by side, Wilcoxon rank-sum
+tests between variants, and the metric curves (median and quartiles over replications).
+
+    python -m dgtorch.report runs/compare/*          # table + runs/compare/comparison.png
+    python -m dgtorch.report RUN RUN --plot out.png --reference map-elites
+
+Each RUN is a folder written by ``train.py`` (its ``metrics.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+PAPER_METRICS = ("correct_bd", "corrected_size", "corrected_quality")
+LABELS = {"correct_bd": "number of correct BD", "corrected_size": "corrected collection size",
+          "corrected_quality": "total corrected quality"}
+
+
+def load_run(folder) -> dict:
+    """``metrics.json`` of a run folder, with steps as ints, sorted."""
+    folder = Path(folder)
+    path = folder / "metrics.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{folder} has no metrics.json (not a finished dgtorch run?)")
+    record = json.loads(path.read_text())
+    record["points"] = {int(step): values for step, values in record["points"].items()}
+    record["folder"] = str(folder)
+    if not record["points"]:
+        raise ValueError(f"{folder} has no metric points yet")
+    return record
+
+
+def final_values(run: dict, metric: str) -> np.ndarray:
+    """Per-replication values of ``metric`` at the run's last metric point."""
+    last = max(run["points"])
+    return np.array([v for v in run["points"][last][metric] if v is not None], dtype=float)
+
+
+def summary_table(runs: list[dict], reference: str | None = "deep-grid") -> str:
+    """Median [first quartile, third quartile] of the final metrics, and the rank-sum p-value
+    of each variant against ``reference`` (scipy.stats.ranksums)."""
+    from scipy.stats import ranksums
+
+    ref = next((r for r in runs if r["algo"] == reference), None)
+    header = f"{'variant':<16}{'evaluations':>12}{'reps':>5}" + "".join(f"{LABELS[m]:>34}" for m in PAPER_METRICS)
+    lines = [header, "-" * len(header)]
+    for run in runs:
+        cells = []
+        for metric in PAPER_METRICS:
+            values = final_values(run, metric)
+            q1, med, q3 = np.percentile(values, [25, 50, 75])
+            text = f"{med:.4g} [{q1:.4g}, {q3:.4g}]"
+            if ref is not None and run is not ref and len(values) > 1:
+                p = ranksums(values, final_values(ref, metric)).pvalue
+                text += f" p={p:.2g}"
+            cells.append(f"{text:>34}")
+        lines.append(f"{run['algo']:<16}{max(run['points']):>12,}{len(final_values(run, PAPER_METRICS[0])):>5}"
+                     + "".join(cells))
+    if ref is not None:
+        lines.append(f"(p: Wilcoxon rank-sum test against {reference} on the replications' final values)")
+    return "\n".join(lines)
+
+
+def plot_curves(runs: list[dict], path, title: str | None = None):
+    """The paper's figure: each metric against evaluations, median line and quartile band."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(PAPER_METRICS), figsize=(4.2 * len(PAPER_METRICS), 3.4))
+    for ax, metric in zip(axes, PAPER_METRICS):
+        for run in runs:
+            steps = sorted(run["points"])
+            values = [[v for v in run["points"][s][metric] if v is not None] for s in steps]
+            q = np.array([np.percentile(v, [25, 50, 75]) if v else [math.nan] * 3 for v in values])
+            (line,) = ax.plot(steps, q[:, 1], label=run["algo"], lw=1.5)
+            ax.fill_between(steps, q[:, 0], q[:, 2], color=line.get_color(), alpha=0.2, lw=0)
+        ax.set_title(LABELS[metric], fontsize=10)
+        ax.set_xlabel("evaluations")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (with metrics.json)")
+    parser.add_argument("--reference", default="deep-grid", help="variant the others are tested against")
+    parser.add_argument("--plot", type=Path, help="where to save the curves (default: next to the runs)")
+    args = parser.parse_args(argv)
+    runs = [load_run(folder) for folder in args.runs if (folder / "metrics.json").exists()]
+    if not runs:
+        parser.error("none of the folders holds a metrics.json")
+    print(summary_table(runs, args.reference))
+    plot = args.plot or Path(runs[0]["folder"]).parent / "comparison.png"
+    plot_curves(runs, plot, title=f"{runs[0]['task']}: median and quartiles over replications")
+    print(f"curves: {plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
