@@ -47,19 +47,23 @@ class AdaptiveSampling:
     (its ``drift`` flag selects the drifting-elites variant).
 
     ``first_burst``/``max_burst``: how many plain re-evaluations of one offspring are
-    computed in one go (speculation: more samples per call, some of them discarded).
+    computed in one go; ``speculate_challenges``: sample a full cell's members along with a
+    burst into it. Both trade discarded evaluations for fewer, larger steps; the result
+    is the same either way.
     """
 
     name = "adaptive-sampling"
 
-    def __init__(self, max_burst: int = 64, first_burst: int = 4):
+    def __init__(self, max_burst: int = 64, first_burst: int = 4, speculate_challenges: bool = True):
         if not 1 <= first_burst <= max_burst:
             raise ValueError(f"need 1 <= first_burst <= max_burst, got {first_burst} and {max_burst}")
         self.max_burst, self.first_burst = int(max_burst), int(first_burst)
+        self.speculate_challenges = bool(speculate_challenges)
         self.last_rounds = 0  # rounds the last call needed (diagnostics)
 
     def config(self) -> dict:
-        return {"name": self.name, "max_burst": self.max_burst, "first_burst": self.first_burst}
+        return {"name": self.name, "max_burst": self.max_burst, "first_burst": self.first_burst,
+                "speculate_challenges": self.speculate_challenges}
 
     def __call__(self, container, genotypes, replication, evaluator, generator=None) -> torch.Tensor:
         if getattr(container, "kind", None) != "adaptive":
@@ -98,8 +102,8 @@ class AdaptiveSampling:
                 earliest = torch.full((int(key.max()) + 1,), n, dtype=torch.long, device=device)
                 earliest.scatter_reduce_(0, key, pending, reduce="amin")
                 active = pending[earliest[key] == pending]
-            batch = _Round(container, evaluator, seed, self.max_burst, self.first_burst,
-                           {k: v[active] for k, v in offspring.items()}, replication[active])
+            batch = _Round(container, evaluator, seed, self, {k: v[active] for k, v in offspring.items()},
+                           replication[active])
             batch.run()
             committed = batch.committable()
             batch.commit(committed)
@@ -146,9 +150,10 @@ class _Round:
     many protocol phases as it can without a second evaluation.
     """
 
-    def __init__(self, container, evaluator, seed, max_burst, first_burst, offspring, replication):
+    def __init__(self, container, evaluator, seed, protocol, offspring, replication):
         self.c, self.evaluator, self.seed = container, evaluator, seed
-        self.max_burst, self.first_burst = max_burst, first_burst
+        self.max_burst, self.first_burst = protocol.max_burst, protocol.first_burst
+        self.speculate = protocol.speculate_challenges
         self.drift, self.depth, self.cells = container.drift, container.depth, container.num_cells
         self.rep = replication
         device, j = container.device, replication.shape[0]
@@ -296,7 +301,7 @@ class _Round:
         samples = torch.where(count == 0, 1, (n_m[:, 0].long() - n_x).clamp(min=1)).minimum(X[:, L.burst].long())
         # A burst into a full cell may end with a challenge: its members' next samples are
         # drawn with the burst (keyed, so unused ones cost time only) to run it at once.
-        needs_members = challenge | (wants & full)
+        needs_members = challenge | (wants & full & self.speculate)
         b_ids = torch.nonzero(wants).squeeze(1)
         m_ids = torch.nonzero(needs_members).squeeze(1)
         b_rows, m_rows = self._evaluate(X, M, count, samples, b_ids, m_ids)
@@ -308,8 +313,11 @@ class _Round:
             rejected[b_ids] |= reject_b
             insert[b_ids] |= settle_b
             done[b_ids] |= reject_b | settle_b
-            next_phase[b_ids] = LOOP
-            challenge[b_ids] |= challenge_b
+            if self.speculate:  # the members were sampled with the burst: challenge now
+                next_phase[b_ids] = LOOP
+                challenge[b_ids] |= challenge_b
+            else:
+                next_phase[b_ids] = torch.where(challenge_b, CHALLENGE, LOOP)
             # a plain burst that brought x level with the best member: insert it now
             level = ~(moved | reject_b | settle_b | challenge_b) & (X[b_ids, L.n].long() >= n_m[b_ids, 0].long())
             final[b_ids] |= level

@@ -50,10 +50,10 @@ def compare(container, oracle, replication, depth):
 
 
 def run_both(grid, depth, drift, generations, batch, replications=None, seed=0, centre=(0.25, 0.25),
-             spread=(0.5, 0.5), max_burst=8, evaluator=None):
+             spread=(0.5, 0.5), evaluator=None, protocol=None):
     evaluator = evaluator or scripted(grid)
     container = AdaptiveGrid(grid, depth, 3, replications=replications, drift=drift)
-    protocol = AdaptiveSampling(max_burst=max_burst)
+    protocol = protocol or AdaptiveSampling(max_burst=8)
     r = replications or 1
     oracles = [AdaptiveOracle(grid, depth, drift, None) for _ in range(r)]
     g = torch.Generator().manual_seed(seed)
@@ -96,6 +96,16 @@ def test_adaptive_sampling_equals_the_sequential_protocol(grid, depth):
                          ids=["cartesian", "polar"])
 def test_drifting_elites_equal_the_sequential_protocol(grid, depth):
     container, oracles, protocol = run_both(grid, depth, drift=True, generations=12, batch=30, replications=2)
+    events = sum((o.events for o in oracles), Counter())
+    assert events["drift"] > 5  # drifting elites moved (and were re-added recursively)
+    assert events["minority visits"] > 0 and events["challenge"] > 20 and events["inserted"] > 0
+
+
+@pytest.mark.parametrize("drift,depth", [(False, 1), (True, 4)])
+def test_without_speculation_the_result_is_the_same(drift, depth):
+    protocol = AdaptiveSampling(first_burst=1, max_burst=1, speculate_challenges=False)
+    container, oracles, _ = run_both(CartesianGrid((5, 5), "floor"), depth, drift=drift, generations=8,
+                                     batch=30, protocol=protocol)
     events = sum((o.events for o in oracles), Counter())
     assert events["drift"] > 5  # drifting elites moved (and were re-added recursively)
     assert events["minority visits"] > 0 and events["challenge"] > 20 and events["inserted"] > 0
