@@ -1,6 +1,6 @@
 """Run a Quality-Diversity experiment: one variant on one task, logged to TensorBoard.
 
-    python train.py                                   # Deep-Grid on noisy Rastrigin, 1M evals
+    python train.py                                   # Deep-Grid on noisy Rastrigin, 2M evals
     python train.py --task arm --algo map-elites --evals 2e7 --replications 10
     python train.py --resume runs/NAME                # continue an interrupted run
     python train.py --algo all --replications 5       # the paper's six variants, compared

@@ -27,7 +27,7 @@ from dgtorch.variants import build_loop, variant_spec
 DEFAULTS = {
     "task": {"name": "rastrigin"},
     "algo": "deep-grid",
-    "evals": 1_000_000,
+    "evals": 2_000_000,
     "seed": 0,
     "replications": 1,
     "device": "cpu",
