@@ -31,8 +31,12 @@ def _rastrigin():
     return RastriginTask()
 
 
-def best_rate(step, evals_per_step: int, seconds: float, repeats: int) -> float:
-    """Evaluations per second of ``step()``: best of ``repeats`` windows of ~``seconds``."""
+def best_rate(step, evals_per_step: int | None, seconds: float, repeats: int, spent=None) -> float:
+    """Evaluations per second of ``step()``: best of ``repeats`` windows of ~``seconds``.
+
+    ``evals_per_step`` for steps of fixed cost; else ``spent()`` returns the evaluations
+    spent so far (variants whose generations differ in cost)."""
+    spent = spent or (lambda: 0)
     step()
     start = time.perf_counter()
     calls = 0
@@ -41,13 +45,16 @@ def best_rate(step, evals_per_step: int, seconds: float, repeats: int) -> float:
         calls += 1
     per_call = (time.perf_counter() - start) / calls
     n = max(3, int(seconds / per_call))
-    best = math.inf
+    best = 0.0
     for _ in range(repeats):
+        before = spent()
         start = time.perf_counter()
         for _ in range(n):
             step()
-        best = min(best, (time.perf_counter() - start) / n)
-    return evals_per_step / best
+        elapsed = time.perf_counter() - start
+        done = n * evals_per_step if evals_per_step is not None else spent() - before
+        best = max(best, done / elapsed)
+    return best
 
 
 def loop_rate(algo: str, batch: int, replications=None, seconds=1.0, repeats=3, device="cpu",
@@ -57,13 +64,9 @@ def loop_rate(algo: str, batch: int, replications=None, seconds=1.0, repeats=3, 
     task = task or _rastrigin()
     loop = build_loop(algo, task, replications=replications, device=device, seed=0, batch_size=batch)
     loop.initialise()
-    r = loop.num_replications
     while int(loop.evaluations.min()) < warm_evals:  # a realistically filled container
         loop.step()
-    before = loop.evaluations.clone()
-    loop.step()
-    per_step = int((loop.evaluations - before).sum())
-    return best_rate(loop.step, per_step, seconds, repeats) if per_step else 0.0 * r
+    return best_rate(loop.step, None, seconds, repeats, spent=lambda: int(loop.evaluations.sum()))
 
 
 class BareMapElites:
@@ -219,26 +222,53 @@ def suite_variants(args) -> None:
             print(_row(f"{algo}, batch {batch}", rate, reference))
 
 
-def suite_task(name: str, args) -> None:
-    import importlib
+def suite_arm(args) -> None:
+    """Forward kinematics (tasks/arm_bench.py), then the whole deep-grid loop on the arm and
+    the projected cost of a paper-configuration replication."""
+    from tasks import arm_bench
+    from tasks.arm import ArmTask
 
-    module = {"arm": "tasks.arm_bench", "hexapod": "tasks.hexapod.bench"}[name]
+    arm_bench.main(["--threads", str(torch.get_num_threads())])
+    print("arm: deep-grid loop, batch 100 (ratio: against the eager chain)")
+    eager = None
+    for label, task in (("eager pytorch-kinematics", ArmTask()), ("compiled (compile_fk=True)", ArmTask(compile_fk=True))):
+        rate = loop_rate("deep-grid", 100, seconds=args.seconds, repeats=args.repeats, device=args.device,
+                         task=task, warm_evals=100_000)
+        eager = eager or rate
+        metric = _metric_seconds_on(task, args.device)
+        total = 2e7 / rate + 50 * metric
+        print(_row(f"deep-grid on the arm, {label}", rate, eager,
+                   f"paper replication: {total / 60:.1f} min (50 metric points x {metric:.1f} s)"))
+
+
+def _metric_seconds_on(task, device, warm_evals=200_000) -> float:
+    from dgtorch.metrics import all_metrics
+    from dgtorch.variants import build_loop
+
+    loop = build_loop("deep-grid", task, device=device, seed=0, batch_size=4096)
+    loop.run(budget=warm_evals)
+    start = time.perf_counter()
+    all_metrics(loop.container, loop.selector, loop.evaluator, 50, loop.metrics_generator)
+    return time.perf_counter() - start
+
+
+def suite_hexapod(args) -> None:
     try:
-        bench = importlib.import_module(module)
+        from tasks.hexapod import bench
     except ImportError as error:
-        print(f"{name}: benchmark unavailable ({error})")
+        print(f"hexapod: benchmark unavailable ({error})")
         return
     bench.main([])
 
 
 SUITES = {"core": suite_core, "replications": suite_replications, "metrics": suite_metrics,
-          "paper": suite_paper, "variants": suite_variants}
+          "paper": suite_paper, "variants": suite_variants, "arm": suite_arm, "hexapod": suite_hexapod}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="core",
-                        help=f"comma-separated: {', '.join([*SUITES, 'arm', 'hexapod'])}, or all (default: core)")
+                        help=f"comma-separated: {', '.join(SUITES)}, or all (default: core)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     parser.add_argument("--seconds", type=float, default=1.0, help="length of one timed window (default: 1)")
@@ -247,13 +277,13 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    names = [*SUITES, "arm", "hexapod"] if args.suite == "all" else args.suite.split(",")
-    unknown = [n for n in names if n not in SUITES and n not in ("arm", "hexapod")]
+    names = list(SUITES) if args.suite == "all" else args.suite.split(",")
+    unknown = [n for n in names if n not in SUITES]
     if unknown:
         parser.error(f"unknown suite(s): {', '.join(unknown)}")
     print(f"dgtorch bench: torch {torch.__version__}, device {args.device}, {torch.get_num_threads()} thread(s)")
     for name in names:
-        (SUITES[name](args) if name in SUITES else suite_task(name, args))
+        SUITES[name](args)
     return 0
 
 
