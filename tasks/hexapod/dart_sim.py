@@ -37,7 +37,7 @@ class DartSimulator:
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
-                 start_height: float = 0.15):
+                 start_height: float = 0.15, velocity_limit_rows: bool = True):
         import dartpy as dart
         self.dart = dart
         self.model = model or HexapodModel()
@@ -55,6 +55,11 @@ class DartSimulator:
             joint = self.robot.getJoint(k)
             joint.setActuatorType(dart.dynamics.ActuatorType.SERVO)
             joint.setLimitEnforcement(True)
+            if not velocity_limit_rows:
+                # Diagnostic only (not the reference): without DART's velocity-limit rows the
+                # servo always gets its (already clipped) command.
+                joint.setVelocityLowerLimit(0, -1e9)
+                joint.setVelocityUpperLimit(0, 1e9)
         self.world.addSkeleton(self.robot)
         self.world.addSkeleton(self._floor())
         self.num_dofs = self.robot.getNumDofs()

@@ -73,6 +73,7 @@ class TorchHexapodSimulator:
         self.friction, self.iterations = float(friction), int(iterations)
         self.erp, self.max_erv, self.chunk = float(erp), float(max_erv), int(chunk)
         self.schedule = control_schedule(self.dt, self.duration)
+        self.record, self.history = False, None
         m = self.model
         # Per-leg tables in link frames: (6, 3 links) masses, (6, 3, 3) CoMs, (6, 3, 3, 3) inertias.
         links = [m.leg_links(leg) for leg in range(NUM_LEGS)]
@@ -170,17 +171,49 @@ class TorchHexapodSimulator:
 
     # ---- simulation ---------------------------------------------------------------------
 
+    def step_quantities(self, params: torch.Tensor, time_chunk: int = 30) -> dict:
+        """Everything the time stepping needs from the (prescribed) joint motion, per step, in
+        the base frame: ``(B, T, ...)`` tensors in the dtype of ``params``.
+
+        ``feet``, ``com``, ``inertia`` at q_k; for this step's joint velocity (cmd_k):
+        ``feet_vel``, ``com_vel``, ``ang_mom``; for the joint velocity the step starts with
+        (cmd_{k-1}): ``com_vel0``, ``ang_mom0`` and the rates of change of the momentum map
+        along the joint motion (``dcom_vel0``, ``dinertia``, ``dang_mom0``; finite differences
+        in float64), which DART's velocity update contains through its Coriolis terms.
+        """
+        dtype = params.dtype
+        qs, cmds = self.joint_trajectory(params.to(torch.float64))
+        prev = torch.cat([torch.zeros_like(cmds[:, :1]), cmds[:, :-1]], 1)
+        keys = ("feet", "com", "inertia", "feet_vel", "com_vel", "ang_mom",
+                "com_vel0", "ang_mom0", "dcom_vel0", "dinertia", "dang_mom0")
+        parts = {key: [] for key in keys}
+        eps = 1e-6
+        for t0 in range(0, cmds.shape[1], time_chunk):
+            q, cmd, qd0 = (x[:, t0:t0 + time_chunk] for x in (qs, cmds, prev))
+            now = self.kinematics(q, [cmd, qd0])
+            ahead = self.kinematics(q + eps * qd0, [qd0])
+            values = (now["feet"], now["com"], now["inertia"], now["feet_vel"][0], now["com_vel"][0],
+                      now["ang_mom"][0], now["com_vel"][1], now["ang_mom"][1],
+                      (ahead["com_vel"][0] - now["com_vel"][1]) / eps,
+                      (ahead["inertia"] - now["inertia"]) / eps,
+                      (ahead["ang_mom"][0] - now["ang_mom"][1]) / eps)
+            for key, value in zip(keys, values):
+                parts[key].append(value.to(dtype))
+        return {key: torch.cat(value, 1) for key, value in parts.items()}
+
     def run(self, params: torch.Tensor) -> torch.Tensor:
+        """``(B, 36)`` -> ``(B, 7)`` final poses (see class doc)."""
         if params.shape[0] > self.chunk:
             return torch.cat([self.run(p) for p in params.split(self.chunk)], 0)
         dtype = params.dtype if params.is_floating_point() else torch.float32
-        params = params.to(dtype)
-        qs, cmds = self.joint_trajectory(params)
-        prev = torch.cat([torch.zeros_like(cmds[:, :1]), cmds[:, :-1]], 1)
-        kin = self.kinematics(qs[:, :-1], [prev, cmds])
+        kin = self.step_quantities(params.to(dtype))
         return self._integrate(kin, params.shape[0], dtype, params.device)
 
-    def _integrate(self, kin: dict, batch: int, dtype, dev) -> torch.Tensor:
+    def _integrate(self, kin: dict, batch: int, dtype, dev, state=None, steps=None, start=0):
+        """Time stepping, DART's scheme restricted to the base: with the joint velocities
+        prescribed, the base rows of ``M (v+ - v) = dt (-C v + g) + J^T lam`` are the change
+        of the robot's momentum (linear, and angular about the CoM) by gravity, contacts and
+        the Coriolis-type rate of the momentum map evaluated at the start of the step."""
         dt, mass, mu, radius = self.dt, self.total_mass, self.friction, self.model.foot_radius
         eye = torch.eye(3, dtype=dtype, device=dev)
         rot = eye.expand(batch, 3, 3).clone()
@@ -189,44 +222,58 @@ class TorchHexapodSimulator:
         vel = torch.zeros(batch, 3, dtype=dtype, device=dev)      # base origin velocity (world)
         omega = torch.zeros(batch, 3, dtype=dtype, device=dev)    # base angular velocity (world)
         lam = torch.zeros(batch, 6, 3, dtype=dtype, device=dev)   # warm start (x, y, normal)
+        if state is not None:
+            pos, rot, vel, omega = (x.clone() for x in state)
         inv_inertia_b = torch.linalg.inv(kin["inertia"])
         gravity = torch.tensor([0.0, 0.0, -GRAVITY * dt], dtype=dtype, device=dev)
-        for k in range(len(self.schedule)):
+        self.history = [] if self.record else None
+        cross = torch.linalg.cross
+        for k in range(start, len(self.schedule) if steps is None else start + steps):
+            if self.record:
+                self.history.append((pos.clone(), rot.clone(), lam.clone()))
             rt = rot.transpose(1, 2)
-            com_off = rot @ kin["com"][:, k, :, None]
-            com_off = com_off[..., 0]
-            inertia = rot @ kin["inertia"][:, k] @ rt
-            inv_inertia = rot @ inv_inertia_b[:, k] @ rt
-            # CoM velocity and angular momentum at the start of the step, plus gravity.
-            vc_prev = (rot @ kin["com_vel"][0][:, k, :, None])[..., 0]
-            lin = vel + torch.cross(omega, com_off, dim=-1) + vc_prev + gravity
-            ang = (inertia @ omega[..., None])[..., 0] + (rot @ kin["ang_mom"][0][:, k, :, None])[..., 0]
+            # Base-frame momentum map at the start of the step (joint velocity cmd_{k-1}).
+            w_b = (rt @ omega[..., None])[..., 0]
+            v_b = (rt @ vel[..., None])[..., 0]
+            com_b = kin["com"][:, k]
+            u = v_b + cross(w_b, com_b) + kin["com_vel0"][:, k]            # CoM velocity
+            ell = (kin["inertia"][:, k] @ w_b[..., None])[..., 0] + kin["ang_mom0"][:, k]
+            du = cross(w_b, u) + cross(w_b, kin["com_vel0"][:, k]) + kin["dcom_vel0"][:, k]
+            dell = (cross(w_b, ell) + (kin["dinertia"][:, k] @ w_b[..., None])[..., 0]
+                    + kin["dang_mom0"][:, k])
+            com_vel = (rot @ (u - dt * du)[..., None])[..., 0] + gravity
+            ang = (rot @ (ell - dt * dell)[..., None])[..., 0]
             # Free motion with this step's joint velocities.
-            ang_new = (rot @ kin["ang_mom"][1][:, k, :, None])[..., 0]
-            omega_free = (inv_inertia @ (ang - ang_new)[..., None])[..., 0]
-            vc_new = (rot @ kin["com_vel"][1][:, k, :, None])[..., 0]
+            com_off = (rot @ com_b[..., None])[..., 0]
+            inv_inertia = rot @ inv_inertia_b[:, k] @ rt
+            ang_rel = (rot @ kin["ang_mom"][:, k, :, None])[..., 0]
+            vc_rel = (rot @ kin["com_vel"][:, k, :, None])[..., 0]
+            omega_free = (inv_inertia @ (ang - ang_rel)[..., None])[..., 0]
             feet = pos[:, None] + (rot[:, None] @ kin["feet"][:, k, :, :, None])[..., 0]
-            feet_rel_vel = (rot[:, None] @ kin["feet_vel"][1][:, k, :, :, None])[..., 0]
+            feet_rel_vel = (rot[:, None] @ kin["feet_vel"][:, k, :, :, None])[..., 0]
             depth = radius - feet[..., 2]                          # (B, 6)
             active = depth > 0
             point = feet.clone()
             point[..., 2] -= radius
             arm = point - (pos + com_off)[:, None]                  # (B, 6, 3) from the CoM
-            u = lin[:, None] + torch.cross(omega_free[:, None].expand_as(arm), arm, dim=-1) \
-                + feet_rel_vel - vc_new[:, None]
+            u_feet = com_vel[:, None] + cross(omega_free[:, None].expand_as(arm), arm) \
+                + feet_rel_vel - vc_rel[:, None]
             # Delassus operator W (B, 18, 18): v = u + W lam, rows (foot, axis).
             s = _skew(arm)                                          # (B, 6, 3, 3)
             w = eye / mass - s[:, :, None] @ inv_inertia[:, None, None] @ s[:, None, :]
             w = w.permute(0, 1, 3, 2, 4).reshape(batch, 18, 18)
             target = torch.clamp(self.erp * depth / dt, max=self.max_erv)
-            lam = self._solve(w, u.reshape(batch, 18), target, active, lam, mu)
+            lam = self._solve(w, u_feet.reshape(batch, 18), target, active, lam, mu)
             impulse = lam.reshape(batch, 6, 3) * active[..., None]
-            lin = lin + impulse.sum(1) / mass
-            omega = omega_free + (inv_inertia @ torch.cross(arm, impulse, dim=-1).sum(1)[..., None])[..., 0]
-            vel = lin - vc_new - torch.cross(omega, com_off, dim=-1)
+            com_vel = com_vel + impulse.sum(1) / mass
+            ang = ang + cross(arm, impulse).sum(1)
+            omega = (inv_inertia @ (ang - ang_rel)[..., None])[..., 0]
+            vel = com_vel - vc_rel - cross(omega, com_off)
             pos = pos + vel * dt
             rot = _rodrigues(omega * dt) @ rot
             lam = impulse
+        self._last_lam = lam
+        self.final_state = (pos, rot, vel, omega)
         yaw = torch.atan2(-rot[:, 0, 1], rot[:, 0, 0])
         roll = torch.atan2(-rot[:, 1, 2], rot[:, 2, 2])
         pitch = torch.asin(torch.clamp(rot[:, 0, 2], -1.0, 1.0))
