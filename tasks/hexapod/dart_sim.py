@@ -37,7 +37,8 @@ class DartSimulator:
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
-                 start_height: float = 0.15, velocity_limit_rows: bool = True):
+                 start_height: float = 0.15, velocity_limit_rows: bool = True,
+                 collision: str = "bullet"):
         import dartpy as dart
         self.dart = dart
         self.model = model or HexapodModel()
@@ -46,7 +47,13 @@ class DartSimulator:
         self.world = dart.simulation.World()
         self.world.setTimeStep(self.dt)
         self.world.setGravity([0.0, 0.0, -9.81])
-        self.world.getConstraintSolver().setCollisionDetector(dart.collision.BulletCollisionDetector())
+        # Reference: Bullet; the other detectors are diagnostics.
+        detector = {"bullet": dart.collision.BulletCollisionDetector,
+                    "fcl": dart.collision.FCLCollisionDetector,
+                    "ode": getattr(dart.collision, "OdeCollisionDetector", None),
+                    "dart": dart.collision.DARTCollisionDetector}[collision]
+        self.world.getConstraintSolver().setCollisionDetector(detector())
+
         loader = dart.utils.DartLoader()
         self.robot = loader.parseSkeletonString(write_urdf(self.model), dart.common.Uri())
         self.robot.setSelfCollisionCheck(True)
@@ -137,12 +144,19 @@ _WORKER_SIM: DartSimulator | None = None
 
 
 def _init_worker(kwargs: dict) -> None:
+    # A failing initializer would make the pool respawn workers forever: keep the error
+    # and raise it from the first task instead.
     global _WORKER_SIM
     torch.set_num_threads(1)
-    _WORKER_SIM = DartSimulator(**kwargs)
+    try:
+        _WORKER_SIM = DartSimulator(**kwargs)
+    except Exception as error:  # noqa: BLE001
+        _WORKER_SIM = error
 
 
 def _run_chunk(params: np.ndarray) -> np.ndarray:
+    if isinstance(_WORKER_SIM, Exception):
+        raise RuntimeError(f"DART worker failed to start: {_WORKER_SIM!r}")
     return _WORKER_SIM.run(params)
 
 

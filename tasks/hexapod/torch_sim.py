@@ -1,39 +1,105 @@
-"""Batched torch approximation of the DART hexapod simulation.
+"""Batched torch simulation of the hexapod: DART's time stepping, re-implemented.
 
-Model (see docs/hexapod.md for the reasoning and the cross-check against DART):
+The robot is the 24-DoF floating-base tree of ``model.py``. Each step, for a whole batch of
+controllers at once (no Python loop over controllers), it does what DART's ``World::step``
+does with the reference set-up:
 
-- Joints are kinematic: each joint follows the servo law exactly,
-  ``q_{k+1} = q_k + dt * clip((q*_k - q_k) / (pi dt), -vmax, vmax)``. DART's SERVO actuator
-  enforces the commanded velocity with a constraint, so this holds there too except while a
-  servo is at its 4 N m effort limit (brief yields under impacts and leg fights; ignored).
-  The whole joint trajectory is therefore known before the body moves, and all the leg
-  kinematics (feet, centre of mass, composite inertia, internal momentum) are computed for
-  every step at once.
-- The robot is one free composite body whose shape changes: the total linear momentum and
-  the angular momentum about the centre of mass change only through gravity and the foot
-  contact impulses; the base twist is recovered from them at each step given the joint
-  velocities (so leg swings turn and push the trunk as in a multibody simulator).
-- Contacts: the six foot spheres against the plane z = 0, as DART/Bullet report them (a
-  contact while a sphere penetrates the floor, at its deepest point). Velocity-level
-  time stepping with DART's step (dt = 0.02, semi-implicit Euler, the same contact
-  constraint): inelastic normal impulse with DART's penetration correction
-  (target normal velocity ``min(0.01 * depth / dt, 1e-3)``), Coulomb friction mu = 1 as a
-  box aligned with the world x and y axes (DART's boxed LCP with the ODE tangent basis),
-  solved by projected Gauss-Seidel with warm start, batched over controllers.
-- The base pose is integrated like DART's FreeJoint: ``r += v dt``, ``R = exp(w dt) R``.
+1. servo commands ``clip((q* - q) / (pi dt), -vmax, vmax)`` from the controller's targets;
+2. mass matrix M (24 x 24) and velocity-product + gravity forces of the tree (checked
+   against DART's ``getMassMatrix``/``getCoriolisAndGravityForces`` in the tests), and the
+   unconstrained velocity ``v' = v + dt M^-1 (g - C v)``;
+3. constraints: one row per joint as DART's JointConstraint builds it (a servo row,
+   velocity = command with impulse within +-effort dt; or, when ``v'`` is beyond the
+   velocity limit, a one-sided velocity-limit row that replaces the servo for the step),
+   and the foot spheres against the floor plane z = 0 (a contact while a sphere penetrates,
+   at its deepest point; inelastic, DART's penetration correction
+   ``min(0.01 depth / dt, 1e-3)``, Coulomb friction as a box on the world x and y axes);
+4. ``r += v dt``, ``R <- exp(w dt) R``, ``q += qd dt`` (DART's FreeJoint uses world-frame
+   base velocities).
+
+The boxed LCP of step 3 is solved by an active set on the joint rows (joints first held at
+their target velocity; those whose impulse leaves its bounds are released with the bound
+impulse and re-held if their velocity then passes the target) around a projected
+Gauss-Seidel solve of the contacts on the Delassus operator of the robot with the held
+joints. It does not reproduce DART's Dantzig pivoting (nor Bullet's cached multi-point
+contacts), so individual trajectories drift apart; the friction coefficient is therefore
+an effective one (default 0.6, calibrated against DART in the cross-check, see
+docs/hexapod.md) rather than DART's 1.0.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from tasks.hexapod.controller import control_schedule, joint_target_table
+from tasks.hexapod.controller import check_params, control_schedule, joint_target_table
 from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
 
 GRAVITY = 9.81
+NDOF = 24
+EFFECTIVE_FRICTION = 0.6
+
+
+@dataclass
+class Dynamics:
+    """The tree's dynamics at one state, by blocks (base = 6 DoF, each leg = 3 joints):
+    ``m_bb`` (B, 6, 6), ``m_bq`` (B, 6 legs, 6, 3), ``m_qq`` (B, 6, 3, 3) of the mass matrix;
+    ``g_b`` (B, 6), ``g_q`` (B, 6, 3) of ``g - C v``; foot contact Jacobians ``jc_base``
+    (B, 6, 3, 6) and ``jc_leg`` (B, 6, 3, 3) (rows world x, y, z); foot centre heights
+    ``height`` (B, 6)."""
+
+    m_bb: torch.Tensor
+    m_bq: torch.Tensor
+    m_qq: torch.Tensor
+    g_b: torch.Tensor
+    g_q: torch.Tensor
+    jc_base: torch.Tensor
+    jc_leg: torch.Tensor
+    height: torch.Tensor
+
+    def mass_matrix(self) -> torch.Tensor:
+        """Assembled ``(B, 24, 24)`` (DART's order: base angular, base linear, joints)."""
+        batch = self.m_bb.shape[0]
+        mass = torch.zeros(batch, NDOF, NDOF, dtype=self.m_bb.dtype, device=self.m_bb.device)
+        mass[:, :6, :6] = self.m_bb
+        for leg in range(NUM_LEGS):
+            s = slice(6 + 3 * leg, 9 + 3 * leg)
+            mass[:, :6, s] = self.m_bq[:, leg]
+            mass[:, s, :6] = self.m_bq[:, leg].transpose(1, 2)
+            mass[:, s, s] = self.m_qq[:, leg]
+        return mass
+
+    def forces(self) -> torch.Tensor:
+        """``g - C v`` assembled, ``(B, 24)``."""
+        return torch.cat([self.g_b, self.g_q.reshape(-1, 18)], 1)
+
+    def contact_jacobian(self) -> torch.Tensor:
+        """``(B, 6, 3, 24)``."""
+        batch = self.m_bb.shape[0]
+        jc = torch.zeros(batch, NUM_LEGS, 3, NDOF, dtype=self.m_bb.dtype, device=self.m_bb.device)
+        jc[..., :6] = self.jc_base
+        for leg in range(NUM_LEGS):
+            jc[:, leg, :, 6 + 3 * leg:9 + 3 * leg] = self.jc_leg[:, leg]
+        return jc
+
+
+# Products of small matrices, as broadcast multiply-and-sum: on CPU these beat batched
+# matmul by a wide margin for 3 x 3 .. 24 x 24 blocks over large batches.
+def _mv(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``(..., n, m) x (..., m) -> (..., n)``."""
+    return (a * x[..., None, :]).sum(-1)
+
+
+def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(..., n, k) x (..., k, m) -> (..., n, m)``."""
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+
+
+def _tr(a: torch.Tensor) -> torch.Tensor:
+    return a.transpose(-1, -2)
 
 
 def _skew(v: torch.Tensor) -> torch.Tensor:
@@ -53,254 +119,301 @@ def _rodrigues(w: torch.Tensor) -> torch.Tensor:
     a = torch.where(small, 1.0 - theta ** 2 / 6, torch.sin(t) / t)
     b = torch.where(small, 0.5 - theta ** 2 / 24, (1.0 - torch.cos(t)) / t ** 2)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
-    return eye + a * k + b * (k @ k)
+    return eye + a * k + b * _mm(k, k)
 
 
 class TorchHexapodSimulator:
-    """``run(params)``: ``(B, 36)`` controller parameters -> ``(B, 7)`` final base pose
-    ``(x, y, z, yaw, roll, pitch, 0)`` in the initial base frame (same columns as
-    ``DartSimulator.run``), on the device and dtype of ``params`` (float32 by default).
+    """``run(params)``: ``(B, 36)`` controller parameters in [0, 1] -> ``(B, 7)`` final base
+    pose ``(x, y, z, yaw, roll, pitch, 0)`` in the initial base frame (the columns of
+    ``DartSimulator.run``), on the device of ``params`` and in its floating dtype.
 
-    ``iterations``: projected Gauss-Seidel sweeps per step; ``chunk``: largest batch
-    simulated at once (bigger batches are split to bound memory).
+    ``compute_dtype`` (default float64) is used inside: the mass matrix spans five orders
+    of magnitude (trunk vs. hip links), which float32 inverts poorly. ``iterations``:
+    Gauss-Seidel sweeps over the contacts per active-set pass; ``passes``: active-set
+    passes over the joint rows; ``chunk``: largest batch simulated at once.
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
-                 start_height: float = 0.15, friction: float = 1.0, iterations: int = 12,
-                 erp: float = 0.01, max_erv: float = 1e-3, chunk: int = 8192):
+                 start_height: float = 0.15, friction: float = EFFECTIVE_FRICTION,
+                 iterations: int = 10, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
+                 chunk: int = 4096, compute_dtype: torch.dtype | None = torch.float64,
+                 velocity_limit_rows: bool = True):
         self.model = model or HexapodModel()
         self.dt, self.duration, self.start_height = float(dt), float(duration), float(start_height)
-        self.friction, self.iterations = float(friction), int(iterations)
+        self.friction, self.iterations, self.passes = float(friction), int(iterations), int(passes)
         self.erp, self.max_erv, self.chunk = float(erp), float(max_erv), int(chunk)
+        self.compute_dtype = compute_dtype
+        self.velocity_limit_rows = bool(velocity_limit_rows)
         self.schedule = control_schedule(self.dt, self.duration)
-        self.record, self.history = False, None
         m = self.model
-        # Per-leg tables in link frames: (6, 3 links) masses, (6, 3, 3) CoMs, (6, 3, 3, 3) inertias.
         links = [m.leg_links(leg) for leg in range(NUM_LEGS)]
         self._masses = torch.tensor([[l.mass for l in ls] for ls in links], dtype=torch.float64)
         self._coms = torch.tensor([[l.com for l in ls] for ls in links], dtype=torch.float64)
-        self._inertias = torch.tensor(np.array([[inertia_matrix(l) for l in ls] for ls in links]), dtype=torch.float64)
+        self._inertias = torch.tensor(np.array([[inertia_matrix(l) for l in ls] for ls in links]),
+                                      dtype=torch.float64)
         self._trunk_inertia = torch.tensor(inertia_matrix(m.trunk), dtype=torch.float64)
         self._hip_xy = torch.tensor(m.hip_xy, dtype=torch.float64)
         self._hip_yaw = torch.tensor(m.hip_yaw, dtype=torch.float64)
-        self.total_mass = m.total_mass
+        self._cache = {}
 
-    # ---- joint motion -------------------------------------------------------------------
+    def config(self) -> dict:
+        return {"friction": self.friction, "iterations": self.iterations, "passes": self.passes,
+                "erp": self.erp, "max_erv": self.max_erv, "velocity_limit_rows": self.velocity_limit_rows,
+                "compute_dtype": str(self.compute_dtype).replace("torch.", "") if self.compute_dtype else None}
 
-    def joint_trajectory(self, params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B, 36)`` -> joint positions ``(B, T + 1, 18)`` and commanded velocities
-        ``(B, T, 18)`` (the servo law applied to the controller's targets)."""
-        table = joint_target_table(params).to(params.dtype)
-        vmax, dt = self.model.velocity_limit, self.dt
-        q = torch.zeros(params.shape[0], 18, dtype=params.dtype, device=params.device)
-        qs, cmds = [q], []
-        for sample in self.schedule:
-            cmd = torch.clamp((table[:, sample] - q) / (math.pi * dt), -vmax, vmax)
-            q = q + dt * cmd
-            qs.append(q)
-            cmds.append(cmd)
-        return torch.stack(qs, 1), torch.stack(cmds, 1)
+    def _consts(self, dtype, dev):
+        key = (dtype, dev)
+        if key not in self._cache:
+            self._cache[key] = {name: getattr(self, "_" + name).to(dev, dtype) for name in
+                                ("masses", "coms", "inertias", "trunk_inertia", "hip_xy", "hip_yaw")}
+        return self._cache[key]
 
-    # ---- kinematics (base frame) --------------------------------------------------------
+    # ---- dynamics ------------------------------------------------------------------------
 
-    def kinematics(self, q: torch.Tensor, qd_list: list[torch.Tensor]) -> dict:
-        """Leg kinematics in the base frame for joint positions ``q`` ``(..., 18)`` and
-        joint velocity sets ``qd_list`` (each ``(..., 18)``).
-
-        Returns feet centres ``feet`` ``(..., 6, 3)``, centre of mass ``com`` ``(..., 3)``,
-        composite inertia about it ``inertia`` ``(..., 3, 3)``, and per velocity set:
-        ``feet_vel`` ``(..., 6, 3)``, ``com_vel`` ``(..., 3)`` and ``ang_mom`` ``(..., 3)``
-        (momentum of the joint motion with the base fixed, about the CoM).
-        """
-        dtype, dev = q.dtype, q.device
+    def dynamics(self, rot, pos, q, v):
+        """``Dynamics`` of the tree at base pose (R (B, 3, 3), r (B, 3)), joints q (B, 18) and
+        velocities v (B, 24), in the world frame."""
+        c = self._consts(q.dtype, q.device)
         m = self.model
-        q = q.reshape(*q.shape[:-1], NUM_LEGS, 3)
-        yaw = q[..., 0] + self._hip_yaw.to(dev, dtype)
-        pitch = q[..., 1]
-        tibia = q[..., 1] - q[..., 2]          # knee axis is -y: the tibia pitches by q1 - q2
+        batch, dtype, dev = q.shape[0], q.dtype, q.device
+        cross = torch.linalg.cross
+        eye = torch.eye(3, dtype=dtype, device=dev)
+        ql = q.reshape(batch, NUM_LEGS, 3)
+        qd = v[:, 6:].reshape(batch, NUM_LEGS, 3)
+        w0, v0 = v[:, :3], v[:, 3:6]     # DART's FreeJoint: world-frame base velocities
+        # Leg frames in the base frame, then in the world.
+        yaw = ql[..., 0] + c["hip_yaw"]
         cy, sy = torch.cos(yaw), torch.sin(yaw)
         zeros, ones = torch.zeros_like(cy), torch.ones_like(cy)
 
-        def rot(cp, sp):  # Rz(yaw) Ry(p)
+        def leg_rot(cp, sp):  # Rz(yaw) Ry(p)
             return torch.stack([torch.stack([cy * cp, -sy, cy * sp], -1),
                                 torch.stack([sy * cp, cy, sy * sp], -1),
                                 torch.stack([-sp, zeros, cp], -1)], -2)
 
-        r1 = rot(ones, zeros)
-        r2 = rot(torch.cos(pitch), torch.sin(pitch))
-        r3 = rot(torch.cos(tibia), torch.sin(tibia))
-        hip = torch.cat([self._hip_xy.to(dev, dtype).expand(*q.shape[:-1], 2),
-                         torch.zeros_like(cy)[..., None]], -1)          # (..., 6, 3)
-        o2 = hip + m.hip_length * r1[..., 0]
-        o3 = o2 + m.femur_length * r2[..., 0]
+        p2, p3 = ql[..., 1], ql[..., 1] - ql[..., 2]
+        rl = torch.stack([leg_rot(ones, zeros), leg_rot(torch.cos(p2), torch.sin(p2)),
+                          leg_rot(torch.cos(p3), torch.sin(p3))], 2)     # (B, 6, 3, 3, 3) base
+        rl = _mm(rot[:, None, None], rl)                                  # world
+        hip = torch.cat([c["hip_xy"].expand(batch, NUM_LEGS, 2), zeros[..., None]], -1)
+        o1 = pos[:, None] + _mv(rot[:, None], hip)
+        o2 = o1 + m.hip_length * rl[:, :, 0, :, 0]
+        o3 = o2 + m.femur_length * rl[:, :, 1, :, 0]
+        origins = torch.stack([o1, o2, o3], 2)                            # (B, 6, 3, 3)
+        zaxis = rot[:, None, :, 2].expand(batch, NUM_LEGS, 3)
+        axes = torch.stack([zaxis, rl[:, :, 0, :, 1], -rl[:, :, 0, :, 1]], 2)   # (B, 6, 3 joints, 3)
+        coms = origins + _mv(rl, c["coms"][None])                         # (B, 6, 3 links, 3)
         fx, _, fz = m.foot_offset
-        feet = o3 + fx * r3[..., 0] + fz * r3[..., 2]
-        rots = torch.stack([r1, r2, r3], -3)                           # (..., 6, 3, 3, 3)
-        origins = torch.stack([hip, o2, o3], -2)                       # (..., 6, 3, 3)
-        coms = origins + (rots @ self._coms.to(dev, dtype)[..., None])[..., 0]
-        masses = self._masses.to(dev, dtype)
-        total = self.total_mass
-        com = (masses[..., None] * coms).sum((-3, -2)) / total         # trunk CoM at the origin
-        inert = rots @ self._inertias.to(dev, dtype) @ rots.transpose(-1, -2)
-        d = coms - com[..., None, None, :]
-        eye = torch.eye(3, dtype=dtype, device=dev)
-        parallel = masses[..., None, None] * ((d * d).sum(-1)[..., None, None] * eye - d[..., :, None] * d[..., None, :])
-        c0 = -com
-        inertia = (self._trunk_inertia.to(dev, dtype) + (inert + parallel).sum((-4, -3))
-                   + m.trunk.mass * ((c0 * c0).sum(-1)[..., None, None] * eye - c0[..., :, None] * c0[..., None, :]))
-        # Joint axes in the base frame: z, R1 y, -R1 y.
-        axes = torch.stack([torch.zeros_like(hip).index_fill_(-1, torch.tensor([2], device=dev), 1.0),
-                            r1[..., 1], -r1[..., 1]], -2)              # (..., 6, 3 joints, 3)
-        out = {"feet": feet, "com": com, "inertia": inertia, "feet_vel": [], "com_vel": [], "ang_mom": []}
-        for qd in qd_list:
-            qd = qd.reshape(*qd.shape[:-1], NUM_LEGS, 3)
-            w = axes * qd[..., None]                                   # per-joint angular velocity
-            omega = torch.cumsum(w, -2)                                # link angular velocities
-            # velocity of a point p on link i: sum_{j<=i} w_j x (p - o_j)
-            def point_vel(p, upto):
-                return sum(torch.cross(w[..., j, :], p - origins[..., j, :], dim=-1) for j in range(upto))
-            link_vel = torch.stack([point_vel(coms[..., i, :], i + 1) for i in range(3)], -2)
-            foot_vel = point_vel(feet, 3)
-            com_vel = (masses[..., None] * link_vel).sum((-3, -2)) / total
-            ang = ((inert @ omega[..., None])[..., 0]
-                   + masses[..., None] * torch.cross(d, link_vel, dim=-1)).sum((-3, -2))
-            out["feet_vel"].append(foot_vel)
-            out["com_vel"].append(com_vel)
-            out["ang_mom"].append(ang)
-        return out
+        feet = o3 + fx * rl[:, :, 2, :, 0] + fz * rl[:, :, 2, :, 2]
+        bottom = feet.clone()
+        bottom[..., 2] -= m.foot_radius
+        inert = _mm(_mm(rl, c["inertias"][None]), _tr(rl))               # world, about CoMs
+        masses = c["masses"]
+        # Velocities and velocity-product accelerations down each leg.
+        wj = axes * qd[..., None]                                          # (B, 6, 3, 3)
+        w_prev, alpha_prev = w0[:, None].expand(batch, NUM_LEGS, 3), torch.zeros_like(o1)
+        vo = v0[:, None] + cross(w_prev, o1 - pos[:, None])
+        ao = cross(w_prev, vo - v0[:, None])
+        link_w, link_alpha, link_v, link_a = [], [], [], []
+        for n in range(3):
+            w_n = w_prev + wj[:, :, n]
+            alpha_n = alpha_prev + cross(w_prev, wj[:, :, n])
+            d = coms[:, :, n] - origins[:, :, n]
+            v_c = vo + cross(w_n, d)
+            a_c = ao + cross(alpha_n, d) + cross(w_n, v_c - vo)
+            link_w.append(w_n); link_alpha.append(alpha_n); link_v.append(v_c); link_a.append(a_c)
+            if n < 2:   # next joint origin, a point of this link
+                d = origins[:, :, n + 1] - origins[:, :, n]
+                vo_next = vo + cross(w_n, d)
+                ao = ao + cross(alpha_n, d) + cross(w_n, vo_next - vo)
+                vo = vo_next
+            w_prev, alpha_prev = w_n, alpha_n
+        link_w, link_alpha, link_a = (torch.stack(x, 2) for x in (link_w, link_alpha, link_a))
+        # Link Jacobians, 9 columns per leg: base (w_b, v_b) then the leg's 3 joints.
+        eye_e = eye.expand(batch, NUM_LEGS, 3, 3, 3)
+        dc = coms - pos[:, None, None]
+        jw_base = torch.cat([eye_e, torch.zeros_like(eye_e)], -1)               # (B,6,3,3,6)
+        jv_base = torch.cat([-_skew(dc), eye_e], -1)
+        lower = torch.tensor([[1.0, 0, 0], [1, 1, 0], [1, 1, 1]], dtype=dtype, device=dev)  # j <= n
+        jw_leg = axes[:, :, None].transpose(-1, -2) * lower[None, None, :, None, :]       # (B,6,3,3,3)
+        lever = coms[:, :, :, None] - origins[:, :, None]                                  # (B,6,n,j,3)
+        jv_leg = (cross(axes[:, :, None].expand_as(lever), lever) * lower[None, None, :, :, None]).transpose(-1, -2)
+        jw = torch.cat([jw_base, jw_leg], -1)                                   # (B,6,3,3,9)
+        jv = torch.cat([jv_base, jv_leg], -1)
+        mass_leg = (_tr(jw) @ (inert @ jw)
+                    + masses[None, ..., None, None] * (_tr(jv) @ jv)).sum(2)    # (B,6,9,9)
+        force_w = _mv(inert, link_alpha) + cross(link_w, _mv(inert, link_w))
+        gvec = torch.tensor([0.0, 0.0, -GRAVITY], dtype=dtype, device=dev)
+        force_v = masses[None, ..., None] * (gvec - link_a)                     # gravity minus bias
+        gen_leg = (_mv(_tr(jw), -force_w) + _mv(_tr(jv), force_v)).sum(2)
+        # Assemble (trunk: CoM at the base origin).
+        i_t = _mm(_mm(rot, c["trunk_inertia"][None]), _tr(rot))
+        mt = m.trunk.mass
+        m_bb = mass_leg[:, :, :6, :6].sum(1)
+        m_bb[:, :3, :3] += i_t
+        m_bb[:, 3:6, 3:6] += mt * eye
+        g_b = gen_leg[:, :, :6].sum(1)
+        g_b[:, :3] -= cross(w0, _mv(i_t, w0))
+        g_b[:, 3:6] += mt * gvec
+        # Contact Jacobians at the sphere bottoms (attached to the tibia): base and leg parts.
+        db = bottom - pos[:, None]
+        jc_base = torch.cat([-_skew(db), eye.expand(batch, NUM_LEGS, 3, 3)], -1)  # (B,6,3,6)
+        jc_leg = cross(axes, bottom[:, :, None] - origins).transpose(-1, -2)   # (B,6,3,3)
+        return Dynamics(m_bb, mass_leg[:, :, :6, 6:], mass_leg[:, :, 6:, 6:], g_b, gen_leg[:, :, 6:],
+                        jc_base, jc_leg, feet[..., 2])
 
     # ---- simulation ---------------------------------------------------------------------
 
-    def step_quantities(self, params: torch.Tensor, time_chunk: int = 30) -> dict:
-        """Everything the time stepping needs from the (prescribed) joint motion, per step, in
-        the base frame: ``(B, T, ...)`` tensors in the dtype of ``params``.
-
-        ``feet``, ``com``, ``inertia`` at q_k; for this step's joint velocity (cmd_k):
-        ``feet_vel``, ``com_vel``, ``ang_mom``; for the joint velocity the step starts with
-        (cmd_{k-1}): ``com_vel0``, ``ang_mom0`` and the rates of change of the momentum map
-        along the joint motion (``dcom_vel0``, ``dinertia``, ``dang_mom0``; finite differences
-        in float64), which DART's velocity update contains through its Coriolis terms.
-        """
-        dtype = params.dtype
-        qs, cmds = self.joint_trajectory(params.to(torch.float64))
-        prev = torch.cat([torch.zeros_like(cmds[:, :1]), cmds[:, :-1]], 1)
-        keys = ("feet", "com", "inertia", "feet_vel", "com_vel", "ang_mom",
-                "com_vel0", "ang_mom0", "dcom_vel0", "dinertia", "dang_mom0")
-        parts = {key: [] for key in keys}
-        eps = 1e-6
-        for t0 in range(0, cmds.shape[1], time_chunk):
-            q, cmd, qd0 = (x[:, t0:t0 + time_chunk] for x in (qs, cmds, prev))
-            now = self.kinematics(q, [cmd, qd0])
-            ahead = self.kinematics(q + eps * qd0, [qd0])
-            values = (now["feet"], now["com"], now["inertia"], now["feet_vel"][0], now["com_vel"][0],
-                      now["ang_mom"][0], now["com_vel"][1], now["ang_mom"][1],
-                      (ahead["com_vel"][0] - now["com_vel"][1]) / eps,
-                      (ahead["inertia"] - now["inertia"]) / eps,
-                      (ahead["ang_mom"][0] - now["ang_mom"][1]) / eps)
-            for key, value in zip(keys, values):
-                parts[key].append(value.to(dtype))
-        return {key: torch.cat(value, 1) for key, value in parts.items()}
-
     def run(self, params: torch.Tensor) -> torch.Tensor:
-        """``(B, 36)`` -> ``(B, 7)`` final poses (see class doc)."""
+        check_params(params)
+        out_dtype = params.dtype if params.is_floating_point() else torch.float32
+        if params.shape[0] == 0:
+            return torch.zeros(0, 7, dtype=out_dtype, device=params.device)
         if params.shape[0] > self.chunk:
             return torch.cat([self.run(p) for p in params.split(self.chunk)], 0)
-        dtype = params.dtype if params.is_floating_point() else torch.float32
-        kin = self.step_quantities(params.to(dtype))
-        return self._integrate(kin, params.shape[0], dtype, params.device)
+        dtype = self.compute_dtype or out_dtype
+        table = joint_target_table(params).to(dtype)
+        return self.simulate(table)[0].to(out_dtype)
 
-    def _integrate(self, kin: dict, batch: int, dtype, dev, state=None, steps=None, start=0):
-        """Time stepping, DART's scheme restricted to the base: with the joint velocities
-        prescribed, the base rows of ``M (v+ - v) = dt (-C v + g) + J^T lam`` are the change
-        of the robot's momentum (linear, and angular about the CoM) by gravity, contacts and
-        the Coriolis-type rate of the momentum map evaluated at the start of the step."""
-        dt, mass, mu, radius = self.dt, self.total_mass, self.friction, self.model.foot_radius
-        eye = torch.eye(3, dtype=dtype, device=dev)
-        rot = eye.expand(batch, 3, 3).clone()
-        pos = torch.zeros(batch, 3, dtype=dtype, device=dev)
+    def initial_state(self, batch: int, dtype, device) -> tuple:
+        """(R (B, 3, 3), r (B, 3), q (B, 18), v (B, 24)): at rest, base at ``start_height``."""
+        rot = torch.eye(3, dtype=dtype, device=device).expand(batch, 3, 3).clone()
+        pos = torch.zeros(batch, 3, dtype=dtype, device=device)
         pos[:, 2] = self.start_height
-        vel = torch.zeros(batch, 3, dtype=dtype, device=dev)      # base origin velocity (world)
-        omega = torch.zeros(batch, 3, dtype=dtype, device=dev)    # base angular velocity (world)
-        lam = torch.zeros(batch, 6, 3, dtype=dtype, device=dev)   # warm start (x, y, normal)
-        if state is not None:
-            pos, rot, vel, omega = (x.clone() for x in state)
-        inv_inertia_b = torch.linalg.inv(kin["inertia"])
-        gravity = torch.tensor([0.0, 0.0, -GRAVITY * dt], dtype=dtype, device=dev)
-        self.history = [] if self.record else None
-        cross = torch.linalg.cross
-        for k in range(start, len(self.schedule) if steps is None else start + steps):
-            if self.record:
-                self.history.append((pos.clone(), rot.clone(), lam.clone()))
-            rt = rot.transpose(1, 2)
-            # Base-frame momentum map at the start of the step (joint velocity cmd_{k-1}).
-            w_b = (rt @ omega[..., None])[..., 0]
-            v_b = (rt @ vel[..., None])[..., 0]
-            com_b = kin["com"][:, k]
-            u = v_b + cross(w_b, com_b) + kin["com_vel0"][:, k]            # CoM velocity
-            ell = (kin["inertia"][:, k] @ w_b[..., None])[..., 0] + kin["ang_mom0"][:, k]
-            du = cross(w_b, u) + cross(w_b, kin["com_vel0"][:, k]) + kin["dcom_vel0"][:, k]
-            dell = (cross(w_b, ell) + (kin["dinertia"][:, k] @ w_b[..., None])[..., 0]
-                    + kin["dang_mom0"][:, k])
-            com_vel = (rot @ (u - dt * du)[..., None])[..., 0] + gravity
-            ang = (rot @ (ell - dt * dell)[..., None])[..., 0]
-            # Free motion with this step's joint velocities.
-            com_off = (rot @ com_b[..., None])[..., 0]
-            inv_inertia = rot @ inv_inertia_b[:, k] @ rt
-            ang_rel = (rot @ kin["ang_mom"][:, k, :, None])[..., 0]
-            vc_rel = (rot @ kin["com_vel"][:, k, :, None])[..., 0]
-            omega_free = (inv_inertia @ (ang - ang_rel)[..., None])[..., 0]
-            feet = pos[:, None] + (rot[:, None] @ kin["feet"][:, k, :, :, None])[..., 0]
-            feet_rel_vel = (rot[:, None] @ kin["feet_vel"][:, k, :, :, None])[..., 0]
-            depth = radius - feet[..., 2]                          # (B, 6)
-            active = depth > 0
-            point = feet.clone()
-            point[..., 2] -= radius
-            arm = point - (pos + com_off)[:, None]                  # (B, 6, 3) from the CoM
-            u_feet = com_vel[:, None] + cross(omega_free[:, None].expand_as(arm), arm) \
-                + feet_rel_vel - vc_rel[:, None]
-            # Delassus operator W (B, 18, 18): v = u + W lam, rows (foot, axis).
-            s = _skew(arm)                                          # (B, 6, 3, 3)
-            w = eye / mass - s[:, :, None] @ inv_inertia[:, None, None] @ s[:, None, :]
-            w = w.permute(0, 1, 3, 2, 4).reshape(batch, 18, 18)
-            target = torch.clamp(self.erp * depth / dt, max=self.max_erv)
-            lam = self._solve(w, u_feet.reshape(batch, 18), target, active, lam, mu)
-            impulse = lam.reshape(batch, 6, 3) * active[..., None]
-            com_vel = com_vel + impulse.sum(1) / mass
-            ang = ang + cross(arm, impulse).sum(1)
-            omega = (inv_inertia @ (ang - ang_rel)[..., None])[..., 0]
-            vel = com_vel - vc_rel - cross(omega, com_off)
-            pos = pos + vel * dt
-            rot = _rodrigues(omega * dt) @ rot
-            lam = impulse
-        self._last_lam = lam
-        self.final_state = (pos, rot, vel, omega)
+        return (rot, pos, torch.zeros(batch, 18, dtype=dtype, device=device),
+                torch.zeros(batch, NDOF, dtype=dtype, device=device))
+
+    def simulate(self, table: torch.Tensor, state: tuple | None = None, start: int = 0,
+                 steps: int | None = None) -> tuple[torch.Tensor, tuple]:
+        """``(B, 100, 18)`` joint target table -> ``(B, 7)`` final pose and the final state;
+        ``state``/``start``/``steps`` run part of the schedule from a given state."""
+        batch, dtype, dev = table.shape[0], table.dtype, table.device
+        m, dt = self.model, self.dt
+        vmax, effort = m.velocity_limit, m.effort_limit
+        rot, pos, q, v = state if state is not None else self.initial_state(batch, dtype, dev)
+        lam = torch.zeros(18, batch, dtype=dtype, device=dev)
+        end = len(self.schedule) if steps is None else start + steps
+        for k in range(start, end):
+            cmd = torch.clamp((table[:, self.schedule[k]] - q) / (math.pi * dt), -vmax, vmax)
+            dyn = self.dynamics(rot, pos, q, v)
+            # Unconstrained step, and the momentum M v' it carries into the constraint solve.
+            all_free = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=dev)
+            acc_b, acc_q = self._solve_factored(self._factor(dyn, all_free), dyn.g_b, dyn.g_q)
+            v_free = v + dt * torch.cat([acc_b, acc_q.reshape(batch, 18)], 1)
+            qd_free = v_free[:, 6:]
+            lower_row = (qd_free < -vmax) & self.velocity_limit_rows
+            upper_row = (qd_free > vmax) & self.velocity_limit_rows
+            target = torch.where(lower_row, -vmax, torch.where(upper_row, vmax, cmd))
+            lo = torch.where(upper_row, -math.inf, torch.where(lower_row, 0.0, -effort * dt))
+            hi = torch.where(lower_row, math.inf, torch.where(upper_row, 0.0, effort * dt))
+            depth = m.foot_radius - dyn.height
+            target_n = torch.clamp(self.erp * depth / dt, max=self.max_erv)
+            v, lam = self._constrained_velocity(dyn, v_free, depth > 0, target_n, target, lo, hi, lam)
+            pos = pos + v[:, 3:6] * dt
+            rot = _mm(_rodrigues(v[:, :3] * dt), rot)
+            q = q + dt * v[:, 6:]
         yaw = torch.atan2(-rot[:, 0, 1], rot[:, 0, 0])
         roll = torch.atan2(-rot[:, 1, 2], rot[:, 2, 2])
         pitch = torch.asin(torch.clamp(rot[:, 0, 2], -1.0, 1.0))
-        return torch.stack([pos[:, 0], pos[:, 1], pos[:, 2], yaw, roll, pitch, torch.zeros_like(yaw)], 1)
+        pose = torch.stack([pos[:, 0], pos[:, 1], pos[:, 2], yaw, roll, pitch, torch.zeros_like(yaw)], 1)
+        return pose, (rot, pos, q, v)
 
-    def _solve(self, w, u, target, active, lam, mu):
-        """Projected Gauss-Seidel on the boxed LCP: for each active foot, normal impulse
-        ``>= 0`` with velocity ``>= target`` (complementary), friction impulses within
-        ``+-mu * normal`` per world axis; inactive feet get no impulse."""
-        batch = u.shape[0]
-        lam = (lam * active[..., None]).reshape(batch, 18)
-        v = u + (w @ lam[..., None])[..., 0]
-        diag = torch.diagonal(w, dim1=1, dim2=2) * (1 + 1e-5)
-        act = active.to(u.dtype)
-        for _ in range(self.iterations):
-            for foot in range(6):
-                a = act[:, foot]
-                for axis in (2, 0, 1):                 # normal first, then friction
-                    r = 3 * foot + axis
-                    goal = target[:, foot] if axis == 2 else 0.0
-                    new = lam[:, r] - (v[:, r] - goal) / diag[:, r]
-                    if axis == 2:
-                        new = torch.clamp(new, min=0.0)
-                    else:
-                        bound = mu * lam[:, 3 * foot + 2]
-                        new = torch.maximum(torch.minimum(new, bound), -bound)
-                    delta = (new - lam[:, r]) * a
-                    lam[:, r] = lam[:, r] + delta
-                    v = v + w[:, :, r] * delta[:, None]
+    @staticmethod
+    def _factor(dyn: Dynamics, free: torch.Tensor):
+        """Schur complement on the base of the mass matrix restricted to the base and the
+        ``free`` joints ``(B, 6, 3)`` (others held): per-leg 3 x 3 inverses ``a`` and the
+        6 x 6 inverse ``s_inv``, instead of a 24 x 24 system. Returns (a, masked m_bq, s_inv)."""
+        fm = free.to(dyn.m_bb.dtype)
+        m_bq = dyn.m_bq * fm[:, :, None, :]
+        a = torch.linalg.inv(dyn.m_qq * (fm[..., :, None] * fm[..., None, :]) + torch.diag_embed(1 - fm))
+        s_inv = torch.linalg.inv(dyn.m_bb - ((m_bq @ a) @ _tr(m_bq)).sum(1))
+        return a * (fm[..., :, None] * fm[..., None, :]), m_bq, s_inv
+
+    @staticmethod
+    def _solve_factored(factors, y_b: torch.Tensor, y_q: torch.Tensor):
+        """``M_ff x = y`` with ``_factor``'s output: ``x_b`` (B, 6), ``x_q`` (B, 6, 3)."""
+        a, m_bq, s_inv = factors
+        x_b = _mv(s_inv, y_b - _mv(m_bq @ a, y_q).sum(1))
+        x_q = _mv(a, y_q - _mv(m_bq.transpose(-1, -2), x_b[:, None]))
+        return x_b, x_q
+
+    def _constrained_velocity(self, dyn: Dynamics, v_free, active, target_n, target, lo, hi, lam):
+        """Velocity after the step's constraints (see module doc): ``(B, 24)`` and the
+        contact impulses ``(18, B)`` (warm start of the next step)."""
+        batch, dtype, dev = v_free.shape[0], v_free.dtype, v_free.device
+        target = target.reshape(batch, NUM_LEGS, 3)
+        lo, hi = lo.reshape(batch, NUM_LEGS, 3), hi.reshape(batch, NUM_LEGS, 3)
+        # Momentum of the unconstrained velocity, by blocks.
+        vb, vq = v_free[:, :6], v_free[:, 6:].reshape(batch, NUM_LEGS, 3)
+        p_b = _mv(dyn.m_bb, vb) + _mv(dyn.m_bq, vq).sum(1)
+        p_q = _mv(dyn.m_bq.transpose(-1, -2), vb[:, None]) + _mv(dyn.m_qq, vq)
+        held = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=dev)
+        fixed = torch.zeros(batch, NUM_LEGS, 3, dtype=dtype, device=dev)  # impulses of released joints
+        g, h = dyn.jc_base, dyn.jc_leg
+        for attempt in range(self.passes):
+            free = ~held
+            hm = held.to(dtype)
+            q_held = target * hm
+            # Right-hand side with held joints moved over: y = p + fixed - M_{f,h} target_h.
+            y_b = p_b - _mv(dyn.m_bq, q_held).sum(1)
+            y_q = p_q + fixed - _mv(dyn.m_qq, q_held)
+            factors = self._factor(dyn, free)
+            a, m_bq, s_inv = factors
+            x_b, x_q = self._solve_factored(factors, y_b, y_q)
+            # Delassus operator of the contacts with the held joints: W = K S^-1 K^T + local.
+            h_f = h * free.to(dtype)[:, :, None, :]
+            kmat = g - (h_f @ a) @ _tr(m_bq)                                # (B, 6, 3, 6)
+            k18 = kmat.reshape(batch, 18, 6)
+            local = (h_f @ a) @ _tr(h_f)                                     # (B, 6, 3, 3)
+            w = (k18 @ s_inv) @ _tr(k18) + torch.einsum(
+                "blij,lm->blimj", local, torch.eye(NUM_LEGS, dtype=dtype, device=dev)).reshape(batch, 18, 18)
+            vel_q = x_q + q_held
+            u = (_mv(g, x_b[:, None]) + _mv(h, vel_q)).reshape(batch, 18)
+            lam = self._solve_contacts(w, u, target_n, active, lam, self.iterations)
+            lam_f = lam.t().reshape(batch, NUM_LEGS, 3)
+            # Velocity change from the contact impulses.
+            d_b = _mv(s_inv, _mv(kmat.transpose(-1, -2), lam_f).sum(1))
+            d_q = _mv(a, _mv(h_f.transpose(-1, -2), lam_f) - _mv(m_bq.transpose(-1, -2), d_b[:, None]))
+            v_b, v_q = x_b + d_b, vel_q + d_q
+            if attempt == self.passes - 1:
+                break
+            # Impulses the held joints needed: their rows of M v+ - p - J^T lam.
+            lam_joint = (_mv(dyn.m_bq.transpose(-1, -2), v_b[:, None]) + _mv(dyn.m_qq, v_q)
+                         - p_q - _mv(h.transpose(-1, -2), lam_f))
+            over = held & (lam_joint > hi)
+            under = held & (lam_joint < lo)
+            rehold = free & (((fixed >= hi) & (v_q > target + 1e-9)) | ((fixed <= lo) & (v_q < target - 1e-9)))
+            changed = over | under | rehold
+            if not bool(changed.any()):
+                break
+            fixed = torch.where(over, hi, torch.where(under, lo, fixed))
+            fixed = torch.where(torch.isinf(fixed) | rehold, 0.0, fixed)
+            held = (held & ~(over | under)) | rehold
+        return torch.cat([v_b, v_q.reshape(batch, 18)], 1), lam
+
+    def _solve_contacts(self, w, u, target_n, active, lam, iterations):
+        """Projected Gauss-Seidel on ``v = u + W lam`` over the 18 contact rows (foot, x/y/
+        normal): normal impulse >= 0 with velocity >= target (complementary), friction within
+        +-mu normal per axis; rows of feet off the floor get no impulse. Batch-last layout
+        (rows, B) so that every row update works on contiguous memory."""
+        mu = self.friction
+        wt = w.permute(2, 1, 0).contiguous()                           # (col r, row, B)
+        v = u.t().contiguous()                                          # (18, B)
+        on = active.t().repeat_interleave(3, 0).to(u.dtype)            # (18, B)
+        lam = lam * on
+        v = v + torch.einsum("rib,rb->ib", wt, lam)
+        inv_diag = on / (torch.diagonal(w, dim1=1, dim2=2).t() * (1 + 1e-5))
+        goal = torch.zeros_like(v)
+        goal[2::3] = target_n.t()
+        for _ in range(iterations):
+            for foot in range(NUM_LEGS):
+                n = 3 * foot + 2
+                new = torch.clamp(lam[n] - (v[n] - goal[n]) * inv_diag[n], min=0.0)
+                v.addcmul_(wt[n], (new - lam[n])[None])
+                lam[n] = new
+                bound = mu * new
+                for r in (n - 2, n - 1):
+                    new = torch.minimum(torch.maximum(lam[r] - v[r] * inv_diag[r], -bound), bound)
+                    v.addcmul_(wt[r], (new - lam[r])[None])
+                    lam[r] = new
         return lam

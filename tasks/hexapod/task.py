@@ -1,0 +1,125 @@
+"""The paper's omnidirectional hexapod task: walk to every point around the start along
+circular arcs.
+
+Descriptor: final base (x, y) in the initial base frame, ``clip((x, y) + 0.5, 0, 1)``.
+Fitness: ``-|wrap(beta - yaw)|``, the gap between the final heading (z of the XYZ Euler
+angles, rounded to 0.01) and the tangent ``beta`` of the circle through the start (tangent
+to the initial heading) and the final position. Dead (invalid) when |x| or |y| > 1.5 m.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from dgtorch.grids import PolarGrid
+from dgtorch.task import Evaluation
+from tasks.hexapod.controller import GENOTYPE_DIM, check_params, round_genes
+
+DEAD_DISTANCE = 1.5
+
+
+def round_half_away(x: torch.Tensor, decimals: int = 2) -> torch.Tensor:
+    """C's ``round`` at ``decimals`` places (half away from zero)."""
+    scale = 10.0 ** decimals
+    return torch.sign(x) * torch.floor(torch.abs(x) * scale + 0.5) / scale
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Angles to [-pi, pi)."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def arc_angle(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` final positions -> ``(B,)`` heading ``beta`` of the circular arc from the origin
+    (tangent to +x there) to (x, y): ``B = |p| / 2``, ``alpha = atan2(y, x)``,
+    ``A = B / cos(alpha)``, ``beta = atan2(y, x - A)``, minus pi when x < 0, wrapped."""
+    half = 0.5 * torch.sqrt(x * x + y * y)
+    alpha = torch.atan2(y, x)
+    a = half / torch.cos(alpha)
+    beta = torch.atan2(y, x - a)
+    beta = torch.where(x < 0, beta - math.pi, beta)
+    return wrap_angle(beta)
+
+
+def arc_fitness(x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """``-|wrap(beta - round(yaw, 2))|`` in [-pi, 0], ``(B,)``."""
+    return -torch.abs(wrap_angle(arc_angle(x, y) - round_half_away(yaw, 2)))
+
+
+def outcome(pose: torch.Tensor) -> Evaluation:
+    """``(B, >= 4)`` final poses (x, y, z, yaw, ...) -> raw ``Evaluation``."""
+    x, y, yaw = pose[:, 0], pose[:, 1], pose[:, 3]
+    descriptors = torch.clamp(torch.stack([x, y], 1) + 0.5, 0.0, 1.0)
+    alive = (torch.abs(x) <= DEAD_DISTANCE) & (torch.abs(y) <= DEAD_DISTANCE)
+    finite = torch.isfinite(pose[:, :4]).all(1)
+    return Evaluation(arc_fitness(x, y, yaw), descriptors, alive & finite)
+
+
+class HexapodTask:
+    """The hexapod task with a batched torch simulator (default) or DART.
+
+    ``backend="torch"``: ``TorchHexapodSimulator`` on the input's device (``model_options``
+    go to it: friction, iterations, passes, compute_dtype, ...). ``backend="dart"``: a
+    persistent pool of ``workers`` DART processes (default: all CPU cores); numpy in, tensors
+    out on the input's device. ``device`` only sets where ``evaluate`` puts outputs when it
+    is given non-tensor input; tensors keep their own device.
+    """
+
+    name = "hexapod"
+    genotype_dim = GENOTYPE_DIM
+    descriptor_dim = 2
+    fitness_range = (-4.2, 0.0)
+
+    def __init__(self, backend: str = "torch", device=None, workers: int | None = None, **model_options):
+        self.grid = PolarGrid()
+        self.backend = backend
+        self.device = torch.device(device) if device is not None else None
+        self.model_options = dict(model_options)
+        if backend == "torch":
+            from tasks.hexapod.torch_sim import TorchHexapodSimulator
+            self.simulator = TorchHexapodSimulator(**model_options)
+        elif backend == "dart":
+            from tasks.hexapod.dart_sim import DartPool
+            self.simulator = DartPool(workers=workers, **model_options)
+        else:
+            raise ValueError(f"unknown hexapod backend {backend!r}; choose 'torch' or 'dart'")
+
+    def config(self) -> dict:
+        cfg = {"name": self.name, "backend": self.backend, "grid": self.grid.config(),
+               "fitness_range": list(self.fitness_range), "dt": 0.02, "duration": 3.0,
+               "model_options": {k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
+                                 for k, v in self.model_options.items()}}
+        if self.backend == "torch":
+            cfg["simulator"] = self.simulator.config()
+        else:
+            cfg["workers"] = self.simulator.workers
+        return cfg
+
+    def phenotype(self, genotypes: torch.Tensor) -> torch.Tensor:
+        """``(B, 36)`` genotypes in [0, 1] -> ``(B, 36)`` genes rounded to 1e-3 (same dtype)."""
+        check_params(genotypes)
+        return round_genes(genotypes).to(genotypes.dtype)
+
+    def evaluate(self, phenotypes: torch.Tensor) -> Evaluation:
+        """``(B, 36)`` controllers -> raw fitness ``(B,)`` in [-pi, 0], descriptors ``(B, 2)``
+        in [0, 1], valid ``(B,)`` (False for dead robots and NaN genes)."""
+        if not isinstance(phenotypes, torch.Tensor):
+            phenotypes = torch.as_tensor(np.asarray(phenotypes), dtype=torch.float32, device=self.device)
+        check_params(phenotypes)
+        dtype = phenotypes.dtype if phenotypes.is_floating_point() else torch.float32
+        bad = ~torch.isfinite(phenotypes).all(1)
+        clean = torch.where(bad[:, None], torch.zeros_like(phenotypes), phenotypes).to(dtype)
+        if self.backend == "torch":
+            pose = self.simulator.run(clean)
+        else:
+            pose = torch.from_numpy(self.simulator.run(clean.detach().cpu().double().numpy()))
+            pose = pose.to(device=phenotypes.device, dtype=dtype)
+        result = outcome(pose)
+        return Evaluation(result.fitness, result.descriptors, result.valid & ~bad)
+
+    def close(self) -> None:
+        if self.backend == "dart":
+            self.simulator.close()
