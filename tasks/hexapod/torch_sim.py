@@ -229,38 +229,50 @@ class TorchHexapodSimulator:
                 vo = vo_next
             w_prev, alpha_prev = w_n, alpha_n
         link_w, link_alpha, link_a = (torch.stack(x, 2) for x in (link_w, link_alpha, link_a))
-        # Link Jacobians, 9 columns per leg: base (w_b, v_b) then the leg's 3 joints.
-        eye_e = eye.expand(batch, NUM_LEGS, 3, 3, 3)
-        dc = coms - pos[:, None, None]
-        jw_base = torch.cat([eye_e, torch.zeros_like(eye_e)], -1)               # (B,6,3,3,6)
-        jv_base = torch.cat([-_skew(dc), eye_e], -1)
-        lower = torch.tensor([[1.0, 0, 0], [1, 1, 0], [1, 1, 1]], dtype=dtype, device=dev)  # j <= n
-        jw_leg = axes[:, :, None].transpose(-1, -2) * lower[None, None, :, None, :]       # (B,6,3,3,3)
-        lever = coms[:, :, :, None] - origins[:, :, None]                                  # (B,6,n,j,3)
-        jv_leg = (cross(axes[:, :, None].expand_as(lever), lever) * lower[None, None, :, :, None]).transpose(-1, -2)
-        jw = torch.cat([jw_base, jw_leg], -1)                                   # (B,6,3,3,9)
-        jv = torch.cat([jv_base, jv_leg], -1)
-        mass_leg = (_tr(jw) @ (inert @ jw)
-                    + masses[None, ..., None, None] * (_tr(jv) @ jv)).sum(2)    # (B,6,9,9)
-        force_w = _mv(inert, link_alpha) + cross(link_w, _mv(inert, link_w))
+        # Mass-matrix blocks from the link motions each joint causes (no 24-column Jacobians):
+        # joint j moves link i >= j with angular velocity a_j and CoM velocity a_j x (p_i - o_j).
+        lower = torch.tensor([[1.0, 0, 0], [1, 1, 0], [1, 1, 1]], dtype=dtype, device=dev)  # (i, j): j <= i
+        lever = coms[:, :, :, None] - origins[:, :, None]                    # (B, 6, i, j, 3)
+        ax = axes[:, :, None].expand_as(lever)
+        wv = ax * lower[..., None]                                           # angular, per (i, j)
+        vv = cross(ax, lever) * lower[..., None]                             # linear, per (i, j)
+        iw = (inert[:, :, :, None] * wv[..., None, :]).sum(-1)               # I_i a_j
+        mi = masses[None, :, :, None, None]
+        m_qq = ((wv[:, :, :, :, None] * iw[:, :, :, None]).sum((-1, 2))
+                + (mi[..., None] * vv[:, :, :, :, None] * vv[:, :, :, None]).sum((-1, 2)))   # (B, 6, 3, 3)
+        dc = coms - pos[:, None, None]                                       # (B, 6, i, 3)
+        mom_lin = (mi * vv).sum(2)                                           # (B, 6, j, 3)
+        mom_ang = (iw + mi * cross(dc[:, :, :, None].expand_as(vv), vv)).sum(2)
+        m_bq = torch.cat([mom_ang, mom_lin], -1).transpose(-1, -2)           # (B, 6 legs, 6, 3)
+        # Composite inertia of the legs about the base origin.
+        mass_l = masses[None, ..., None]
+        d2 = (dc * dc).sum(-1)[..., None, None]
+        rot_in = (inert + mass_l[..., None] * (d2 * eye - dc[..., :, None] * dc[..., None, :])).sum((1, 2))
+        first = (mass_l * dc).sum((1, 2))                                    # sum m_i d_i
+        leg_mass = float(masses.sum())
+        m_bb = torch.zeros(batch, 6, 6, dtype=dtype, device=dev)
+        m_bb[:, :3, :3] = rot_in
+        m_bb[:, :3, 3:] = _skew(first)
+        m_bb[:, 3:, :3] = -_skew(first)
+        m_bb[:, 3:, 3:] = leg_mass * eye
+        # g - C v: per link, torque -(I alpha + w x I w) and force m (g - a).
+        force_w = -(_mv(inert, link_alpha) + cross(link_w, _mv(inert, link_w)))
         gvec = torch.tensor([0.0, 0.0, -GRAVITY], dtype=dtype, device=dev)
-        force_v = masses[None, ..., None] * (gvec - link_a)                     # gravity minus bias
-        gen_leg = (_mv(_tr(jw), -force_w) + _mv(_tr(jv), force_v)).sum(2)
-        # Assemble (trunk: CoM at the base origin).
+        force_v = masses[None, ..., None] * (gvec - link_a)
+        g_q = ((wv * force_w[:, :, :, None]).sum(-1) + (vv * force_v[:, :, :, None]).sum(-1)).sum(2)
+        g_b = torch.cat([(force_w + cross(dc, force_v)).sum((1, 2)), force_v.sum((1, 2))], -1)
+        # Trunk (CoM at the base origin).
         i_t = _mm(_mm(rot, c["trunk_inertia"][None]), _tr(rot))
         mt = m.trunk.mass
-        m_bb = mass_leg[:, :, :6, :6].sum(1)
         m_bb[:, :3, :3] += i_t
         m_bb[:, 3:6, 3:6] += mt * eye
-        g_b = gen_leg[:, :, :6].sum(1)
         g_b[:, :3] -= cross(w0, _mv(i_t, w0))
         g_b[:, 3:6] += mt * gvec
         # Contact Jacobians at the sphere bottoms (attached to the tibia): base and leg parts.
         db = bottom - pos[:, None]
         jc_base = torch.cat([-_skew(db), eye.expand(batch, NUM_LEGS, 3, 3)], -1)  # (B,6,3,6)
         jc_leg = cross(axes, bottom[:, :, None] - origins).transpose(-1, -2)   # (B,6,3,3)
-        return Dynamics(m_bb, mass_leg[:, :, :6, 6:], mass_leg[:, :, 6:, 6:], g_b, gen_leg[:, :, 6:],
-                        jc_base, jc_leg, feet[..., 2])
+        return Dynamics(m_bb, m_bq, m_qq, g_b, g_q, jc_base, jc_leg, feet[..., 2])
 
     # ---- simulation ---------------------------------------------------------------------
 
@@ -288,35 +300,42 @@ class TorchHexapodSimulator:
         """``(B, 100, 18)`` joint target table -> ``(B, 7)`` final pose and the final state;
         ``state``/``start``/``steps`` run part of the schedule from a given state."""
         batch, dtype, dev = table.shape[0], table.dtype, table.device
-        m, dt = self.model, self.dt
-        vmax, effort = m.velocity_limit, m.effort_limit
         rot, pos, q, v = state if state is not None else self.initial_state(batch, dtype, dev)
         lam = torch.zeros(18, batch, dtype=dtype, device=dev)
         end = len(self.schedule) if steps is None else start + steps
         for k in range(start, end):
-            cmd = torch.clamp((table[:, self.schedule[k]] - q) / (math.pi * dt), -vmax, vmax)
-            dyn = self.dynamics(rot, pos, q, v)
-            # Unconstrained step, and the momentum M v' it carries into the constraint solve.
-            all_free = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=dev)
-            acc_b, acc_q = self._solve_factored(self._factor(dyn, all_free), dyn.g_b, dyn.g_q)
-            v_free = v + dt * torch.cat([acc_b, acc_q.reshape(batch, 18)], 1)
-            qd_free = v_free[:, 6:]
-            lower_row = (qd_free < -vmax) & self.velocity_limit_rows
-            upper_row = (qd_free > vmax) & self.velocity_limit_rows
-            target = torch.where(lower_row, -vmax, torch.where(upper_row, vmax, cmd))
-            lo = torch.where(upper_row, -math.inf, torch.where(lower_row, 0.0, -effort * dt))
-            hi = torch.where(lower_row, math.inf, torch.where(upper_row, 0.0, effort * dt))
-            depth = m.foot_radius - dyn.height
-            target_n = torch.clamp(self.erp * depth / dt, max=self.max_erv)
-            v, lam = self._constrained_velocity(dyn, v_free, depth > 0, target_n, target, lo, hi, lam)
-            pos = pos + v[:, 3:6] * dt
-            rot = _mm(_rodrigues(v[:, :3] * dt), rot)
-            q = q + dt * v[:, 6:]
+            rot, pos, q, v, lam = self._step(rot, pos, q, v, lam, table[:, self.schedule[k]])
         yaw = torch.atan2(-rot[:, 0, 1], rot[:, 0, 0])
         roll = torch.atan2(-rot[:, 1, 2], rot[:, 2, 2])
         pitch = torch.asin(torch.clamp(rot[:, 0, 2], -1.0, 1.0))
         pose = torch.stack([pos[:, 0], pos[:, 1], pos[:, 2], yaw, roll, pitch, torch.zeros_like(yaw)], 1)
         return pose, (rot, pos, q, v)
+
+    def _step(self, rot, pos, q, v, lam, targets):
+        """One DART step for the batch: state (R, r, q, v), contact impulses ``lam``
+        (18, B) of the previous step (warm start) and joint targets ``(B, 18)``."""
+        m, dt = self.model, self.dt
+        vmax, effort = m.velocity_limit, m.effort_limit
+        batch = q.shape[0]
+        cmd = torch.clamp((targets - q) / (math.pi * dt), -vmax, vmax)
+        dyn = self.dynamics(rot, pos, q, v)
+        # Unconstrained step v' = v + dt M^-1 (g - C v).
+        all_free = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=q.device)
+        acc_b, acc_q = self._solve_factored(self._factor(dyn, all_free), dyn.g_b, dyn.g_q)
+        v_free = v + dt * torch.cat([acc_b, acc_q.reshape(batch, 18)], 1)
+        qd_free = v_free[:, 6:]
+        lower_row = (qd_free < -vmax) & self.velocity_limit_rows
+        upper_row = (qd_free > vmax) & self.velocity_limit_rows
+        target = torch.where(lower_row, -vmax, torch.where(upper_row, vmax, cmd))
+        lo = torch.where(upper_row, -math.inf, torch.where(lower_row, 0.0, -effort * dt))
+        hi = torch.where(lower_row, math.inf, torch.where(upper_row, 0.0, effort * dt))
+        depth = m.foot_radius - dyn.height
+        target_n = torch.clamp(self.erp * depth / dt, max=self.max_erv)
+        v, lam = self._constrained_velocity(dyn, v_free, depth > 0, target_n, target, lo, hi, lam)
+        pos = pos + v[:, 3:6] * dt
+        rot = _mm(_rodrigues(v[:, :3] * dt), rot)
+        q = q + dt * v[:, 6:]
+        return rot, pos, q, v, lam
 
     @staticmethod
     def _factor(dyn: Dynamics, free: torch.Tensor):
@@ -383,8 +402,7 @@ class TorchHexapodSimulator:
             over = held & (lam_joint > hi)
             under = held & (lam_joint < lo)
             rehold = free & (((fixed >= hi) & (v_q > target + 1e-9)) | ((fixed <= lo) & (v_q < target - 1e-9)))
-            changed = over | under | rehold
-            if not bool(changed.any()):
+            if not bool((over | under | rehold).any()):
                 break
             fixed = torch.where(over, hi, torch.where(under, lo, fixed))
             fixed = torch.where(torch.isinf(fixed) | rehold, 0.0, fixed)

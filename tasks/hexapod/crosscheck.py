@@ -1,0 +1,157 @@
+"""Cross-check of the torch simulator against DART on the same controllers.
+
+    python -m tasks.hexapod.crosscheck --n 1000 --workers 2 --out docs
+
+Simulates the hand-made gaits (``gaits.hand_made``) plus uniform random controllers (the
+reference's initial population) in both backends and reports: Pearson correlation of final
+x, of final y (and of yaw), median and 90th percentile position error, median yaw error,
+the fraction of controllers whose torch descriptor falls in the same polar cell as DART's
+or in a neighbouring one, agreement of validity, and evaluations/s of each backend. Writes
+``hexapod_crosscheck.json`` and ``hexapod_crosscheck.png`` (torch vs DART scatter) to
+``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+
+import numpy as np
+import torch
+
+from dgtorch.grids import PolarGrid
+from tasks.hexapod.gaits import hand_made
+from tasks.hexapod.task import outcome, wrap_angle
+
+
+def controllers(n: int, seed: int = 0) -> tuple[np.ndarray, list[str]]:
+    """``(n, 36)``: the hand-made gaits first, then uniform random controllers (rounded to
+    1e-3 as the phenotype); and a label per row."""
+    gaits = hand_made()
+    names = list(gaits)[:n]
+    rng = np.random.default_rng(seed)
+    random = np.round(rng.random((max(0, n - len(names)), 36)), 3)
+    params = np.concatenate([np.stack([gaits[k] for k in names]), random], 0)[:n]
+    return params, names + ["random"] * len(random)
+
+
+def neighbour_cells(grid: PolarGrid, descriptors: torch.Tensor) -> torch.Tensor:
+    """``(B, 2)`` -> ``(B, 9)`` cells of the descriptor and of points one ring width / one
+    sector arc away (radially, tangentially and diagonally): its cell and its neighbours."""
+    offset = descriptors.double() - 0.5
+    r = torch.linalg.vector_norm(offset, dim=1)
+    t = torch.atan2(offset[:, 1], offset[:, 0])
+    ring = torch.clamp(torch.floor(r / grid.ring_width + 0.5), max=grid.rings - 1).long()
+    sectors = torch.tensor(grid.sectors_per_ring, dtype=torch.float64)[ring]
+    d_t = 2 * math.pi / sectors
+    cells = []
+    for dr in (-1, 0, 1):
+        for dt in (-1, 0, 1):
+            rr = torch.clamp(r + dr * grid.ring_width, min=0.0)
+            tt = t + dt * d_t
+            point = torch.stack([0.5 + rr * torch.cos(tt), 0.5 + rr * torch.sin(tt)], 1)
+            cells.append(grid.index(point))
+    return torch.stack(cells, 1)
+
+
+def compare(dart_pose: np.ndarray, torch_pose: np.ndarray) -> dict:
+    """Agreement figures between ``(N, >= 4)`` final poses of the two backends."""
+    grid = PolarGrid()
+    a, b = torch.as_tensor(dart_pose, dtype=torch.float64), torch.as_tensor(torch_pose, dtype=torch.float64)
+    ea, eb = outcome(a), outcome(b)
+    cell_a, cell_b = grid.index(ea.descriptors), grid.index(eb.descriptors)
+    near = (neighbour_cells(grid, ea.descriptors) == cell_b[:, None]).any(1) | (cell_a == cell_b)
+    err = torch.linalg.vector_norm(a[:, :2] - b[:, :2], dim=1).numpy()
+    yaw_err = torch.abs(wrap_angle(a[:, 3] - b[:, 3])).numpy()
+
+    def corr(i):
+        return float(np.corrcoef(dart_pose[:, i], torch_pose[:, i])[0, 1])
+
+    return {"n": int(len(a)), "pearson_x": corr(0), "pearson_y": corr(1), "pearson_yaw": corr(3),
+            "median_position_error_m": float(np.median(err)),
+            "p90_position_error_m": float(np.quantile(err, 0.9)),
+            "median_yaw_error_rad": float(np.median(yaw_err)),
+            "same_cell": float((cell_a == cell_b).double().mean()),
+            "same_or_neighbour_cell": float(near.double().mean()),
+            "validity_agreement": float((ea.valid == eb.valid).double().mean()),
+            "median_fitness_error": float(torch.median(torch.abs(ea.fitness - eb.fitness))),
+            "dart_spread_m": [float(dart_pose[:, 0].std()), float(dart_pose[:, 1].std())]}
+
+
+def run(n: int = 1000, workers: int | None = 2, seed: int = 0, batch: int = 1024,
+        device: str = "cpu", out: str | None = "docs", plot: bool = True) -> dict:
+    from tasks.hexapod.dart_sim import DartPool
+    from tasks.hexapod.torch_sim import TorchHexapodSimulator
+
+    params, labels = controllers(n, seed)
+    sim = TorchHexapodSimulator(chunk=batch)
+    start = time.perf_counter()
+    torch_pose = sim.run(torch.tensor(params, dtype=torch.float32, device=device)).double().cpu().numpy()
+    torch_time = time.perf_counter() - start
+    pool = DartPool(workers=workers)
+    pool.run(params[:1])                       # start the workers outside the timing
+    start = time.perf_counter()
+    dart_pose = pool.run(params)
+    dart_time = time.perf_counter() - start
+    pool.close()
+    labels_arr = np.array(labels)
+    report = {"all": compare(dart_pose, torch_pose),
+              "random": compare(dart_pose[labels_arr == "random"], torch_pose[labels_arr == "random"]),
+              "hand_made": {name: {"dart": dart_pose[i, [0, 1, 3]].round(4).tolist(),
+                                   "torch": torch_pose[i, [0, 1, 3]].round(4).tolist()}
+                            for i, name in enumerate(labels) if name != "random"},
+              "torch_evals_per_s": n / torch_time, "dart_evals_per_s": n / dart_time,
+              "torch_batch": batch, "dart_workers": pool.workers, "torch_device": device,
+              "torch_threads": torch.get_num_threads(), "seed": seed,
+              "torch_simulator": sim.config()}
+    if out:
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "hexapod_crosscheck.json"), "w") as f:
+            json.dump(report, f, indent=2)
+        if plot:
+            scatter(dart_pose, torch_pose, labels_arr, os.path.join(out, "hexapod_crosscheck.png"), report["all"])
+    return report
+
+
+def scatter(dart_pose, torch_pose, labels, path, stats) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.3))
+    hand = labels != "random"
+    for ax, i, name in zip(axes, (0, 1, 3), ("final x (m)", "final y (m)", "final yaw (rad)")):
+        ax.scatter(dart_pose[~hand, i], torch_pose[~hand, i], s=5, alpha=0.5, label="random")
+        ax.scatter(dart_pose[hand, i], torch_pose[hand, i], s=25, c="red", marker="x", label="hand-made")
+        lo, hi = min(dart_pose[:, i].min(), torch_pose[:, i].min()), max(dart_pose[:, i].max(), torch_pose[:, i].max())
+        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+        key = {0: "pearson_x", 1: "pearson_y", 3: "pearson_yaw"}[i]
+        ax.set_title(f"{name}: r = {stats[key]:.3f}")
+        ax.set_xlabel("DART")
+        ax.set_ylabel("torch")
+    axes[0].legend(loc="upper left")
+    fig.suptitle(f"hexapod, {stats['n']} controllers: torch vs DART (same-or-neighbour cell "
+                 f"{100 * stats['same_or_neighbour_cell']:.0f}%)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--n", type=int, default=1000)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", default="docs")
+    args = parser.parse_args()
+    report = run(args.n, args.workers, args.seed, args.batch, args.device, args.out)
+    print(json.dumps({k: v for k, v in report.items() if k != "hand_made"}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
