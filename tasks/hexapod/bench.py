@@ -1,0 +1,76 @@
+"""Evaluations per second of the hexapod backends, measured in one run.
+
+    python -m tasks.hexapod.bench [--batch-sizes 256 1024] [--dart-n 64] [--workers 2]
+
+Each figure is a full evaluation (controller signals, 150 steps of 0.02 s, final pose) of
+uniform random controllers. The torch backend is timed per batch size (after a small
+warm-up call); DART on ``--dart-n`` controllers spread over a process pool of
+``--workers`` (started before the timing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+
+def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 64,
+              workers: int = 2, device: str = "cpu", threads: int | None = None,
+              seed: int = 0, verbose: bool = True) -> list[dict]:
+    """Returns one row per measurement: ``{"backend", "batch", "evals_per_s", "seconds", ...}``."""
+    backends = (backend,) if isinstance(backend, str) else tuple(backend)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    rng = np.random.default_rng(seed)
+    rows = []
+    if "torch" in backends:
+        from tasks.hexapod.torch_sim import TorchHexapodSimulator
+        for batch in batch_sizes:
+            sim = TorchHexapodSimulator(chunk=max(batch, 1))
+            params = torch.tensor(rng.random((batch, 36)), dtype=torch.float32, device=device)
+            sim.run(params[:2])
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            start = time.perf_counter()
+            sim.run(params)
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            seconds = time.perf_counter() - start
+            rows.append({"backend": "torch", "device": device, "batch": batch, "threads": torch.get_num_threads(),
+                         "seconds": seconds, "evals_per_s": batch / seconds})
+            if verbose:
+                print(f"torch  device={device} threads={torch.get_num_threads()} batch={batch:6d}: "
+                      f"{batch / seconds:8.1f} evals/s ({seconds:.1f} s)", flush=True)
+    if "dart" in backends:
+        from tasks.hexapod.dart_sim import DartPool
+        pool = DartPool(workers=workers)
+        params = rng.random((dart_n, 36))
+        pool.run(params[:max(1, workers)])
+        start = time.perf_counter()
+        pool.run(params)
+        seconds = time.perf_counter() - start
+        pool.close()
+        rows.append({"backend": "dart", "workers": workers, "batch": dart_n, "seconds": seconds,
+                     "evals_per_s": dart_n / seconds})
+        if verbose:
+            print(f"dart   workers={workers} n={dart_n}: {dart_n / seconds:8.1f} evals/s ({seconds:.1f} s)", flush=True)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024])
+    parser.add_argument("--backend", nargs="+", default=["torch", "dart"], choices=["torch", "dart"])
+    parser.add_argument("--dart-n", type=int, default=64)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    benchmark(args.batch_sizes, args.backend, args.dart_n, args.workers, args.device, args.threads)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,145 @@
+"""Both backends: dynamics port, standing still, gaits, and the cross-check floor.
+
+The torch simulations are batched into one module-level run (each run costs a fixed
+150-step loop), as are the DART ones.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tasks.hexapod.crosscheck import compare, controllers
+from tasks.hexapod.gaits import hand_made
+from tasks.hexapod.torch_sim import TorchHexapodSimulator
+from tasks.hexapod import HexapodTask
+
+N_CHECK = 40    # hand-made gaits + random controllers for the correlation floor
+
+
+@pytest.fixture(scope="module")
+def params():
+    return controllers(N_CHECK, seed=1)
+
+
+@pytest.fixture(scope="module")
+def torch_poses(params):
+    return TorchHexapodSimulator().run(torch.tensor(params[0], dtype=torch.float32)).double().numpy()
+
+
+@pytest.fixture(scope="module")
+def dart_poses(params):
+    pytest.importorskip("dartpy")
+    from tasks.hexapod.dart_sim import DartSimulator
+    return DartSimulator().run(params[0])
+
+
+def _row(params, name):
+    return params[1].index(name)
+
+
+def test_torch_standing_still(params, torch_poses):
+    x, y, z, yaw = torch_poses[_row(params, "standing"), :4]
+    assert abs(x) < 1e-3 and abs(y) < 1e-3 and abs(yaw) < 1e-3
+    assert z == pytest.approx(0.129, abs=0.003)      # sunk by DART's slow penetration recovery
+
+
+def test_dart_standing_still(params, dart_poses):
+    x, y, z, yaw = dart_poses[_row(params, "standing"), :4]
+    assert abs(x) < 1e-3 and abs(y) < 1e-3 and abs(yaw) < 1e-3
+    assert z == pytest.approx(0.129, abs=0.003)
+
+
+@pytest.mark.parametrize("name,column,sign", [("tripod_forward", 0, 1), ("tripod_backward", 0, -1),
+                                              ("tripod_left", 3, 1), ("tripod_right", 3, -1)])
+def test_gaits_move_the_same_way_in_both(params, torch_poses, dart_poses, name, column, sign):
+    i = _row(params, name)
+    threshold = 0.3 if column == 0 else 1.0
+    assert sign * dart_poses[i, column] > threshold
+    assert sign * torch_poses[i, column] > threshold
+    # Straight gaits stay roughly straight, turning ones roughly in place.
+    other = 1 if column == 0 else 0
+    assert abs(torch_poses[i, other]) < 0.15 and abs(dart_poses[i, other]) < 0.15
+
+
+def test_correlation_floor(torch_poses, dart_poses):
+    stats = compare(dart_poses, torch_poses)
+    assert stats["pearson_x"] >= 0.8, stats
+    assert stats["pearson_y"] >= 0.8, stats
+    assert stats["validity_agreement"] == 1.0
+
+
+def test_dynamics_match_dart_mass_matrix_and_forces():
+    pytest.importorskip("dartpy")
+    from tasks.hexapod.dart_sim import DartSimulator
+    sim, ds = TorchHexapodSimulator(), DartSimulator()
+    rng = np.random.default_rng(0)
+    pos = np.zeros(24)
+    pos[:3], pos[3:6], pos[6:] = rng.uniform(-0.5, 0.5, 3), [0.1, -0.2, 0.15], rng.uniform(-0.8, 0.8, 18)
+    vel = rng.uniform(-2, 2, 24)
+    ds.robot.setPositions(pos)
+    ds.robot.setVelocities(vel)
+    frame = ds.robot.getBodyNode(0).getWorldTransform().matrix()
+    t = lambda x: torch.tensor(np.array(x))[None]   # noqa: E731
+    dyn = sim.dynamics(t(frame[:3, :3]), t(frame[:3, 3]), t(pos[6:]), t(vel))
+    np.testing.assert_allclose(dyn.mass_matrix()[0].numpy(), ds.robot.getMassMatrix(), atol=1e-12)
+    np.testing.assert_allclose(dyn.forces()[0].numpy(), -ds.robot.getCoriolisAndGravityForces(), atol=1e-10)
+    jc = dyn.contact_jacobian()[0].numpy()
+    for leg in range(6):
+        body = ds.robot.getBodyNode(f"leg_{leg}_3")
+        world = body.getWorldTransform().matrix()
+        bottom = world[:3, :3] @ np.array([0.039, 0.0, -0.11095]) + world[:3, 3] - [0, 0, 0.025]
+        local = np.linalg.inv(world) @ np.r_[bottom, 1.0]
+        np.testing.assert_allclose(jc[leg] @ vel, body.getLinearVelocity(local[:3]), atol=1e-12)
+
+
+def test_first_steps_in_the_air_match_dart_exactly():
+    """Before the feet touch down (2 steps), the torch step is DART's step to round-off,
+    including the servo rows replaced by velocity-limit rows."""
+    pytest.importorskip("dartpy")
+    from tasks.hexapod.controller import joint_target_table
+    from tasks.hexapod.dart_sim import DartSimulator
+    p = np.round(np.random.default_rng(3).random((1, 36)), 3)
+    table = joint_target_table(torch.tensor(p))
+    ds = DartSimulator()
+    for _ in range(2):
+        t = ds.world.getTime()
+        target = table[0, int(math.floor(100 * t)) % 100].numpy()
+        q = ds.robot.getPositions()[6:]
+        command = np.zeros(24)
+        command[6:] = np.clip((target - q) / (math.pi * 0.02), -5, 5)
+        ds.robot.setCommands(command)
+        ds.world.step()
+    sim = TorchHexapodSimulator()
+    _, (rot, pos, q, v) = sim.simulate(table, steps=2)
+    np.testing.assert_allclose(v[0].numpy(), ds.robot.getVelocities(), atol=1e-6)
+    np.testing.assert_allclose(q[0].numpy(), ds.robot.getPositions()[6:], atol=1e-8)
+
+
+def test_task_evaluates_both_backends_and_invalid_rows():
+    pytest.importorskip("dartpy")
+    g = torch.tensor(np.stack([hand_made()["standing"], hand_made()["tripod_forward"]]), dtype=torch.float32)
+    g = torch.cat([g, torch.full((1, 36), float("nan"))])
+    for backend in ("torch", "dart"):
+        task = HexapodTask(backend=backend, workers=0)
+        ev = task.evaluate(task.phenotype(g))
+        assert ev.fitness.shape == (3,) and ev.descriptors.shape == (3, 2) and ev.valid.dtype == torch.bool
+        assert ev.fitness.dtype == torch.float32
+        assert ev.valid.tolist() == [True, True, False]
+        # (a robot that stays at the origin has an ill-defined arc: any fitness in range)
+        assert bool(((ev.fitness[:2] >= -math.pi) & (ev.fitness[:2] <= 0)).all())
+        assert float(ev.fitness[1]) > -0.5                           # tripod: heading ~ arc
+        assert float(ev.descriptors[1, 0]) > 0.8                     # walked > 0.3 m forward
+        task.close()
+
+
+def test_dart_pool_matches_single_process():
+    pytest.importorskip("dartpy")
+    from tasks.hexapod.dart_sim import DartPool, DartSimulator
+    p = np.round(np.random.default_rng(7).random((4, 36)), 3)
+    pool = DartPool(workers=2)
+    try:
+        np.testing.assert_allclose(pool.run(p), DartSimulator().run(p), atol=1e-12)
+    finally:
+        pool.close()
