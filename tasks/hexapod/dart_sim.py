@@ -169,7 +169,7 @@ class DartPool:
     """
 
     def __init__(self, workers: int | None = None, **sim_kwargs):
-        self.workers = os.cpu_count() or 1 if workers is None else int(workers)
+        self.workers = (os.cpu_count() or 1) if workers is None else int(workers)
         self.sim_kwargs = sim_kwargs
         self._pool = None
         self._local = None
