@@ -15,7 +15,7 @@ from tasks.hexapod.gaits import hand_made
 from tasks.hexapod.torch_sim import TorchHexapodSimulator
 from tasks.hexapod import HexapodTask
 
-N_CHECK = 40    # hand-made gaits + random controllers for the correlation floor
+N_CHECK = 100   # hand-made gaits + random controllers for the correlation floor
 
 
 @pytest.fixture(scope="module")

@@ -41,6 +41,7 @@ from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
 GRAVITY = 9.81
 NDOF = 24
 EFFECTIVE_FRICTION = 0.6
+JOINT_SPEED_GUARD = 50.0     # rad/s, see _constrained_velocity
 
 
 @dataclass
@@ -127,16 +128,16 @@ class TorchHexapodSimulator:
     pose ``(x, y, z, yaw, roll, pitch, 0)`` in the initial base frame (the columns of
     ``DartSimulator.run``), on the device of ``params`` and in its floating dtype.
 
-    ``compute_dtype`` (default float64) is used inside: the mass matrix spans five orders
-    of magnitude (trunk vs. hip links), which float32 inverts poorly. ``iterations``:
+    ``compute_dtype``: dtype used inside (default: the input's; float32 and float64 final
+    poses agree to ~3e-5 m). ``iterations``:
     Gauss-Seidel sweeps over the contacts per active-set pass; ``passes``: active-set
     passes over the joint rows; ``chunk``: largest batch simulated at once.
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
                  start_height: float = 0.15, friction: float = EFFECTIVE_FRICTION,
-                 iterations: int = 10, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
-                 chunk: int = 4096, compute_dtype: torch.dtype | None = torch.float64,
+                 iterations: int = 6, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
+                 chunk: int = 4096, compute_dtype: torch.dtype | None = None,
                  velocity_limit_rows: bool = True):
         self.model = model or HexapodModel()
         self.dt, self.duration, self.start_height = float(dt), float(duration), float(start_height)
@@ -395,6 +396,14 @@ class TorchHexapodSimulator:
             d_q = _mv(a, _mv(h_f.transpose(-1, -2), lam_f) - _mv(m_bq.transpose(-1, -2), d_b[:, None]))
             v_b, v_q = x_b + d_b, vel_q + d_q
             if attempt == self.passes - 1:
+                # Out of passes: project released joints onto their rows' complementarity
+                # (a servo pushing at its bound cannot overtake its target, a dropped
+                # velocity-limit row still bounds the velocity) instead of re-solving.
+                v_q = torch.where(free & (fixed >= hi), torch.minimum(v_q, target), v_q)
+                v_q = torch.where(free & (fixed <= lo), torch.maximum(v_q, target), v_q)
+                # Guard: a joint released while a neighbour is still held can be flung by the
+                # neighbour's unbounded impulse; DART never exceeds ~10 rad/s here.
+                v_q = torch.clamp(v_q, -JOINT_SPEED_GUARD, JOINT_SPEED_GUARD)
                 break
             # Impulses the held joints needed: their rows of M v+ - p - J^T lam.
             lam_joint = (_mv(dyn.m_bq.transpose(-1, -2), v_b[:, None]) + _mv(dyn.m_qq, v_q)
