@@ -359,64 +359,87 @@ class TorchHexapodSimulator:
 
     def _constrained_velocity(self, dyn: Dynamics, v_free, active, target_n, target, lo, hi, lam):
         """Velocity after the step's constraints (see module doc): ``(B, 24)`` and the
-        contact impulses ``(18, B)`` (warm start of the next step)."""
+        contact impulses ``(18, B)`` (warm start of the next step). The first pass (all
+        joints held) runs on the whole batch; the later ones only on the controllers whose
+        active set changed."""
         batch, dtype, dev = v_free.shape[0], v_free.dtype, v_free.device
         target = target.reshape(batch, NUM_LEGS, 3)
         lo, hi = lo.reshape(batch, NUM_LEGS, 3), hi.reshape(batch, NUM_LEGS, 3)
         # Momentum of the unconstrained velocity, by blocks.
         vb, vq = v_free[:, :6], v_free[:, 6:].reshape(batch, NUM_LEGS, 3)
         p_b = _mv(dyn.m_bb, vb) + _mv(dyn.m_bq, vq).sum(1)
-        p_q = _mv(dyn.m_bq.transpose(-1, -2), vb[:, None]) + _mv(dyn.m_qq, vq)
+        p_q = _mv(_tr(dyn.m_bq), vb[:, None]) + _mv(dyn.m_qq, vq)
         held = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=dev)
         fixed = torch.zeros(batch, NUM_LEGS, 3, dtype=dtype, device=dev)  # impulses of released joints
-        g, h = dyn.jc_base, dyn.jc_leg
-        for attempt in range(self.passes):
-            free = ~held
-            hm = held.to(dtype)
-            q_held = target * hm
-            # Right-hand side with held joints moved over: y = p + fixed - M_{f,h} target_h.
-            y_b = p_b - _mv(dyn.m_bq, q_held).sum(1)
-            y_q = p_q + fixed - _mv(dyn.m_qq, q_held)
-            factors = self._factor(dyn, free)
-            a, m_bq, s_inv = factors
-            x_b, x_q = self._solve_factored(factors, y_b, y_q)
-            # Delassus operator of the contacts with the held joints: W = K S^-1 K^T + local.
-            h_f = h * free.to(dtype)[:, :, None, :]
-            kmat = g - (h_f @ a) @ _tr(m_bq)                                # (B, 6, 3, 6)
-            k18 = kmat.reshape(batch, 18, 6)
-            local = (h_f @ a) @ _tr(h_f)                                     # (B, 6, 3, 3)
-            w = (k18 @ s_inv) @ _tr(k18) + torch.einsum(
-                "blij,lm->blimj", local, torch.eye(NUM_LEGS, dtype=dtype, device=dev)).reshape(batch, 18, 18)
-            vel_q = x_q + q_held
-            u = (_mv(g, x_b[:, None]) + _mv(h, vel_q)).reshape(batch, 18)
-            lam = self._solve_contacts(w, u, target_n, active, lam, self.iterations)
-            lam_f = lam.t().reshape(batch, NUM_LEGS, 3)
-            # Velocity change from the contact impulses.
-            d_b = _mv(s_inv, _mv(kmat.transpose(-1, -2), lam_f).sum(1))
-            d_q = _mv(a, _mv(h_f.transpose(-1, -2), lam_f) - _mv(m_bq.transpose(-1, -2), d_b[:, None]))
-            v_b, v_q = x_b + d_b, vel_q + d_q
-            if attempt == self.passes - 1:
-                # Out of passes: project released joints onto their rows' complementarity
-                # (a servo pushing at its bound cannot overtake its target, a dropped
-                # velocity-limit row still bounds the velocity) instead of re-solving.
-                v_q = torch.where(free & (fixed >= hi), torch.minimum(v_q, target), v_q)
-                v_q = torch.where(free & (fixed <= lo), torch.maximum(v_q, target), v_q)
-                # Guard: a joint released while a neighbour is still held can be flung by the
-                # neighbour's unbounded impulse; DART never exceeds ~10 rad/s here.
-                v_q = torch.clamp(v_q, -JOINT_SPEED_GUARD, JOINT_SPEED_GUARD)
-                break
-            # Impulses the held joints needed: their rows of M v+ - p - J^T lam.
-            lam_joint = (_mv(dyn.m_bq.transpose(-1, -2), v_b[:, None]) + _mv(dyn.m_qq, v_q)
-                         - p_q - _mv(h.transpose(-1, -2), lam_f))
-            over = held & (lam_joint > hi)
-            under = held & (lam_joint < lo)
-            rehold = free & (((fixed >= hi) & (v_q > target + 1e-9)) | ((fixed <= lo) & (v_q < target - 1e-9)))
-            if not bool((over | under | rehold).any()):
-                break
-            fixed = torch.where(over, hi, torch.where(under, lo, fixed))
-            fixed = torch.where(torch.isinf(fixed) | rehold, 0.0, fixed)
-            held = (held & ~(over | under)) | rehold
+        v_b, v_q, lam, held, fixed, changed = self._pass(dyn, p_b, p_q, target, lo, hi, held, fixed,
+                                                         active, target_n, lam, last=self.passes == 1)
+        if self.passes > 1:
+            rows = torch.nonzero(changed)[:, 0]
+            if rows.numel():
+                sub = Dynamics(*(getattr(dyn, f)[rows] for f in Dynamics.__dataclass_fields__))
+                args = [x[rows] for x in (p_b, p_q, target, lo, hi, held, fixed)]
+                s_lam = lam[:, rows]
+                s_active, s_target_n = active[rows], target_n[rows]
+                for attempt in range(1, self.passes):
+                    last = attempt == self.passes - 1
+                    s_vb, s_vq, s_lam, args[5], args[6], again = self._pass(
+                        sub, *args, s_active, s_target_n, s_lam, last=last)
+                    if not bool(again.any()):
+                        break
+                v_b = v_b.index_copy(0, rows, s_vb)
+                v_q = v_q.index_copy(0, rows, s_vq)
+                lam = lam.index_copy(1, rows, s_lam)
         return torch.cat([v_b, v_q.reshape(batch, 18)], 1), lam
+
+    def _pass(self, dyn: Dynamics, p_b, p_q, target, lo, hi, held, fixed, active, target_n, lam, last):
+        """One active-set pass: joints in ``held`` at their target velocity, released ones
+        pushed by their ``fixed`` impulse, contacts by Gauss-Seidel. Returns the base and
+        joint velocities, contact impulses, the next ``held``/``fixed`` and which
+        controllers changed their active set ``(B,)``."""
+        batch, dtype, dev = p_b.shape[0], p_b.dtype, p_b.device
+        g, h = dyn.jc_base, dyn.jc_leg
+        free = ~held
+        q_held = target * held.to(dtype)
+        # Right-hand side with held joints moved over: y = p + fixed - M_{f,h} target_h.
+        y_b = p_b - _mv(dyn.m_bq, q_held).sum(1)
+        y_q = p_q + fixed - _mv(dyn.m_qq, q_held)
+        factors = self._factor(dyn, free)
+        a, m_bq, s_inv = factors
+        x_b, x_q = self._solve_factored(factors, y_b, y_q)
+        # Delassus operator of the contacts with the held joints: W = K S^-1 K^T + local.
+        h_f = h * free.to(dtype)[:, :, None, :]
+        kmat = g - (h_f @ a) @ _tr(m_bq)                                # (B, 6, 3, 6)
+        k18 = kmat.reshape(batch, 18, 6)
+        local = (h_f @ a) @ _tr(h_f)                                     # (B, 6, 3, 3)
+        w = (k18 @ s_inv) @ _tr(k18) + torch.einsum(
+            "blij,lm->blimj", local, torch.eye(NUM_LEGS, dtype=dtype, device=dev)).reshape(batch, 18, 18)
+        vel_q = x_q + q_held
+        u = (_mv(g, x_b[:, None]) + _mv(h, vel_q)).reshape(batch, 18)
+        lam = self._solve_contacts(w, u, target_n, active, lam, self.iterations)
+        lam_f = lam.t().reshape(batch, NUM_LEGS, 3)
+        # Velocity change from the contact impulses.
+        d_b = _mv(s_inv, _mv(_tr(kmat), lam_f).sum(1))
+        d_q = _mv(a, _mv(_tr(h_f), lam_f) - _mv(_tr(m_bq), d_b[:, None]))
+        v_b, v_q = x_b + d_b, vel_q + d_q
+        if last:
+            # Out of passes: project released joints onto their rows' complementarity
+            # (a servo pushing at its bound cannot overtake its target, a dropped
+            # velocity-limit row still bounds the velocity) instead of re-solving.
+            v_q = torch.where(free & (fixed >= hi), torch.minimum(v_q, target), v_q)
+            v_q = torch.where(free & (fixed <= lo), torch.maximum(v_q, target), v_q)
+            # Guard: a joint released while a neighbour is still held can be flung by the
+            # neighbour's unbounded impulse; DART never exceeds ~10 rad/s here.
+            v_q = torch.clamp(v_q, -JOINT_SPEED_GUARD, JOINT_SPEED_GUARD)
+            return v_b, v_q, lam, held, fixed, torch.zeros(batch, dtype=torch.bool, device=dev)
+        # Impulses the held joints needed: their rows of M v+ - p - J^T lam.
+        lam_joint = _mv(_tr(dyn.m_bq), v_b[:, None]) + _mv(dyn.m_qq, v_q) - p_q - _mv(_tr(h), lam_f)
+        over = held & (lam_joint > hi)
+        under = held & (lam_joint < lo)
+        rehold = free & (((fixed >= hi) & (v_q > target + 1e-9)) | ((fixed <= lo) & (v_q < target - 1e-9)))
+        fixed = torch.where(over, hi, torch.where(under, lo, fixed))
+        fixed = torch.where(torch.isinf(fixed) | rehold, torch.zeros_like(fixed), fixed)
+        held = (held & ~(over | under)) | rehold
+        return v_b, v_q, lam, held, fixed, (over | under | rehold).any(2).any(1)
 
     def _solve_contacts(self, w, u, target_n, active, lam, iterations):
         """Projected Gauss-Seidel on ``v = u + W lam`` over the 18 contact rows (foot, x/y/
