@@ -111,6 +111,7 @@ class DartSimulator:
             t = self.world.getTime()
             target = targets[int(math.floor(100 * t)) % 100]
             q = self.robot.getPositions()[6:]
+            # controller.servo_velocity, in numpy
             command[6:] = np.clip((target - q) / (math.pi * dt), -vmax, vmax)
             self.robot.setCommands(command)
             self.world.step()

@@ -12,7 +12,7 @@ the hip link of leg 2 has its centre of mass rotated by 90 degrees about the leg
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

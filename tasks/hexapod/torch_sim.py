@@ -23,8 +23,8 @@ impulse and re-held if their velocity then passes the target) around a projected
 Gauss-Seidel solve of the contacts on the Delassus operator of the robot with the held
 joints. It does not reproduce DART's Dantzig pivoting (nor Bullet's cached multi-point
 contacts), so individual trajectories drift apart; the friction coefficient is therefore
-an effective one (default 0.6, calibrated against DART in the cross-check, see
-docs/hexapod.md) rather than DART's 1.0.
+an effective one (default 0.6, calibrated against DART on random controllers other than
+the cross-check's, see docs/hexapod.md) rather than DART's 1.0.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from tasks.hexapod.controller import check_params, control_schedule, joint_target_table
+from tasks.hexapod.controller import check_params, control_schedule, joint_target_table, servo_velocity
 from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
 
 GRAVITY = 9.81
@@ -318,7 +318,7 @@ class TorchHexapodSimulator:
         m, dt = self.model, self.dt
         vmax, effort = m.velocity_limit, m.effort_limit
         batch = q.shape[0]
-        cmd = torch.clamp((targets - q) / (math.pi * dt), -vmax, vmax)
+        cmd = servo_velocity(targets, q, dt, vmax)
         dyn = self.dynamics(rot, pos, q, v)
         # Unconstrained step v' = v + dt M^-1 (g - C v).
         all_free = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=q.device)
