@@ -87,16 +87,10 @@ class Dynamics:
         return jc
 
 
-# Products of small matrices, as broadcast multiply-and-sum: on CPU these beat batched
-# matmul by a wide margin for 3 x 3 .. 24 x 24 blocks over large batches.
 def _mv(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """``(..., n, m) x (..., m) -> (..., n)``."""
+    """``(..., n, m) x (..., m) -> (..., n)`` as multiply-and-sum over the last axis (faster
+    than a batched matmul for these tiny blocks on CPU)."""
     return (a * x[..., None, :]).sum(-1)
-
-
-def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``(..., n, k) x (..., k, m) -> (..., n, m)``."""
-    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
 
 
 def _tr(a: torch.Tensor) -> torch.Tensor:
@@ -120,7 +114,7 @@ def _rodrigues(w: torch.Tensor) -> torch.Tensor:
     a = torch.where(small, 1.0 - theta ** 2 / 6, torch.sin(t) / t)
     b = torch.where(small, 0.5 - theta ** 2 / 24, (1.0 - torch.cos(t)) / t ** 2)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
-    return eye + a * k + b * _mm(k, k)
+    return eye + a * k + b * (k @ k)
 
 
 class TorchHexapodSimulator:
@@ -195,7 +189,7 @@ class TorchHexapodSimulator:
         p2, p3 = ql[..., 1], ql[..., 1] - ql[..., 2]
         rl = torch.stack([leg_rot(ones, zeros), leg_rot(torch.cos(p2), torch.sin(p2)),
                           leg_rot(torch.cos(p3), torch.sin(p3))], 2)     # (B, 6, 3, 3, 3) base
-        rl = _mm(rot[:, None, None], rl)                                  # world
+        rl = rot[:, None, None] @ rl                                      # world
         hip = torch.cat([c["hip_xy"].expand(batch, NUM_LEGS, 2), zeros[..., None]], -1)
         o1 = pos[:, None] + _mv(rot[:, None], hip)
         o2 = o1 + m.hip_length * rl[:, :, 0, :, 0]
@@ -208,7 +202,7 @@ class TorchHexapodSimulator:
         feet = o3 + fx * rl[:, :, 2, :, 0] + fz * rl[:, :, 2, :, 2]
         bottom = feet.clone()
         bottom[..., 2] -= m.foot_radius
-        inert = _mm(_mm(rl, c["inertias"][None]), _tr(rl))               # world, about CoMs
+        inert = rl @ c["inertias"][None] @ _tr(rl)                       # world, about CoMs
         masses = c["masses"]
         # Velocities and velocity-product accelerations down each leg.
         wj = axes * qd[..., None]                                          # (B, 6, 3, 3)
@@ -237,10 +231,9 @@ class TorchHexapodSimulator:
         ax = axes[:, :, None].expand_as(lever)
         wv = ax * lower[..., None]                                           # angular, per (i, j)
         vv = cross(ax, lever) * lower[..., None]                             # linear, per (i, j)
-        iw = (inert[:, :, :, None] * wv[..., None, :]).sum(-1)               # I_i a_j
+        iw = _tr(inert @ _tr(wv))                                            # I_i a_j, (B, 6, i, j, 3)
         mi = masses[None, :, :, None, None]
-        m_qq = ((wv[:, :, :, :, None] * iw[:, :, :, None]).sum((-1, 2))
-                + (mi[..., None] * vv[:, :, :, :, None] * vv[:, :, :, None]).sum((-1, 2)))   # (B, 6, 3, 3)
+        m_qq = (wv @ _tr(iw) + mi * (vv @ _tr(vv))).sum(2)                   # (B, 6, 3, 3)
         dc = coms - pos[:, None, None]                                       # (B, 6, i, 3)
         mom_lin = (mi * vv).sum(2)                                           # (B, 6, j, 3)
         mom_ang = (iw + mi * cross(dc[:, :, :, None].expand_as(vv), vv)).sum(2)
@@ -263,7 +256,7 @@ class TorchHexapodSimulator:
         g_q = ((wv * force_w[:, :, :, None]).sum(-1) + (vv * force_v[:, :, :, None]).sum(-1)).sum(2)
         g_b = torch.cat([(force_w + cross(dc, force_v)).sum((1, 2)), force_v.sum((1, 2))], -1)
         # Trunk (CoM at the base origin).
-        i_t = _mm(_mm(rot, c["trunk_inertia"][None]), _tr(rot))
+        i_t = rot @ c["trunk_inertia"][None] @ _tr(rot)
         mt = m.trunk.mass
         m_bb[:, :3, :3] += i_t
         m_bb[:, 3:6, 3:6] += mt * eye
@@ -334,7 +327,7 @@ class TorchHexapodSimulator:
         target_n = torch.clamp(self.erp * depth / dt, max=self.max_erv)
         v, lam = self._constrained_velocity(dyn, v_free, depth > 0, target_n, target, lo, hi, lam)
         pos = pos + v[:, 3:6] * dt
-        rot = _mm(_rodrigues(v[:, :3] * dt), rot)
+        rot = _rodrigues(v[:, :3] * dt) @ rot
         q = q + dt * v[:, 6:]
         return rot, pos, q, v, lam
 
