@@ -365,7 +365,8 @@ class TorchHexapodSimulator:
         held = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=dev)
         fixed = torch.zeros(batch, NUM_LEGS, 3, dtype=dtype, device=dev)  # impulses of released joints
         v_b, v_q, lam, held, fixed, changed = self._pass(dyn, p_b, p_q, target, lo, hi, held, fixed,
-                                                         active, target_n, lam, last=self.passes == 1)
+                                                         active, target_n, lam, last=self.passes == 1,
+                                                         first=True)
         if self.passes > 1:
             rows = torch.nonzero(changed)[:, 0]
             if rows.numel():
@@ -384,7 +385,8 @@ class TorchHexapodSimulator:
                 lam = lam.index_copy(1, rows, s_lam)
         return torch.cat([v_b, v_q.reshape(batch, 18)], 1), lam
 
-    def _pass(self, dyn: Dynamics, p_b, p_q, target, lo, hi, held, fixed, active, target_n, lam, last):
+    def _pass(self, dyn: Dynamics, p_b, p_q, target, lo, hi, held, fixed, active, target_n, lam, last,
+              first=False):
         """One active-set pass: joints in ``held`` at their target velocity, released ones
         pushed by their ``fixed`` impulse, contacts by Gauss-Seidel. Returns the base and
         joint velocities, contact impulses, the next ``held``/``fixed`` and which
@@ -396,23 +398,32 @@ class TorchHexapodSimulator:
         # Right-hand side with held joints moved over: y = p + fixed - M_{f,h} target_h.
         y_b = p_b - _mv(dyn.m_bq, q_held).sum(1)
         y_q = p_q + fixed - _mv(dyn.m_qq, q_held)
-        factors = self._factor(dyn, free)
-        a, m_bq, s_inv = factors
-        x_b, x_q = self._solve_factored(factors, y_b, y_q)
-        # Delassus operator of the contacts with the held joints: W = K S^-1 K^T + local.
-        h_f = h * free.to(dtype)[:, :, None, :]
-        kmat = g - (h_f @ a) @ _tr(m_bq)                                # (B, 6, 3, 6)
-        k18 = kmat.reshape(batch, 18, 6)
-        local = (h_f @ a) @ _tr(h_f)                                     # (B, 6, 3, 3)
-        w = (k18 @ s_inv) @ _tr(k18) + torch.einsum(
-            "blij,lm->blimj", local, torch.eye(NUM_LEGS, dtype=dtype, device=dev)).reshape(batch, 18, 18)
+        if first:
+            # All joints held: the robot moves as one rigid body (6 x 6 composite inertia).
+            s_inv = torch.linalg.inv(dyn.m_bb)
+            a = m_bq = h_f = None
+            x_b, x_q = _mv(s_inv, y_b), torch.zeros_like(y_q)
+            kmat = g
+            w = (kmat.reshape(batch, 18, 6) @ s_inv) @ _tr(kmat.reshape(batch, 18, 6))
+        else:
+            factors = self._factor(dyn, free)
+            a, m_bq, s_inv = factors
+            x_b, x_q = self._solve_factored(factors, y_b, y_q)
+            # Delassus operator of the contacts with the held joints: W = K S^-1 K^T + local.
+            h_f = h * free.to(dtype)[:, :, None, :]
+            kmat = g - (h_f @ a) @ _tr(m_bq)                            # (B, 6, 3, 6)
+            k18 = kmat.reshape(batch, 18, 6)
+            local = (h_f @ a) @ _tr(h_f)                                 # (B, 6, 3, 3)
+            w = (k18 @ s_inv) @ _tr(k18) + torch.einsum(
+                "blij,lm->blimj", local, torch.eye(NUM_LEGS, dtype=dtype, device=dev)).reshape(batch, 18, 18)
         vel_q = x_q + q_held
         u = (_mv(g, x_b[:, None]) + _mv(h, vel_q)).reshape(batch, 18)
         lam = self._solve_contacts(w, u, target_n, active, lam, self.iterations)
         lam_f = lam.t().reshape(batch, NUM_LEGS, 3)
         # Velocity change from the contact impulses.
         d_b = _mv(s_inv, _mv(_tr(kmat), lam_f).sum(1))
-        d_q = _mv(a, _mv(_tr(h_f), lam_f) - _mv(_tr(m_bq), d_b[:, None]))
+        d_q = (torch.zeros_like(x_q) if first
+               else _mv(a, _mv(_tr(h_f), lam_f) - _mv(_tr(m_bq), d_b[:, None])))
         v_b, v_q = x_b + d_b, vel_q + d_q
         if last:
             # Out of passes: project released joints onto their rows' complementarity
