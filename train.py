@@ -186,7 +186,12 @@ def run_experiment(experiment: Experiment, quiet: bool) -> int:
     print(f"{config['algo']} on {config['task']['name']}: {config['evals']:,} evaluations x "
           f"{config['replications']} replication(s) on {config['device']}, seed {config['seed']}; "
           f"output in {experiment.logdir}", file=sys.stderr)
-    summary = experiment.run(progress=not quiet)
+    try:
+        summary = experiment.run(progress=not quiet)
+    finally:
+        close = getattr(experiment.task, "close", None)  # e.g. the DART hexapod's worker pool
+        if close is not None:
+            close()
     print(describe_summary(summary), file=sys.stderr)
     if summary["status"] == "interrupted":
         print(f"interrupted: resume with  python train.py --resume {experiment.logdir}", file=sys.stderr)
