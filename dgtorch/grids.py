@@ -149,9 +149,9 @@ class PolarGrid:
         valid = r <= self.radius  # False for NaN
         ring = torch.where(valid, ring, torch.zeros_like(ring)).long()
         sectors_table, offsets_table = self._tables(dev)
-        sectors = sectors_table[ring]
+        sectors = sectors_table.index_select(0, ring)
         sector = _round_half_up(t * sectors.to(t.dtype) / (2 * math.pi)).long() % sectors
-        cells = offsets_table[ring] + sector
+        cells = offsets_table.index_select(0, ring) + sector
         return torch.where(valid, cells, torch.full_like(cells, INVALID_CELL))
 
     def centers(self, device=None, dtype=torch.float32) -> torch.Tensor:

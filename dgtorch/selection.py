@@ -163,7 +163,8 @@ class CellSelector:
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
         cells, valid = container.random_filled_cells(n, generator)
-        slots = self.in_cell(container.flat_fitness[cells], container.flat_counts[cells], generator)
+        slots = self.in_cell(container.flat_fitness.index_select(0, cells),
+                             container.flat_counts.index_select(0, cells), generator)
         genotypes = container.flat_genotypes(cells, slots)
         if container.device.type != "cpu" or not bool(valid.all()):
             genotypes = genotypes.masked_fill_(~valid[:, None], 0.0)

@@ -136,10 +136,10 @@ class CellContainer:
 
     def flat_genotypes(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         """Genotypes ``(N, G)`` at flat ``cells (N,)`` and ``slots (N,)``."""
-        return self._genotypes[cells * self.depth + slots]
+        return self._genotypes.index_select(0, cells * self.depth + slots)
 
     def flat_descriptors(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
-        return self._descriptors[cells * self.depth + slots]
+        return self._descriptors.index_select(0, cells * self.depth + slots)
 
     # -------------------------------------------------------------- sampling
     def sample(self, n: int, generator: torch.Generator | None = None):

@@ -54,12 +54,13 @@ class DeepGrid(CellContainer):
         cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
 
         order = torch.argsort(cells, stable=True)  # stable: arrival order inside a cell
-        sorted_cells = cells[order]
-        sorted_valid = valid[order]
+        # (index_select: several times faster than x[idx] for row gathers on CPU)
+        sorted_cells = cells.index_select(0, order)
+        sorted_valid = valid.index_select(0, order)
         first = first_of_runs(sorted_cells)
-        before = self._counts[sorted_cells]
+        before = self._counts.index_select(0, sorted_cells)
         slot = before + rank_in_runs(sorted_cells, first)
-        slot = torch.where(slot < depth, slot, random_slots[order])
+        slot = torch.where(slot < depth, slot, random_slots.index_select(0, order))
 
         # Latest arrival per (cell, slot) wins. Positions in sorted order grow with arrival
         # inside a cell, so the winner holds the largest position: a scatter-max on a
@@ -69,12 +70,13 @@ class DeepGrid(CellContainer):
         if self._writer.shape[0] < n * depth:
             self._writer = torch.full((n * depth,), -1, dtype=torch.long, device=self.device)
         self._writer.scatter_reduce_(0, key, position, reduce="amax")
-        survived = (self._writer[key] == position) & sorted_valid
+        survived = (self._writer.index_select(0, key) == position) & sorted_valid
         self._writer.index_fill_(0, key, -1)
 
         target = torch.where(survived, sorted_cells * depth + slot, self.scratch_slot)
-        self._write(target, genotypes[order], fitness[order], descriptors[order])
+        self._write(target, genotypes.index_select(0, order), fitness.index_select(0, order),
+                    descriptors.index_select(0, order))
         self._counts.index_add_(0, cells, valid.long())
-        self._counts.index_put_((cells,), self._counts[cells].clamp_(max=depth))  # scratch stays 0
+        self._counts.index_copy_(0, cells, self._counts.index_select(0, cells).clamp_(max=depth))  # scratch stays 0
         self._register_filled(sorted_cells, first & sorted_valid & (before == 0), grouped=True)
         return AddResult(inserted=valid, survived=unpermute(survived, order), rejected=~valid)

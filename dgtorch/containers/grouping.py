@@ -36,6 +36,4 @@ def last_of_runs(sorted_keys: torch.Tensor) -> torch.Tensor:
 
 def unpermute(values: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
     """Inverse of ``values = x[order]``: returns ``x`` (``order`` is a permutation)."""
-    out = torch.empty_like(values)
-    out[order] = values
-    return out
+    return torch.empty_like(values).index_copy_(0, order, values)

@@ -45,15 +45,15 @@ class MapElitesGrid(CellContainer):
         n = fitness.shape[0]
         key = torch.where(valid, fitness.to(self.dtype), float("-inf"))
         self._batch_best.scatter_reduce_(0, cells, key, reduce="amax")
-        best_in_batch = valid & (key == self._batch_best[cells])
+        best_in_batch = valid & (key == self._batch_best.index_select(0, cells))
         row = torch.arange(n, device=self.device)
         self._batch_first.scatter_reduce_(0, cells, torch.where(best_in_batch, row, n), reduce="amin")
-        first_best = best_in_batch & (self._batch_first[cells] == row)
-        self._batch_best[cells] = float("-inf")
-        self._batch_first[cells] = torch.iinfo(torch.long).max
+        first_best = best_in_batch & (self._batch_first.index_select(0, cells) == row)
+        self._batch_best.index_fill_(0, cells, float("-inf"))
+        self._batch_first.index_fill_(0, cells, torch.iinfo(torch.long).max)
 
-        empty = self._counts[cells] == 0
-        wins = first_best & (empty | (key > self._fitness[cells]))  # depth 1: slot id == cell id
+        empty = self._counts.index_select(0, cells) == 0
+        wins = first_best & (empty | (key > self._fitness.index_select(0, cells)))  # depth 1: slot == cell
         target = torch.where(wins, cells, self.scratch_slot)
         self._write(target, genotypes, fitness, descriptors)
         self._counts.scatter_reduce_(0, cells, wins.long(), reduce="amax")  # scratch stays 0
