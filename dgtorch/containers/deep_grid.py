@@ -53,7 +53,10 @@ class DeepGrid(CellContainer):
         random_slots = torch.randint(0, depth, (n,), generator=generator, device=self.device)
         cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
 
-        order = torch.argsort(cells, stable=True)  # stable: arrival order inside a cell
+        # Sort by cell, arrival order inside a cell: an unstable sort of the unique keys
+        # (cell, row) is that order, and about 2.5x faster than a stable sort of the cells.
+        position = torch.arange(n, device=self.device)
+        order = torch.argsort(cells * n + position)
         # (index_select: several times faster than x[idx] for row gathers on CPU)
         sorted_cells = cells.index_select(0, order)
         sorted_valid = valid.index_select(0, order)
@@ -65,7 +68,6 @@ class DeepGrid(CellContainer):
         # Latest arrival per (cell, slot) wins. Positions in sorted order grow with arrival
         # inside a cell, so the winner holds the largest position: a scatter-max on a
         # batch-local key (run number, slot) finds it without a second sort.
-        position = torch.arange(n, device=self.device)
         key = (first.cumsum(0) - 1).mul_(depth).add_(slot)
         if self._writer.shape[0] < n * depth:
             self._writer = torch.full((n * depth,), -1, dtype=torch.long, device=self.device)
