@@ -100,8 +100,6 @@ class Experiment:
         self.config = config
         self.task = task
         self.logdir = Path(logdir)
-        self.spec = variant_spec(config["algo"], depth=config["depth"],
-                                 mutation_rate=config["mutation_rate"], selector=config["selector"])
         self.loop = build_loop(
             config["algo"], task, replications=config["replications"], device=config["device"],
             seed=config["seed"], batch_size=config["batch_size"], init_size=config["init_size"],
@@ -150,7 +148,6 @@ class Experiment:
     def _restore(self, state: dict) -> None:
         try:
             self.loop.load_state_dict(state["loop"])
-            self.next_metric = [int(i) for i in state["next_metric"]]
             self.history = {int(k): v for k, v in state["history"].items()}
             self.logged_through = int(state["logged_through"])
             self.pending_images = {int(k): v for k, v in state["pending_images"].items()}
@@ -158,10 +155,8 @@ class Experiment:
             self.metric_seconds = float(state["metric_seconds"])
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"checkpoint does not match this run: {error}") from error
-        if len(self.next_metric) != self.config["replications"]:
-            raise CheckpointError("checkpoint has a different number of replications")
-        # The budget may have been raised, which changes the metric steps: restart each
-        # replication's schedule after the last step it recorded.
+        # Each replication's metric schedule restarts after the last step it recorded (the
+        # steps change if the budget was raised).
         for r in range(len(self.next_metric)):
             recorded = [s for s, entry in self.history.items()
                         if entry["values"]["evaluations"][r] is not None]
@@ -172,7 +167,6 @@ class Experiment:
         return {
             "config": self.config,
             "loop": self.loop.state_dict(),
-            "next_metric": list(self.next_metric),
             "history": dict(self.history),
             "logged_through": self.logged_through,
             "pending_images": dict(self.pending_images),
