@@ -17,11 +17,26 @@ def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
     mask = torch.rand(genotypes.shape, generator=generator, device=genotypes.device,
                       dtype=genotypes.dtype) < rate
     u = torch.rand(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
-    # Both branches at once: with a = 2u - 1, 2u = 1 - |a| below 0.5 and 2(1 - u) = 1 - |a|
-    # above, so delta = sign(a) * (1 - (1 - |a|)^(1/(eta+1))).
-    a = u.mul_(2.0).sub_(1.0)
-    delta = torch.copysign(torch.rsub(torch.rsub(a.abs(), 1.0).pow_(1.0 / (eta + 1.0)), 1.0), a)
-    return torch.clamp(genotypes + delta * mask, 0.0, 1.0)
+    if genotypes.numel() >= _COMPACT_FROM and genotypes.device.type == "cpu":
+        # Large CPU batches: the fractional power is the costly part, and only the genes
+        # that mutate need it (same values as computing it everywhere).
+        flat = torch.nonzero(mask.view(-1)).squeeze(1)
+        out = genotypes.clone().view(-1)
+        out.index_copy_(0, flat, torch.clamp(out.index_select(0, flat) + _delta(u.view(-1).index_select(0, flat), eta),
+                                             0.0, 1.0))
+        return out.view(genotypes.shape)
+    return torch.clamp(genotypes + _delta(u, eta) * mask, 0.0, 1.0)
+
+
+_COMPACT_FROM = 8192
+
+
+def _delta(u: torch.Tensor, eta: float) -> torch.Tensor:
+    """The polynomial perturbation of uniforms ``u`` (any shape), both branches at once:
+    with a = 2u - 1, 2u = 1 - |a| below 0.5 and 2(1 - u) = 1 - |a| above, so
+    delta = sign(a) * (1 - (1 - |a|)^(1/(eta+1)))."""
+    a = u * 2.0 - 1.0
+    return torch.copysign(torch.rsub(torch.rsub(a.abs(), 1.0).pow_(1.0 / (eta + 1.0)), 1.0), a)
 
 
 def gaussian_mutation(genotypes: torch.Tensor, sigma: float, rate: float = 1.0,

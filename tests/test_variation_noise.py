@@ -163,3 +163,19 @@ def test_evaluator_with_keys_uses_keyed_noise():
     b = evaluator(torch.zeros(8, 2), torch.Generator().manual_seed(1), keys=keys)
     assert torch.equal(a.fitness, b.fitness) and torch.equal(a.descriptors, b.descriptors)
     assert len(set(a.fitness.tolist())) == 8
+
+
+def test_polynomial_mutation_is_the_same_on_large_batches():
+    # Large CPU batches take a compacted path; it must give the very same genes.
+    import dgtorch.variation as variation
+
+    genotypes = torch.rand(3000, 6, generator=torch.Generator().manual_seed(7))
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    compact = polynomial_mutation(genotypes, 0.1, 10.0, g1)
+    threshold = variation._COMPACT_FROM
+    variation._COMPACT_FROM = 10 ** 9
+    try:
+        dense = polynomial_mutation(genotypes, 0.1, 10.0, g2)
+    finally:
+        variation._COMPACT_FROM = threshold
+    assert genotypes.numel() >= threshold and torch.equal(compact, dense)
