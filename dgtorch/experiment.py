@@ -21,7 +21,7 @@ import torch
 from dgtorch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from dgtorch.logging import Progress, TensorBoardLog, format_count, format_duration
 from dgtorch.metrics import corrected_container, corrected_metrics, estimate_cells, raw_metrics
-from dgtorch.plots import colourise, rasterise
+from dgtorch.plots import colourise, plot_containers, rasterise
 from dgtorch.variants import build_loop, variant_spec
 
 DEFAULTS = {
@@ -204,7 +204,17 @@ class Experiment:
         values["rejected"] = container.num_rejected
         values["evaluations"] = loop.evaluations
         values = {k: v.tolist() for k, v in values.items()}
-        images = self._images(estimates) if (0 in due and self.config["images"]) else None
+        panels = self._panels(estimates) if (0 in due and self.config["images"]) else None
+        images = None if panels is None else {
+            name: torch.from_numpy(colourise(rasterise(self.task.grid, v))) for name, v in panels.items()}
+        if panels is not None and values["evaluations"][0] >= self.config["evals"]:
+            # the paper's container figure, for replication 0 at the end of the run
+            figure = plot_containers(self.task.grid, panels, self.logdir / "containers.png",
+                                     title=f"{self.task.name} / {self.config['algo']}, replication 0, "
+                                           f"{values['evaluations'][0]:,} evaluations")
+            import matplotlib.pyplot as plt
+
+            plt.close(figure)
         for r in due:
             evals = values["evaluations"][r]
             while self.next_metric[r] < len(self.steps) and evals >= self.steps[self.next_metric[r]]:
@@ -218,14 +228,20 @@ class Experiment:
                 self.next_metric[r] += 1
         self.metric_seconds += time.perf_counter() - start
 
-    def _images(self, estimates) -> dict[str, torch.Tensor]:
-        container, grid = self.loop.container, self.task.grid
+    def _panels(self, estimates) -> dict[str, torch.Tensor]:
+        """Replication 0's container views ``(C,)`` each, as in the paper's container figures:
+        re-evaluated (each cell's N_repeat-sample quality, in place), corrected (cells moved to
+        their re-evaluated descriptor), best (best member's stored fitness), mean (depth > 1)."""
+        container = self.loop.container
         c = container.num_cells
-        panels = {"best": container.best_fitness().reshape(-1, c)[0],
-                  "corrected": corrected_container(container, estimates)[0]}
+        own = estimates.cells < c  # replication 0's cells
+        reevaluated = torch.full((c,), float("nan"), dtype=estimates.quality.dtype, device=estimates.quality.device)
+        reevaluated[estimates.cells[own]] = estimates.quality[own]
+        panels = {"reevaluated": reevaluated, "corrected": corrected_container(container, estimates)[0],
+                  "best": container.best_fitness().reshape(-1, c)[0]}
         if container.depth > 1:
             panels["mean"] = container.mean_fitness().reshape(-1, c)[0]
-        return {name: torch.from_numpy(colourise(rasterise(grid, values))) for name, values in panels.items()}
+        return panels
 
     def _write_complete(self, log: TensorBoardLog) -> None:
         """Write every metric point that all replications have reached, in order."""

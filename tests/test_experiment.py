@@ -59,7 +59,8 @@ def test_run_logs_every_metric_per_replication_and_median(tmp_path):
     median = [e.value for e in acc.Scalars("coverage/median")]
     reps = [[e.value for e in acc.Scalars(f"coverage/rep_0{r}")] for r in range(2)]
     assert median == pytest.approx([(a + b) / 2 for a, b in zip(*reps)])
-    assert {"container/best", "container/corrected", "container/mean"} <= set(tags["images"])
+    assert {"container/best", "container/corrected", "container/mean", "container/reevaluated"} <= set(tags["images"])
+    assert (tmp_path / "tb" / "containers.png").stat().st_size > 10_000  # the paper's container figure
     assert [e.step for e in acc.Images("container/best")] == [1000, 2000, 3000]
     assert "config/text_summary" in tags["tensors"]
     saved = json.loads((tmp_path / "tb" / "summary.json").read_text())
