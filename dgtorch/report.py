@@ -41,6 +41,10 @@ def final_values(run: dict, metric: str) -> np.ndarray:
     return np.array([v for v in run["points"][last][metric] if v is not None], dtype=float)
 
 
+def _number(value: float) -> str:
+    return f"{value:.0f}" if abs(value) >= 1000 else f"{value:.4g}"
+
+
 def summary_table(runs: list[dict], reference: str | None = "deep-grid") -> str:
     """Median [first quartile, third quartile] of the final metrics, and the rank-sum p-value
     of each variant against ``reference`` (scipy.stats.ranksums)."""
@@ -53,8 +57,8 @@ def summary_table(runs: list[dict], reference: str | None = "deep-grid") -> str:
         cells = []
         for metric in PAPER_METRICS:
             values = final_values(run, metric)
-            q1, med, q3 = np.percentile(values, [25, 50, 75])
-            text = f"{med:.4g} [{q1:.4g}, {q3:.4g}]"
+            q1, med, q3 = (_number(v) for v in np.percentile(values, [25, 50, 75]))
+            text = f"{med} [{q1}, {q3}]"
             if ref is not None and run is not ref and len(values) > 1:
                 p = ranksums(values, final_values(ref, metric)).pvalue
                 text += f" p={p:.2g}"
