@@ -268,3 +268,11 @@ def test_state_with_stale_values_in_empty_slots_is_refused():
     state["tensors"]["fitness"][1] = 5.0  # slot 1 of cell 0 is empty
     with pytest.raises(ValueError, match="empty slots NaN"):
         container.load_state_dict(state)
+
+
+def test_a_batch_on_another_device_is_refused():
+    container = DeepGrid(GRID, 2, genotype_dim=3)
+    meta = torch.device("meta")
+    with pytest.raises(ValueError, match="is on meta but the container is on cpu"):
+        container.add(torch.zeros(4, 3, device=meta), torch.zeros(4), torch.zeros(4, 2))
+    assert container.counts.sum() == 0

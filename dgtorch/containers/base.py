@@ -10,8 +10,8 @@ Every container stores, for ``R`` replications of ``C`` cells of depth ``D``:
 The public tensors are views of flat buffers that carry one extra "scratch" row at the
 end. Batched inserts write every row of a batch in one indexed store: rows that must not
 land (invalid, or overwritten later in the same batch) are aimed at the scratch row,
-which nothing ever reads. That keeps inserts free of data-dependent shapes, so they never
-synchronise a GPU and always cost the same.
+which nothing ever reads. That keeps inserts free of data-dependent shapes: they cost the
+same whatever the batch holds, and need no round trip to a GPU to size their outputs.
 """
 
 from __future__ import annotations
