@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from dgtorch.containers.base import AddResult, CellContainer
-from dgtorch.containers.grouping import first_of_runs, rank_in_runs, unpermute
+from dgtorch.containers.grouping import first_of_runs, rank_in_runs
 from dgtorch.selection import RouletteSelector
 
 
@@ -30,8 +30,8 @@ class DeepGrid(CellContainer):
         self.selector = RouletteSelector()
 
     def _extra_allocate(self, device) -> None:
-        # Batch-local "latest writer per slot" table, reset after each use (grown on demand).
-        self._writer = torch.full((1,), -1, dtype=torch.long, device=device)
+        # "Latest writer per slot" table, at -1 between calls (each add resets what it set).
+        self._writer = torch.full((self._fitness.shape[0],), -1, dtype=torch.int32, device=device)
 
     def add(self, genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
             replication: torch.Tensor | None = None,
@@ -52,33 +52,37 @@ class DeepGrid(CellContainer):
         n, depth = fitness.shape[0], self.depth
         random_slots = torch.randint(0, depth, (n,), generator=generator, device=self.device)
         cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
-
-        # Sort by cell, arrival order inside a cell: an unstable sort of the unique keys
-        # (cell, row) is that order, and about 2.5x faster than a stable sort of the cells.
         position = torch.arange(n, device=self.device)
-        order = torch.argsort(cells * n + position)
-        # (index_select: several times faster than x[idx] for row gathers on CPU)
-        sorted_cells = cells.index_select(0, order)
-        sorted_valid = valid.index_select(0, order)
-        first = first_of_runs(sorted_cells)
-        before = self._counts.index_select(0, sorted_cells)
-        slot = before + rank_in_runs(sorted_cells, first)
-        slot = torch.where(slot < depth, slot, random_slots.index_select(0, order))
+        before = self._counts.index_select(0, cells)
 
-        # Latest arrival per (cell, slot) wins. Positions in sorted order grow with arrival
-        # inside a cell, so the winner holds the largest position: a scatter-max on a
-        # batch-local key (run number, slot) finds it without a second sort.
-        key = (first.cumsum(0) - 1).mul_(depth).add_(slot)
-        if self._writer.shape[0] < n * depth:
-            self._writer = torch.full((n * depth,), -1, dtype=torch.long, device=self.device)
-        self._writer.scatter_reduce_(0, key, position, reduce="amax")
-        survived = (self._writer.index_select(0, key) == position) & sorted_valid
-        self._writer.index_fill_(0, key, -1)
+        # Rows whose cell still has free slots append in arrival order: only they need their
+        # rank among the batch's arrivals to their cell (once a run has filled its grid,
+        # few do). Sort them by (cell, arrival): an unstable sort of unique keys.
+        opening = torch.nonzero(valid & (before < depth)).squeeze(1)
+        slot = random_slots
+        new = None
+        if opening.numel():
+            o_cells = cells.index_select(0, opening)
+            order = torch.argsort(o_cells * n + opening)
+            rows, o_cells = opening.index_select(0, order), o_cells.index_select(0, order)
+            first = first_of_runs(o_cells)
+            o_before = before.index_select(0, rows)
+            o_slot = o_before + rank_in_runs(o_cells, first)
+            slot = random_slots.clone().index_copy_(
+                0, rows, torch.where(o_slot < depth, o_slot, random_slots.index_select(0, rows)))
+            new = (o_cells, first & (o_before == 0))  # first arrivals to empty cells
 
-        target = torch.where(survived, sorted_cells * depth + slot, self.scratch_slot)
-        self._write(target, genotypes.index_select(0, order), fitness.index_select(0, order),
-                    descriptors.index_select(0, order))
+        # Among arrivals aimed at one slot, the latest wins: a scatter-max of arrival
+        # positions on a slot-sized table finds it without sorting.
+        target = torch.where(valid, cells * depth + slot, self.scratch_slot)
+        stamp = position.to(torch.int32)
+        self._writer.scatter_reduce_(0, target, stamp, reduce="amax")
+        survived = (self._writer.index_select(0, target) == stamp) & valid
+        self._writer.index_fill_(0, target, -1)
+
+        self._write(torch.where(survived, target, self.scratch_slot), genotypes, fitness, descriptors)
         self._counts.index_add_(0, cells, valid.long())
         self._counts.index_copy_(0, cells, self._counts.index_select(0, cells).clamp_(max=depth))  # scratch stays 0
-        self._register_filled(sorted_cells, first & sorted_valid & (before == 0), grouped=True)
-        return AddResult(inserted=valid, survived=unpermute(survived, order), rejected=~valid)
+        if new is not None:
+            self._register_filled(new[0], new[1], grouped=True)
+        return AddResult(inserted=valid, survived=survived, rejected=~valid)
