@@ -5,6 +5,7 @@ The torch simulations are batched into one module-level run (each run costs a fi
 """
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -143,3 +144,29 @@ def test_dart_pool_matches_single_process():
         np.testing.assert_allclose(pool.run(p), DartSimulator().run(p), atol=1e-12)
     finally:
         pool.close()
+
+
+@pytest.mark.slow  # compiles for ~2 min on a 2-core CPU the first time, ~20 s from inductor's cache
+@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
+                    reason="torch.compile on CPU needs a C++ compiler")
+def test_compiled_step_matches_eager(request, params):
+    if "slow" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("compiles the step (minutes when inductor's cache is cold): run with -m slow")
+    from torch._dynamo.utils import counters
+    eager = TorchHexapodSimulator()
+    compiled = TorchHexapodSimulator(compile=True)
+    p = torch.tensor(params[0][:40], dtype=torch.float32)
+    expected = eager.run(p).double().numpy()
+    got = compiled.run(p).double().numpy()
+    err = np.abs(got[:, :2] - expected[:, :2]).max(1)
+    # Same model, batch-last and fused: float32 rounding differs, and a few controllers near
+    # an active-set switch amplify it to millimetres over 3 s.
+    assert np.median(err) < 1e-5 and np.percentile(err, 90) < 1e-3 and err.max() < 0.02, err
+    assert np.abs(got[:, 3] - expected[:, 3]).max() < 0.05
+    graphs = counters["stats"]["unique_graphs"]
+    for n in (1, 3, 33):   # other batch sizes (padded): no new compilation
+        sub = compiled.run(p[:n]).double().numpy()
+        assert sub.shape == (n, 7)
+        assert np.abs(sub - got[:n]).max() < 1e-4
+    assert counters["stats"]["unique_graphs"] == graphs
+    assert compiled.config()["compile"] is True

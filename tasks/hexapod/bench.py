@@ -1,11 +1,14 @@
 """Evaluations per second of the hexapod backends, measured in one run.
 
     python -m tasks.hexapod.bench [--batch-sizes 256 1024] [--dart-n 64] [--workers 2]
+    python -m tasks.hexapod.bench --backend torch --compile both --batch-sizes 100 1024 4096
 
 Each figure is a full evaluation (controller signals, 150 steps of 0.02 s, final pose) of
 uniform random controllers. The torch backend is timed per batch size (after a small
-warm-up call); DART on ``--dart-n`` controllers spread over a process pool of
-``--workers`` (started before the timing).
+warm-up call), eager and/or compiled (``--compile``; the first compiled call, which
+compiles or loads inductor's cache, is timed and reported on its own); DART on
+``--dart-n`` controllers spread over a process pool of ``--workers`` (started before the
+timing).
 """
 
 from __future__ import annotations
@@ -19,8 +22,10 @@ import torch
 
 def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 64,
               workers: int = 2, device: str = "cpu", threads: int | None = None,
-              seed: int = 0, verbose: bool = True) -> list[dict]:
-    """Returns one row per measurement: ``{"backend", "batch", "evals_per_s", "seconds", ...}``."""
+              seed: int = 0, verbose: bool = True, compile: str = "no") -> list[dict]:
+    """Returns one row per measurement: ``{"backend", "batch", "evals_per_s", "seconds", ...}``.
+    ``compile``: ``"no"`` (eager), ``"yes"`` (compiled) or ``"both"`` (eager then compiled,
+    per batch size)."""
     backends = (backend,) if isinstance(backend, str) else tuple(backend)
     if threads is not None:
         torch.set_num_threads(threads)
@@ -28,22 +33,34 @@ def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 
     rows = []
     if "torch" in backends:
         from tasks.hexapod.torch_sim import TorchHexapodSimulator
+        modes = {"no": (False,), "yes": (True,), "both": (False, True)}[compile]
+        sims = {}
         for batch in batch_sizes:
-            sim = TorchHexapodSimulator(chunk=max(batch, 1))
             params = torch.tensor(rng.random((batch, 36)), dtype=torch.float32, device=device)
-            sim.run(params[:2])
-            if device.startswith("cuda"):
-                torch.cuda.synchronize()
-            start = time.perf_counter()
-            sim.run(params)
-            if device.startswith("cuda"):
-                torch.cuda.synchronize()
-            seconds = time.perf_counter() - start
-            rows.append({"backend": "torch", "device": device, "batch": batch, "threads": torch.get_num_threads(),
-                         "seconds": seconds, "evals_per_s": batch / seconds})
-            if verbose:
-                print(f"torch  device={device} threads={torch.get_num_threads()} batch={batch:6d}: "
-                      f"{batch / seconds:8.1f} evals/s ({seconds:.1f} s)", flush=True)
+            for compiled in modes:
+                if compiled not in sims:   # one compiled simulator serves every batch size
+                    sims[compiled] = TorchHexapodSimulator(compile=compiled, chunk=None if compiled else 1 << 30)
+                    start = time.perf_counter()
+                    sims[compiled].run(params[:2])
+                    first = time.perf_counter() - start
+                    if compiled:
+                        rows.append({"backend": "torch", "compile": True, "first_call_s": first})
+                        if verbose:
+                            print(f"torch  compiled: first call (compile or cache load) {first:.1f} s", flush=True)
+                sim = sims[compiled]
+                if device.startswith("cuda"):
+                    torch.cuda.synchronize()
+                start = time.perf_counter()
+                sim.run(params)
+                if device.startswith("cuda"):
+                    torch.cuda.synchronize()
+                seconds = time.perf_counter() - start
+                rows.append({"backend": "torch", "compile": compiled, "device": device, "batch": batch,
+                             "threads": torch.get_num_threads(), "seconds": seconds, "evals_per_s": batch / seconds})
+                if verbose:
+                    print(f"torch  {'compiled' if compiled else 'eager   '} device={device} "
+                          f"threads={torch.get_num_threads()} batch={batch:6d}: "
+                          f"{batch / seconds:8.1f} evals/s ({seconds:.1f} s)", flush=True)
     if "dart" in backends:
         from tasks.hexapod.dart_sim import DartPool
         pool = DartPool(workers=workers)
@@ -68,8 +85,11 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--compile", choices=["no", "yes", "both"], default="no",
+                        help="torch backend eager, compiled (TorchHexapodSimulator(compile=True)) or both")
     args = parser.parse_args()
-    benchmark(args.batch_sizes, args.backend, args.dart_n, args.workers, args.device, args.threads)
+    benchmark(args.batch_sizes, args.backend, args.dart_n, args.workers, args.device, args.threads,
+              compile=args.compile)
 
 
 if __name__ == "__main__":

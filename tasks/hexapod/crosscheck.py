@@ -82,7 +82,9 @@ def compare(dart_pose: np.ndarray, torch_pose: np.ndarray) -> dict:
 
 
 def run(n: int = 1000, workers: int | None = 2, seed: int = 0, batch: int = 1024,
-        device: str = "cpu", out: str | None = "docs", plot: bool = True) -> dict:
+        device: str = "cpu", out: str | None = "docs", plot: bool = True, compile: bool = False) -> dict:
+    """``compile``: also run ``TorchHexapodSimulator(compile=True)`` on the same controllers
+    and report it against DART and against the eager backend (``report["compiled"]``)."""
     from tasks.hexapod.dart_sim import DartPool
     from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
@@ -91,6 +93,20 @@ def run(n: int = 1000, workers: int | None = 2, seed: int = 0, batch: int = 1024
     start = time.perf_counter()
     torch_pose = sim.run(torch.tensor(params, dtype=torch.float32, device=device)).double().cpu().numpy()
     torch_time = time.perf_counter() - start
+    compiled = None
+    if compile:
+        csim = TorchHexapodSimulator(compile=True)
+        p32 = torch.tensor(params, dtype=torch.float32, device=device)
+        start = time.perf_counter()
+        csim.run(p32[:2])
+        first_call = time.perf_counter() - start
+        start = time.perf_counter()
+        compiled_pose = csim.run(p32).double().cpu().numpy()
+        compiled_time = time.perf_counter() - start
+        diff = np.abs(compiled_pose[:, :2] - torch_pose[:, :2]).max(1)
+        compiled = {"evals_per_s": n / compiled_time, "first_call_s": first_call, "chunk": csim.chunk,
+                    "vs_eager_position_m": {"median": float(np.median(diff)), "p90": float(np.percentile(diff, 90)),
+                                            "p99": float(np.percentile(diff, 99)), "max": float(diff.max())}}
     pool = DartPool(workers=workers)
     pool.run(params[:1])                       # start the workers outside the timing
     start = time.perf_counter()
@@ -107,6 +123,9 @@ def run(n: int = 1000, workers: int | None = 2, seed: int = 0, batch: int = 1024
               "torch_batch": batch, "dart_workers": pool.workers, "torch_device": device,
               "torch_threads": torch.get_num_threads(), "seed": seed,
               "torch_simulator": sim.config()}
+    if compiled is not None:
+        compiled["vs_dart"] = compare(dart_pose, compiled_pose)
+        report["compiled"] = compiled
     if out:
         os.makedirs(out, exist_ok=True)
         with open(os.path.join(out, "hexapod_crosscheck.json"), "w") as f:
@@ -148,8 +167,10 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", default="docs")
+    parser.add_argument("--compile", action="store_true",
+                        help="also cross-check the compiled torch backend (TorchHexapodSimulator(compile=True))")
     args = parser.parse_args()
-    report = run(args.n, args.workers, args.seed, args.batch, args.device, args.out)
+    report = run(args.n, args.workers, args.seed, args.batch, args.device, args.out, compile=args.compile)
     print(json.dumps({k: v for k, v in report.items() if k != "hand_made"}, indent=2))
 
 

@@ -41,7 +41,8 @@ from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
 GRAVITY = 9.81
 NDOF = 24
 EFFECTIVE_FRICTION = 0.6
-JOINT_SPEED_GUARD = 50.0     # rad/s, see _constrained_velocity
+JOINT_SPEED_GUARD = 50.0     # rad/s, see _pass_finish
+COMPILED_CHUNK = 1024
 
 
 @dataclass
@@ -131,11 +132,14 @@ class TorchHexapodSimulator:
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
                  start_height: float = 0.15, friction: float = EFFECTIVE_FRICTION,
                  iterations: int = 6, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
-                 chunk: int = 4096, compute_dtype: torch.dtype | None = None,
-                 velocity_limit_rows: bool = True):
+                 chunk: int | None = None, compute_dtype: torch.dtype | None = None,
+                 velocity_limit_rows: bool = True, compile: bool = False):
         self.model = model or HexapodModel()
         self.dt, self.duration, self.start_height = float(dt), float(duration), float(start_height)
         self.friction, self.iterations, self.passes = float(friction), int(iterations), int(passes)
+        # Compiled kernels are fastest on chunks that stay in cache (per-controller cost at
+        # 4096 is 3x that at 1024 on this CPU); eager ones on large chunks.
+        chunk = chunk if chunk is not None else (COMPILED_CHUNK if compile else 4096)
         self.erp, self.max_erv, self.chunk = float(erp), float(max_erv), int(chunk)
         self.compute_dtype = compute_dtype
         self.velocity_limit_rows = bool(velocity_limit_rows)
@@ -150,17 +154,36 @@ class TorchHexapodSimulator:
         self._hip_xy = torch.tensor(m.hip_xy, dtype=torch.float64)
         self._hip_yaw = torch.tensor(m.hip_yaw, dtype=torch.float64)
         self._cache = {}
+        self.compile = bool(compile)
+        self._kernel_set = None
 
     def config(self) -> dict:
         return {"friction": self.friction, "iterations": self.iterations, "passes": self.passes,
                 "erp": self.erp, "max_erv": self.max_erv, "velocity_limit_rows": self.velocity_limit_rows,
-                "compute_dtype": str(self.compute_dtype).replace("torch.", "") if self.compute_dtype else None}
+                "compute_dtype": str(self.compute_dtype).replace("torch.", "") if self.compute_dtype else None,
+                "compile": self.compile}
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_kernel_set"] = None          # compiled functions do not pickle; rebuilt on use
+        return state
+
+    @property
+    def _kernels(self):
+        if self._kernel_set is None:
+            if self.compile:
+                from tasks.hexapod.torch_compiled import CompiledKernels
+                self._kernel_set = CompiledKernels(self)
+            else:
+                self._kernel_set = _EagerKernels(self)
+        return self._kernel_set
 
     def _consts(self, dtype, dev):
         key = (dtype, dev)
         if key not in self._cache:
             self._cache[key] = {name: getattr(self, "_" + name).to(dev, dtype) for name in
                                 ("masses", "coms", "inertias", "trunk_inertia", "hip_xy", "hip_yaw")}
+            self._cache[key]["leg_mass"] = float(self._cache[key]["masses"].sum())
         return self._cache[key]
 
     # ---- dynamics ------------------------------------------------------------------------
@@ -243,7 +266,7 @@ class TorchHexapodSimulator:
         d2 = (dc * dc).sum(-1)[..., None, None]
         rot_in = (inert + mass_l[..., None] * (d2 * eye - dc[..., :, None] * dc[..., None, :])).sum((1, 2))
         first = (mass_l * dc).sum((1, 2))                                    # sum m_i d_i
-        leg_mass = float(masses.sum())
+        leg_mass = c["leg_mass"]
         m_bb = torch.zeros(batch, 6, 6, dtype=dtype, device=dev)
         m_bb[:, :3, :3] = rot_in
         m_bb[:, :3, 3:] = _skew(first)
@@ -295,10 +318,24 @@ class TorchHexapodSimulator:
         ``state``/``start``/``steps`` run part of the schedule from a given state."""
         batch, dtype, dev = table.shape[0], table.dtype, table.device
         rot, pos, q, v = state if state is not None else self.initial_state(batch, dtype, dev)
-        lam = torch.zeros(18, batch, dtype=dtype, device=dev)
+        padded = self._kernels.padded(batch)
+        if padded != batch:   # compiled kernels: batch padded (repeating the last controller)
+            pad = lambda x: torch.cat([x, x[-1:].expand(padded - batch, *x.shape[1:])])  # noqa: E731
+            table, rot, pos, q, v = (pad(x) for x in (table, rot, pos, q, v))
+        lam = torch.zeros(18, padded, dtype=dtype, device=dev)
         end = len(self.schedule) if steps is None else start + steps
+        self._consts(dtype, dev)
+        if self._kernels.batch_last:
+            # (samples, 18, B) targets; state (3, 3, B), (3, B), (18, B), (24, B)
+            targets = table.permute(1, 2, 0).contiguous()
+            rot, pos, q, v = rot.permute(1, 2, 0).contiguous(), pos.t().contiguous(), q.t().contiguous(), v.t().contiguous()
+        else:
+            targets = table.transpose(0, 1).contiguous()        # (samples, B, 18)
         for k in range(start, end):
-            rot, pos, q, v, lam = self._step(rot, pos, q, v, lam, table[:, self.schedule[k]])
+            rot, pos, q, v, lam = self._step(rot, pos, q, v, lam, targets[self.schedule[k]])
+        if self._kernels.batch_last:
+            rot, pos, q, v = rot.permute(2, 0, 1), pos.t(), q.t(), v.t()
+        rot, pos, q, v = rot[:batch], pos[:batch], q[:batch], v[:batch]
         yaw = torch.atan2(-rot[:, 0, 1], rot[:, 0, 0])
         roll = torch.atan2(-rot[:, 1, 2], rot[:, 2, 2])
         pitch = torch.asin(torch.clamp(rot[:, 0, 2], -1.0, 1.0))
@@ -307,7 +344,53 @@ class TorchHexapodSimulator:
 
     def _step(self, rot, pos, q, v, lam, targets):
         """One DART step for the batch: state (R, r, q, v), contact impulses ``lam``
-        (18, B) of the previous step (warm start) and joint targets ``(B, 18)``."""
+        (18, B) of the previous step (warm start) and joint targets ``(B, 18)``.
+
+        The step is a short sequence of kernels (``front``, Gauss-Seidel ``sweep`` x
+        iterations, ``finish``; later active-set passes ``setup``/``sweep``/``finish`` on the
+        controllers that need them; ``integrate``), plain methods here or their compiled
+        versions with ``compile=True``. The first pass (all joints held) runs on the whole
+        batch; the later ones only on the controllers whose active set changed."""
+        k = self._kernels
+        bdim = -1 if k.batch_last else 0
+        ctx, held, fixed, lin, gs = k.front(rot, pos, q, v, lam, targets)
+        lam = self._sweeps(gs)
+        v_b, v_q, held, fixed, changed = k.finish(ctx, held, fixed, lin, lam, self.passes == 1, True)
+        # Later passes only on the controllers whose active set changed in the previous pass:
+        # a controller's set-up (and so its trajectory) does not depend on the others in the
+        # batch.
+        rows = torch.nonzero(changed)[:, 0] if self.passes > 1 else changed[:0]
+        s_ctx, s_held, s_fixed, s_lam = ctx, held, fixed, lam
+        local = rows
+        for attempt in range(1, self.passes):
+            n = rows.numel()
+            if n == 0:
+                break
+            last = attempt == self.passes - 1
+            s_ctx, s_held, s_fixed, s_lam = k.gather(s_ctx, s_held, s_fixed, s_lam, k.pad_rows(local))
+            lin, gs = k.setup(s_ctx, s_held, s_fixed, s_lam)
+            s_lam = self._sweeps(gs)
+            s_vb, s_vq, s_held, s_fixed, again = k.finish(s_ctx, s_held, s_fixed, lin, s_lam, last, False)
+            v_b = v_b.index_copy(bdim, rows, s_vb.narrow(bdim, 0, n))
+            v_q = v_q.index_copy(bdim, rows, s_vq.narrow(bdim, 0, n))
+            lam = lam.index_copy(1, rows, s_lam[:, :n])
+            if not last:
+                local = torch.nonzero(again[:n])[:, 0]
+                rows = rows[local]
+        rot, pos, q, v = k.integrate(rot, pos, q, v_b, v_q)
+        return rot, pos, q, v, lam
+
+    def _sweeps(self, gs):
+        wt, v, lam, goal, inv_diag = gs
+        for _ in range(self.iterations):
+            v, lam = self._kernels.sweep(wt, v, lam, goal, inv_diag)
+        return lam
+
+    def _front(self, rot, pos, q, v, lam, targets):
+        """Dynamics, unconstrained step, constraint rows and the first active-set pass's set-up.
+        Returns the pass context ``ctx`` (the ``Dynamics`` fields, the momentum ``p_b``,
+        ``p_q`` of the unconstrained velocity, joint row targets/bounds, contact flags and
+        targets), the first pass's held/fixed joints, and its set-up (``_pass_setup``)."""
         m, dt = self.model, self.dt
         vmax, effort = m.velocity_limit, m.effort_limit
         batch = q.shape[0]
@@ -325,11 +408,18 @@ class TorchHexapodSimulator:
         hi = torch.where(lower_row, math.inf, torch.where(upper_row, 0.0, effort * dt))
         depth = m.foot_radius - dyn.height
         target_n = torch.clamp(self.erp * depth / dt, max=self.max_erv)
-        v, lam = self._constrained_velocity(dyn, v_free, depth > 0, target_n, target, lo, hi, lam)
-        pos = pos + v[:, 3:6] * dt
-        rot = _rodrigues(v[:, :3] * dt) @ rot
-        q = q + dt * v[:, 6:]
-        return rot, pos, q, v, lam
+        target = target.reshape(batch, NUM_LEGS, 3)
+        lo, hi = lo.reshape(batch, NUM_LEGS, 3), hi.reshape(batch, NUM_LEGS, 3)
+        # Momentum of the unconstrained velocity, by blocks.
+        vb, vq = v_free[:, :6], v_free[:, 6:].reshape(batch, NUM_LEGS, 3)
+        p_b = _mv(dyn.m_bb, vb) + _mv(dyn.m_bq, vq).sum(1)
+        p_q = _mv(_tr(dyn.m_bq), vb[:, None]) + _mv(dyn.m_qq, vq)
+        ctx = tuple(getattr(dyn, f) for f in Dynamics.__dataclass_fields__) + (
+            p_b, p_q, target, lo, hi, depth > 0, target_n)
+        held = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=q.device)
+        fixed = torch.zeros(batch, NUM_LEGS, 3, dtype=q.dtype, device=q.device)  # impulses of released joints
+        lin, gs = self._pass_setup(ctx, held, fixed, lam, first=True)
+        return ctx, held, fixed, lin, gs
 
     @staticmethod
     def _factor(dyn: Dynamics, free: torch.Tensor):
@@ -350,47 +440,13 @@ class TorchHexapodSimulator:
         x_q = _mv(a, y_q - _mv(m_bq.transpose(-1, -2), x_b[:, None]))
         return x_b, x_q
 
-    def _constrained_velocity(self, dyn: Dynamics, v_free, active, target_n, target, lo, hi, lam):
-        """Velocity after the step's constraints (see module doc): ``(B, 24)`` and the
-        contact impulses ``(18, B)`` (warm start of the next step). The first pass (all
-        joints held) runs on the whole batch; the later ones only on the controllers whose
-        active set changed."""
-        batch, dtype, dev = v_free.shape[0], v_free.dtype, v_free.device
-        target = target.reshape(batch, NUM_LEGS, 3)
-        lo, hi = lo.reshape(batch, NUM_LEGS, 3), hi.reshape(batch, NUM_LEGS, 3)
-        # Momentum of the unconstrained velocity, by blocks.
-        vb, vq = v_free[:, :6], v_free[:, 6:].reshape(batch, NUM_LEGS, 3)
-        p_b = _mv(dyn.m_bb, vb) + _mv(dyn.m_bq, vq).sum(1)
-        p_q = _mv(_tr(dyn.m_bq), vb[:, None]) + _mv(dyn.m_qq, vq)
-        held = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=dev)
-        fixed = torch.zeros(batch, NUM_LEGS, 3, dtype=dtype, device=dev)  # impulses of released joints
-        v_b, v_q, lam, held, fixed, changed = self._pass(dyn, p_b, p_q, target, lo, hi, held, fixed,
-                                                         active, target_n, lam, last=self.passes == 1,
-                                                         first=True)
-        if self.passes > 1:
-            rows = torch.nonzero(changed)[:, 0]
-            if rows.numel():
-                sub = Dynamics(*(getattr(dyn, f)[rows] for f in Dynamics.__dataclass_fields__))
-                args = [x[rows] for x in (p_b, p_q, target, lo, hi, held, fixed)]
-                s_lam = lam[:, rows]
-                s_active, s_target_n = active[rows], target_n[rows]
-                for attempt in range(1, self.passes):
-                    last = attempt == self.passes - 1
-                    s_vb, s_vq, s_lam, args[5], args[6], again = self._pass(
-                        sub, *args, s_active, s_target_n, s_lam, last=last)
-                    if not bool(again.any()):
-                        break
-                v_b = v_b.index_copy(0, rows, s_vb)
-                v_q = v_q.index_copy(0, rows, s_vq)
-                lam = lam.index_copy(1, rows, s_lam)
-        return torch.cat([v_b, v_q.reshape(batch, 18)], 1), lam
-
-    def _pass(self, dyn: Dynamics, p_b, p_q, target, lo, hi, held, fixed, active, target_n, lam, last,
-              first=False):
-        """One active-set pass: joints in ``held`` at their target velocity, released ones
-        pushed by their ``fixed`` impulse, contacts by Gauss-Seidel. Returns the base and
-        joint velocities, contact impulses, the next ``held``/``fixed`` and which
-        controllers changed their active set ``(B,)``."""
+    def _pass_setup(self, ctx, held, fixed, lam, first=False):
+        """Set-up of one active-set pass: joints in ``held`` at their target velocity,
+        released ones pushed by their ``fixed`` impulse. Returns the linear algebra the pass
+        finishes with (velocities without contact impulses, ``K``, factors) and the contact
+        problem for Gauss-Seidel (``_gs_prepare``)."""
+        dyn = Dynamics(*ctx[:8])
+        p_b, p_q, target, lo, hi, active, target_n = ctx[8:]
         batch, dtype, dev = p_b.shape[0], p_b.dtype, p_b.device
         g, h = dyn.jc_base, dyn.jc_leg
         free = ~held
@@ -401,10 +457,10 @@ class TorchHexapodSimulator:
         if first:
             # All joints held: the robot moves as one rigid body (6 x 6 composite inertia).
             s_inv = torch.linalg.inv(dyn.m_bb)
-            a = m_bq = h_f = None
             x_b, x_q = _mv(s_inv, y_b), torch.zeros_like(y_q)
             kmat = g
             w = (kmat.reshape(batch, 18, 6) @ s_inv) @ _tr(kmat.reshape(batch, 18, 6))
+            lin = (x_b, x_q + q_held, kmat, s_inv)
         else:
             factors = self._factor(dyn, free)
             a, m_bq, s_inv = factors
@@ -414,16 +470,32 @@ class TorchHexapodSimulator:
             kmat = g - (h_f @ a) @ _tr(m_bq)                            # (B, 6, 3, 6)
             k18 = kmat.reshape(batch, 18, 6)
             local = (h_f @ a) @ _tr(h_f)                                 # (B, 6, 3, 3)
-            w = (k18 @ s_inv) @ _tr(k18) + torch.einsum(
-                "blij,lm->blimj", local, torch.eye(NUM_LEGS, dtype=dtype, device=dev)).reshape(batch, 18, 18)
-        vel_q = x_q + q_held
+            eye = torch.eye(NUM_LEGS, dtype=dtype, device=dev)
+            w = (k18 @ s_inv) @ _tr(k18) + (local[:, :, :, None, :] * eye[None, :, None, :, None]).reshape(
+                batch, 18, 18)
+            lin = (x_b, x_q + q_held, kmat, s_inv, a, m_bq, h_f)
+        vel_q = lin[1]
         u = (_mv(g, x_b[:, None]) + _mv(h, vel_q)).reshape(batch, 18)
-        lam = self._solve_contacts(w, u, target_n, active, lam, self.iterations)
+        return lin, self._gs_prepare(w, u, target_n, active, lam)
+
+    def _pass_finish(self, ctx, held, fixed, lin, lam, last, first=False):
+        """End of an active-set pass, from the contact impulses ``lam`` (18, B). Returns the
+        base and joint velocities, the next ``held``/``fixed`` and which controllers changed
+        their active set ``(B,)``."""
+        dyn = Dynamics(*ctx[:8])
+        p_b, p_q, target, lo, hi, active, target_n = ctx[8:]
+        batch, dtype, dev = p_b.shape[0], p_b.dtype, p_b.device
+        h = dyn.jc_leg
+        free = ~held
+        x_b, vel_q, kmat, s_inv = lin[:4]
         lam_f = lam.t().reshape(batch, NUM_LEGS, 3)
         # Velocity change from the contact impulses.
         d_b = _mv(s_inv, _mv(_tr(kmat), lam_f).sum(1))
-        d_q = (torch.zeros_like(x_q) if first
-               else _mv(a, _mv(_tr(h_f), lam_f) - _mv(_tr(m_bq), d_b[:, None])))
+        if first:
+            d_q = torch.zeros_like(vel_q)
+        else:
+            a, m_bq, h_f = lin[4:]
+            d_q = _mv(a, _mv(_tr(h_f), lam_f) - _mv(_tr(m_bq), d_b[:, None]))
         v_b, v_q = x_b + d_b, vel_q + d_q
         if last:
             # Out of passes: project released joints onto their rows' complementarity
@@ -434,7 +506,7 @@ class TorchHexapodSimulator:
             # Guard: a joint released while a neighbour is still held can be flung by the
             # neighbour's unbounded impulse; DART never exceeds ~10 rad/s here.
             v_q = torch.clamp(v_q, -JOINT_SPEED_GUARD, JOINT_SPEED_GUARD)
-            return v_b, v_q, lam, held, fixed, torch.zeros(batch, dtype=torch.bool, device=dev)
+            return v_b, v_q, held, fixed, torch.zeros(batch, dtype=torch.bool, device=dev)
         # Impulses the held joints needed: their rows of M v+ - p - J^T lam.
         lam_joint = _mv(_tr(dyn.m_bq), v_b[:, None]) + _mv(dyn.m_qq, v_q) - p_q - _mv(_tr(h), lam_f)
         over = held & (lam_joint > hi)
@@ -443,14 +515,21 @@ class TorchHexapodSimulator:
         fixed = torch.where(over, hi, torch.where(under, lo, fixed))
         fixed = torch.where(torch.isinf(fixed) | rehold, torch.zeros_like(fixed), fixed)
         held = (held & ~(over | under)) | rehold
-        return v_b, v_q, lam, held, fixed, (over | under | rehold).any(2).any(1)
+        return v_b, v_q, held, fixed, (over | under | rehold).any(2).any(1)
 
-    def _solve_contacts(self, w, u, target_n, active, lam, iterations):
-        """Projected Gauss-Seidel on ``v = u + W lam`` over the 18 contact rows (foot, x/y/
-        normal): normal impulse >= 0 with velocity >= target (complementary), friction within
-        +-mu normal per axis; rows of feet off the floor get no impulse. Batch-last layout
-        (rows, B) so that every row update works on contiguous memory."""
-        mu = self.friction
+    def _integrate(self, rot, pos, q, v_b, v_q):
+        """``r += v dt``, ``R <- exp(w dt) R``, ``q += qd dt``; returns (R, r, q, v (B, 24))."""
+        dt = self.dt
+        v = torch.cat([v_b, v_q.reshape(v_b.shape[0], 18)], 1)
+        pos = pos + v[:, 3:6] * dt
+        rot = _rodrigues(v[:, :3] * dt) @ rot
+        q = q + dt * v[:, 6:]
+        return rot, pos, q, v
+
+    def _gs_prepare(self, w, u, target_n, active, lam):
+        """The contact problem ``v = u + W lam`` for ``_gs_sweep``, batch-last: ``W`` as
+        (column, row, B), velocities, warm-start impulses (feet off the floor get none),
+        normal targets and inverse diagonal, each (18, B)."""
         wt = w.permute(2, 1, 0).contiguous()                           # (col r, row, B)
         v = u.t().contiguous()                                          # (18, B)
         on = active.t().repeat_interleave(3, 0).to(u.dtype)            # (18, B)
@@ -459,15 +538,46 @@ class TorchHexapodSimulator:
         inv_diag = on / (torch.diagonal(w, dim1=1, dim2=2).t() * (1 + 1e-5))
         goal = torch.zeros_like(v)
         goal[2::3] = target_n.t()
-        for _ in range(iterations):
-            for foot in range(NUM_LEGS):
-                n = 3 * foot + 2
-                new = torch.clamp(lam[n] - (v[n] - goal[n]) * inv_diag[n], min=0.0)
-                v.addcmul_(wt[n], (new - lam[n])[None])
-                lam[n] = new
-                bound = mu * new
-                for r in (n - 2, n - 1):
-                    new = torch.minimum(torch.maximum(lam[r] - v[r] * inv_diag[r], -bound), bound)
-                    v.addcmul_(wt[r], (new - lam[r])[None])
-                    lam[r] = new
-        return lam
+        return wt, v, lam, goal, inv_diag
+
+    def _gs_sweep(self, wt, v, lam, goal, inv_diag):
+        """One projected Gauss-Seidel sweep on ``v = u + W lam`` over the 18 contact rows
+        (foot, x/y/normal): normal impulse >= 0 with velocity >= target (complementary),
+        friction within +-mu normal per axis; rows of feet off the floor get no impulse
+        (``inv_diag`` 0). Updates ``v`` and ``lam`` (18, B) in place (batch-last: every row
+        update works on contiguous memory) and returns them."""
+        mu = self.friction
+        for foot in range(NUM_LEGS):
+            n = 3 * foot + 2
+            new = torch.clamp(lam[n] - (v[n] - goal[n]) * inv_diag[n], min=0.0)
+            v.addcmul_(wt[n], (new - lam[n])[None])
+            lam[n] = new
+            bound = mu * new
+            for r in (n - 2, n - 1):
+                new = torch.minimum(torch.maximum(lam[r] - v[r] * inv_diag[r], -bound), bound)
+                v.addcmul_(wt[r], (new - lam[r])[None])
+                lam[r] = new
+        return v, lam
+
+
+class _EagerKernels:
+    """The step's kernels as plain methods (the default), batch-first."""
+
+    batch_last = False
+
+    def __init__(self, sim: TorchHexapodSimulator):
+        self.front, self.sweep, self.finish = sim._front, sim._gs_sweep, sim._pass_finish
+        self.setup, self.integrate = sim._pass_setup, sim._integrate
+
+    @staticmethod
+    def gather(ctx, held, fixed, lam, rows):
+        """The controllers ``rows`` of a pass's context and state."""
+        return tuple(x[rows] for x in ctx), held[rows], fixed[rows], lam[:, rows]
+
+    @staticmethod
+    def padded(batch: int) -> int:
+        return batch
+
+    @staticmethod
+    def pad_rows(rows: torch.Tensor) -> torch.Tensor:
+        return rows
