@@ -64,6 +64,14 @@ def test_gaits_move_the_same_way_in_both(params, torch_poses, dart_poses, name, 
     assert abs(torch_poses[i, other]) < 0.15 and abs(dart_poses[i, other]) < 0.15
 
 
+def test_torch_result_does_not_depend_on_the_batch(params, torch_poses):
+    # Later active-set passes run only on the controllers that need them: the other
+    # controllers of a batch do not change a controller's trajectory.
+    rows = [1, 3, 12, 57, 98]
+    alone = TorchHexapodSimulator().run(torch.tensor(params[0][rows], dtype=torch.float32)).double().numpy()
+    np.testing.assert_allclose(alone, torch_poses[rows], atol=1e-4)
+
+
 def test_correlation_floor(torch_poses, dart_poses):
     stats = compare(dart_poses, torch_poses)
     assert stats["pearson_x"] >= 0.8, stats
