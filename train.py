@@ -105,6 +105,9 @@ def parser() -> argparse.ArgumentParser:
     tasks.add_argument("--hexapod-backend", choices=("torch", "dart"),
                        help="hexapod simulator: the batched torch approximation or DART (default: torch)")
     tasks.add_argument("--workers", type=count, help="worker processes for the DART hexapod (default: CPU cores)")
+    tasks.add_argument("--hexapod-compile", action="store_true",
+                       help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
+                            "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")
     return p
 
 
@@ -116,14 +119,14 @@ SETTING_FLAGS = ("algo", "evals", "seed", "replications", "device", "batch_size"
 def task_config(args) -> dict | None:
     """The task's settings from the command line (None: none given, keep the default)."""
     arm_flags = args.compile_fk or args.urdf is not None or args.end_link is not None
-    hexapod_flags = args.hexapod_backend is not None or args.workers is not None
+    hexapod_flags = args.hexapod_backend is not None or args.workers is not None or args.hexapod_compile
     if args.task is None and not (arm_flags or hexapod_flags):
         return None
     name = args.task or "rastrigin"
     if arm_flags and name != "arm":
         raise ValueError("--compile-fk, --urdf and --end-link apply to --task arm only")
     if hexapod_flags and name != "hexapod":
-        raise ValueError("--hexapod-backend and --workers apply to --task hexapod only")
+        raise ValueError("--hexapod-backend, --workers and --hexapod-compile apply to --task hexapod only")
     config = {"name": name}
     if name == "arm":
         if (args.urdf is None) != (args.end_link is None):
@@ -138,7 +141,13 @@ def task_config(args) -> dict | None:
     if name == "hexapod":
         config["backend"] = args.hexapod_backend or "torch"
         if args.workers is not None:
+            if config["backend"] != "dart":
+                raise ValueError("--workers applies to --hexapod-backend dart only")
             config["workers"] = args.workers
+        if args.hexapod_compile:
+            if config["backend"] != "torch":
+                raise ValueError("--hexapod-compile applies to the torch backend only")
+            config["compile"] = True
     return config
 
 

@@ -161,6 +161,9 @@ def test_train_cli_runs_and_resumes(tmp_path, capsys):
     (["--resume", "/nonexistent/run"], "does not exist"),
     (["--algo", "map-elites", "--depth", "3"], "depth-1"),
     (["--compile-fk"], "--task arm only"),
+    (["--hexapod-compile"], "--task hexapod only"),
+    (["--task", "hexapod", "--hexapod-backend", "dart", "--hexapod-compile"], "torch backend only"),
+    (["--task", "hexapod", "--workers", "2"], "--hexapod-backend dart only"),
     (["--task", "arm", "--urdf", "/nonexistent.urdf"], "go together"),
     (["--task", "arm", "--urdf", "/nonexistent.urdf", "--end-link", "tip"], "cannot read --urdf"),
 ])
