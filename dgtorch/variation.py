@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -11,24 +13,54 @@ def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
 
     ``(B, G) -> (B, G)``. For a mutated gene, ``u ~ U[0, 1)`` and
     ``delta = (2u)^(1/(eta+1)) - 1`` if ``u < 0.5`` else ``1 - (2(1-u))^(1/(eta+1))``;
-    ``g = clip(g + delta, 0, 1)``. Draws: first the ``(B, G)`` mutation mask uniforms, then
-    the ``(B, G)`` ``u``.
+    ``g = clip(g + delta, 0, 1)``.
+
+    Draws: in general the ``(B, G)`` mutation mask uniforms, then ``(B, G)`` uniforms ``u``.
+    Large CPU batches at a low rate (``B*G >= 8192``, ``rate <= 0.25``, as in the paper)
+    draw the mutated positions as geometric gaps between successive mutated genes, then one
+    ``u`` per mutated gene (row-major): the same distribution, ~10x fewer random numbers
+    (torch's CPU generator costs ~3.5 ns per number, most of a large batch's mutation).
     """
+    numel = genotypes.numel()
+    if numel >= _SPARSE_FROM and 0.0 < rate <= _SPARSE_MAX_RATE and genotypes.device.type == "cpu":
+        flat = bernoulli_positions(numel, rate, generator, genotypes.device)
+        u = torch.rand(flat.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
+        out = genotypes.clone().view(-1)
+        out.index_copy_(0, flat, torch.clamp(out.index_select(0, flat) + _delta(u, eta), 0.0, 1.0))
+        return out.view(genotypes.shape)
     mask = torch.rand(genotypes.shape, generator=generator, device=genotypes.device,
                       dtype=genotypes.dtype) < rate
     u = torch.rand(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
-    if genotypes.numel() >= _COMPACT_FROM and genotypes.device.type == "cpu":
-        # Large CPU batches: the fractional power is the costly part, and only the genes
-        # that mutate need it (same values as computing it everywhere).
-        flat = torch.nonzero(mask.view(-1)).squeeze(1)
-        out = genotypes.clone().view(-1)
-        out.index_copy_(0, flat, torch.clamp(out.index_select(0, flat) + _delta(u.view(-1).index_select(0, flat), eta),
-                                             0.0, 1.0))
-        return out.view(genotypes.shape)
     return torch.clamp(genotypes + _delta(u, eta) * mask, 0.0, 1.0)
 
 
-_COMPACT_FROM = 8192
+_SPARSE_FROM = 8192
+_SPARSE_MAX_RATE = 0.25
+_MARGIN_SIGMAS = 6.0
+
+
+def bernoulli_positions(n: int, rate: float, generator: torch.Generator | None = None,
+                        device=None) -> torch.Tensor:
+    """The sorted positions ``(k,)`` long of the successes among ``n`` independent
+    Bernoulli(``rate``) trials, ``0 < rate < 1``.
+
+    The gap before each success is geometric: ``floor(log(1 - v) / log(1 - rate))`` with
+    ``v`` a float64 uniform, ``P(gap = j) = (1 - rate)^j rate``. Gaps are drawn in blocks
+    sized to cover the ``n`` trials with a margin of 6 standard deviations (a second
+    block is almost never needed); positions past ``n`` are dropped.
+    """
+    log_q = math.log1p(-rate)
+    blocks, last = [], -1  # last: position of the latest success drawn
+    while last < n:
+        remaining = (n - 1 - last) * rate
+        size = max(16, int(remaining + _MARGIN_SIGMAS * math.sqrt(remaining * (1.0 - rate)) + 16))
+        v = torch.rand(size, generator=generator, device=device, dtype=torch.float64)
+        gaps = torch.floor_divide(torch.log1p(-v), log_q).long()
+        positions = torch.cumsum(gaps + 1, 0) + last
+        blocks.append(positions)
+        last = int(positions[-1])
+    positions = torch.cat(blocks) if len(blocks) > 1 else blocks[0]
+    return positions[positions < n]
 
 
 def _delta(u: torch.Tensor, eta: float) -> torch.Tensor:

@@ -9,7 +9,8 @@ from scipy import stats
 
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.task import Evaluation
-from dgtorch.variation import GaussianMutation, PolynomialMutation, make_mutation, polynomial_mutation
+from dgtorch.variation import (GaussianMutation, PolynomialMutation, bernoulli_positions, make_mutation,
+                               polynomial_mutation)
 
 
 def test_polynomial_mutation_matches_the_formula_for_given_draws():
@@ -165,17 +166,59 @@ def test_evaluator_with_keys_uses_keyed_noise():
     assert len(set(a.fitness.tolist())) == 8
 
 
-def test_polynomial_mutation_is_the_same_on_large_batches():
-    # Large CPU batches take a compacted path; it must give the very same genes.
+def test_large_batches_mutate_the_positions_drawn_as_geometric_gaps():
+    # Large CPU batches draw the mutated positions (bernoulli_positions), then one u each.
+    genotypes = torch.rand(3000, 6, generator=torch.Generator().manual_seed(7))
+    g, twin = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    out = polynomial_mutation(genotypes, 0.1, 10.0, g)
+    positions = bernoulli_positions(genotypes.numel(), 0.1, twin)
+    u = torch.rand(positions.shape, generator=twin)
+    flat, expected = genotypes.view(-1), genotypes.clone().view(-1)
+    for p, uu in zip(positions.tolist(), u.tolist()):
+        delta = (2 * uu) ** (1 / 11) - 1 if uu < 0.5 else 1 - (2 * (1 - uu)) ** (1 / 11)
+        expected[p] = min(1.0, max(0.0, flat[p].item() + delta))
+    torch.testing.assert_close(out.view(-1), expected, atol=1e-6, rtol=0)
+    changed = torch.nonzero(out.view(-1) != flat).squeeze(1)
+    assert set(changed.tolist()) <= set(positions.tolist()) and changed.numel() > 0.9 * positions.numel()
+
+
+@pytest.mark.parametrize("margin", [6.0, -8.0])  # -8: blocks of 16 gaps, usually 2-3 of them
+def test_bernoulli_positions_are_independent_trials(margin, monkeypatch):
     import dgtorch.variation as variation
 
-    genotypes = torch.rand(3000, 6, generator=torch.Generator().manual_seed(7))
-    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
-    compact = polynomial_mutation(genotypes, 0.1, 10.0, g1)
-    threshold = variation._COMPACT_FROM
-    variation._COMPACT_FROM = 10 ** 9
-    try:
-        dense = polynomial_mutation(genotypes, 0.1, 10.0, g2)
-    finally:
-        variation._COMPACT_FROM = threshold
-    assert genotypes.numel() >= threshold and torch.equal(compact, dense)
+    monkeypatch.setattr(variation, "_MARGIN_SIGMAS", margin)
+    g = torch.Generator().manual_seed(11)
+    n, rate, runs = 400, 0.05, 3000
+    hits = torch.zeros(n)
+    totals, pairs = [], 0
+    for _ in range(runs):
+        p = bernoulli_positions(n, rate, g)
+        assert p.dtype == torch.long and bool((p[1:] > p[:-1]).all()) and (p.numel() == 0 or (0 <= p.min() and p.max() < n))
+        hits[p] += 1
+        totals.append(p.numel())
+        mask = torch.zeros(n, dtype=torch.bool).index_fill_(0, p, True)
+        pairs += int((mask[:-1] & mask[1:]).sum())
+    # Each position is a success with probability rate (chi-square over 400 positions) ...
+    expected = runs * rate
+    chi2 = float(((hits - expected) ** 2 / (expected * (1 - rate))).sum())
+    assert stats.chi2.sf(chi2, n) > 1e-3, chi2
+    # ... the number of successes is Binomial(n, rate) ...
+    counts = np.bincount(totals, minlength=60)[:60]
+    probs = stats.binom.pmf(np.arange(60), n, rate)
+    keep = probs * runs > 5
+    observed = np.append(counts[keep], runs - counts[keep].sum())
+    predicted = np.append(probs[keep] * runs, runs * (1 - probs[keep].sum()))
+    assert stats.chisquare(observed, predicted).pvalue > 1e-3
+    # ... and neighbours are independent (adjacent pairs at rate^2).
+    assert stats.binomtest(pairs, runs * (n - 1), rate ** 2).pvalue > 1e-3
+
+
+def test_small_and_large_batches_mutate_alike():
+    # The dense (mask) and sparse (gap) draws: same per-gene rate and same distribution.
+    g = torch.Generator().manual_seed(5)
+    small = torch.cat([polynomial_mutation(torch.full((1000, 6), 0.5), 0.05, 10.0, g) for _ in range(20)])
+    large = polynomial_mutation(torch.full((20000, 6), 0.5), 0.05, 10.0, g)
+    changed_small, changed_large = small[small != 0.5], large[large != 0.5]
+    assert stats.binomtest(changed_large.numel(), large.numel(), 0.05).pvalue > 1e-3
+    assert stats.binomtest(changed_small.numel(), small.numel(), 0.05).pvalue > 1e-3
+    assert stats.ks_2samp(changed_small.numpy(), changed_large.numpy()).pvalue > 1e-3
