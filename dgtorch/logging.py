@@ -80,7 +80,7 @@ def format_count(n: float) -> str:
 def format_duration(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
-    seconds = int(seconds)
+    seconds = max(int(seconds), 0)
     hours, rest = divmod(seconds, 3600)
     minutes, secs = divmod(rest, 60)
     return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
@@ -120,7 +120,7 @@ class Progress:
         self.last_draw = now
         fraction = min(count / self.total, 1.0)
         rate = self.rate(count)
-        eta = (self.total - count) / rate if rate > 0 else math.inf
+        eta = max(self.total - count, 0) / rate if rate > 0 else math.inf  # the last generation may overshoot
         bar = "#" * int(fraction * self.width)
         line = (f"{self.label} [{bar:<{self.width}}] {format_count(count)}/{format_count(self.total)} evals "
                 f"{fraction:6.1%} | {format_count(rate)} evals/s | ETA {format_duration(eta)}")
