@@ -104,7 +104,10 @@ def parser() -> argparse.ArgumentParser:
     tasks.add_argument("--end-link", help="arm: the URDF link whose planar position is the descriptor")
     tasks.add_argument("--hexapod-backend", choices=("torch", "dart"),
                        help="hexapod simulator: the batched torch approximation or DART (default: torch)")
-    tasks.add_argument("--workers", type=count, help="worker processes for the DART hexapod (default: CPU cores)")
+    tasks.add_argument("--workers", type=int,
+                       help="hexapod: simulator worker processes, one torch thread each (DART default: "
+                            "all CPU cores; torch default: 0, i.e. in this process with --threads threads; "
+                            "on a CPU, --workers 2 beats --threads 2 for batches of 1000 and more)")
     tasks.add_argument("--hexapod-compile", action="store_true",
                        help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
                             "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")
@@ -141,8 +144,8 @@ def task_config(args) -> dict | None:
     if name == "hexapod":
         config["backend"] = args.hexapod_backend or "torch"
         if args.workers is not None:
-            if config["backend"] != "dart":
-                raise ValueError("--workers applies to --hexapod-backend dart only")
+            if args.workers < 0:
+                raise ValueError(f"--workers must be >= 0, got {args.workers}")
             config["workers"] = args.workers
         if args.hexapod_compile:
             if config["backend"] != "torch":

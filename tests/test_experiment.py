@@ -163,7 +163,7 @@ def test_train_cli_runs_and_resumes(tmp_path, capsys):
     (["--compile-fk"], "--task arm only"),
     (["--hexapod-compile"], "--task hexapod only"),
     (["--task", "hexapod", "--hexapod-backend", "dart", "--hexapod-compile"], "torch backend only"),
-    (["--task", "hexapod", "--workers", "2"], "--hexapod-backend dart only"),
+    (["--task", "hexapod", "--workers", "-1"], "--workers must be >= 0"),
     (["--task", "arm", "--urdf", "/nonexistent.urdf"], "go together"),
     (["--task", "arm", "--urdf", "/nonexistent.urdf", "--end-link", "tip"], "cannot read --urdf"),
 ])

@@ -29,3 +29,10 @@ def test_deep_grid_on_the_dart_hexapod(tmp_path):
     pytest.importorskip("dartpy")
     logdir, summary = run(tmp_path, "--hexapod-backend", "dart", "--workers", "2")
     assert summary["evaluations"] == [120] and summary["median"]["corrected_size"] > 0
+
+
+def test_torch_hexapod_in_worker_processes(tmp_path):
+    logdir, summary = run(tmp_path, "--workers", "2")
+    assert summary["evaluations"] == [120] and summary["median"]["corrected_size"] > 0
+    task = json.loads((logdir / "config.json").read_text())["task"]
+    assert task["backend"] == "torch" and task["workers"] == 2

@@ -154,6 +154,53 @@ def test_dart_pool_matches_single_process():
         pool.close()
 
 
+def test_torch_pool_matches_the_simulator_on_each_part(params, torch_poses):
+    from tasks.hexapod.torch_sim import TorchPool
+    p = np.asarray(params[0][:9], dtype=np.float32)
+    pool = TorchPool(workers=2)
+    try:
+        assert [(s.start, s.stop) for s in pool.chunks(9)] == [(0, 5), (5, 9)]
+        got = pool.run(p)
+        assert got.dtype == np.float32 and got.shape == (9, 7)
+        simulator = TorchHexapodSimulator()
+        for part in pool.chunks(9):  # each worker simulates its part as the simulator would
+            np.testing.assert_array_equal(got[part], simulator.run(torch.from_numpy(p[part])).numpy())
+        np.testing.assert_allclose(got, torch_poses[:9], atol=1e-4)
+        assert pool.run(np.zeros((0, 36), dtype=np.float32)).shape == (0, 7)
+    finally:
+        pool.close()
+
+
+def test_pool_chunks_cover_the_batch_in_order():
+    from tasks.hexapod.dart_sim import DartPool
+    from tasks.hexapod.pool import SimulatorPool
+    for pool, n in ((SimulatorPool(dict, workers=3), 10), (SimulatorPool(dict, workers=2), 1),
+                    (DartPool(workers=2), 1000), (DartPool(workers=2), 3)):
+        parts = pool.chunks(n)
+        assert parts[0].start == 0 and parts[-1].stop == n
+        assert all(a.stop == b.start for a, b in zip(parts, parts[1:]))
+        assert all(s.stop > s.start for s in parts)
+    assert len(SimulatorPool(dict, workers=3).chunks(10)) == 3
+    assert max(s.stop - s.start for s in DartPool(workers=2).chunks(1000)) <= 64
+    with pytest.raises(ValueError, match="workers"):
+        SimulatorPool(dict, workers=-1)
+
+
+def test_torch_task_with_workers(params):
+    task, pooled = HexapodTask(), HexapodTask(workers=2)
+    try:
+        x = torch.tensor(params[0][:6], dtype=torch.float32)
+        a, b = task.evaluate(x), pooled.evaluate(x)
+        torch.testing.assert_close(b.descriptors, a.descriptors, atol=1e-4, rtol=0)
+        assert torch.equal(a.valid, b.valid) and b.fitness.dtype == torch.float32
+        assert pooled.config()["workers"] == 2 and pooled.config()["simulator"]["workers"] == 2
+        assert task.config()["workers"] == 0
+    finally:
+        pooled.close()
+    with pytest.raises(ValueError, match="workers"):
+        HexapodTask(workers=-1)
+
+
 @pytest.mark.slow  # compiles for ~2 min on a 2-core CPU the first time, ~20 s from inductor's cache
 @pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
                     reason="torch.compile on CPU needs a C++ compiler")

@@ -2,6 +2,7 @@
 
     python -m tasks.hexapod.bench [--batch-sizes 256 1024] [--dart-n 64] [--workers 2]
     python -m tasks.hexapod.bench --backend torch --compile both --batch-sizes 100 1024 4096
+    python -m tasks.hexapod.bench --backend torch --compile yes --batch-sizes 2048 --threads 1 --torch-workers 2
 
 Each figure is a full evaluation (controller signals, 150 steps of 0.02 s, final pose) of
 uniform random controllers. The torch backend is timed per batch size (after a small
@@ -22,10 +23,11 @@ import torch
 
 def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 64,
               workers: int = 2, device: str = "cpu", threads: int | None = None,
-              seed: int = 0, verbose: bool = True, compile: str = "no") -> list[dict]:
+              seed: int = 0, verbose: bool = True, compile: str = "no", torch_workers: int = 0) -> list[dict]:
     """Returns one row per measurement: ``{"backend", "batch", "evals_per_s", "seconds", ...}``.
     ``compile``: ``"no"`` (eager), ``"yes"`` (compiled) or ``"both"`` (eager then compiled,
-    per batch size)."""
+    per batch size). ``torch_workers > 0``: also the torch backend in that many
+    single-threaded processes (``TorchPool``), with its ratio to the in-process figure."""
     backends = (backend,) if isinstance(backend, str) else tuple(backend)
     if threads is not None:
         torch.set_num_threads(threads)
@@ -34,7 +36,7 @@ def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 
     if "torch" in backends:
         from tasks.hexapod.torch_sim import TorchHexapodSimulator
         modes = {"no": (False,), "yes": (True,), "both": (False, True)}[compile]
-        sims = {}
+        sims, pools = {}, {}
         for batch in batch_sizes:
             params = torch.tensor(rng.random((batch, 36)), dtype=torch.float32, device=device)
             for compiled in modes:
@@ -61,6 +63,10 @@ def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 
                     print(f"torch  {'compiled' if compiled else 'eager   '} device={device} "
                           f"threads={torch.get_num_threads()} batch={batch:6d}: "
                           f"{batch / seconds:8.1f} evals/s ({seconds:.1f} s)", flush=True)
+                if torch_workers > 0 and device == "cpu":
+                    rows.append(_pool_row(pools, torch_workers, compiled, params.numpy(), batch / seconds, verbose))
+        for pool in pools.values():
+            pool.close()
     if "dart" in backends:
         from tasks.hexapod.dart_sim import DartPool
         pool = DartPool(workers=workers)
@@ -77,6 +83,28 @@ def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 
     return rows
 
 
+def _pool_row(pools: dict, workers: int, compiled: bool, params: np.ndarray, in_process: float,
+              verbose: bool) -> dict:
+    from tasks.hexapod.torch_sim import TorchPool
+
+    if compiled not in pools:   # start the workers (and compile in each) before timing
+        pools[compiled] = TorchPool(workers, compile=compiled, chunk=None if compiled else 1 << 30)
+        start = time.perf_counter()
+        pools[compiled].run(params[:2 * workers])
+        if verbose:
+            print(f"torch  pool of {workers}: start-up {time.perf_counter() - start:.1f} s", flush=True)
+    start = time.perf_counter()
+    pools[compiled].run(params)
+    seconds = time.perf_counter() - start
+    rate = params.shape[0] / seconds
+    if verbose:
+        print(f"torch  {'compiled' if compiled else 'eager   '} {workers} worker processes x 1 thread "
+              f"batch={params.shape[0]:6d}: {rate:8.1f} evals/s ({seconds:.1f} s), "
+              f"{rate / in_process:.2f}x in-process", flush=True)
+    return {"backend": "torch", "compile": compiled, "workers": workers, "batch": params.shape[0],
+            "seconds": seconds, "evals_per_s": rate, "ratio_in_process": rate / in_process}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024])
@@ -87,9 +115,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--compile", choices=["no", "yes", "both"], default="no",
                         help="torch backend eager, compiled (TorchHexapodSimulator(compile=True)) or both")
+    parser.add_argument("--torch-workers", type=int, default=0,
+                        help="also time the torch backend in this many single-threaded processes (TorchPool)")
     args = parser.parse_args()
     benchmark(args.batch_sizes, args.backend, args.dart_n, args.workers, args.device, args.threads,
-              compile=args.compile)
+              compile=args.compile, torch_workers=args.torch_workers)
 
 
 if __name__ == "__main__":

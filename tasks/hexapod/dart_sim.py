@@ -10,14 +10,13 @@ context), each of which builds its world once.
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
-import os
 
 import numpy as np
 import torch
 
 from tasks.hexapod.controller import control_schedule, joint_target_table
 from tasks.hexapod.model import HexapodModel, write_urdf
+from tasks.hexapod.pool import SimulatorPool
 
 FLOOR_SIZE = (10.0, 10.0, 0.1)   # box whose top face is the plane z = 0
 
@@ -141,68 +140,12 @@ class DartSimulator:
 
 # ---- process pool ----------------------------------------------------------------------
 
-_WORKER_SIM: DartSimulator | None = None
-
-
-def _init_worker(kwargs: dict) -> None:
-    # A failing initializer would make the pool respawn workers forever: keep the error
-    # and raise it from the first task instead.
-    global _WORKER_SIM
-    torch.set_num_threads(1)
-    try:
-        _WORKER_SIM = DartSimulator(**kwargs)
-    except Exception as error:  # noqa: BLE001
-        _WORKER_SIM = error
-
-
-def _run_chunk(params: np.ndarray) -> np.ndarray:
-    if isinstance(_WORKER_SIM, Exception):
-        raise RuntimeError(f"DART worker failed to start: {_WORKER_SIM!r}")
-    return _WORKER_SIM.run(params)
-
-
-class DartPool:
-    """A persistent pool of ``workers`` processes, each with its own ``DartSimulator``.
-
-    ``run(params)`` splits ``(N, 36)`` parameters into chunks and returns ``(N, 7)`` poses in
-    order. ``workers=0`` simulates in this process. Uses the ``forkserver`` start method where
-    available (``spawn`` otherwise), so workers never inherit a half-initialised torch/DART.
+class DartPool(SimulatorPool):
+    """A persistent pool of ``workers`` processes (default: all cores), each with its own
+    ``DartSimulator(**sim_kwargs)``; ``run(params)`` takes ``(N, 36)`` parameters and returns
+    ``(N, 7)`` poses in order (chunks of at most 64, about 4 per worker, to balance the load).
+    ``workers=0`` simulates in this process.
     """
 
     def __init__(self, workers: int | None = None, **sim_kwargs):
-        self.workers = (os.cpu_count() or 1) if workers is None else int(workers)
-        self.sim_kwargs = sim_kwargs
-        self._pool = None
-        self._local = None
-
-    def _ensure(self):
-        if self.workers <= 0:
-            if self._local is None:
-                self._local = DartSimulator(**self.sim_kwargs)
-            return
-        if self._pool is None:
-            method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-            ctx = mp.get_context(method)
-            self._pool = ctx.Pool(self.workers, initializer=_init_worker, initargs=(self.sim_kwargs,))
-
-    def run(self, params: np.ndarray) -> np.ndarray:
-        params = np.asarray(params, dtype=np.float64).reshape(-1, 36)
-        self._ensure()
-        if self.workers <= 0 or params.shape[0] == 0:
-            return (self._local.run(params) if params.shape[0] else np.zeros((0, 7)))
-        chunk = max(1, min(64, math.ceil(params.shape[0] / (4 * self.workers))))
-        parts = [params[i:i + chunk] for i in range(0, params.shape[0], chunk)]
-        return np.concatenate(self._pool.map(_run_chunk, parts), axis=0)
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.close()
-            self._pool.join()
-            self._pool = None
-
-    def __del__(self):
-        try:
-            if self._pool is not None:
-                self._pool.terminate()
-        except Exception:
-            pass
+        super().__init__(DartSimulator, workers, max_chunk=64, chunks_per_worker=4, **sim_kwargs)

@@ -17,6 +17,7 @@ import torch
 from dgtorch.grids import PolarGrid
 from dgtorch.task import Evaluation
 from tasks.hexapod.controller import GENOTYPE_DIM, check_params, round_genes
+from tasks.hexapod.pool import SimulatorPool
 
 DEAD_DISTANCE = 1.5
 
@@ -62,9 +63,11 @@ class HexapodTask:
     """The hexapod task with a batched torch simulator (default) or DART.
 
     ``backend="torch"``: ``TorchHexapodSimulator`` on the input's device (``model_options``
-    go to it: friction, iterations, passes, compute_dtype, ...). ``backend="dart"``: a
-    persistent pool of ``workers`` DART processes (default: all CPU cores); numpy in, tensors
-    out on the input's device. ``device`` only sets where ``evaluate`` puts outputs when it
+    go to it: friction, iterations, passes, compute_dtype, compile, ...); with ``workers=N``
+    (N > 0) it runs in N single-threaded CPU processes instead (``TorchPool``: on a CPU,
+    faster than intra-op threads), outputs back on the input's device.
+    ``backend="dart"``: a persistent pool of ``workers`` DART processes (default: all CPU
+    cores); numpy in, tensors out on the input's device. ``device`` only sets where ``evaluate`` puts outputs when it
     is given non-tensor input; tensors keep their own device.
     """
 
@@ -78,9 +81,12 @@ class HexapodTask:
         self.backend = backend
         self.device = torch.device(device) if device is not None else None
         self.model_options = dict(model_options)
+        if workers is not None and int(workers) < 0:
+            raise ValueError(f"workers must be >= 0, got {workers}")
         if backend == "torch":
-            from tasks.hexapod.torch_sim import TorchHexapodSimulator
-            self.simulator = TorchHexapodSimulator(**model_options)
+            from tasks.hexapod.torch_sim import TorchHexapodSimulator, TorchPool
+            self.simulator = (TorchPool(int(workers), **model_options) if workers
+                              else TorchHexapodSimulator(**model_options))
         elif backend == "dart":
             from tasks.hexapod.dart_sim import DartPool
             self.simulator = DartPool(workers=workers, **model_options)
@@ -94,8 +100,7 @@ class HexapodTask:
                                  for k, v in self.model_options.items()}}
         if self.backend == "torch":
             cfg["simulator"] = self.simulator.config()
-        else:
-            cfg["workers"] = self.simulator.workers
+        cfg["workers"] = getattr(self.simulator, "workers", 0)
         return cfg
 
     def phenotype(self, genotypes: torch.Tensor) -> torch.Tensor:
@@ -112,14 +117,15 @@ class HexapodTask:
         dtype = phenotypes.dtype if phenotypes.is_floating_point() else torch.float32
         bad = ~torch.isfinite(phenotypes).all(1)
         clean = torch.where(bad[:, None], torch.zeros_like(phenotypes), phenotypes).to(dtype)
-        if self.backend == "torch":
-            pose = self.simulator.run(clean)
-        else:
-            pose = torch.from_numpy(self.simulator.run(clean.detach().cpu().double().numpy()))
+        if isinstance(self.simulator, SimulatorPool):  # worker processes, numpy in and out
+            pose = torch.from_numpy(self.simulator.run(clean.detach().cpu().numpy()))
             pose = pose.to(device=phenotypes.device, dtype=dtype)
+        else:
+            pose = self.simulator.run(clean)
         result = outcome(pose)
         return Evaluation(result.fitness, result.descriptors, result.valid & ~bad)
 
     def close(self) -> None:
-        if self.backend == "dart":
+        """Stop the worker processes, if any (also done when the task is garbage-collected)."""
+        if isinstance(self.simulator, SimulatorPool):
             self.simulator.close()

@@ -37,6 +37,7 @@ import torch
 
 from tasks.hexapod.controller import check_params, control_schedule, joint_target_table, servo_velocity
 from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
+from tasks.hexapod.pool import SimulatorPool
 
 GRAVITY = 9.81
 NDOF = 24
@@ -581,3 +582,29 @@ class _EagerKernels:
     @staticmethod
     def pad_rows(rows: torch.Tensor) -> torch.Tensor:
         return rows
+
+
+class NumpyTorchSimulator:
+    """``TorchHexapodSimulator(**options)`` behind numpy arrays: what a pool worker holds."""
+
+    def __init__(self, **options):
+        self.simulator = TorchHexapodSimulator(**options)
+
+    def run(self, params: np.ndarray) -> np.ndarray:
+        return self.simulator.run(torch.from_numpy(params)).numpy()
+
+
+class TorchPool(SimulatorPool):
+    """``TorchHexapodSimulator(**options)`` in ``workers`` single-threaded CPU processes,
+    each simulating one contiguous part of every batch (see ``pool.py`` for why this beats
+    intra-op threads on a CPU). ``run`` takes and returns numpy arrays in the input's float
+    dtype; a controller's pose does not depend on the other controllers of its part. With
+    ``compile=True`` every worker compiles (or loads inductor's cache) on its first batch.
+    """
+
+    def __init__(self, workers: int | None = None, **options):
+        self._config = TorchHexapodSimulator(**options).config()  # bad options fail here, not in a worker
+        super().__init__(NumpyTorchSimulator, workers, dtype=None, **options)
+
+    def config(self) -> dict:
+        return {**self._config, "workers": self.workers}
