@@ -28,10 +28,10 @@ import math
 import torch
 
 from tasks.hexapod.controller import servo_velocity
+from tasks.hexapod.joint_rows import project_released, update_active_set
 from tasks.hexapod.model import NUM_LEGS
 
 GRAVITY = 9.81
-JOINT_SPEED_GUARD = 50.0
 
 
 # ---- batch-last algebra: (..., n, m, B) matrices, (..., n, B) vectors --------------------------
@@ -305,18 +305,11 @@ class BatchLastStep:
             d_q = _mv(a, _mv(_tr(h_f), lam_f) - _mv(_tr(m_bq_f), d_b[None]))
         v_b, v_q = x_b + d_b, vel_q + d_q
         if last:
-            v_q = torch.where(free & (fixed >= hi), torch.minimum(v_q, target), v_q)
-            v_q = torch.where(free & (fixed <= lo), torch.maximum(v_q, target), v_q)
-            v_q = torch.clamp(v_q, -JOINT_SPEED_GUARD, JOINT_SPEED_GUARD)
+            v_q = project_released(v_q, free, fixed, target, hi, lo)
             return v_b, v_q, held, fixed, torch.zeros(batch, dtype=torch.bool, device=p_b.device)
         lam_joint = _mv(_tr(m_bq), v_b[None]) + _mv(m_qq, v_q) - p_q - _mv(_tr(h), lam_f)
-        over = held & (lam_joint > hi)
-        under = held & (lam_joint < lo)
-        rehold = free & (((fixed >= hi) & (v_q > target + 1e-9)) | ((fixed <= lo) & (v_q < target - 1e-9)))
-        fixed = torch.where(over, hi, torch.where(under, lo, fixed))
-        fixed = torch.where(torch.isinf(fixed) | rehold, torch.zeros_like(fixed), fixed)
-        held = (held & ~(over | under)) | rehold
-        return v_b, v_q, held, fixed, (over | under | rehold).any(0).any(0)
+        held, fixed, changed = update_active_set(held, free, fixed, lam_joint, v_q, target, hi, lo)
+        return v_b, v_q, held, fixed, changed.any(0).any(0)
 
     def sweep(self, wt, v, lam, goal, inv_diag):
         """One projected Gauss-Seidel sweep (``TorchHexapodSimulator._gs_sweep``) without

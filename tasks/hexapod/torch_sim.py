@@ -37,12 +37,12 @@ import torch
 
 from tasks.hexapod.controller import check_params, control_schedule, joint_target_table, servo_velocity
 from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
+from tasks.hexapod.joint_rows import project_released, update_active_set
 from tasks.hexapod.pool import SimulatorPool
 
 GRAVITY = 9.81
 NDOF = 24
 EFFECTIVE_FRICTION = 0.6
-JOINT_SPEED_GUARD = 50.0     # rad/s, see _pass_finish
 COMPILED_CHUNK = 1024
 
 
@@ -499,24 +499,12 @@ class TorchHexapodSimulator:
             d_q = _mv(a, _mv(_tr(h_f), lam_f) - _mv(_tr(m_bq), d_b[:, None]))
         v_b, v_q = x_b + d_b, vel_q + d_q
         if last:
-            # Out of passes: project released joints onto their rows' complementarity
-            # (a servo pushing at its bound cannot overtake its target, a dropped
-            # velocity-limit row still bounds the velocity) instead of re-solving.
-            v_q = torch.where(free & (fixed >= hi), torch.minimum(v_q, target), v_q)
-            v_q = torch.where(free & (fixed <= lo), torch.maximum(v_q, target), v_q)
-            # Guard: a joint released while a neighbour is still held can be flung by the
-            # neighbour's unbounded impulse; DART never exceeds ~10 rad/s here.
-            v_q = torch.clamp(v_q, -JOINT_SPEED_GUARD, JOINT_SPEED_GUARD)
+            v_q = project_released(v_q, free, fixed, target, hi, lo)
             return v_b, v_q, held, fixed, torch.zeros(batch, dtype=torch.bool, device=dev)
         # Impulses the held joints needed: their rows of M v+ - p - J^T lam.
         lam_joint = _mv(_tr(dyn.m_bq), v_b[:, None]) + _mv(dyn.m_qq, v_q) - p_q - _mv(_tr(h), lam_f)
-        over = held & (lam_joint > hi)
-        under = held & (lam_joint < lo)
-        rehold = free & (((fixed >= hi) & (v_q > target + 1e-9)) | ((fixed <= lo) & (v_q < target - 1e-9)))
-        fixed = torch.where(over, hi, torch.where(under, lo, fixed))
-        fixed = torch.where(torch.isinf(fixed) | rehold, torch.zeros_like(fixed), fixed)
-        held = (held & ~(over | under)) | rehold
-        return v_b, v_q, held, fixed, (over | under | rehold).any(2).any(1)
+        held, fixed, changed = update_active_set(held, free, fixed, lam_joint, v_q, target, hi, lo)
+        return v_b, v_q, held, fixed, changed.any(2).any(1)
 
     def _integrate(self, rot, pos, q, v_b, v_q):
         """``r += v dt``, ``R <- exp(w dt) R``, ``q += qd dt``; returns (R, r, q, v (B, 24))."""
