@@ -71,7 +71,8 @@ def loop_rate(algo: str, batch: int, replications=None, seconds=1.0, repeats=3, 
 
 class BareMapElites:
     """The baseline: MAP-Elites on noisy Rastrigin as a bare vectorised torch loop, no
-    library around it (uniform parents, polynomial mutation, scatter-max insertion)."""
+    library around it (uniform parents, polynomial mutation, scatter-max insertion), under
+    ``torch.inference_mode`` as dgtorch's loop."""
 
     def __init__(self, batch: int, device="cpu", seed=0):
         self.task = _rastrigin()
@@ -93,6 +94,7 @@ class BareMapElites:
         self.fitness[cells[win]] = f[win]
         self.genotypes[cells[win]] = x[win]
 
+    @torch.inference_mode()
     def step(self):
         filled = torch.nonzero(self.fitness > -math.inf).squeeze(1)
         pick = filled[torch.randint(0, filled.shape[0], (self.batch,), generator=self.g, device=self.device)]

@@ -195,6 +195,11 @@ class Experiment:
 
     def _take_metrics(self, due: list[int]) -> None:
         start = time.perf_counter()
+        with torch.inference_mode(self.loop.inference_mode):  # as the search: one grad mode for compiled tasks
+            self._metrics_for(due)
+        self.metric_seconds += time.perf_counter() - start
+
+    def _metrics_for(self, due: list[int]) -> None:
         loop, container = self.loop, self.loop.container
         mask = torch.zeros(loop.num_replications, dtype=torch.bool, device=loop.device)
         mask[due] = True
@@ -226,7 +231,6 @@ class Experiment:
                 if images is not None and r == 0:
                     self.pending_images[step] = images
                 self.next_metric[r] += 1
-        self.metric_seconds += time.perf_counter() - start
 
     def _panels(self, estimates) -> dict[str, torch.Tensor]:
         """Replication 0's container views ``(C,)`` each, as in the paper's container figures:

@@ -223,5 +223,9 @@ def test_compiled_step_matches_eager(request, params):
         sub = compiled.run(p[:n]).double().numpy()
         assert sub.shape == (n, 7)
         assert np.abs(sub - got[:n]).max() < 1e-4
+    with torch.no_grad():  # the caller's grad mode does not matter: no new graph either
+        torch.testing.assert_close(compiled.run(p[:3]), torch.from_numpy(got[:3]).float(), atol=1e-4, rtol=0)
+    with torch.inference_mode():
+        assert compiled.run(p[:3]).shape == (3, 7)
     assert counters["stats"]["unique_graphs"] == graphs
     assert compiled.config()["compile"] is True

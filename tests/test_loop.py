@@ -58,6 +58,45 @@ def test_run_is_reproducible_from_its_seed():
     assert not identical(a["fitness"], c["fitness"])
 
 
+@pytest.mark.parametrize("algo", ["deep-grid", "adaptive-drift"])
+def test_inference_mode_changes_nothing_but_speed(algo):
+    def final(inference_mode):
+        loop = build_loop(algo, TASK, seed=4, batch_size=50, init_size=60)
+        loop.inference_mode = inference_mode
+        loop.run(budget=1500)
+        return loop
+
+    on, off = final(True), final(False)
+    a, b = on.container.state_dict()["tensors"], off.container.state_dict()["tensors"]
+    assert all(identical(a[k], b[k]) for k in a) and torch.equal(on.evaluations, off.evaluations)
+    # The container stays made of normal tensors: a user may still update it outside.
+    assert not any(v.is_inference() for v in on.container._state_tensors().values())
+    if algo == "deep-grid":
+        on.container.add(torch.zeros(1, 6), torch.zeros(1), torch.full((1, 2), 0.5))
+
+
+def test_an_evaluator_can_use_autograd_without_inference_mode():
+    class GradientStep:
+        """Evaluates after one gradient step on the genotype (needs autograd)."""
+
+        def __init__(self):
+            self.inner = NoisyEvaluator(TASK)
+
+        def __call__(self, genotypes, generator=None):
+            x = genotypes.detach().clone().requires_grad_(True)
+            (x ** 2).sum().backward()
+            return self.inner((x - 0.01 * x.grad).detach().clamp(0, 1), generator)
+
+    container = DeepGrid(TASK.grid, depth=3, genotype_dim=6)
+    loop = MapElitesLoop(container, GradientStep(), PolynomialMutation(0.05), batch_size=20, init_size=20,
+                         inference_mode=False)
+    loop.run(budget=100)
+    assert loop.evaluations.tolist() == [100]
+    loop.inference_mode = True
+    with pytest.raises(RuntimeError):
+        loop.step()
+
+
 def test_noise_free_variant_has_no_noise():
     loop = build_loop("noise-free", TASK, seed=0)
     loop.run(budget=1000)

@@ -295,14 +295,20 @@ class TorchHexapodSimulator:
     # ---- simulation ---------------------------------------------------------------------
 
     def run(self, params: torch.Tensor) -> torch.Tensor:
+        """``(B, 36)`` -> ``(B, 7)`` final poses. Runs under ``torch.inference_mode`` whatever
+        the caller's mode: the simulation is not differentiable, skipping autograd's
+        bookkeeping saves ~10 % eager, and compiled kernels then see one grad mode only
+        (a mode change would recompile them)."""
         check_params(params)
         out_dtype = params.dtype if params.is_floating_point() else torch.float32
         if params.shape[0] == 0:
             return torch.zeros(0, 7, dtype=out_dtype, device=params.device)
-        if params.shape[0] > self.chunk:
-            return torch.cat([self.run(p) for p in params.split(self.chunk)], 0)
-        dtype = self.compute_dtype or out_dtype
-        table = joint_target_table(params).to(dtype)
+        with torch.inference_mode():
+            poses = torch.cat([self._run_chunk(p, out_dtype) for p in params.split(self.chunk)], 0)
+        return poses.clone()  # a normal tensor again: callers may update it in place
+
+    def _run_chunk(self, params: torch.Tensor, out_dtype) -> torch.Tensor:
+        table = joint_target_table(params).to(self.compute_dtype or out_dtype)
         return self.simulate(table)[0].to(out_dtype)
 
     def initial_state(self, batch: int, dtype, device) -> tuple:
