@@ -89,7 +89,8 @@ def parser() -> argparse.ArgumentParser:
 
     out = p.add_argument_group("metrics and output")
     out.add_argument("--metrics-every", type=count,
-                     help="evaluations between metric points (default: budget/20; the paper: 4e5)")
+                     help="evaluations between metric points (default: budget/20, budget/4 for the hexapod, "
+                          "whose metric points cost ~10^5 simulations each; the paper: 4e5)")
     out.add_argument("--n-repeat", type=count,
                      help=f"re-evaluations per cell for the corrected metrics (default: {d['n_repeat']})")
     out.add_argument("--checkpoint-every", type=count, help="evaluations between checkpoints (default: budget/10)")

@@ -33,7 +33,7 @@ DEFAULTS = {
     "device": "cpu",
     "batch_size": 100,
     "init_size": 200,
-    "metrics_every": None,  # evaluations; None: 20 points over the run
+    "metrics_every": None,  # evaluations; None: the task's metric_points (default 20) over the run
     "checkpoint_every": None,  # evaluations; None: 10 over the run
     "n_repeat": 50,
     "fitness_noise": 0.05,
@@ -80,10 +80,14 @@ def make_config(**settings) -> dict:
     return config
 
 
-def metric_steps(config: dict) -> list[int]:
-    """Evaluation counts at which metrics are taken: every ``metrics_every``, and the end."""
+DEFAULT_METRIC_POINTS = 20
+
+
+def metric_steps(config: dict, points: int = DEFAULT_METRIC_POINTS) -> list[int]:
+    """Evaluation counts at which metrics are taken: every ``metrics_every`` (default: the
+    budget over ``points``), and the end."""
     budget = config["evals"]
-    every = config["metrics_every"] or max(1, budget // 20)
+    every = config["metrics_every"] or max(1, budget // points)
     steps = list(range(every, budget, every))
     return steps + [budget]
 
@@ -106,7 +110,9 @@ class Experiment:
             fitness_noise=config["fitness_noise"], descriptor_noise=config["descriptor_noise"],
             mutation=config["mutation"], eta=config["eta"], sigma=config["sigma"],
             depth=config["depth"], mutation_rate=config["mutation_rate"], selector=config["selector"])
-        self.steps = metric_steps(config)
+        # A task whose evaluations are costly takes fewer metric points by default: each one
+        # re-evaluates every filled cell n_repeat times.
+        self.steps = metric_steps(config, getattr(task, "metric_points", DEFAULT_METRIC_POINTS))
         r = config["replications"]
         self.next_metric = [0] * r  # per replication: index into self.steps
         self.history: dict[int, dict] = {}  # step -> {"values": {metric: [per rep]}, ...}
@@ -291,6 +297,10 @@ class Experiment:
                 self.search_seconds += time.perf_counter() - tick
                 due = self._due()
                 if due:
+                    counts = loop.container.flat_counts.view(loop.num_replications, -1)[due]
+                    filled = int((counts > 0).sum())
+                    bar.update(int(loop.evaluations.sum()), force=True,
+                               note=f"metrics: re-evaluating {filled:,} cells x {self.config['n_repeat']}")
                     self._take_metrics(due)
                     self._write_complete(log)
                     bar.note = self._note()

@@ -44,6 +44,18 @@ def assert_same_run(a, b):
 def test_metric_steps():
     assert metric_steps(make_config(evals=1000, metrics_every=300)) == [300, 600, 900, 1000]
     assert metric_steps(make_config(evals=2000)) == list(range(100, 2001, 100))
+    assert metric_steps(make_config(evals=2000), points=4) == [500, 1000, 1500, 2000]
+
+
+def test_a_costly_task_takes_fewer_metric_points_by_default(tmp_path):
+    from tasks.hexapod import HexapodTask
+
+    task = HexapodTask()
+    config = make_config(task={"name": "hexapod"}, evals=100_000)
+    assert task.metric_points == 4
+    assert Experiment(config, task, tmp_path / "hex").steps == [25_000, 50_000, 75_000, 100_000]
+    every = make_config(task={"name": "hexapod"}, evals=100_000, metrics_every=10_000)
+    assert len(Experiment(every, task, tmp_path / "hex2").steps) == 10
 
 
 def test_run_logs_every_metric_per_replication_and_median(tmp_path):

@@ -75,6 +75,9 @@ class HexapodTask:
     genotype_dim = GENOTYPE_DIM
     descriptor_dim = 2
     fitness_range = (-4.2, 0.0)
+    # Default metric points over a run (train.py --metrics-every overrides): one point
+    # re-evaluates every filled cell 50 times, ~10^5 simulations once the grid fills.
+    metric_points = 4
 
     def __init__(self, backend: str = "torch", device=None, workers: int | None = None, **model_options):
         self.grid = PolarGrid()
