@@ -199,6 +199,11 @@ def run_experiment(experiment: Experiment, quiet: bool) -> int:
     print(f"{config['algo']} on {config['task']['name']}: {config['evals']:,} evaluations x "
           f"{config['replications']} replication(s) on {config['device']}, seed {config['seed']}; "
           f"output in {experiment.logdir}", file=sys.stderr)
+    task = config["task"]
+    if (task["name"] == "hexapod" and task.get("backend", "torch") == "torch" and config["device"] == "cpu"
+            and not task.get("compile") and not task.get("workers")):
+        print("hint: on a CPU, --hexapod-compile --workers 2 simulates the hexapod several times faster "
+              "(docs/hexapod.md)", file=sys.stderr)
     try:
         summary = experiment.run(progress=not quiet)
     finally:

@@ -49,13 +49,15 @@ def bernoulli_positions(n: int, rate: float, generator: torch.Generator | None =
     sized to cover the ``n`` trials with a margin of 6 standard deviations (a second
     block is almost never needed); positions past ``n`` are dropped.
     """
+    if not 0.0 < rate < 1.0:
+        raise ValueError(f"rate must lie in (0, 1), got {rate}")
     log_q = math.log1p(-rate)
     blocks, last = [], -1  # last: position of the latest success drawn
     while last < n:
         remaining = (n - 1 - last) * rate
         size = max(16, int(remaining + _MARGIN_SIGMAS * math.sqrt(remaining * (1.0 - rate)) + 16))
         v = torch.rand(size, generator=generator, device=device, dtype=torch.float64)
-        gaps = torch.floor_divide(torch.log1p(-v), log_q).long()
+        gaps = torch.floor_divide(torch.log1p(-v), log_q).clamp_(max=n).long()  # no overflow at tiny rates
         positions = torch.cumsum(gaps + 1, 0) + last
         blocks.append(positions)
         last = int(positions[-1])

@@ -213,6 +213,15 @@ def test_bernoulli_positions_are_independent_trials(margin, monkeypatch):
     assert stats.binomtest(pairs, runs * (n - 1), rate ** 2).pvalue > 1e-3
 
 
+def test_bernoulli_positions_edge_rates():
+    g = torch.Generator().manual_seed(2)
+    assert bernoulli_positions(1000, 1e-15, g).numel() == 0
+    assert bernoulli_positions(5, 0.999999, g).tolist() == [0, 1, 2, 3, 4]
+    for bad in (0.0, 1.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="rate"):
+            bernoulli_positions(10, bad, g)
+
+
 def test_small_and_large_batches_mutate_alike():
     # The dense (mask) and sparse (gap) draws: same per-gene rate and same distribution.
     g = torch.Generator().manual_seed(5)
