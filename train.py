@@ -51,7 +51,9 @@ def parser() -> argparse.ArgumentParser:
         description="Deep-Grid MAP-Elites and its comparison variants on the paper's noisy tasks.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Variants: deep-grid (depth 50, mutation 0.05, roulette), map-elites (1 noisy sample), "
-               "noise-free (map-elites without noise), naive-N (explicit averaging over N samples).\n"
+               "noise-free (map-elites without noise), naive-N (explicit averaging over N samples), "
+               "adaptive (adaptive sampling), adaptive-drift (adaptive sampling with drifting elites, "
+               "depth 10); all but deep-grid mutate at 0.1 (docs/variants.md).\n"
                "Counts accept scientific notation: --evals 2e7.")
     run = p.add_argument_group("experiment")
     run.add_argument("--task", choices=TASK_NAMES, help="benchmark task (default: rastrigin)")
