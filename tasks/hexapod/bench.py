@@ -15,6 +15,7 @@ timing).
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -93,9 +94,11 @@ def _pool_row(pools: dict, workers: int, compiled: bool, params: np.ndarray, in_
         pools[compiled].run(params[:2 * workers])
         if verbose:
             print(f"torch  pool of {workers}: start-up {time.perf_counter() - start:.1f} s", flush=True)
-    start = time.perf_counter()
-    pools[compiled].run(params)
-    seconds = time.perf_counter() - start
+    seconds = math.inf
+    for _ in range(2):  # best of two: a worker's first batch of a new size costs more
+        start = time.perf_counter()
+        pools[compiled].run(params)
+        seconds = min(seconds, time.perf_counter() - start)
     rate = params.shape[0] / seconds
     if verbose:
         print(f"torch  {'compiled' if compiled else 'eager   '} {workers} worker processes x 1 thread "
