@@ -68,7 +68,9 @@ def test_torch_result_does_not_depend_on_the_batch(params, torch_poses):
     # Later active-set passes run only on the controllers that need them: the other
     # controllers of a batch do not change a controller's trajectory.
     rows = [1, 3, 12, 57, 98]
-    alone = TorchHexapodSimulator().run(torch.tensor(params[0][rows], dtype=torch.float32)).double().numpy()
+    poses = TorchHexapodSimulator().run(torch.tensor(params[0][rows], dtype=torch.float32))
+    assert not poses.is_inference()  # simulated in inference mode, returned as a normal tensor
+    alone = poses.double().numpy()
     np.testing.assert_allclose(alone, torch_poses[rows], atol=1e-4)
 
 

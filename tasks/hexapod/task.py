@@ -84,9 +84,7 @@ class HexapodTask:
         self.backend = backend
         self.device = torch.device(device) if device is not None else None
         self.model_options = dict(model_options)
-        if workers is not None and int(workers) < 0:
-            raise ValueError(f"workers must be >= 0, got {workers}")
-        if backend == "torch":
+        if backend == "torch":  # a negative count of workers is refused by the pool
             from tasks.hexapod.torch_sim import TorchHexapodSimulator, TorchPool
             self.simulator = (TorchPool(int(workers), **model_options) if workers
                               else TorchHexapodSimulator(**model_options))

@@ -304,8 +304,8 @@ class TorchHexapodSimulator:
         if params.shape[0] == 0:
             return torch.zeros(0, 7, dtype=out_dtype, device=params.device)
         with torch.inference_mode():
-            poses = torch.cat([self._run_chunk(p, out_dtype) for p in params.split(self.chunk)], 0)
-        return poses.clone()  # a normal tensor again: callers may update it in place
+            parts = [self._run_chunk(p, out_dtype) for p in params.split(self.chunk)]
+        return torch.cat(parts, 0)  # made outside inference mode: a normal tensor, callers may update it
 
     def _run_chunk(self, params: torch.Tensor, out_dtype) -> torch.Tensor:
         table = joint_target_table(params).to(self.compute_dtype or out_dtype)
