@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
+from dgtorch import native
+
 
 @dataclass(frozen=True)
 class Selection:
@@ -83,7 +85,7 @@ def _occupied(counts_rows: torch.Tensor, depth: int) -> torch.Tensor:
 
 def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
                    generator: torch.Generator | None = None, method: str = "inverse-cdf",
-                   draws: int | None = None) -> torch.Tensor:
+                   draws: int | None = None, uniforms: torch.Tensor | None = None) -> torch.Tensor:
     """Deep-Grid's in-cell roulette: ``P(i) = (f_i - min f) / sum_j (f_j - min f)``.
 
     ``fitness_rows (N, D)`` with slots ``0..count-1`` occupied and NaN in the others (the
@@ -95,7 +97,8 @@ def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
     ``method="inverse-cdf"`` compares ``u * total`` with the cumulative weights (cumsum +
     searchsorted, in the rows' dtype, as ``torch.multinomial`` accumulates), one uniform
     per draw; ``"multinomial"`` calls ``torch.multinomial``. Both are exact categorical
-    draws up to the dtype's rounding.
+    draws up to the dtype's rounding. ``uniforms`` ``(N,)`` (or ``(N, draws)``) in the
+    rows' dtype replaces the inverse-CDF's draw from ``generator``.
     """
     if method not in ("inverse-cdf", "multinomial"):
         raise ValueError(f"unknown roulette method {method!r}; use 'inverse-cdf' or 'multinomial'")
@@ -114,7 +117,10 @@ def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
         weights[:, 0].masked_fill_(counts_rows == 0, 1.0)
         slots = torch.multinomial(weights, k, replacement=True, generator=generator)
     else:
-        u = torch.rand(n, k, generator=generator, device=cdf.device, dtype=cdf.dtype)
+        if uniforms is None:
+            u = torch.rand(n, k, generator=generator, device=cdf.device, dtype=cdf.dtype)
+        else:
+            u = uniforms.to(cdf.dtype).reshape(n, k)
         # x < total always (u * total can round up to total), so the first cdf entry above
         # x belongs to a member of positive weight.
         x = torch.minimum(u * total, torch.nextafter(total, _ZERO.get(cdf.device, cdf.dtype)))
@@ -163,13 +169,17 @@ class CellSelector:
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
         cells, valid = container.random_filled_cells(n, generator)
-        slots = self.in_cell(container.flat_fitness.index_select(0, cells),
-                             container.flat_counts.index_select(0, cells), generator)
+        slots = self._slots(container, cells, generator)
         genotypes = container.flat_genotypes(cells, slots)
         if container.device.type != "cpu" or not bool(valid.all()):
             genotypes = genotypes.masked_fill_(~valid[:, None], 0.0)
         return Selection(genotypes, cells, slots, _replication_ids(container.num_replications, n, cells.device),
                          valid)
+
+    def _slots(self, container, cells: torch.Tensor, generator=None) -> torch.Tensor:
+        """``in_cell`` on the rows of flat ``cells (N,)`` -> slots ``(N,)``."""
+        return self.in_cell(container.flat_fitness.index_select(0, cells),
+                            container.flat_counts.index_select(0, cells), generator)
 
     def config(self) -> dict:
         return {"name": self.name}
@@ -187,6 +197,15 @@ class RouletteSelector(CellSelector):
 
     def in_cell(self, fitness_rows, counts_rows, generator=None):
         return roulette_slots(fitness_rows, counts_rows, generator, self.method)
+
+    def _slots(self, container, cells, generator=None):
+        fitness, counts = container.flat_fitness, container.flat_counts
+        if self.method == "inverse-cdf" and native.usable(fitness):
+            # The same draw as roulette_slots (one uniform per row, in the fitness dtype)
+            # read straight from the container: no (N, D) block is gathered.
+            u = torch.rand(cells.shape[0], generator=generator, device=cells.device, dtype=fitness.dtype)
+            return native.roulette(cells, u, depth=fitness.shape[1], counts=counts, store_fitness=fitness)
+        return super()._slots(container, cells, generator)
 
     def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
         return roulette_slots(fitness_rows, counts_rows, generator, self.method, draws=draws)

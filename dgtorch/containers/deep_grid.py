@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from dgtorch import native
 from dgtorch.containers.base import AddResult, CellContainer
 from dgtorch.containers.grouping import first_of_runs, rank_in_runs
 from dgtorch.selection import RouletteSelector
@@ -52,6 +53,8 @@ class DeepGrid(CellContainer):
         n, depth = fitness.shape[0], self.depth
         random_slots = torch.randint(0, depth, (n,), generator=generator, device=self.device)
         cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
+        if native.usable(self._fitness):
+            return self._add_native(cells, valid, random_slots, genotypes, fitness, descriptors)
         position = torch.arange(n, device=self.device)
         before = self._counts.index_select(0, cells)
 
@@ -85,4 +88,17 @@ class DeepGrid(CellContainer):
         self._counts.index_copy_(0, cells, self._counts.index_select(0, cells).clamp_(max=depth))  # scratch stays 0
         if new is not None:
             self._register_filled(new[0], new[1], grouped=True)
+        return AddResult(inserted=valid, survived=survived, rejected=~valid)
+
+    def _add_native(self, cells, valid, random_slots, genotypes, fitness, descriptors) -> AddResult:
+        """``add`` through the native kernel: the same rule on the same random slots, so the
+        same container as the torch code above, bit for bit."""
+        survived, first_arrival = native.deep_grid_insert(
+            cells, valid, random_slots, genotypes, fitness, descriptors, depth=self.depth,
+            counts=self._counts, writer=self._writer, store_genotypes=self._genotypes,
+            store_fitness=self._fitness, store_descriptors=self._descriptors)
+        if bool(first_arrival.any()):
+            # The torch code registers newly filled cells in ascending flat id order.
+            new_cells = cells[first_arrival].sort().values
+            self._register_filled(new_cells, torch.ones_like(new_cells, dtype=torch.bool), grouped=True)
         return AddResult(inserted=valid, survived=survived, rejected=~valid)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from dgtorch import native
 from dgtorch.containers.base import AddResult, CellContainer
 from dgtorch.selection import EliteSelector
 
@@ -32,6 +33,7 @@ class MapElitesGrid(CellContainer):
         cells = self._counts.shape[0]
         self._batch_best = torch.full((cells,), float("-inf"), dtype=self.dtype, device=device)
         self._batch_first = torch.full((cells,), torch.iinfo(torch.long).max, dtype=torch.long, device=device)
+        self._writer = torch.full((cells,), -1, dtype=torch.int32, device=device)  # native insert's table
 
     def add(self, genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
             replication: torch.Tensor | None = None,
@@ -42,6 +44,14 @@ class MapElitesGrid(CellContainer):
         """
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
         cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
+        if native.usable(self._fitness):
+            # The sequential rule in a native loop: the same container as below, bit for bit.
+            survived, newly_filled = native.map_elites_insert(
+                cells, valid, genotypes, fitness, descriptors, counts=self._counts, writer=self._writer,
+                store_genotypes=self._genotypes, store_fitness=self._fitness,
+                store_descriptors=self._descriptors)
+            self._register_filled(cells, newly_filled, grouped=False)
+            return AddResult(inserted=survived, survived=survived, rejected=~valid)
         n = fitness.shape[0]
         key = torch.where(valid, fitness.to(self.dtype), float("-inf"))
         self._batch_best.scatter_reduce_(0, cells, key, reduce="amax")

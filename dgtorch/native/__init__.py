@@ -1,0 +1,221 @@
+"""Native CPU kernels for the hot paths: Deep-Grid and MAP-Elites inserts, Deep-Grid's roulette.
+
+The containers' batched torch code is the reference; on a CPU it spends most of a large
+batch's time in the fixed cost of ~20 tensor ops per call. ``kernels.c`` holds the same
+rules as plain sequential loops over the rows, compiled on first use with the system's C
+compiler (``$CC``, else ``cc``) into a cache folder and loaded with ``ctypes``. Given the
+same random numbers the two paths give bit-identical containers and parents (tested), so
+the choice never changes a run's results, only its speed.
+
+- Used for CPU tensors when a compiler is found; GPU tensors always take the torch path.
+- ``DGTORCH_NATIVE=0`` in the environment, or ``set_enabled(False)``, turns it off.
+- The build goes to ``$DGTORCH_CACHE`` (default ``~/.cache/dgtorch``); when it fails
+  (no compiler, read-only disk) a warning says why once and the torch path is used.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+
+_SOURCE = Path(__file__).with_name("kernels.c")
+_FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
+_VERSION = 2
+
+_library = None  # the loaded ctypes library, once built
+_failure: str | None = None  # why it could not be built, once tried
+_enabled = os.environ.get("DGTORCH_NATIVE", "1").strip().lower() not in ("0", "off", "false", "no")
+
+
+def set_enabled(enabled: bool) -> None:
+    """Turn the native kernels on or off for this process (tests compare both paths)."""
+    global _enabled
+    _enabled = bool(enabled)
+
+
+def enabled() -> bool:
+    """True when the switch is on (it says nothing of whether the build works)."""
+    return _enabled
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("DGTORCH_CACHE")
+    if root:
+        return Path(root)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dgtorch"
+
+
+def _build() -> ctypes.CDLL:
+    compiler = os.environ.get("CC", "cc")
+    if shutil.which(compiler) is None:
+        raise RuntimeError(f"no C compiler ({compiler!r} is not on PATH)")
+    source = _SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join([compiler, *_FLAGS, platform.machine()]).encode()).hexdigest()[:16]
+    folder = _cache_dir()
+    library = folder / f"kernels-{key}.so"
+    if not library.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        # Build beside the target and rename: processes building at once never load a half file.
+        fd, partial = tempfile.mkstemp(suffix=".so", dir=folder)
+        os.close(fd)
+        try:
+            result = subprocess.run([compiler, *_FLAGS, str(_SOURCE), "-o", partial, "-lm"],
+                                    capture_output=True, text=True, timeout=120)
+            if result.returncode != 0:
+                raise RuntimeError(f"{compiler} failed: {result.stderr.strip()[:500]}")
+            os.replace(partial, library)
+        finally:
+            if os.path.exists(partial):
+                os.unlink(partial)
+    lib = ctypes.CDLL(str(library))
+    if lib.dgtorch_kernels_version() != _VERSION:
+        raise RuntimeError(f"{library} is a build of another version")
+    for name in ("deep_grid_insert_f32", "deep_grid_insert_f64", "map_elites_insert_f32",
+                 "map_elites_insert_f64", "roulette_f32", "roulette_f64"):
+        getattr(lib, name).restype = None
+    return lib
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernels, building them on first call; None when disabled or unbuildable."""
+    global _library, _failure
+    if not _enabled:
+        return None
+    if _library is None and _failure is None:
+        try:
+            _library = _build()
+        except (OSError, RuntimeError, subprocess.SubprocessError) as error:
+            _failure = str(error)
+            warnings.warn(f"dgtorch: native CPU kernels unavailable ({_failure}); using the torch "
+                          f"path, which gives the same results more slowly", RuntimeWarning, stacklevel=3)
+    return _library
+
+
+def usable(*tensors: torch.Tensor) -> bool:
+    """Whether the kernels can serve these tensors: on the CPU, float32/float64 where
+    floating point, kernels built (other dtypes and devices take the torch path)."""
+    return all(t.device.type == "cpu" and (not t.is_floating_point() or t.dtype in _SUFFIX)
+               for t in tensors) and library() is not None
+
+
+_SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
+_LANES = 4  # LANES in kernels.c
+
+
+def _ptr(tensor: torch.Tensor) -> ctypes.c_void_p:
+    return ctypes.c_void_p(tensor.data_ptr())
+
+
+def _rows(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    return values.to(dtype=dtype).contiguous()
+
+
+def _require(condition: bool, what: str) -> None:
+    if not condition:
+        raise ValueError(f"native kernel: {what}")
+
+
+def _check_store(store_genotypes, store_fitness, store_descriptors, counts):
+    dtype = store_fitness.dtype
+    _require(dtype in _SUFFIX, f"container dtype must be float32 or float64, got {dtype}")
+    for t in (store_genotypes, store_fitness, store_descriptors, counts):
+        _require(t.is_contiguous() and t.device.type == "cpu", "container storage must be contiguous CPU tensors")
+    _require(store_genotypes.dtype == dtype and store_descriptors.dtype == dtype, "mixed container dtypes")
+    _require(counts.dtype == torch.long, "counts must be int64")
+
+
+def deep_grid_insert(cells, valid, random_slots, genotypes, fitness, descriptors, *, depth,
+                     counts, writer, store_genotypes, store_fitness, store_descriptors):
+    """Deep-Grid insert of ``B`` rows, in order, into the flat storage (in place).
+
+    ``cells (B,)`` flat cell ids (in ``[0, counts.numel())``), ``valid (B,)`` bool,
+    ``random_slots (B,)`` the slot each row replaces if its cell is full; rows
+    ``genotypes (B, G)``, ``fitness (B,)``, ``descriptors (B, d)``. Storage: ``counts``
+    (cells,) long, ``writer`` (slots,) int32 at -1, ``store_*`` (slots, ...).
+    Returns ``survived (B,)`` and ``first_arrival (B,)`` bool (first arrival to a cell
+    empty before the batch).
+    """
+    _check_store(store_genotypes, store_fitness, store_descriptors, counts)
+    n = cells.shape[0]
+    dtype = store_fitness.dtype
+    _require(writer.dtype == torch.int32 and writer.is_contiguous() and writer.numel() == store_fitness.numel(),
+             "writer must be a contiguous int32 table with one entry per slot")
+    _require(store_fitness.numel() == counts.numel() * depth - depth + 1, "storage and counts disagree")
+    _require(random_slots.dtype == torch.long, "random slots must be int64")
+    genotypes, descriptors = _rows(genotypes, dtype), _rows(descriptors, dtype)
+    fitness = _rows(fitness, dtype)
+    cells, random_slots = cells.contiguous(), random_slots.contiguous()
+    valid = valid.contiguous().view(torch.uint8)
+    _require(genotypes.shape[1] * store_fitness.numel() == store_genotypes.numel(), "genotype width mismatch")
+    _require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
+    target = torch.empty(n, dtype=torch.long)
+    survived = torch.empty(n, dtype=torch.bool)
+    first_arrival = torch.empty(n, dtype=torch.bool)
+    getattr(library(), f"deep_grid_insert_{_SUFFIX[dtype]}")(
+        ctypes.c_int64(n), ctypes.c_int64(depth), ctypes.c_int64(genotypes.shape[1]),
+        ctypes.c_int64(descriptors.shape[1]), _ptr(cells), _ptr(valid), _ptr(random_slots),
+        _ptr(genotypes), _ptr(fitness), _ptr(descriptors), _ptr(counts), _ptr(writer), _ptr(target),
+        _ptr(store_genotypes), _ptr(store_fitness), _ptr(store_descriptors),
+        _ptr(survived), _ptr(first_arrival))
+    return survived, first_arrival
+
+
+def map_elites_insert(cells, valid, genotypes, fitness, descriptors, *, counts, writer,
+                      store_genotypes, store_fitness, store_descriptors):
+    """MAP-Elites insert (depth 1, strictly-better replacement) of ``B`` rows, in order.
+
+    Shapes as ``deep_grid_insert`` with one slot per cell; ``writer`` (cells,) int32 at -1.
+    Returns ``survived (B,)`` (the row is its cell's elite afterwards) and
+    ``newly_filled (B,)`` (survived, and its cell was empty before).
+    """
+    _check_store(store_genotypes, store_fitness, store_descriptors, counts)
+    n = cells.shape[0]
+    dtype = store_fitness.dtype
+    _require(writer.dtype == torch.int32 and writer.is_contiguous() and writer.numel() == counts.numel(),
+             "writer must be a contiguous int32 table with one entry per cell")
+    _require(store_fitness.numel() == counts.numel(), "depth-1 storage must have one slot per cell")
+    genotypes, descriptors = _rows(genotypes, dtype), _rows(descriptors, dtype)
+    fitness = _rows(fitness, dtype)
+    cells = cells.contiguous()
+    valid = valid.contiguous().view(torch.uint8)
+    _require(genotypes.shape[1] * store_fitness.numel() == store_genotypes.numel(), "genotype width mismatch")
+    _require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
+    survived = torch.empty(n, dtype=torch.bool)
+    newly_filled = torch.empty(n, dtype=torch.bool)
+    getattr(library(), f"map_elites_insert_{_SUFFIX[dtype]}")(
+        ctypes.c_int64(n), ctypes.c_int64(genotypes.shape[1]), ctypes.c_int64(descriptors.shape[1]),
+        _ptr(cells), _ptr(valid), _ptr(genotypes), _ptr(fitness), _ptr(descriptors),
+        _ptr(counts), _ptr(writer), _ptr(store_genotypes), _ptr(store_fitness), _ptr(store_descriptors),
+        _ptr(survived), _ptr(newly_filled))
+    return survived, newly_filled
+
+
+def roulette(cells, u, *, depth, counts, store_fitness):
+    """Deep-Grid's in-cell roulette on cells ``(N,)`` read from flat ``store_fitness``
+    ``(cells*depth + 1,)`` with ``counts``; ``u (N,)`` uniforms in the fitness dtype.
+    Returns slots ``(N,)`` long, bit-identical to ``roulette_slots`` given the same ``u``.
+    """
+    dtype = store_fitness.dtype
+    _require(dtype in _SUFFIX, f"container dtype must be float32 or float64, got {dtype}")
+    _require(store_fitness.is_contiguous() and counts.is_contiguous() and counts.dtype == torch.long,
+             "storage must be contiguous, counts int64")
+    _require(u.dtype == dtype and cells.dtype == torch.long, "u must have the fitness dtype, cells int64")
+    cells, u = cells.contiguous(), u.contiguous()
+    slots = torch.empty(cells.shape[0], dtype=torch.long)
+    work = torch.empty(_LANES * depth, dtype=dtype)
+    getattr(library(), f"roulette_{_SUFFIX[dtype]}")(
+        ctypes.c_int64(cells.shape[0]), ctypes.c_int64(depth), _ptr(cells), _ptr(store_fitness),
+        _ptr(counts), _ptr(u), _ptr(slots), _ptr(work))
+    return slots
+
+
+__all__ = ["enabled", "set_enabled", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]

@@ -1,0 +1,214 @@
+"""The native CPU kernels against the torch code they stand in for: bit for bit.
+
+Every comparison runs the same calls twice from the same seeds, once through
+``dgtorch.native`` and once through the batched torch code, and requires equal containers
+(every state tensor), equal add results and equal parents.
+"""
+
+import warnings
+
+import pytest
+import torch
+
+from dgtorch import native
+from dgtorch.containers import DeepGrid, MapElitesGrid
+from dgtorch.grids import CartesianGrid, PolarGrid
+from dgtorch.selection import RouletteSelector, roulette_slots
+from dgtorch.variants import build_loop
+from tasks.rastrigin import RastriginTask
+
+pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler: native kernels not built")
+
+
+def through(use_native: bool, action):
+    """``action()`` with the native kernels switched on or off."""
+    before = native.enabled()
+    native.set_enabled(use_native)
+    try:
+        return action()
+    finally:
+        native.set_enabled(before)
+
+
+def assert_same_state(a, b):
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa["config"] == sb["config"]
+    for name, value in sa["tensors"].items():
+        assert torch.equal(value.nan_to_num(nan=-7.0), sb["tensors"][name].nan_to_num(nan=-7.0)), name
+
+
+def assert_same_result(ra, rb):
+    for field in ("inserted", "survived", "rejected"):
+        assert torch.equal(getattr(ra, field), getattr(rb, field)), field
+
+
+def hostile_batch(n, genotype_dim, cells_used, grid_side, g, dtype):
+    """Rows crowding a few cells, with invalid rows mixed in: NaN/inf fitness, descriptors
+    outside [0, 1] or NaN, non-finite genotypes, tied fitness."""
+    genotypes = torch.rand(n, genotype_dim, generator=g, dtype=dtype)
+    fitness = torch.randint(0, 6, (n,), generator=g).to(dtype)  # many ties
+    cell = torch.randint(0, cells_used, (n,), generator=g)
+    descriptors = torch.stack([(cell // grid_side + 0.5) / grid_side, (cell % grid_side + 0.5) / grid_side], 1).to(dtype)
+    kind = torch.randint(0, 12, (n,), generator=g)
+    fitness[kind == 0] = float("nan")
+    fitness[kind == 1] = float("inf")
+    descriptors[kind == 2, 0] = 1.5
+    descriptors[kind == 3, 1] = float("nan")
+    genotypes[kind == 4, 0] = float("-inf")
+    return genotypes, fitness, descriptors
+
+
+CASES = [
+    # container class, depth, replications, dtype
+    (DeepGrid, 1, None, torch.float32),
+    (DeepGrid, 3, None, torch.float32),
+    (DeepGrid, 5, 3, torch.float32),
+    (DeepGrid, 4, None, torch.float64),
+    (MapElitesGrid, 1, None, torch.float32),
+    (MapElitesGrid, 1, 3, torch.float64),
+]
+
+
+@pytest.mark.parametrize("cls,depth,replications,dtype", CASES)
+def test_inserts_are_bit_identical(cls, depth, replications, dtype):
+    grid = CartesianGrid((6, 6), binning="floor")
+    kwargs = {"depth": depth} if cls is DeepGrid else {}
+    containers = [cls(grid, genotype_dim=3, replications=replications, dtype=dtype, **kwargs) for _ in range(2)]
+    data = torch.Generator().manual_seed(11)
+    draws = [torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)]
+    for step, n in enumerate([1, 7, 40, 200, 3, 500, 64]):
+        batch = hostile_batch(n, 3, 5 + 4 * step, 6, data, dtype)
+        rep = None if replications is None else torch.randint(0, replications, (n,), generator=data)
+        if rep is not None and step == 1:
+            rep.zero_()  # one replication fills first
+        results = [through(use, lambda c=c, g=g: c.add(*batch, rep, generator=g))
+                   for use, c, g in zip((True, False), containers, draws)]
+        assert_same_result(*results)
+        assert_same_state(*containers)
+        assert torch.equal(draws[0].get_state(), draws[1].get_state())
+    assert bool((containers[0].counts > 0).any())
+
+
+def test_input_dtype_and_layout_are_converted_like_the_torch_path():
+    grid = CartesianGrid((4, 4), binning="floor")
+    containers = [DeepGrid(grid, depth=2, genotype_dim=4, dtype=torch.float64) for _ in range(2)]
+    g = torch.Generator().manual_seed(0)
+    genotypes = torch.rand(4, 30, generator=g).t()  # (30, 4), not contiguous, float32
+    fitness = torch.rand(30, generator=g, dtype=torch.float64)
+    descriptors = torch.rand(2, 30, generator=g).t()
+    for use, c in zip((True, False), containers):
+        through(use, lambda c=c: c.add(genotypes, fitness, descriptors, generator=torch.Generator().manual_seed(1)))
+    assert_same_state(*containers)
+
+
+def filled_deep_grid(depth, replications=None, dtype=torch.float32, seed=0, batches=30):
+    grid = CartesianGrid((5, 5), binning="floor")
+    container = DeepGrid(grid, depth=depth, genotype_dim=2, replications=replications, dtype=dtype)
+    g = torch.Generator().manual_seed(seed)
+    for step in range(batches):
+        n = 40
+        fitness = torch.randn(n, generator=g, dtype=dtype)
+        if step % 5 == 0:
+            fitness = torch.round(fitness)  # cells whose members all tie
+        rep = None if replications is None else torch.randint(0, replications - 1, (n,), generator=g)
+        container.add(torch.rand(n, 2, generator=g, dtype=dtype), fitness,
+                      torch.rand(n, 2, generator=g, dtype=dtype), rep, generator=g)
+    return container
+
+
+@pytest.mark.parametrize("depth,replications,dtype", [(1, None, torch.float32), (4, None, torch.float32),
+                                                      (50, None, torch.float32), (7, 3, torch.float64)])
+def test_roulette_parents_are_bit_identical(depth, replications, dtype):
+    container = filled_deep_grid(depth, replications, dtype)
+    selector = RouletteSelector()
+    for n in (1, 5, 1000):
+        picks = [through(use, lambda: selector(container, n, torch.Generator().manual_seed(n)))
+                 for use in (True, False)]
+        for field in ("genotypes", "cells", "slots", "replication", "valid"):
+            assert torch.equal(getattr(picks[0], field), getattr(picks[1], field)), field
+    if replications is not None:
+        assert not bool(picks[0].valid.all())  # the last replication is empty: drawn as invalid rows
+
+
+def test_roulette_covers_flat_single_member_and_extreme_cells():
+    """Hand-made cells: one member, all tied, a huge spread, a zero-weight worst member."""
+    grid = CartesianGrid((2, 2), binning="floor")
+    container = DeepGrid(grid, depth=4, genotype_dim=1)
+    rows = {0: [0.5], 1: [2.0, 2.0, 2.0], 2: [-3e38, 3e38, 1.0, 0.0], 3: [1.0, 1e-30, 1.0, 2.0]}
+    for cell, values in rows.items():
+        d = torch.tensor([[(cell // 2 + 0.5) / 2, (cell % 2 + 0.5) / 2]]).repeat(len(values), 1)
+        container.add(torch.zeros(len(values), 1), torch.tensor(values), d, generator=torch.Generator())
+    cells = torch.arange(4).repeat(2000)
+    rows, counts = container.flat_fitness.index_select(0, cells), container.flat_counts.index_select(0, cells)
+    for seed in range(3):
+        # roulette_slots draws its n uniforms first from the generator: replay them.
+        u = torch.rand(cells.shape[0], 1, generator=torch.Generator().manual_seed(seed)).view(-1)
+        ours = native.roulette(cells, u, depth=4, counts=container.flat_counts,
+                               store_fitness=container.flat_fitness)
+        reference = roulette_slots(rows, counts, torch.Generator().manual_seed(seed))
+        assert torch.equal(ours, reference)
+    assert set(ours[cells == 0].tolist()) == {0}
+    assert set(ours[cells == 1].tolist()) == {0, 1, 2}  # tied cell: uniform
+    assert 1 not in set(ours[cells == 3].tolist())  # its worst member (1e-30) has weight 0
+
+
+def test_roulette_rounds_as_torch_on_crafted_cells():
+    """Cells where a draw lands exactly on a prefix sum, and where accumulating the prefix
+    sums in float instead of double (as torch's CPU cumsum does) would move the slot."""
+    grid = CartesianGrid((1, 2), binning="floor")
+    container = DeepGrid(grid, depth=50, genotype_dim=1)
+    cells = {0: [0.0, 1.0, 1.0, 2.0], 1: [0.0, 1.0] + [1e-8] * 48}
+    for cell, values in cells.items():
+        d = torch.tensor([[0.5, (cell + 0.5) / 2]]).repeat(len(values), 1)
+        container.add(torch.zeros(len(values), 1), torch.tensor(values), d, generator=torch.Generator())
+    u = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0 - 2 ** -24, 0.9999999, 0.99999994, 0.5, 0.1])
+    rows = torch.tensor([0, 0, 0, 0, 0, 1, 1, 1, 1])
+    ours = native.roulette(rows, u, depth=50, counts=container.flat_counts, store_fitness=container.flat_fitness)
+    reference = roulette_slots(container.flat_fitness[rows], container.flat_counts[rows], uniforms=u)
+    assert torch.equal(ours, reference)
+    assert ours[:5].tolist() == [1, 2, 3, 3, 3]  # weights 0, 1, 1, 2: x = 1 and x = 2 go right
+    assert int(ours[5]) > 1  # the 1e-8 weights count once accumulated in double
+
+
+@pytest.mark.parametrize("algo,task", [("deep-grid", "rastrigin"), ("map-elites", "rastrigin"),
+                                       ("deep-grid", "polar")])
+def test_whole_runs_are_bit_identical(algo, task):
+    """Fifty generations of a loop (R=2) through each path: same containers, same counters."""
+    rastrigin = RastriginTask()
+    if task == "polar":
+        rastrigin.grid = PolarGrid()  # a grid with invalid descriptors (outside the disk)
+    loops = [build_loop(algo, rastrigin, replications=2, seed=3, batch_size=64) for _ in range(2)]
+    for use, loop in zip((True, False), loops):
+        through(use, lambda loop=loop: [loop.step() for _ in range(50)])
+    assert_same_state(loops[0].container, loops[1].container)
+    assert torch.equal(loops[0].evaluations, loops[1].evaluations)
+    assert torch.equal(loops[0].generator.get_state(), loops[1].generator.get_state())
+    assert int(loops[0].container.size().sum()) > 100
+
+
+def test_switch_and_failed_build_fall_back_to_torch(monkeypatch, tmp_path):
+    assert through(False, native.library) is None
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setattr(native, "_failure", None)
+    monkeypatch.setenv("CC", "no-such-compiler-dgtorch")
+    monkeypatch.setenv("DGTORCH_CACHE", str(tmp_path))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert native.library() is None
+        assert native.library() is None  # tried once, warned once
+    assert len([w for w in caught if "native CPU kernels unavailable" in str(w.message)]) == 1
+    container = DeepGrid(CartesianGrid((3, 3)), depth=2, genotype_dim=1)
+    result = container.add(torch.zeros(5, 1), torch.arange(5.0), torch.full((5, 2), 0.5), generator=torch.Generator())
+    assert bool(result.survived[-2:].all()) and int(container.counts.sum()) == 2
+
+
+def test_build_is_cached_by_source(monkeypatch, tmp_path):
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setattr(native, "_failure", None)
+    monkeypatch.setenv("DGTORCH_CACHE", str(tmp_path))
+    assert native.library() is not None
+    built = list(tmp_path.glob("kernels-*.so"))
+    assert len(built) == 1 and not list(tmp_path.glob("tmp*"))
+    monkeypatch.setattr(native, "_library", None)
+    stamp = built[0].stat().st_mtime_ns
+    assert native.library() is not None and built[0].stat().st_mtime_ns == stamp  # reused, not rebuilt
