@@ -16,6 +16,8 @@ def evaluations_per_replication(replication: torch.Tensor, per_row: int | torch.
                                 num_replications: int) -> torch.Tensor:
     """``(B,)`` replication ids -> ``(R,)`` evaluations, ``per_row`` each (int or ``(B,)``)."""
     if isinstance(per_row, int):
+        if num_replications == 1:  # a lone run: no need to count rows per replication
+            return torch.full((1,), replication.shape[0] * per_row, dtype=torch.long, device=replication.device)
         return torch.bincount(replication, minlength=num_replications) * per_row
     counts = torch.zeros(num_replications, dtype=torch.long, device=replication.device)
     return counts.index_add_(0, replication, per_row.long())

@@ -222,6 +222,11 @@ class EliteSelector(CellSelector):
     def in_cell(self, fitness_rows, counts_rows, generator=None):
         return best_slots(fitness_rows, counts_rows)
 
+    def _slots(self, container, cells, generator=None):
+        if container.depth == 1:  # a cell's only slot is its best (slot 0 of an empty one too)
+            return torch.zeros_like(cells)
+        return super()._slots(container, cells, generator)
+
     def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
         return best_slots(fitness_rows, counts_rows)[:, None].expand(-1, draws)
 

@@ -44,8 +44,8 @@ def bernoulli_positions(n: int, rate: float, generator: torch.Generator | None =
     """The sorted positions ``(k,)`` long of the successes among ``n`` independent
     Bernoulli(``rate``) trials, ``0 < rate < 1``.
 
-    The gap before each success is geometric: ``floor(log(1 - v) / log(1 - rate))`` with
-    ``v`` a float64 uniform, ``P(gap = j) = (1 - rate)^j rate``. Gaps are drawn in blocks
+    The gap before each success is geometric: ``floor(log(v) / log(1 - rate))`` with
+    ``v`` a float64 uniform in [0, 1), ``P(gap = j) = (1 - rate)^j rate``. Gaps are drawn in blocks
     sized to cover the ``n`` trials with a margin of 6 standard deviations (a second
     block is almost never needed); positions past ``n`` are dropped.
     """
@@ -57,12 +57,13 @@ def bernoulli_positions(n: int, rate: float, generator: torch.Generator | None =
         remaining = (n - 1 - last) * rate
         size = max(16, int(remaining + _MARGIN_SIGMAS * math.sqrt(remaining * (1.0 - rate)) + 16))
         v = torch.rand(size, generator=generator, device=device, dtype=torch.float64)
-        gaps = torch.floor_divide(torch.log1p(-v), log_q).clamp_(max=n).long()  # no overflow at tiny rates
-        positions = torch.cumsum(gaps + 1, 0) + last
+        # P(v <= q^j) = q^j: the gap is >= j with the geometric law's probability.
+        gaps = torch.log(v).div_(log_q).floor_().clamp_(max=n).long()  # clamp: no overflow at tiny rates
+        positions = torch.cumsum(gaps.add_(1), 0).add_(last)
         blocks.append(positions)
         last = int(positions[-1])
     positions = torch.cat(blocks) if len(blocks) > 1 else blocks[0]
-    return positions[positions < n]
+    return positions[: int(torch.searchsorted(positions, n))]  # sorted: a prefix lies below n
 
 
 def _delta(u: torch.Tensor, eta: float) -> torch.Tensor:

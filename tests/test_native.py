@@ -99,6 +99,14 @@ def test_input_dtype_and_layout_are_converted_like_the_torch_path():
     for use, c in zip((True, False), containers):
         through(use, lambda c=c: c.add(genotypes, fitness, descriptors, generator=torch.Generator().manual_seed(1)))
     assert_same_state(*containers)
+    # float64 input to a float32 container: a value beyond float32's range is rejected by both
+    containers = [MapElitesGrid(grid, genotype_dim=1) for _ in range(2)]
+    big = torch.tensor([[1e300], [0.5]], dtype=torch.float64)
+    for use, c in zip((True, False), containers):
+        result = through(use, lambda c=c: c.add(big, torch.tensor([1.0, 2e300], dtype=torch.float64),
+                                                torch.full((2, 2), 0.1, dtype=torch.float64)))
+        assert result.rejected.tolist() == [True, True]
+    assert_same_state(*containers)
 
 
 def filled_deep_grid(depth, replications=None, dtype=torch.float32, seed=0, batches=30):

@@ -256,7 +256,8 @@ class CellContainer:
 
         ``replication`` is None for a container without replications."""
         cells = self.grid.index(descriptors)
-        valid = (cells >= 0) & finite(fitness) & finite_rows(genotypes)
+        # Checked in the container's dtype: a float64 value beyond float32's range is not stored as inf.
+        valid = (cells >= 0) & finite(_as(fitness, self.dtype)) & finite_rows(_as(genotypes, self.dtype))
         invalid = ~valid
         if replication is None:
             flat = cells
@@ -265,6 +266,14 @@ class CellContainer:
             flat = replication * self.num_cells + cells
             self.num_rejected.index_add_(0, replication, invalid.long())
         return flat.masked_fill_(invalid, self.scratch_cell), valid
+
+    def _native_cells(self, descriptors, replication):
+        """Flat cell ids ``(B,)`` for the native inserts, -1 where the descriptor has no
+        cell (the kernels check the rest of a row's validity and count rejections)."""
+        cells = self.grid.index(descriptors)
+        if replication is None:
+            return cells
+        return torch.where(cells >= 0, cells + replication * self.num_cells, cells)
 
     def _write(self, targets: torch.Tensor, genotypes, fitness, descriptors) -> None:
         """Store each row at flat slot ``targets (B,)``; losers point at the scratch slot."""

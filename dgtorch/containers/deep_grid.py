@@ -52,9 +52,9 @@ class DeepGrid(CellContainer):
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
         n, depth = fitness.shape[0], self.depth
         random_slots = torch.randint(0, depth, (n,), generator=generator, device=self.device)
-        cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
         if native.usable(self._fitness):
-            return self._add_native(cells, valid, random_slots, genotypes, fitness, descriptors)
+            return self._add_native(replication, random_slots, genotypes, fitness, descriptors)
+        cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
         position = torch.arange(n, device=self.device)
         before = self._counts.index_select(0, cells)
 
@@ -90,13 +90,14 @@ class DeepGrid(CellContainer):
             self._register_filled(new[0], new[1], grouped=True)
         return AddResult(inserted=valid, survived=survived, rejected=~valid)
 
-    def _add_native(self, cells, valid, random_slots, genotypes, fitness, descriptors) -> AddResult:
+    def _add_native(self, replication, random_slots, genotypes, fitness, descriptors) -> AddResult:
         """``add`` through the native kernel: the same rule on the same random slots, so the
         same container as the torch code above, bit for bit."""
-        survived, first_arrival = native.deep_grid_insert(
-            cells, valid, random_slots, genotypes, fitness, descriptors, depth=self.depth,
+        cells = self._native_cells(descriptors, replication)
+        valid, survived, first_arrival = native.deep_grid_insert(
+            cells, replication, random_slots, genotypes, fitness, descriptors, depth=self.depth,
             counts=self._counts, writer=self._writer, store_genotypes=self._genotypes,
-            store_fitness=self._fitness, store_descriptors=self._descriptors)
+            store_fitness=self._fitness, store_descriptors=self._descriptors, rejected=self.num_rejected)
         if bool(first_arrival.any()):
             # The torch code registers newly filled cells in ascending flat id order.
             new_cells = cells[first_arrival].sort().values

@@ -43,15 +43,17 @@ class MapElitesGrid(CellContainer):
         ``generator`` is accepted for a uniform container interface and not used.
         """
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
-        cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
         if native.usable(self._fitness):
             # The sequential rule in a native loop: the same container as below, bit for bit.
-            survived, newly_filled = native.map_elites_insert(
-                cells, valid, genotypes, fitness, descriptors, counts=self._counts, writer=self._writer,
-                store_genotypes=self._genotypes, store_fitness=self._fitness,
-                store_descriptors=self._descriptors)
-            self._register_filled(cells, newly_filled, grouped=False)
+            cells = self._native_cells(descriptors, replication)
+            valid, survived, newly_filled = native.map_elites_insert(
+                cells, replication, genotypes, fitness, descriptors, counts=self._counts,
+                writer=self._writer, store_genotypes=self._genotypes, store_fitness=self._fitness,
+                store_descriptors=self._descriptors, rejected=self.num_rejected)
+            if bool(newly_filled.any()):
+                self._register_filled(cells.clamp(min=0), newly_filled, grouped=False)
             return AddResult(inserted=survived, survived=survived, rejected=~valid)
+        cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
         n = fitness.shape[0]
         key = torch.where(valid, fitness.to(self.dtype), float("-inf"))
         self._batch_best.scatter_reduce_(0, cells, key, reduce="amax")

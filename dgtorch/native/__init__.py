@@ -29,7 +29,7 @@ import torch
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 2
+_VERSION = 3
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -111,8 +111,8 @@ _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
 _LANES = 4  # LANES in kernels.c
 
 
-def _ptr(tensor: torch.Tensor) -> ctypes.c_void_p:
-    return ctypes.c_void_p(tensor.data_ptr())
+def _ptr(tensor: torch.Tensor | None) -> ctypes.c_void_p:
+    return ctypes.c_void_p(None if tensor is None else tensor.data_ptr())
 
 
 def _rows(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -133,70 +133,75 @@ def _check_store(store_genotypes, store_fitness, store_descriptors, counts):
     _require(counts.dtype == torch.long, "counts must be int64")
 
 
-def deep_grid_insert(cells, valid, random_slots, genotypes, fitness, descriptors, *, depth,
-                     counts, writer, store_genotypes, store_fitness, store_descriptors):
+def _insert_rows(cells, replication, genotypes, fitness, descriptors, store_fitness, rejected):
+    dtype = store_fitness.dtype
+    _require(cells.dtype == torch.long, "cells must be int64")
+    _require(rejected.dtype == torch.long and rejected.is_contiguous(), "rejected counts must be contiguous int64")
+    if replication is not None:
+        _require(replication.dtype == torch.long, "replication must be int64")
+        replication = replication.contiguous()
+    return (cells.contiguous(), replication, _rows(genotypes, dtype), _rows(fitness, dtype),
+            _rows(descriptors, dtype))
+
+
+def deep_grid_insert(cells, replication, random_slots, genotypes, fitness, descriptors, *, depth,
+                     counts, writer, store_genotypes, store_fitness, store_descriptors, rejected):
     """Deep-Grid insert of ``B`` rows, in order, into the flat storage (in place).
 
-    ``cells (B,)`` flat cell ids (in ``[0, counts.numel())``), ``valid (B,)`` bool,
-    ``random_slots (B,)`` the slot each row replaces if its cell is full; rows
+    ``cells (B,)`` flat cell ids, -1 where the descriptor has no cell; ``replication (B,)``
+    or None; ``random_slots (B,)`` the slot each row replaces if its cell is full; rows
     ``genotypes (B, G)``, ``fitness (B,)``, ``descriptors (B, d)``. Storage: ``counts``
-    (cells,) long, ``writer`` (slots,) int32 at -1, ``store_*`` (slots, ...).
-    Returns ``survived (B,)`` and ``first_arrival (B,)`` bool (first arrival to a cell
-    empty before the batch).
+    (cells,) long, ``writer`` (slots,) int32 at -1, ``store_*`` (slots, ...); invalid rows
+    (no cell, non-finite fitness or genotype) are counted in ``rejected (R,)``.
+    Returns ``valid``, ``survived`` and ``first_arrival`` (first arrival to a cell empty
+    before the batch), each ``(B,)`` bool.
     """
     _check_store(store_genotypes, store_fitness, store_descriptors, counts)
     n = cells.shape[0]
-    dtype = store_fitness.dtype
     _require(writer.dtype == torch.int32 and writer.is_contiguous() and writer.numel() == store_fitness.numel(),
              "writer must be a contiguous int32 table with one entry per slot")
     _require(store_fitness.numel() == counts.numel() * depth - depth + 1, "storage and counts disagree")
     _require(random_slots.dtype == torch.long, "random slots must be int64")
-    genotypes, descriptors = _rows(genotypes, dtype), _rows(descriptors, dtype)
-    fitness = _rows(fitness, dtype)
-    cells, random_slots = cells.contiguous(), random_slots.contiguous()
-    valid = valid.contiguous().view(torch.uint8)
+    cells, replication, genotypes, fitness, descriptors = _insert_rows(
+        cells, replication, genotypes, fitness, descriptors, store_fitness, rejected)
+    random_slots = random_slots.contiguous()
     _require(genotypes.shape[1] * store_fitness.numel() == store_genotypes.numel(), "genotype width mismatch")
     _require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
     target = torch.empty(n, dtype=torch.long)
-    survived = torch.empty(n, dtype=torch.bool)
-    first_arrival = torch.empty(n, dtype=torch.bool)
-    getattr(library(), f"deep_grid_insert_{_SUFFIX[dtype]}")(
+    valid, survived, first_arrival = (torch.empty(n, dtype=torch.bool) for _ in range(3))
+    getattr(library(), f"deep_grid_insert_{_SUFFIX[store_fitness.dtype]}")(
         ctypes.c_int64(n), ctypes.c_int64(depth), ctypes.c_int64(genotypes.shape[1]),
-        ctypes.c_int64(descriptors.shape[1]), _ptr(cells), _ptr(valid), _ptr(random_slots),
+        ctypes.c_int64(descriptors.shape[1]), _ptr(cells), _ptr(replication), _ptr(random_slots),
         _ptr(genotypes), _ptr(fitness), _ptr(descriptors), _ptr(counts), _ptr(writer), _ptr(target),
         _ptr(store_genotypes), _ptr(store_fitness), _ptr(store_descriptors),
-        _ptr(survived), _ptr(first_arrival))
-    return survived, first_arrival
+        _ptr(valid), _ptr(rejected), _ptr(survived), _ptr(first_arrival))
+    return valid, survived, first_arrival
 
 
-def map_elites_insert(cells, valid, genotypes, fitness, descriptors, *, counts, writer,
-                      store_genotypes, store_fitness, store_descriptors):
+def map_elites_insert(cells, replication, genotypes, fitness, descriptors, *, counts, writer,
+                      store_genotypes, store_fitness, store_descriptors, rejected):
     """MAP-Elites insert (depth 1, strictly-better replacement) of ``B`` rows, in order.
 
-    Shapes as ``deep_grid_insert`` with one slot per cell; ``writer`` (cells,) int32 at -1.
-    Returns ``survived (B,)`` (the row is its cell's elite afterwards) and
-    ``newly_filled (B,)`` (survived, and its cell was empty before).
+    Arguments as ``deep_grid_insert`` with one slot per cell; ``writer`` (cells,) int32 at
+    -1. Returns ``valid``, ``survived`` (the row is its cell's elite afterwards) and
+    ``newly_filled`` (survived, and its cell was empty before), each ``(B,)`` bool.
     """
     _check_store(store_genotypes, store_fitness, store_descriptors, counts)
     n = cells.shape[0]
-    dtype = store_fitness.dtype
     _require(writer.dtype == torch.int32 and writer.is_contiguous() and writer.numel() == counts.numel(),
              "writer must be a contiguous int32 table with one entry per cell")
     _require(store_fitness.numel() == counts.numel(), "depth-1 storage must have one slot per cell")
-    genotypes, descriptors = _rows(genotypes, dtype), _rows(descriptors, dtype)
-    fitness = _rows(fitness, dtype)
-    cells = cells.contiguous()
-    valid = valid.contiguous().view(torch.uint8)
+    cells, replication, genotypes, fitness, descriptors = _insert_rows(
+        cells, replication, genotypes, fitness, descriptors, store_fitness, rejected)
     _require(genotypes.shape[1] * store_fitness.numel() == store_genotypes.numel(), "genotype width mismatch")
     _require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
-    survived = torch.empty(n, dtype=torch.bool)
-    newly_filled = torch.empty(n, dtype=torch.bool)
-    getattr(library(), f"map_elites_insert_{_SUFFIX[dtype]}")(
+    valid, survived, newly_filled = (torch.empty(n, dtype=torch.bool) for _ in range(3))
+    getattr(library(), f"map_elites_insert_{_SUFFIX[store_fitness.dtype]}")(
         ctypes.c_int64(n), ctypes.c_int64(genotypes.shape[1]), ctypes.c_int64(descriptors.shape[1]),
-        _ptr(cells), _ptr(valid), _ptr(genotypes), _ptr(fitness), _ptr(descriptors),
+        _ptr(cells), _ptr(replication), _ptr(genotypes), _ptr(fitness), _ptr(descriptors),
         _ptr(counts), _ptr(writer), _ptr(store_genotypes), _ptr(store_fitness), _ptr(store_descriptors),
-        _ptr(survived), _ptr(newly_filled))
-    return survived, newly_filled
+        _ptr(valid), _ptr(rejected), _ptr(survived), _ptr(newly_filled))
+    return valid, survived, newly_filled
 
 
 def roulette(cells, u, *, depth, counts, store_fitness):

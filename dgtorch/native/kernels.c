@@ -8,8 +8,8 @@
  * give bit-identical results, which tests/test_native.py checks.
  *
  * Conventions (set by dgtorch/native/__init__.py, which checks them before each call):
- * contiguous arrays; cells are flat ids in [0, num_cells], the last being the scratch
- * cell that invalid rows point at; counts are int64; valid and the outputs are uint8.
+ * contiguous arrays; cells are flat ids, -1 for a descriptor outside the grid; counts
+ * are int64; the bool outputs are uint8.
  * Build with -ffp-contract=off: the float operations must round as torch's do.
  */
 
@@ -19,6 +19,19 @@
 /* Rows ahead whose random addresses are prefetched: the containers outgrow the L2 cache. */
 #define PREFETCH 16
 
+/* A row is valid when its descriptor has a cell (cells[i] >= 0) and its fitness and
+ * genotype are finite; an invalid row counts in rejected[replication[i]] (replication
+ * NULL: a single run). Valid rows' cells are flat: replication * num_cells + cell. */
+static int finite_row(const void *row, int64_t width, int is_double) {
+    for (int64_t g = 0; g < width; g++)
+        if (!(is_double ? isfinite(((const double *)row)[g]) : isfinite(((const float *)row)[g]))) return 0;
+    return 1;
+}
+#define ROW_IS_VALID(T)                                                                    \
+    (cells[i] >= 0 && isfinite(fitness[i]) &&                                              \
+     finite_row(genotypes + i * genotype_dim, genotype_dim, sizeof(T) == sizeof(double)))
+#define REJECT() (rejected[replication ? replication[i] : 0] += 1)
+
 /* Deep-Grid insert: a valid row appends to its cell while the cell has a free slot,
  * else replaces slot random_slots[i]; among rows aimed at one slot, the latest remains.
  *
@@ -27,19 +40,20 @@
  * first arrival of the batch to a cell that was empty before it. */
 #define DEEP_GRID_INSERT(NAME, T)                                                          \
     void NAME(int64_t n, int64_t depth, int64_t genotype_dim, int64_t descriptor_dim,      \
-              const int64_t *cells, const uint8_t *valid, const int64_t *random_slots,     \
+              const int64_t *cells, const int64_t *replication, const int64_t *random_slots,\
               const T *genotypes, const T *fitness, const T *descriptors,                  \
               int64_t *counts, int32_t *writer, int64_t *target,                           \
               T *store_genotypes, T *store_fitness, T *store_descriptors,                  \
-              uint8_t *survived, uint8_t *first_arrival) {                                 \
+              uint8_t *valid, int64_t *rejected, uint8_t *survived, uint8_t *first_arrival) {\
         for (int64_t i = 0; i < n; i++) {                                                  \
             if (i + PREFETCH < n) {                                                        \
-                int64_t p = cells[i + PREFETCH];                                           \
+                int64_t p = cells[i + PREFETCH] >= 0 ? cells[i + PREFETCH] : 0;            \
                 __builtin_prefetch(writer + p * depth + random_slots[i + PREFETCH], 1);    \
                 __builtin_prefetch(counts + p, 1);                                         \
             }                                                                              \
             first_arrival[i] = 0;                                                          \
-            if (!valid[i]) { target[i] = -1; continue; }                                   \
+            valid[i] = ROW_IS_VALID(T);                                                    \
+            if (!valid[i]) { REJECT(); target[i] = -1; continue; }                         \
             int64_t cell = cells[i], count = counts[cell], slot;                           \
             if (count < depth) {                                                           \
                 slot = count;                                                              \
@@ -80,14 +94,15 @@
  * elite after the call. newly_filled[i]: survived, and the cell was empty before the call. */
 #define MAP_ELITES_INSERT(NAME, T)                                                         \
     void NAME(int64_t n, int64_t genotype_dim, int64_t descriptor_dim,                     \
-              const int64_t *cells, const uint8_t *valid,                                  \
+              const int64_t *cells, const int64_t *replication,                            \
               const T *genotypes, const T *fitness, const T *descriptors,                  \
               int64_t *counts, int32_t *writer,                                            \
               T *store_genotypes, T *store_fitness, T *store_descriptors,                  \
-              uint8_t *survived, uint8_t *newly_filled) {                                  \
+              uint8_t *valid, int64_t *rejected, uint8_t *survived, uint8_t *newly_filled) {\
         for (int64_t i = 0; i < n; i++) {                                                  \
             newly_filled[i] = 0;                                                           \
-            if (!valid[i]) continue;                                                       \
+            valid[i] = ROW_IS_VALID(T);                                                    \
+            if (!valid[i]) { REJECT(); continue; }                                         \
             int64_t cell = cells[i];                                                       \
             int32_t previous = writer[cell];                                               \
             if (counts[cell] == 0) {                                                       \
@@ -185,4 +200,4 @@ ROULETTE(roulette_f32, float, nextafterf)
 ROULETTE(roulette_f64, double, nextafter)
 
 /* A version number the loader checks, so a stale cached build is never used. */
-int dgtorch_kernels_version(void) { return 2; }
+int dgtorch_kernels_version(void) { return 3; }
