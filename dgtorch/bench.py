@@ -138,8 +138,23 @@ def _row(label: str, rate: float, baseline: float | None, extra: str = "") -> st
     return f"  {label:<38} {format_count(rate):>9} evals/s   {ratio}  {extra}"
 
 
+def _without_native(action):
+    from dgtorch import native
+
+    before = native.enabled()
+    native.set_enabled(False)
+    try:
+        return action()
+    finally:
+        native.set_enabled(before)
+
+
 def suite_core(args) -> None:
+    from dgtorch import native
+
+    native_used = args.device == "cpu" and native.library() is not None
     print("core: noisy 6-D Rastrigin, 100x100 grid (ratio: against the bare torch loop, same batch)")
+    print(f"  native CPU kernels: {'on (each row also times the torch path)' if native_used else 'off'}")
     for batch in (100, 4096):
         bare = BareMapElites(batch, args.device)
         base = best_rate(bare.step, batch, args.seconds, args.repeats)
@@ -149,7 +164,12 @@ def suite_core(args) -> None:
             print(_row(f"pyribs GridArchive, batch {batch}", ribs, base))
         for algo in ("map-elites", "deep-grid"):
             rate = loop_rate(algo, batch, seconds=args.seconds, repeats=args.repeats, device=args.device)
-            print(_row(f"dgtorch {algo}, batch {batch}", rate, base))
+            extra = ""
+            if native_used:
+                torch_path = _without_native(lambda: loop_rate(algo, batch, seconds=args.seconds,
+                                                               repeats=args.repeats, device=args.device))
+                extra = f"torch path {format_count(torch_path)}: native kernels {rate / torch_path:.2f}x"
+            print(_row(f"dgtorch {algo}, batch {batch}", rate, base, extra))
         if ribs is None and batch == 100 and args.device == "cpu":
             print("  (pyribs not installed: `pip install ribs` adds it to this table)")
 
