@@ -13,6 +13,8 @@ from typing import Sequence
 
 import torch
 
+from dgtorch import native
+
 INVALID_CELL = -1
 
 
@@ -74,6 +76,8 @@ class CartesianGrid:
         """``(B, d)`` descriptors -> ``(B,)`` cell ids, ``-1`` outside ``[0, 1]^d`` or NaN."""
         _check_descriptors(descriptors, self.descriptor_dim)
         scale, last, strides = self._tables(descriptors.device, descriptors.dtype)
+        if native.usable(descriptors):  # the same arithmetic in one loop (~12 ops fewer)
+            return native.cartesian_index(descriptors, scale, last, strides, self.binning == "round")
         scaled = descriptors * scale
         if self.binning == "round":
             coords = scaled.add_(0.5).floor_()  # C's round() for x >= 0

@@ -220,3 +220,29 @@ def test_build_is_cached_by_source(monkeypatch, tmp_path):
     monkeypatch.setattr(native, "_library", None)
     stamp = built[0].stat().st_mtime_ns
     assert native.library() is not None and built[0].stat().st_mtime_ns == stamp  # reused, not rebuilt
+
+
+@pytest.mark.parametrize("shape", [(100, 100), (7,), (3, 5, 4)])
+@pytest.mark.parametrize("binning", ["round", "floor"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cartesian_index_is_bit_identical(shape, binning, dtype):
+    grid = CartesianGrid(shape, binning=binning)
+    d = len(shape)
+    g = torch.Generator().manual_seed(len(shape))
+    edges = []  # half-cell points and cell edges, and their neighbouring floats
+    for n in shape:
+        for k in range(n + 1):
+            for x in (k / n, (k + 0.5) / (n - 1) if n > 1 else 0.5):
+                x = torch.tensor(x, dtype=dtype)
+                edges += [x, torch.nextafter(x, torch.tensor(0.0, dtype=dtype)),
+                          torch.nextafter(x, torch.tensor(2.0, dtype=dtype))]
+    edges = torch.stack(edges)
+    columns = [edges[torch.randint(0, edges.numel(), (3000,), generator=g)] for _ in range(d)]
+    descriptors = torch.cat([torch.stack(columns, 1), torch.rand(3000, d, generator=g, dtype=dtype) * 1.2 - 0.1])
+    descriptors[::97, 0] = float("nan")
+    descriptors[::89, -1] = float("inf")
+    ours = grid.index(descriptors)
+    reference = through(False, lambda: grid.index(descriptors))
+    assert torch.equal(ours, reference)
+    assert bool((ours == -1).any()) and bool((ours >= 0).any())
+    assert torch.equal(grid.index(descriptors[:, :].t().contiguous().t()), ours)  # layout does not matter

@@ -136,6 +136,8 @@ class CellContainer:
 
     def flat_genotypes(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         """Genotypes ``(N, G)`` at flat ``cells (N,)`` and ``slots (N,)``."""
+        if self.depth == 1:  # the only slot: slots are all 0
+            return self._genotypes.index_select(0, cells)
         return self._genotypes.index_select(0, cells * self.depth + slots)
 
     def flat_descriptors(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Native CPU kernels for the hot paths: Deep-Grid and MAP-Elites inserts, Deep-Grid's roulette.
+"""Native CPU kernels for the hot paths: the inserts, Deep-Grid's roulette, Cartesian cell ids.
 
 The containers' batched torch code is the reference; on a CPU it spends most of a large
 batch's time in the fixed cost of ~20 tensor ops per call. ``kernels.c`` holds the same
@@ -29,7 +29,7 @@ import torch
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 3
+_VERSION = 4
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -80,7 +80,8 @@ def _build() -> ctypes.CDLL:
     if lib.dgtorch_kernels_version() != _VERSION:
         raise RuntimeError(f"{library} is a build of another version")
     for name in ("deep_grid_insert_f32", "deep_grid_insert_f64", "map_elites_insert_f32",
-                 "map_elites_insert_f64", "roulette_f32", "roulette_f64"):
+                 "map_elites_insert_f64", "roulette_f32", "roulette_f64", "cartesian_index_f32",
+                 "cartesian_index_f64"):
         getattr(lib, name).restype = None
     return lib
 
@@ -223,4 +224,20 @@ def roulette(cells, u, *, depth, counts, store_fitness):
     return slots
 
 
-__all__ = ["enabled", "set_enabled", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]
+def cartesian_index(descriptors, scale, last, strides, round_binning: bool):
+    """``CartesianGrid.index`` of ``descriptors (B, d)`` (float32/float64) with the grid's
+    tables ``scale (d,)`` and ``last (d,)`` in their dtype and ``strides (d,)`` long.
+    Returns cells ``(B,)`` long, -1 outside ``[0, 1]^d`` or NaN, bit-identical to torch's."""
+    dtype = descriptors.dtype
+    _require(dtype in _SUFFIX, f"descriptors must be float32 or float64, got {dtype}")
+    _require(scale.dtype == dtype and last.dtype == dtype and strides.dtype == torch.long, "grid tables")
+    descriptors = descriptors.contiguous()
+    cells = torch.empty(descriptors.shape[0], dtype=torch.long)
+    getattr(library(), f"cartesian_index_{_SUFFIX[dtype]}")(
+        ctypes.c_int64(descriptors.shape[0]), ctypes.c_int64(descriptors.shape[1]), _ptr(descriptors),
+        _ptr(scale.contiguous()), _ptr(last.contiguous()), _ptr(strides.contiguous()),
+        ctypes.c_int64(int(round_binning)), _ptr(cells))
+    return cells
+
+
+__all__ = ["cartesian_index", "enabled", "set_enabled", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]
