@@ -79,11 +79,24 @@ def _build() -> ctypes.CDLL:
     lib = ctypes.CDLL(str(library))
     if lib.dgtorch_kernels_version() != _VERSION:
         raise RuntimeError(f"{library} is a build of another version")
-    for name in ("deep_grid_insert_f32", "deep_grid_insert_f64", "map_elites_insert_f32",
-                 "map_elites_insert_f64", "roulette_f32", "roulette_f64", "cartesian_index_f32",
-                 "cartesian_index_f64"):
-        getattr(lib, name).restype = None
+    kinds = {"i": ctypes.c_int64, "p": ctypes.c_void_p}
+    for name, signature in _SIGNATURES.items():
+        for suffix in _SUFFIX.values():
+            function = getattr(lib, f"{name}_{suffix}")
+            function.restype = None
+            # Declared argument types let calls pass plain ints (pointers included), which
+            # ctypes converts faster than wrapper objects: calls come every generation.
+            function.argtypes = [kinds[k] for k in signature]
     return lib
+
+
+# Argument kinds of each kernel, as in kernels.c: i = int64, p = pointer.
+_SIGNATURES = {
+    "deep_grid_insert": "iiii" + "p" * 16,
+    "map_elites_insert": "iii" + "p" * 14,
+    "roulette": "ii" + "p" * 6,
+    "cartesian_index": "ii" + "p" * 4 + "i" + "p",
+}
 
 
 def library() -> ctypes.CDLL | None:
@@ -112,8 +125,8 @@ _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
 _LANES = 4  # LANES in kernels.c
 
 
-def _ptr(tensor: torch.Tensor | None) -> ctypes.c_void_p:
-    return ctypes.c_void_p(None if tensor is None else tensor.data_ptr())
+def _ptr(tensor: torch.Tensor | None) -> int | None:
+    return None if tensor is None else tensor.data_ptr()
 
 
 def _rows(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -171,8 +184,8 @@ def deep_grid_insert(cells, replication, random_slots, genotypes, fitness, descr
     target = torch.empty(n, dtype=torch.long)
     valid, survived, first_arrival = (torch.empty(n, dtype=torch.bool) for _ in range(3))
     getattr(library(), f"deep_grid_insert_{_SUFFIX[store_fitness.dtype]}")(
-        ctypes.c_int64(n), ctypes.c_int64(depth), ctypes.c_int64(genotypes.shape[1]),
-        ctypes.c_int64(descriptors.shape[1]), _ptr(cells), _ptr(replication), _ptr(random_slots),
+        n, depth, genotypes.shape[1],
+        descriptors.shape[1], _ptr(cells), _ptr(replication), _ptr(random_slots),
         _ptr(genotypes), _ptr(fitness), _ptr(descriptors), _ptr(counts), _ptr(writer), _ptr(target),
         _ptr(store_genotypes), _ptr(store_fitness), _ptr(store_descriptors),
         _ptr(valid), _ptr(rejected), _ptr(survived), _ptr(first_arrival))
@@ -198,7 +211,7 @@ def map_elites_insert(cells, replication, genotypes, fitness, descriptors, *, co
     _require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
     valid, survived, newly_filled = (torch.empty(n, dtype=torch.bool) for _ in range(3))
     getattr(library(), f"map_elites_insert_{_SUFFIX[store_fitness.dtype]}")(
-        ctypes.c_int64(n), ctypes.c_int64(genotypes.shape[1]), ctypes.c_int64(descriptors.shape[1]),
+        n, genotypes.shape[1], descriptors.shape[1],
         _ptr(cells), _ptr(replication), _ptr(genotypes), _ptr(fitness), _ptr(descriptors),
         _ptr(counts), _ptr(writer), _ptr(store_genotypes), _ptr(store_fitness), _ptr(store_descriptors),
         _ptr(valid), _ptr(rejected), _ptr(survived), _ptr(newly_filled))
@@ -219,7 +232,7 @@ def roulette(cells, u, *, depth, counts, store_fitness):
     slots = torch.empty(cells.shape[0], dtype=torch.long)
     work = torch.empty(_LANES * depth, dtype=dtype)
     getattr(library(), f"roulette_{_SUFFIX[dtype]}")(
-        ctypes.c_int64(cells.shape[0]), ctypes.c_int64(depth), _ptr(cells), _ptr(store_fitness),
+        cells.shape[0], depth, _ptr(cells), _ptr(store_fitness),
         _ptr(counts), _ptr(u), _ptr(slots), _ptr(work))
     return slots
 
@@ -234,9 +247,9 @@ def cartesian_index(descriptors, scale, last, strides, round_binning: bool):
     descriptors = descriptors.contiguous()
     cells = torch.empty(descriptors.shape[0], dtype=torch.long)
     getattr(library(), f"cartesian_index_{_SUFFIX[dtype]}")(
-        ctypes.c_int64(descriptors.shape[0]), ctypes.c_int64(descriptors.shape[1]), _ptr(descriptors),
+        descriptors.shape[0], descriptors.shape[1], _ptr(descriptors),
         _ptr(scale.contiguous()), _ptr(last.contiguous()), _ptr(strides.contiguous()),
-        ctypes.c_int64(int(round_binning)), _ptr(cells))
+        int(round_binning), _ptr(cells))
     return cells
 
 
