@@ -246,3 +246,28 @@ def test_cartesian_index_is_bit_identical(shape, binning, dtype):
     assert torch.equal(ours, reference)
     assert bool((ours == -1).any()) and bool((ours >= 0).any())
     assert torch.equal(grid.index(descriptors[:, :].t().contiguous().t()), ours)  # layout does not matter
+
+
+class _BrokenGrid(CartesianGrid):
+    """A custom grid with a bug: one descriptor maps past the last cell."""
+
+    def index(self, descriptors):
+        cells = super().index(descriptors)
+        return torch.where(descriptors[:, 0] > 0.9, self.num_cells + 3, cells)
+
+
+@pytest.mark.parametrize("cls", [DeepGrid, MapElitesGrid])
+def test_cell_ids_off_the_grid_are_refused_before_any_write(cls):
+    kwargs = {"depth": 3} if cls is DeepGrid else {}
+    container = cls(_BrokenGrid((4, 4), binning="floor"), genotype_dim=2, **kwargs)
+    g = torch.Generator().manual_seed(0)
+    container.add(torch.rand(20, 2, generator=g), torch.rand(20, generator=g),
+                  torch.rand(20, 2, generator=g) * 0.8, generator=g)
+    before = container.state_dict()
+    descriptors = torch.rand(30, 2, generator=g) * 0.8
+    descriptors[17, 0] = 0.95
+    with pytest.raises(ValueError, match="cell id 19 for row 17"):
+        container.add(torch.rand(30, 2, generator=g), torch.rand(30, generator=g), descriptors, generator=g)
+    after = container.state_dict()
+    for name, value in before["tensors"].items():
+        assert torch.equal(value.nan_to_num(nan=-7.0), after["tensors"][name].nan_to_num(nan=-7.0)), name

@@ -29,7 +29,7 @@ import torch
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 4
+_VERSION = 5
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -83,7 +83,7 @@ def _build() -> ctypes.CDLL:
     for name, signature in _SIGNATURES.items():
         for suffix in _SUFFIX.values():
             function = getattr(lib, f"{name}_{suffix}")
-            function.restype = None
+            function.restype = ctypes.c_int64 if name.endswith("insert") else None
             # Declared argument types let calls pass plain ints (pointers included), which
             # ctypes converts faster than wrapper objects: calls come every generation.
             function.argtypes = [kinds[k] for k in signature]
@@ -92,8 +92,8 @@ def _build() -> ctypes.CDLL:
 
 # Argument kinds of each kernel, as in kernels.c: i = int64, p = pointer.
 _SIGNATURES = {
-    "deep_grid_insert": "iiii" + "p" * 16,
-    "map_elites_insert": "iii" + "p" * 14,
+    "deep_grid_insert": "iiiii" + "p" * 16,
+    "map_elites_insert": "iiii" + "p" * 14,
     "roulette": "ii" + "p" * 6,
     "cartesian_index": "ii" + "p" * 4 + "i" + "p",
 }
@@ -147,6 +147,12 @@ def _check_store(store_genotypes, store_fitness, store_descriptors, counts):
     _require(counts.dtype == torch.long, "counts must be int64")
 
 
+def _check_status(status: int, cells: torch.Tensor, num_cells: int) -> None:
+    if status:  # the kernel refused the batch before writing anything
+        raise ValueError(f"the grid returned cell id {int(cells[status - 1])} for row {status - 1}, "
+                         f"outside [0, {num_cells}) and not -1")
+
+
 def _insert_rows(cells, replication, genotypes, fitness, descriptors, store_fitness, rejected):
     dtype = store_fitness.dtype
     _require(cells.dtype == torch.long, "cells must be int64")
@@ -183,12 +189,13 @@ def deep_grid_insert(cells, replication, random_slots, genotypes, fitness, descr
     _require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
     target = torch.empty(n, dtype=torch.long)
     valid, survived, first_arrival = (torch.empty(n, dtype=torch.bool) for _ in range(3))
-    getattr(library(), f"deep_grid_insert_{_SUFFIX[store_fitness.dtype]}")(
-        n, depth, genotypes.shape[1],
+    status = getattr(library(), f"deep_grid_insert_{_SUFFIX[store_fitness.dtype]}")(
+        n, counts.numel() - 1, depth, genotypes.shape[1],
         descriptors.shape[1], _ptr(cells), _ptr(replication), _ptr(random_slots),
         _ptr(genotypes), _ptr(fitness), _ptr(descriptors), _ptr(counts), _ptr(writer), _ptr(target),
         _ptr(store_genotypes), _ptr(store_fitness), _ptr(store_descriptors),
         _ptr(valid), _ptr(rejected), _ptr(survived), _ptr(first_arrival))
+    _check_status(status, cells, counts.numel() - 1)
     return valid, survived, first_arrival
 
 
@@ -210,11 +217,12 @@ def map_elites_insert(cells, replication, genotypes, fitness, descriptors, *, co
     _require(genotypes.shape[1] * store_fitness.numel() == store_genotypes.numel(), "genotype width mismatch")
     _require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
     valid, survived, newly_filled = (torch.empty(n, dtype=torch.bool) for _ in range(3))
-    getattr(library(), f"map_elites_insert_{_SUFFIX[store_fitness.dtype]}")(
-        n, genotypes.shape[1], descriptors.shape[1],
+    status = getattr(library(), f"map_elites_insert_{_SUFFIX[store_fitness.dtype]}")(
+        n, counts.numel() - 1, genotypes.shape[1], descriptors.shape[1],
         _ptr(cells), _ptr(replication), _ptr(genotypes), _ptr(fitness), _ptr(descriptors),
         _ptr(counts), _ptr(writer), _ptr(store_genotypes), _ptr(store_fitness), _ptr(store_descriptors),
         _ptr(valid), _ptr(rejected), _ptr(survived), _ptr(newly_filled))
+    _check_status(status, cells, counts.numel() - 1)
     return valid, survived, newly_filled
 
 

@@ -33,6 +33,12 @@ static int finite_row(const void *row, int64_t width, int is_double) {
      finite_row(genotypes + i * genotype_dim, genotype_dim, sizeof(T) == sizeof(double)))
 #define REJECT() (rejected[replication ? replication[i] : 0] += 1)
 
+/* Before any write: every cell id must be -1 or lie in [0, num_cells). A bad id (a custom
+ * grid's bug) returns its row + 1 and leaves the container untouched; 0 means done. */
+#define CHECK_CELLS()                                                                      \
+    for (int64_t i = 0; i < n; i++)                                                        \
+        if (cells[i] < -1 || cells[i] >= num_cells) return i + 1;
+
 /* Deep-Grid insert: a valid row appends to its cell while the cell has a free slot,
  * else replaces slot random_slots[i]; among rows aimed at one slot, the latest remains.
  *
@@ -40,12 +46,14 @@ static int finite_row(const void *row, int64_t width, int is_double) {
  * survived[i]: row i is in the container after the call. first_arrival[i]: row i is the
  * first arrival of the batch to a cell that was empty before it. */
 #define DEEP_GRID_INSERT(NAME, T)                                                          \
-    void NAME(int64_t n, int64_t depth, int64_t genotype_dim, int64_t descriptor_dim,      \
+    int64_t NAME(int64_t n, int64_t num_cells, int64_t depth, int64_t genotype_dim,        \
+                 int64_t descriptor_dim,                                                   \
               const int64_t *cells, const int64_t *replication, const int64_t *random_slots,\
               const T *genotypes, const T *fitness, const T *descriptors,                  \
               int64_t *counts, int32_t *writer, int64_t *target,                           \
               T *store_genotypes, T *store_fitness, T *store_descriptors,                  \
               uint8_t *valid, int64_t *rejected, uint8_t *survived, uint8_t *first_arrival) {\
+        CHECK_CELLS();                                                                     \
         for (int64_t i = 0; i < n; i++) {                                                  \
             if (i + PREFETCH < n) {                                                        \
                 int64_t p = cells[i + PREFETCH] >= 0 ? cells[i + PREFETCH] : 0;            \
@@ -85,6 +93,7 @@ static int finite_row(const void *row, int64_t width, int is_double) {
             for (int64_t g = 0; g < descriptor_dim; g++)                                   \
                 store_descriptors[t * descriptor_dim + g] = descriptors[i * descriptor_dim + g];\
         }                                                                                  \
+        return 0;                                                                          \
     }
 
 /* MAP-Elites insert (depth 1, slot == cell): a valid row takes its cell if the cell is
@@ -94,12 +103,13 @@ static int finite_row(const void *row, int64_t width, int is_double) {
  * writer (cells,) int32 is -1 on entry and left at -1. survived[i]: row i is the cell's
  * elite after the call. newly_filled[i]: survived, and the cell was empty before the call. */
 #define MAP_ELITES_INSERT(NAME, T)                                                         \
-    void NAME(int64_t n, int64_t genotype_dim, int64_t descriptor_dim,                     \
+    int64_t NAME(int64_t n, int64_t num_cells, int64_t genotype_dim, int64_t descriptor_dim,\
               const int64_t *cells, const int64_t *replication,                            \
               const T *genotypes, const T *fitness, const T *descriptors,                  \
               int64_t *counts, int32_t *writer,                                            \
               T *store_genotypes, T *store_fitness, T *store_descriptors,                  \
               uint8_t *valid, int64_t *rejected, uint8_t *survived, uint8_t *newly_filled) {\
+        CHECK_CELLS();                                                                     \
         for (int64_t i = 0; i < n; i++) {                                                  \
             newly_filled[i] = 0;                                                           \
             valid[i] = ROW_IS_VALID(T);                                                    \
@@ -131,6 +141,7 @@ static int finite_row(const void *row, int64_t width, int is_double) {
             for (int64_t g = 0; g < descriptor_dim; g++)                                   \
                 store_descriptors[cell * descriptor_dim + g] = descriptors[i * descriptor_dim + g];\
         }                                                                                  \
+        return 0;                                                                          \
     }
 
 /* Deep-Grid's in-cell roulette, read straight from the container: for row i, cell
@@ -227,4 +238,4 @@ CARTESIAN_INDEX(cartesian_index_f32, float, floorf)
 CARTESIAN_INDEX(cartesian_index_f64, double, floor)
 
 /* A version number the loader checks, so a stale cached build is never used. */
-int dgtorch_kernels_version(void) { return 4; }
+int dgtorch_kernels_version(void) { return 5; }
