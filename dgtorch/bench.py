@@ -138,17 +138,6 @@ def _row(label: str, rate: float, baseline: float | None, extra: str = "") -> st
     return f"  {label:<38} {format_count(rate):>9} evals/s   {ratio}  {extra}"
 
 
-def _without_native(action):
-    from dgtorch import native
-
-    before = native.enabled()
-    native.set_enabled(False)
-    try:
-        return action()
-    finally:
-        native.set_enabled(before)
-
-
 def suite_core(args) -> None:
     from dgtorch import native
 
@@ -166,8 +155,9 @@ def suite_core(args) -> None:
             rate = loop_rate(algo, batch, seconds=args.seconds, repeats=args.repeats, device=args.device)
             extra = ""
             if native_used:
-                torch_path = _without_native(lambda: loop_rate(algo, batch, seconds=args.seconds,
-                                                               repeats=args.repeats, device=args.device))
+                with native.switched(False):
+                    torch_path = loop_rate(algo, batch, seconds=args.seconds, repeats=args.repeats,
+                                           device=args.device)
                 extra = f"torch path {format_count(torch_path)}: native kernels {rate / torch_path:.2f}x"
             print(_row(f"dgtorch {algo}, batch {batch}", rate, base, extra))
         if ribs is None and batch == 100 and args.device == "cpu":

@@ -22,12 +22,8 @@ pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler:
 
 def through(use_native: bool, action):
     """``action()`` with the native kernels switched on or off."""
-    before = native.enabled()
-    native.set_enabled(use_native)
-    try:
+    with native.switched(use_native):
         return action()
-    finally:
-        native.set_enabled(before)
 
 
 def assert_same_state(a, b):

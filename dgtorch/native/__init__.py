@@ -15,6 +15,7 @@ the choice never changes a run's results, only its speed.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -40,6 +41,18 @@ def set_enabled(enabled: bool) -> None:
     """Turn the native kernels on or off for this process (tests compare both paths)."""
     global _enabled
     _enabled = bool(enabled)
+
+
+@contextlib.contextmanager
+def switched(enabled: bool):
+    """``with switched(False): ...`` runs a block with the kernels off (or on), then
+    restores the previous setting; benchmarks and tests time or compare both paths."""
+    before = _enabled
+    set_enabled(enabled)
+    try:
+        yield
+    finally:
+        set_enabled(before)
 
 
 def enabled() -> bool:
@@ -261,4 +274,4 @@ def cartesian_index(descriptors, scale, last, strides, round_binning: bool):
     return cells
 
 
-__all__ = ["cartesian_index", "enabled", "set_enabled", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]
+__all__ = ["cartesian_index", "enabled", "set_enabled", "switched", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]
