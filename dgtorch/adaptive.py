@@ -34,7 +34,9 @@ from __future__ import annotations
 
 import torch
 
+from dgtorch import native
 from dgtorch.containers.grouping import first_of_runs, rank_in_runs
+from dgtorch.grids import CartesianGrid
 from dgtorch.noise import key_of
 from dgtorch.protocols import evaluations_per_replication
 from dgtorch.task import Evaluation
@@ -83,6 +85,9 @@ class AdaptiveSampling:
             "sumf": first.fitness.to(torch.float64), "sumbd": mean_bd, "dead": ~first.valid,
             "first": torch.where(local >= 0, replication * container.num_cells + local, -1),
         }
+        if not container.drift and type(container.grid) is CartesianGrid and native.usable(container._fitness):
+            evals += self._run_native(container, offspring, replication, evaluator, seed)
+            return evals
         pending = torch.arange(n, device=device)
         # drift: per replication, how many of the earliest pending offspring to run (about
         # twice what the last round could commit: committing stops at the first conflict)
@@ -117,6 +122,53 @@ class AdaptiveSampling:
             pending = pending[~done[pending]]
         self.last_rounds = rounds
         return evals
+
+
+    def _run_native(self, container, offspring, replication, evaluator, seed) -> torch.Tensor:
+        """The protocol without drift on a Cartesian grid through the native kernel: lanes
+        of one cell's offspring in arrival order, samples drawn in batches as the lanes ask
+        for them (the same keyed samples as the rounds above, so the same container and
+        counts, bit for bit). Returns the evaluations ``(R,)`` after the first ones."""
+        n, depth = replication.shape[0], container.depth
+        cells = offspring["first"]
+        order = torch.argsort((cells + 1) * n + torch.arange(n))  # by cell, then arrival
+        opens = first_of_runs(cells[order])
+        start = torch.nonzero(opens).squeeze(1)
+        end = torch.cat([start[1:], torch.tensor([n])])
+        lanes = (start, end, start.clone(), order)
+        g, d, dtype = container.genotype_dim, container.descriptor_dim, container.dtype
+        state = {
+            "geno": offspring["geno"].contiguous(), "uid": offspring["uid"].contiguous(),
+            "n": offspring["n"].clone(), "sumf": offspring["sumf"].clone(),
+            "sumbd": offspring["sumbd"].clone().contiguous(), "dead": offspring["dead"].clone(),
+            "cell": cells.contiguous(), "rep": replication.contiguous(),
+            "burst": torch.full((n,), self.first_burst, dtype=torch.long),
+            "phase": torch.zeros(n, dtype=torch.long),
+            "evals": torch.zeros(container.num_replications, dtype=torch.long),
+            "rejected": torch.zeros(container.num_replications, dtype=torch.long),
+        }
+        table = native.SampleTable(d, capacity=8 * n)
+        cap = n * (self.max_burst + depth)
+        requests = tuple(torch.empty(cap, dtype=torch.long) for _ in range(3))
+        work = (torch.empty(depth, dtype=torch.long), torch.empty(depth * g, dtype=dtype),
+                torch.empty(depth, dtype=torch.long), torch.empty(depth, dtype=torch.long),
+                torch.empty(depth, dtype=torch.float64), torch.empty(depth * d, dtype=torch.float64))
+        rounds = 0
+        while True:
+            rounds += 1
+            wanted = native.adaptive_advance(lanes, state, container, table, requests, work, self.max_burst)
+            if wanted == 0:
+                break
+            uid, sample, source = (r[:wanted] for r in requests)
+            own = source >= 0
+            genotypes = torch.empty(wanted, g, dtype=dtype)
+            genotypes[own] = state["geno"][source[own]]
+            genotypes[~own] = container._genotypes[-source[~own] - 1]
+            samples = _evaluate(evaluator, genotypes, key_of(seed, uid, sample))
+            table.add(uid, sample, samples.fitness, samples.descriptors, samples.valid)
+        container.num_rejected += state["rejected"]
+        self.last_rounds = rounds
+        return state["evals"]
 
 
 def _evaluate(evaluator, genotypes, keys) -> Evaluation:

@@ -267,3 +267,50 @@ def test_cell_ids_off_the_grid_are_refused_before_any_write(cls):
     after = container.state_dict()
     for name, value in before["tensors"].items():
         assert torch.equal(value.nan_to_num(nan=-7.0), after["tensors"][name].nan_to_num(nan=-7.0)), name
+
+
+def _adaptive_pair(depth, replications, dtype, evaluator_kind):
+    from dgtorch.adaptive import AdaptiveSampling
+    from dgtorch.containers import AdaptiveGrid
+    from dgtorch.noise import NoisyEvaluator, splitmix64
+    from toy_tasks import ReadOutTask
+
+    grid = CartesianGrid((5, 5), binning="floor")
+    task = ReadOutTask()
+    task.grid = grid
+    inner = NoisyEvaluator(task, fitness_noise=0.1, descriptor_noise=0.06)
+
+    def evaluator(genotypes, generator=None, keys=None):
+        evaluation = inner(genotypes, keys=keys)
+        if evaluator_kind == "flaky":  # one sample in 5 invalid: members and newcomers drop out
+            falls = splitmix64(keys) % 5 == 0
+            return type(evaluation)(evaluation.fitness, evaluation.descriptors, evaluation.valid & ~falls)
+        if evaluator_kind == "tied":  # coarse fitness: members tie, and their order must hold
+            return type(evaluation)(torch.round(evaluation.fitness * 4) / 4, evaluation.descriptors,
+                                    evaluation.valid)
+        return evaluation
+
+    containers = [AdaptiveGrid(grid, depth, 3, replications=replications, dtype=dtype) for _ in range(2)]
+    return containers, evaluator, AdaptiveSampling(max_burst=8)
+
+
+@pytest.mark.parametrize("depth,replications,dtype,kind", [(1, None, torch.float32, "plain"),
+                                                           (3, 2, torch.float32, "flaky"),
+                                                           (2, None, torch.float64, "flaky"),
+                                                           (4, None, torch.float32, "tied")])
+def test_adaptive_sampling_is_bit_identical(depth, replications, dtype, kind):
+    """The native lanes against the batched torch rounds: same containers, counts, streams."""
+    containers, evaluator, protocol = _adaptive_pair(depth, replications, dtype, kind)
+    r = replications or 1
+    g = [torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)]
+    data = torch.Generator().manual_seed(9)
+    for step in range(10):
+        genotypes = torch.rand(40 * r, 3, generator=data, dtype=dtype) * torch.tensor([0.6, 0.6, 1.0], dtype=dtype)
+        rep = None if replications is None else torch.arange(r).repeat_interleave(40)
+        spent = [through(use, lambda c=c, gen=gen: protocol(c, genotypes, rep, evaluator, gen))
+                 for use, c, gen in zip((True, False), containers, g)]
+        assert torch.equal(spent[0], spent[1])
+        assert_same_state(*containers)
+        assert torch.equal(g[0].get_state(), g[1].get_state())
+    assert int(containers[0]._samples.max()) > 10
+    assert (int(containers[0].num_rejected.sum()) > 0) == (kind == "flaky")

@@ -30,7 +30,7 @@ import torch
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 5
+_VERSION = 6
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -93,10 +93,10 @@ def _build() -> ctypes.CDLL:
     if lib.dgtorch_kernels_version() != _VERSION:
         raise RuntimeError(f"{library} is a build of another version")
     kinds = {"i": ctypes.c_int64, "p": ctypes.c_void_p}
-    for name, signature in _SIGNATURES.items():
-        for suffix in _SUFFIX.values():
-            function = getattr(lib, f"{name}_{suffix}")
-            function.restype = ctypes.c_int64 if name.endswith("insert") else None
+    for name, (returns, signature, typed) in _SIGNATURES.items():
+        for function_name in [f"{name}_{suffix}" for suffix in _SUFFIX.values()] if typed else [name]:
+            function = getattr(lib, function_name)
+            function.restype = ctypes.c_int64 if returns else None
             # Declared argument types let calls pass plain ints (pointers included), which
             # ctypes converts faster than wrapper objects: calls come every generation.
             function.argtypes = [kinds[k] for k in signature]
@@ -104,11 +104,14 @@ def _build() -> ctypes.CDLL:
 
 
 # Argument kinds of each kernel, as in kernels.c: i = int64, p = pointer.
+# (returns int64, argument kinds, one version per float dtype) of each kernel.
 _SIGNATURES = {
-    "deep_grid_insert": "iiiii" + "p" * 16,
-    "map_elites_insert": "iiii" + "p" * 14,
-    "roulette": "ii" + "p" * 6,
-    "cartesian_index": "ii" + "p" * 4 + "i" + "p",
+    "deep_grid_insert": (True, "iiiii" + "p" * 16, True),
+    "map_elites_insert": (True, "iiii" + "p" * 14, True),
+    "roulette": (False, "ii" + "p" * 6, True),
+    "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
+    "adaptive_advance": (True, "iiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
+    "sample_table_insert": (False, "iii" + "p" * 9, False),
 }
 
 
@@ -274,4 +277,68 @@ def cartesian_index(descriptors, scale, last, strides, round_binning: bool):
     return cells
 
 
-__all__ = ["cartesian_index", "enabled", "set_enabled", "switched", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]
+class SampleTable:
+    """Samples keyed by (uid, sample number): fitness, descriptor (float64) and validity,
+    in an open-addressing table the adaptive kernel reads. Grows by rehashing."""
+
+    def __init__(self, descriptor_dim: int, capacity: int = 1024):
+        self.d, self.size = int(descriptor_dim), 0
+        self._allocate(max(64, 1 << (4 * max(capacity, 1) - 1).bit_length()))
+
+    def _allocate(self, slots: int) -> None:
+        self.key = torch.full((slots,), -1, dtype=torch.long)
+        self.fitness = torch.empty(slots, dtype=torch.float64)
+        self.descriptors = torch.empty(slots, self.d, dtype=torch.float64)
+        self.valid = torch.empty(slots, dtype=torch.bool)
+
+    @property
+    def mask(self) -> int:
+        return self.key.numel() - 1
+
+    def add(self, uid, sample, fitness, descriptors, valid) -> None:
+        """Store rows ``(n,)`` (``descriptors (n, d)``); keys must be new to the table."""
+        n = uid.shape[0]
+        if 2 * (self.size + n) > self.key.numel():  # keep the load under 1/2
+            used = self.key >= 0
+            old = (self.key[used], self.fitness[used], self.descriptors[used], self.valid[used])
+            self._allocate(1 << (4 * (self.size + n) - 1).bit_length())
+            keys = old[0]
+            self._insert(keys >> 24, keys & ((1 << 24) - 1), *old[1:])
+        self._insert(uid, sample, fitness, descriptors, valid)
+        self.size += n
+
+    def _insert(self, uid, sample, fitness, descriptors, valid) -> None:
+        uid, sample = uid.contiguous(), sample.contiguous()
+        fitness = fitness.to(torch.float64).contiguous()
+        descriptors = descriptors.to(torch.float64).contiguous()
+        valid = valid.contiguous()
+        library().sample_table_insert(uid.shape[0], self.d, self.mask, _ptr(uid), _ptr(sample), _ptr(fitness),
+                                      _ptr(descriptors), _ptr(valid), _ptr(self.key), _ptr(self.fitness),
+                                      _ptr(self.descriptors), _ptr(self.valid))
+
+
+def adaptive_advance(lanes, offspring, container, table: SampleTable, requests, work, max_burst: int) -> int:
+    """Run every lane of adaptive sampling (no drift) as far as the table's samples go.
+
+    ``lanes``: (start, end, position, queue) long tensors; ``offspring``: dict of the
+    offspring arrays (see dgtorch.adaptive); ``requests``: (uid, sample, source) long
+    buffers the kernel fills; ``work``: per-cell workspace. Updates everything in place and
+    returns how many samples it requests (0: every lane has finished)."""
+    c = container
+    dtype = c._fitness.dtype
+    start, end, position, queue = lanes
+    o = offspring
+    uid, sample, source = requests
+    return getattr(library(), f"adaptive_advance_{_SUFFIX[dtype]}")(
+        start.shape[0], c.depth, c.genotype_dim, c.descriptor_dim, max_burst,
+        _ptr(start), _ptr(end), _ptr(position), _ptr(queue),
+        _ptr(o["geno"]), _ptr(o["uid"]), _ptr(o["n"]), _ptr(o["sumf"]), _ptr(o["sumbd"]), _ptr(o["dead"]),
+        _ptr(o["cell"]), _ptr(o["rep"]), _ptr(o["burst"]), _ptr(o["phase"]), _ptr(o["evals"]), _ptr(o["rejected"]),
+        _ptr(c._counts), _ptr(c._genotypes), _ptr(c._fitness), _ptr(c._descriptors), _ptr(c._uids), _ptr(c._samples),
+        _ptr(c._sum_fitness), _ptr(c._sum_descriptors),
+        table.mask, _ptr(table.key), _ptr(table.fitness), _ptr(table.descriptors), _ptr(table.valid),
+        uid.shape[0], _ptr(uid), _ptr(sample), _ptr(source),
+        *(_ptr(w) for w in work))
+
+
+__all__ = ["SampleTable", "adaptive_advance", "cartesian_index", "enabled", "set_enabled", "switched", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]

@@ -228,6 +228,282 @@ static int finite_row(const void *row, int64_t width, int is_double) {
         }                                                                                  \
     }
 
+/* ---------------------------------------------------------------- adaptive sampling
+ * Adaptive sampling without drift (docs/variants.md; tests/qd_oracles.py holds the rule as
+ * a sequential program), for a Cartesian grid. An offspring only ever touches the cell of
+ * its first descriptor, so the offspring of one cell form a lane, run in arrival order,
+ * and lanes are independent. Samples are keyed by (uid, sample number) and come from a
+ * table the caller fills; a lane that needs one it does not find stops, and records it
+ * (with the next ones it will likely need) as a request. The caller evaluates the
+ * requests, adds them to the table and calls again, until no lane is left waiting. Every
+ * sample the sequential protocol takes is counted once, whichever call computed it.
+ *
+ * Storage is the AdaptiveGrid's, flat over slots: members sorted by mean fitness, best
+ * first; empty slots hold genotype 0, uid -1, 0 samples, zero sums, NaN fitness and zero
+ * descriptors. Sums are in double and the stored means are (T)(sum / n), as in torch. */
+
+#define SAMPLE_BITS 24
+enum { A_START = 0, A_LOOP = 1, A_CHALLENGE = 2, A_DONE = 3 };
+
+static inline uint64_t mix64(uint64_t z) {
+    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+    return z ^ (z >> 31);
+}
+
+/* Slot of (uid, k) in the open-addressing table (keys -1 where free), or -1. */
+static inline int64_t table_find(int64_t mask, const int64_t *h_key, int64_t uid, int64_t k) {
+    int64_t key = (uid << SAMPLE_BITS) + k;
+    for (int64_t h = (int64_t)(mix64((uint64_t)key) & (uint64_t)mask);; h = (h + 1) & mask) {
+        if (h_key[h] == key) return h;
+        if (h_key[h] == -1) return -1;
+    }
+}
+
+void sample_table_insert(int64_t n, int64_t d, int64_t mask, const int64_t *uid, const int64_t *k,
+                         const double *f, const double *bd, const uint8_t *ok,
+                         int64_t *h_key, double *h_f, double *h_bd, uint8_t *h_ok) {
+    for (int64_t i = 0; i < n; i++) {
+        int64_t key = (uid[i] << SAMPLE_BITS) + k[i];
+        int64_t h = (int64_t)(mix64((uint64_t)key) & (uint64_t)mask);
+        while (h_key[h] != -1 && h_key[h] != key) h = (h + 1) & mask;
+        h_key[h] = key;
+        h_f[h] = f[i];
+        for (int64_t e = 0; e < d; e++) h_bd[h * d + e] = bd[i * d + e];
+        h_ok[h] = ok[i];
+    }
+}
+
+#define ADAPTIVE_ADVANCE(NAME, T)                                                          \
+    int64_t NAME(int64_t n_lanes, int64_t depth, int64_t G, int64_t d, int64_t max_burst,  \
+                 const int64_t *lane_start, const int64_t *lane_end, int64_t *lane_pos,    \
+                 const int64_t *queue,                                                     \
+                 const T *x_geno, const int64_t *x_uid, int64_t *x_n, double *x_sumf,      \
+                 double *x_sumbd, uint8_t *x_dead, const int64_t *x_cell,                  \
+                 const int64_t *x_rep, int64_t *x_burst, int64_t *x_phase,                 \
+                 int64_t *evals, int64_t *rejected,                                        \
+                 int64_t *counts, T *s_geno, T *s_fit, T *s_desc, int64_t *s_uid,          \
+                 int64_t *s_n, double *s_sumf, double *s_sumbd,                            \
+                 int64_t h_mask, const int64_t *h_key, const double *h_f,                  \
+                 const double *h_bd, const uint8_t *h_ok,                                  \
+                 int64_t req_cap, int64_t *req_uid, int64_t *req_k, int64_t *req_src,      \
+                 int64_t *w_order, T *w_geno, int64_t *w_uid, int64_t *w_n,                \
+                 double *w_sumf, double *w_sumbd) {                                        \
+        int64_t nreq = 0;                                                                  \
+        /* a request: sample k of uid, whose genotype is offspring src or slot -(src+1) */ \
+        for (int64_t lane = 0; lane < n_lanes; lane++) {                                   \
+            while (lane_pos[lane] < lane_end[lane]) {                                      \
+                int64_t j = queue[lane_pos[lane]], c = x_cell[j], r = x_rep[j];            \
+                double *xbd = x_sumbd + j * d;                                             \
+                int64_t phase = x_phase[j];                                                \
+                int finished = 0, blocked = 0;                                             \
+                if (phase == A_START) {                                                    \
+                    if (!A_X_VALID()) { rejected[r]++; finished = 1; }                     \
+                    else phase = A_LOOP;                                                   \
+                }                                                                          \
+                while (!finished && !blocked) {                                            \
+                    int64_t count = counts[c], base = c * depth;                           \
+                    if (phase == A_LOOP) {                                                 \
+                        if (count > 0 && x_n[j] >= s_n[base]) {                            \
+                            a_insert_##T(j, c, depth, G, d, x_geno, x_uid, x_n, x_sumf,    \
+                                         x_sumbd, counts, s_geno, s_fit, s_desc, s_uid,    \
+                                         s_n, s_sumf, s_sumbd);                            \
+                            finished = 1;                                                  \
+                            break;                                                         \
+                        }                                                                  \
+                        int64_t h = table_find(h_mask, h_key, x_uid[j], x_n[j]);           \
+                        if (h < 0) {                                                       \
+                            /* x's next samples, and the members' for a challenge */       \
+                            int64_t burst = x_burst[j];                                    \
+                            for (int64_t k = 0; k < burst && nreq < req_cap; k++) {        \
+                                if (k > 0 && table_find(h_mask, h_key, x_uid[j], x_n[j] + k) >= 0) continue;\
+                                req_uid[nreq] = x_uid[j]; req_k[nreq] = x_n[j] + k;        \
+                                req_src[nreq++] = j;                                       \
+                            }                                                              \
+                            x_burst[j] = 2 * burst < max_burst ? 2 * burst : max_burst;    \
+                            if (count == depth) A_REQUEST_MEMBERS();                       \
+                            blocked = 1;                                                   \
+                            break;                                                         \
+                        }                                                                  \
+                        x_n[j] += 1;                                                       \
+                        x_sumf[j] += h_f[h];                                               \
+                        for (int64_t e = 0; e < d; e++) xbd[e] += h_bd[h * d + e];         \
+                        x_dead[j] |= !h_ok[h];                                             \
+                        evals[r]++;                                                        \
+                        if (!A_X_VALID()) { rejected[r]++; finished = 1; break; }          \
+                        if (count == 0) {                                                  \
+                            a_insert_##T(j, c, depth, G, d, x_geno, x_uid, x_n, x_sumf,    \
+                                         x_sumbd, counts, s_geno, s_fit, s_desc, s_uid,    \
+                                         s_n, s_sumf, s_sumbd);                            \
+                            finished = 1;                                                  \
+                            break;                                                         \
+                        }                                                                  \
+                        if (count == depth && !(x_sumf[j] / x_n[j] >                       \
+                                                s_sumf[base + count - 1] / s_n[base + count - 1]))\
+                            phase = A_CHALLENGE;                                           \
+                    } else { /* A_CHALLENGE: every member sampled once more */             \
+                        int64_t missing = 0;                                               \
+                        for (int64_t m = 0; m < count; m++)                                \
+                            if (table_find(h_mask, h_key, s_uid[base + m], s_n[base + m]) < 0) missing = 1;\
+                        if (missing) {                                                     \
+                            A_REQUEST_MEMBERS();                                           \
+                            blocked = 1;                                                   \
+                            break;                                                         \
+                        }                                                                  \
+                        int64_t kept = 0;                                                  \
+                        for (int64_t m = 0; m < count; m++) {                              \
+                            int64_t s = base + m;                                          \
+                            int64_t hm = table_find(h_mask, h_key, s_uid[s], s_n[s]);      \
+                            s_n[s] += 1;                                                   \
+                            s_sumf[s] += h_f[hm];                                          \
+                            int ok = h_ok[hm];                                             \
+                            for (int64_t e = 0; e < d; e++) {                              \
+                                s_sumbd[s * d + e] += h_bd[hm * d + e];                    \
+                                double mean = s_sumbd[s * d + e] / s_n[s];                 \
+                                ok = ok && mean >= 0 && mean <= 1;                         \
+                            }                                                              \
+                            if (ok) w_order[kept++] = m;                                   \
+                        }                                                                  \
+                        evals[r] += count;                                                 \
+                        a_resort_##T(c, depth, G, d, count, kept, w_order, s_geno, s_fit,  \
+                                     s_desc, s_uid, s_n, s_sumf, s_sumbd, w_geno, w_uid,   \
+                                     w_n, w_sumf, w_sumbd);                                \
+                        counts[c] = kept;                                                  \
+                        if (kept == 0) {                                                   \
+                            a_insert_##T(j, c, depth, G, d, x_geno, x_uid, x_n, x_sumf,    \
+                                         x_sumbd, counts, s_geno, s_fit, s_desc, s_uid,    \
+                                         s_n, s_sumf, s_sumbd);                            \
+                            finished = 1;                                                  \
+                            break;                                                         \
+                        }                                                                  \
+                        if (kept == depth && !(x_sumf[j] / x_n[j] >                        \
+                                               s_sumf[base + kept - 1] / s_n[base + kept - 1])) {\
+                            finished = 1; /* lost the challenge */                         \
+                            break;                                                         \
+                        }                                                                  \
+                        phase = A_LOOP;                                                    \
+                    }                                                                      \
+                }                                                                          \
+                x_phase[j] = finished ? A_DONE : phase;                                    \
+                if (blocked) break;                                                        \
+                lane_pos[lane] += 1;                                                       \
+            }                                                                              \
+        }                                                                                  \
+        return nreq;                                                                       \
+    }
+
+/* x is valid: no invalid sample, mean descriptor inside [0, 1]^d (on the grid). */
+#define A_X_VALID() a_valid(x_dead[j], xbd, x_n[j], d)
+static inline int a_valid(uint8_t dead, const double *sumbd, int64_t n, int64_t d) {
+    if (dead) return 0;
+    for (int64_t e = 0; e < d; e++) {
+        double mean = sumbd[e] / n;
+        if (!(mean >= 0 && mean <= 1)) return 0;
+    }
+    return 1;
+}
+
+#define A_REQUEST_MEMBERS()                                                                \
+    for (int64_t m = 0; m < count && nreq < req_cap; m++) {                                \
+        int64_t s = base + m;                                                              \
+        if (table_find(h_mask, h_key, s_uid[s], s_n[s]) >= 0) continue;                    \
+        req_uid[nreq] = s_uid[s]; req_k[nreq] = s_n[s]; req_src[nreq++] = -(s + 1);        \
+    }
+
+/* Members kept after a challenge (w_order, in slot order) re-sorted by mean fitness,
+ * stable, best first; the freed slots emptied; stored means refreshed. */
+#define A_RESORT(T)                                                                        \
+    static void a_resort_##T(int64_t c, int64_t depth, int64_t G, int64_t d, int64_t count,\
+                             int64_t kept, int64_t *order, T *s_geno, T *s_fit, T *s_desc, \
+                             int64_t *s_uid, int64_t *s_n, double *s_sumf, double *s_sumbd,\
+                             T *w_geno, int64_t *w_uid, int64_t *w_n, double *w_sumf,      \
+                             double *w_sumbd) {                                            \
+        int64_t base = c * depth;                                                          \
+        for (int64_t a = 1; a < kept; a++) { /* insertion sort: stable */                  \
+            int64_t m = order[a], b = a;                                                   \
+            double mean = s_sumf[base + m] / s_n[base + m];                                \
+            while (b > 0 && mean > s_sumf[base + order[b - 1]] / s_n[base + order[b - 1]]) {\
+                order[b] = order[b - 1];                                                   \
+                b--;                                                                       \
+            }                                                                              \
+            order[b] = m;                                                                  \
+        }                                                                                  \
+        for (int64_t m = 0; m < count; m++) {                                              \
+            int64_t s = base + m;                                                          \
+            for (int64_t g = 0; g < G; g++) w_geno[m * G + g] = s_geno[s * G + g];         \
+            w_uid[m] = s_uid[s]; w_n[m] = s_n[s]; w_sumf[m] = s_sumf[s];                   \
+            for (int64_t e = 0; e < d; e++) w_sumbd[m * d + e] = s_sumbd[s * d + e];       \
+        }                                                                                  \
+        for (int64_t a = 0; a < count; a++) {                                              \
+            int64_t s = base + a;                                                          \
+            if (a < kept) {                                                                \
+                int64_t m = order[a];                                                      \
+                for (int64_t g = 0; g < G; g++) s_geno[s * G + g] = w_geno[m * G + g];     \
+                s_uid[s] = w_uid[m]; s_n[s] = w_n[m]; s_sumf[s] = w_sumf[m];               \
+                for (int64_t e = 0; e < d; e++) s_sumbd[s * d + e] = w_sumbd[m * d + e];   \
+                s_fit[s] = (T)(s_sumf[s] / s_n[s]);                                        \
+                for (int64_t e = 0; e < d; e++) s_desc[s * d + e] = (T)(s_sumbd[s * d + e] / s_n[s]);\
+            } else {                                                                       \
+                a_empty_##T(s, G, d, s_geno, s_fit, s_desc, s_uid, s_n, s_sumf, s_sumbd);  \
+            }                                                                              \
+        }                                                                                  \
+    }
+
+#define A_EMPTY(T)                                                                         \
+    static void a_empty_##T(int64_t s, int64_t G, int64_t d, T *s_geno, T *s_fit,          \
+                            T *s_desc, int64_t *s_uid, int64_t *s_n, double *s_sumf,       \
+                            double *s_sumbd) {                                             \
+        for (int64_t g = 0; g < G; g++) s_geno[s * G + g] = 0;                             \
+        s_fit[s] = (T)NAN;                                                                 \
+        for (int64_t e = 0; e < d; e++) { s_desc[s * d + e] = 0; s_sumbd[s * d + e] = 0; } \
+        s_uid[s] = -1; s_n[s] = 0; s_sumf[s] = 0;                                          \
+    }
+
+/* x into cell c at its rank by mean fitness (after the members it is not strictly better
+ * than); a full cell drops its last member, or x itself if x ranks last. */
+#define A_INSERT(T)                                                                        \
+    static void a_insert_##T(int64_t j, int64_t c, int64_t depth, int64_t G, int64_t d,    \
+                             const T *x_geno, const int64_t *x_uid, const int64_t *x_n,    \
+                             const double *x_sumf, const double *x_sumbd, int64_t *counts, \
+                             T *s_geno, T *s_fit, T *s_desc, int64_t *s_uid, int64_t *s_n, \
+                             double *s_sumf, double *s_sumbd) {                            \
+        int64_t base = c * depth, count = counts[c], position = 0;                         \
+        double mean = x_sumf[j] / x_n[j];                                                  \
+        while (position < count && !(mean > s_sumf[base + position] / s_n[base + position]))\
+            position++;                                                                    \
+        if (position >= depth) return;                                                     \
+        int64_t last = count < depth ? count : depth - 1;                                  \
+        for (int64_t s = base + last; s > base + position; s--) {                          \
+            for (int64_t g = 0; g < G; g++) s_geno[s * G + g] = s_geno[(s - 1) * G + g];   \
+            s_fit[s] = s_fit[s - 1];                                                       \
+            for (int64_t e = 0; e < d; e++) {                                              \
+                s_desc[s * d + e] = s_desc[(s - 1) * d + e];                               \
+                s_sumbd[s * d + e] = s_sumbd[(s - 1) * d + e];                             \
+            }                                                                              \
+            s_uid[s] = s_uid[s - 1]; s_n[s] = s_n[s - 1]; s_sumf[s] = s_sumf[s - 1];       \
+        }                                                                                  \
+        int64_t s = base + position;                                                       \
+        for (int64_t g = 0; g < G; g++) s_geno[s * G + g] = x_geno[j * G + g];             \
+        s_uid[s] = x_uid[j]; s_n[s] = x_n[j]; s_sumf[s] = x_sumf[j];                       \
+        s_fit[s] = (T)(x_sumf[j] / x_n[j]);                                                \
+        for (int64_t e = 0; e < d; e++) {                                                  \
+            s_sumbd[s * d + e] = x_sumbd[j * d + e];                                       \
+            s_desc[s * d + e] = (T)(x_sumbd[j * d + e] / x_n[j]);                          \
+        }                                                                                  \
+        counts[c] = count < depth ? count + 1 : depth;                                     \
+    }
+
+typedef float f32;
+typedef double f64;
+A_EMPTY(f32)
+A_EMPTY(f64)
+A_RESORT(f32)
+A_RESORT(f64)
+A_INSERT(f32)
+A_INSERT(f64)
+ADAPTIVE_ADVANCE(adaptive_advance_f32, f32)
+ADAPTIVE_ADVANCE(adaptive_advance_f64, f64)
+
 DEEP_GRID_INSERT(deep_grid_insert_f32, float)
 DEEP_GRID_INSERT(deep_grid_insert_f64, double)
 MAP_ELITES_INSERT(map_elites_insert_f32, float)
@@ -238,4 +514,4 @@ CARTESIAN_INDEX(cartesian_index_f32, float, floorf)
 CARTESIAN_INDEX(cartesian_index_f64, double, floor)
 
 /* A version number the loader checks, so a stale cached build is never used. */
-int dgtorch_kernels_version(void) { return 5; }
+int dgtorch_kernels_version(void) { return 6; }
