@@ -85,8 +85,9 @@ class AdaptiveSampling:
             "sumf": first.fitness.to(torch.float64), "sumbd": mean_bd, "dead": ~first.valid,
             "first": torch.where(local >= 0, replication * container.num_cells + local, -1),
         }
-        if not container.drift and type(container.grid) is CartesianGrid and native.usable(container._fitness):
-            evals += self._run_native(container, offspring, replication, evaluator, seed)
+        if type(container.grid) is CartesianGrid and native.usable(container._fitness):
+            run = self._run_native_drift if container.drift else self._run_native
+            evals += run(container, offspring, replication, evaluator, seed)
             return evals
         pending = torch.arange(n, device=device)
         # drift: per replication, how many of the earliest pending offspring to run (about
@@ -168,6 +169,42 @@ class AdaptiveSampling:
             table.add(uid, sample, samples.fitness, samples.descriptors, samples.valid)
         container.num_rejected += state["rejected"]
         self.last_rounds = rounds
+        return state["evals"]
+
+
+    def _run_native_drift(self, container, offspring, replication, evaluator, seed) -> torch.Tensor:
+        """The protocol with drift on a Cartesian grid through the native kernel: the
+        sequential program, one replication after another, fetching keyed samples in
+        batches (with those it will likely ask for next). Same container and counts as the
+        rounds above, bit for bit. Returns the evaluations ``(R,)`` after the first ones."""
+        n = replication.shape[0]
+        order = torch.argsort(replication * n + torch.arange(n))  # by replication, then arrival
+        opens = first_of_runs(replication[order])
+        start = torch.nonzero(opens).squeeze(1)
+        end = torch.cat([start[1:], torch.tensor([n])])
+        lanes = (start, end, order, replication[order][start].contiguous())
+        state = {
+            "geno": offspring["geno"].contiguous(), "uid": offspring["uid"].contiguous(),
+            "n": offspring["n"].contiguous(), "sumf": offspring["sumf"].contiguous(),
+            "sumbd": offspring["sumbd"].contiguous(), "dead": offspring["dead"].contiguous(),
+            "evals": torch.zeros(container.num_replications, dtype=torch.long),
+            "rejected": torch.zeros(container.num_replications, dtype=torch.long),
+        }
+        table = native.SampleTable(container.descriptor_dim, capacity=8 * n)
+        fetches = [0]
+
+        def fetch(uid, sample, genotypes):
+            fetches[0] += 1
+            samples = _evaluate(evaluator, genotypes, key_of(seed, uid, sample))
+            table.add(uid, sample, samples.fitness, samples.descriptors, samples.valid)
+
+        lookahead = 64  # offspring whose likely samples ride along with each fetch
+        per_individual = self.max_burst + container.depth * (1 + self.first_burst)
+        native.adaptive_drift_run(container, lanes, state, table, fetch, max_burst=self.max_burst,
+                                  first_burst=self.first_burst, lookahead=lookahead,
+                                  request_capacity=(lookahead + 1) * per_individual)
+        container.num_rejected += state["rejected"]
+        self.last_rounds = fetches[0]
         return state["evals"]
 
 

@@ -269,7 +269,7 @@ def test_cell_ids_off_the_grid_are_refused_before_any_write(cls):
         assert torch.equal(value.nan_to_num(nan=-7.0), after["tensors"][name].nan_to_num(nan=-7.0)), name
 
 
-def _adaptive_pair(depth, replications, dtype, evaluator_kind):
+def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False):
     from dgtorch.adaptive import AdaptiveSampling
     from dgtorch.containers import AdaptiveGrid
     from dgtorch.noise import NoisyEvaluator, splitmix64
@@ -278,7 +278,8 @@ def _adaptive_pair(depth, replications, dtype, evaluator_kind):
     grid = CartesianGrid((5, 5), binning="floor")
     task = ReadOutTask()
     task.grid = grid
-    inner = NoisyEvaluator(task, fitness_noise=0.1, descriptor_noise=0.06)
+    # "drifty": members wander between cells, several per challenge, re-added in order
+    inner = NoisyEvaluator(task, fitness_noise=0.1, descriptor_noise=0.25 if evaluator_kind == "drifty" else 0.06)
 
     def evaluator(genotypes, generator=None, keys=None):
         evaluation = inner(genotypes, keys=keys)
@@ -290,17 +291,20 @@ def _adaptive_pair(depth, replications, dtype, evaluator_kind):
                                     evaluation.valid)
         return evaluation
 
-    containers = [AdaptiveGrid(grid, depth, 3, replications=replications, dtype=dtype) for _ in range(2)]
+    containers = [AdaptiveGrid(grid, depth, 3, replications=replications, dtype=dtype, drift=drift)
+                  for _ in range(2)]
     return containers, evaluator, AdaptiveSampling(max_burst=8)
 
 
-@pytest.mark.parametrize("depth,replications,dtype,kind", [(1, None, torch.float32, "plain"),
-                                                           (3, 2, torch.float32, "flaky"),
-                                                           (2, None, torch.float64, "flaky"),
-                                                           (4, None, torch.float32, "tied")])
-def test_adaptive_sampling_is_bit_identical(depth, replications, dtype, kind):
-    """The native lanes against the batched torch rounds: same containers, counts, streams."""
-    containers, evaluator, protocol = _adaptive_pair(depth, replications, dtype, kind)
+@pytest.mark.parametrize("drift,depth,replications,dtype,kind", [
+    (False, 1, None, torch.float32, "plain"), (False, 3, 2, torch.float32, "flaky"),
+    (False, 2, None, torch.float64, "flaky"), (False, 4, None, torch.float32, "tied"),
+    (True, 10, None, torch.float32, "plain"), (True, 3, 2, torch.float32, "flaky"),
+    (True, 4, None, torch.float64, "tied"), (True, 10, None, torch.float32, "drifty"),
+    (True, 6, 2, torch.float32, "drifty")])
+def test_adaptive_sampling_is_bit_identical(drift, depth, replications, dtype, kind):
+    """The native kernels against the batched torch rounds: same containers, counts, streams."""
+    containers, evaluator, protocol = _adaptive_pair(depth, replications, dtype, kind, drift)
     r = replications or 1
     g = [torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)]
     data = torch.Generator().manual_seed(9)

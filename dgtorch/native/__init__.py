@@ -30,7 +30,7 @@ import torch
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 6
+_VERSION = 7
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -92,7 +92,7 @@ def _build() -> ctypes.CDLL:
     lib = ctypes.CDLL(str(library))
     if lib.dgtorch_kernels_version() != _VERSION:
         raise RuntimeError(f"{library} is a build of another version")
-    kinds = {"i": ctypes.c_int64, "p": ctypes.c_void_p}
+    kinds = {"i": ctypes.c_int64, "p": ctypes.c_void_p, "f": FETCH}
     for name, (returns, signature, typed) in _SIGNATURES.items():
         for function_name in [f"{name}_{suffix}" for suffix in _SUFFIX.values()] if typed else [name]:
             function = getattr(lib, function_name)
@@ -103,7 +103,7 @@ def _build() -> ctypes.CDLL:
     return lib
 
 
-# Argument kinds of each kernel, as in kernels.c: i = int64, p = pointer.
+# Argument kinds of each kernel, as in kernels.c: i = int64, p = pointer, f = FETCH callback.
 # (returns int64, argument kinds, one version per float dtype) of each kernel.
 _SIGNATURES = {
     "deep_grid_insert": (True, "iiiii" + "p" * 16, True),
@@ -112,7 +112,9 @@ _SIGNATURES = {
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
     "adaptive_advance": (True, "iiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
     "sample_table_insert": (False, "iii" + "p" * 9, False),
+    "adaptive_drift_run": (True, "i" * 8 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6, True),
 }
+FETCH = ctypes.CFUNCTYPE(ctypes.c_int64, ctypes.c_int64)  # the drift kernel's sample callback
 
 
 def library() -> ctypes.CDLL | None:
@@ -341,4 +343,63 @@ def adaptive_advance(lanes, offspring, container, table: SampleTable, requests, 
         *(_ptr(w) for w in work))
 
 
-__all__ = ["SampleTable", "adaptive_advance", "cartesian_index", "enabled", "set_enabled", "switched", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]
+def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *, max_burst: int,
+                       first_burst: int, lookahead: int, request_capacity: int) -> None:
+    """Adaptive sampling with drift, one replication's offspring after another, in place.
+
+    ``lanes``: (start, end, queue, replication) long tensors (each replication's offspring
+    in arrival order); ``offspring``: the offspring arrays after their first sample;
+    ``fetch(uid, sample, genotypes)`` evaluates requested samples into ``table``. Raises
+    what ``fetch`` raised; the container then holds the offspring done so far."""
+    c, dtype = container, container.dtype
+    grid = c.grid
+    scale, last, strides = grid._tables(torch.device("cpu"), torch.float64)
+    start, end, queue, lane_rep = lanes
+    o = offspring
+    g, d, depth = c.genotype_dim, c.descriptor_dim, c.depth
+    req_uid = torch.empty(request_capacity, dtype=torch.long)
+    req_k = torch.empty(request_capacity, dtype=torch.long)
+    req_geno = torch.empty(request_capacity, g, dtype=dtype)
+    seen = torch.full((1 << (2 * request_capacity - 1).bit_length(),), -1, dtype=torch.long)
+    seen_slot = torch.empty(request_capacity, dtype=torch.long)
+    state = torch.zeros(5, dtype=torch.long)
+    errors = []
+
+    def refresh():
+        state.copy_(torch.tensor([table.key.data_ptr(), table.fitness.data_ptr(),
+                                  table.descriptors.data_ptr(), table.valid.data_ptr(), table.mask]))
+
+    def on_fetch(n):
+        try:
+            slots = table.key.numel()
+            fetch(req_uid[:n], req_k[:n], req_geno[:n])  # views: consumed before the next fetch
+            if table.key.numel() != slots:  # the table grew: new storage
+                refresh()
+            return 0
+        except BaseException as error:  # reported after the kernel returns
+            errors.append(error)
+            return 1
+
+    refresh()
+    callback = FETCH(on_fetch)
+    work = (torch.empty(depth, dtype=torch.long), torch.empty(depth * g, dtype=dtype),
+            torch.empty(depth, dtype=torch.long), torch.empty(depth, dtype=torch.long),
+            torch.empty(depth, dtype=torch.float64), torch.empty(depth * d, dtype=torch.float64))
+    failed = getattr(library(), f"adaptive_drift_run_{_SUFFIX[dtype]}")(
+        start.shape[0], depth, g, d, c.num_cells, max_burst, first_burst, lookahead,
+        _ptr(scale), _ptr(last), _ptr(strides), int(grid.binning == "round"),
+        _ptr(start), _ptr(end), _ptr(queue), _ptr(lane_rep),
+        _ptr(o["geno"]), _ptr(o["uid"]), _ptr(o["n"]), _ptr(o["sumf"]), _ptr(o["sumbd"]), _ptr(o["dead"]),
+        _ptr(o["evals"]), _ptr(o["rejected"]),
+        _ptr(c._counts), _ptr(c._genotypes), _ptr(c._fitness), _ptr(c._descriptors), _ptr(c._uids), _ptr(c._samples),
+        _ptr(c._sum_fitness), _ptr(c._sum_descriptors),
+        _ptr(state), request_capacity, _ptr(req_uid), _ptr(req_k), _ptr(req_geno),
+        _ptr(seen), seen.numel() - 1, _ptr(seen_slot), callback,
+        *(_ptr(w) for w in work))
+    if errors:
+        raise errors[0]
+    if failed:
+        raise RuntimeError("adaptive sampling kernel: a requested sample never arrived")
+
+
+__all__ = ["SampleTable", "adaptive_drift_run", "adaptive_advance", "cartesian_index", "enabled", "set_enabled", "switched", "library", "usable", "deep_grid_insert", "map_elites_insert", "roulette"]
