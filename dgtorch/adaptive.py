@@ -50,22 +50,27 @@ class AdaptiveSampling:
 
     ``first_burst``/``max_burst``: how many plain re-evaluations of one offspring are
     computed in one go; ``speculate_challenges``: sample a full cell's members along with a
-    burst into it. Both trade discarded evaluations for fewer, larger steps; the result
-    is the same either way.
+    burst into it; ``lookahead``: with drift on a CPU (the native kernel), how many of the
+    next offspring have their likely samples drawn along with each batch. All trade
+    discarded evaluations for fewer, larger steps; the result is the same either way.
     """
 
     name = "adaptive-sampling"
 
-    def __init__(self, max_burst: int = 64, first_burst: int = 4, speculate_challenges: bool = True):
+    def __init__(self, max_burst: int = 64, first_burst: int = 4, speculate_challenges: bool = True,
+                 lookahead: int = 64):
         if not 1 <= first_burst <= max_burst:
             raise ValueError(f"need 1 <= first_burst <= max_burst, got {first_burst} and {max_burst}")
+        if lookahead < 0:
+            raise ValueError(f"lookahead must be >= 0, got {lookahead}")
         self.max_burst, self.first_burst = int(max_burst), int(first_burst)
         self.speculate_challenges = bool(speculate_challenges)
+        self.lookahead = int(lookahead)
         self.last_rounds = 0  # rounds the last call needed (diagnostics)
 
     def config(self) -> dict:
         return {"name": self.name, "max_burst": self.max_burst, "first_burst": self.first_burst,
-                "speculate_challenges": self.speculate_challenges}
+                "speculate_challenges": self.speculate_challenges, "lookahead": self.lookahead}
 
     def __call__(self, container, genotypes, replication, evaluator, generator=None) -> torch.Tensor:
         if getattr(container, "kind", None) != "adaptive":
@@ -157,7 +162,8 @@ class AdaptiveSampling:
         rounds = 0
         while True:
             rounds += 1
-            wanted = native.adaptive_advance(lanes, state, container, table, requests, work, self.max_burst)
+            wanted = native.adaptive_advance(lanes, state, container, table, requests, work, self.max_burst,
+                                             self.speculate_challenges)
             if wanted == 0:
                 break
             uid, sample, source = (r[:wanted] for r in requests)
@@ -198,11 +204,11 @@ class AdaptiveSampling:
             samples = _evaluate(evaluator, genotypes, key_of(seed, uid, sample))
             table.add(uid, sample, samples.fitness, samples.descriptors, samples.valid)
 
-        lookahead = 64  # offspring whose likely samples ride along with each fetch
-        per_individual = self.max_burst + container.depth * (1 + self.first_burst)
+        per_individual = self.max_burst + 2 * container.depth
         native.adaptive_drift_run(container, lanes, state, table, fetch, max_burst=self.max_burst,
-                                  first_burst=self.first_burst, lookahead=lookahead,
-                                  request_capacity=(lookahead + 1) * per_individual)
+                                  first_burst=self.first_burst, lookahead=self.lookahead,
+                                  member_extra=1, speculate=self.speculate_challenges,
+                                  request_capacity=(self.lookahead + 1) * per_individual)
         container.num_rejected += state["rejected"]
         self.last_rounds = fetches[0]
         return state["evals"]

@@ -30,7 +30,7 @@ import torch
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 7
+_VERSION = 8
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -110,9 +110,9 @@ _SIGNATURES = {
     "map_elites_insert": (True, "iiii" + "p" * 14, True),
     "roulette": (False, "ii" + "p" * 6, True),
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
-    "adaptive_advance": (True, "iiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
+    "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
     "sample_table_insert": (False, "iii" + "p" * 9, False),
-    "adaptive_drift_run": (True, "i" * 8 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6, True),
+    "adaptive_drift_run": (True, "i" * 11 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6, True),
 }
 FETCH = ctypes.CFUNCTYPE(ctypes.c_int64, ctypes.c_int64)  # the drift kernel's sample callback
 
@@ -319,7 +319,8 @@ class SampleTable:
                                       _ptr(self.descriptors), _ptr(self.valid))
 
 
-def adaptive_advance(lanes, offspring, container, table: SampleTable, requests, work, max_burst: int) -> int:
+def adaptive_advance(lanes, offspring, container, table: SampleTable, requests, work, max_burst: int,
+                     speculate: bool) -> int:
     """Run every lane of adaptive sampling (no drift) as far as the table's samples go.
 
     ``lanes``: (start, end, position, queue) long tensors; ``offspring``: dict of the
@@ -332,7 +333,7 @@ def adaptive_advance(lanes, offspring, container, table: SampleTable, requests, 
     o = offspring
     uid, sample, source = requests
     return getattr(library(), f"adaptive_advance_{_SUFFIX[dtype]}")(
-        start.shape[0], c.depth, c.genotype_dim, c.descriptor_dim, max_burst,
+        start.shape[0], c.depth, c.genotype_dim, c.descriptor_dim, max_burst, int(speculate),
         _ptr(start), _ptr(end), _ptr(position), _ptr(queue),
         _ptr(o["geno"]), _ptr(o["uid"]), _ptr(o["n"]), _ptr(o["sumf"]), _ptr(o["sumbd"]), _ptr(o["dead"]),
         _ptr(o["cell"]), _ptr(o["rep"]), _ptr(o["burst"]), _ptr(o["phase"]), _ptr(o["evals"]), _ptr(o["rejected"]),
@@ -344,7 +345,8 @@ def adaptive_advance(lanes, offspring, container, table: SampleTable, requests, 
 
 
 def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *, max_burst: int,
-                       first_burst: int, lookahead: int, request_capacity: int) -> None:
+                       first_burst: int, lookahead: int, member_extra: int, speculate: bool,
+                       request_capacity: int) -> None:
     """Adaptive sampling with drift, one replication's offspring after another, in place.
 
     ``lanes``: (start, end, queue, replication) long tensors (each replication's offspring
@@ -386,7 +388,8 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
             torch.empty(depth, dtype=torch.long), torch.empty(depth, dtype=torch.long),
             torch.empty(depth, dtype=torch.float64), torch.empty(depth * d, dtype=torch.float64))
     failed = getattr(library(), f"adaptive_drift_run_{_SUFFIX[dtype]}")(
-        start.shape[0], depth, g, d, c.num_cells, max_burst, first_burst, lookahead,
+        start.shape[0], depth, g, d, c.num_cells, max_burst, first_burst, lookahead, member_extra, 1,
+        int(speculate),
         _ptr(scale), _ptr(last), _ptr(strides), int(grid.binning == "round"),
         _ptr(start), _ptr(end), _ptr(queue), _ptr(lane_rep),
         _ptr(o["geno"]), _ptr(o["uid"]), _ptr(o["n"]), _ptr(o["sumf"]), _ptr(o["sumbd"]), _ptr(o["dead"]),

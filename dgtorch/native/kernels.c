@@ -278,7 +278,7 @@ void sample_table_insert(int64_t n, int64_t d, int64_t mask, const int64_t *uid,
 
 #define ADAPTIVE_ADVANCE(NAME, T)                                                          \
     int64_t NAME(int64_t n_lanes, int64_t depth, int64_t G, int64_t d, int64_t max_burst,  \
-                 const int64_t *lane_start, const int64_t *lane_end, int64_t *lane_pos,    \
+                 int64_t speculate, const int64_t *lane_start, const int64_t *lane_end, int64_t *lane_pos,    \
                  const int64_t *queue,                                                     \
                  const T *x_geno, const int64_t *x_uid, int64_t *x_n, double *x_sumf,      \
                  double *x_sumbd, uint8_t *x_dead, const int64_t *x_cell,                  \
@@ -323,7 +323,7 @@ void sample_table_insert(int64_t n, int64_t d, int64_t mask, const int64_t *uid,
                                 req_src[nreq++] = j;                                       \
                             }                                                              \
                             x_burst[j] = 2 * burst < max_burst ? 2 * burst : max_burst;    \
-                            if (count == depth) A_REQUEST_MEMBERS();                       \
+                            if (speculate && count == depth) A_REQUEST_MEMBERS();          \
                             blocked = 1;                                                   \
                             break;                                                         \
                         }                                                                  \
@@ -520,6 +520,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
 #define DRIFT(T)                                                                           \
     typedef struct {                                                                       \
         int64_t depth, G, d, cells_per_rep, max_burst, first_burst, lookahead, member_extra;\
+        int64_t catch_up, speculate;                                                       \
         const double *scale, *last; const int64_t *strides; int64_t round_binning;         \
         int64_t *counts; T *s_geno, *s_fit, *s_desc; int64_t *s_uid, *s_n;                 \
         double *s_sumf, *s_sumbd;                                                          \
@@ -569,7 +570,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
     static void drift_speculate_members_##T(drift_ctx_##T *x, int64_t cell) {              \
         for (int64_t m = 0; m < x->counts[cell]; m++) {                                    \
             int64_t s = cell * x->depth + m;                                               \
-            for (int64_t k = 0; k < 1 + x->member_extra; k++)                              \
+            for (int64_t k = 0; k < 1 + (x->speculate ? x->member_extra : 0); k++)         \
                 drift_request_##T(x, x->s_geno + s * x->G, x->s_uid[s], x->s_n[s] + k);    \
         }                                                                                  \
     }                                                                                      \
@@ -580,11 +581,22 @@ typedef int64_t (*fetch_callback)(int64_t n);
     static void drift_speculate_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t n,\
                                     int64_t cell, int64_t burst) {                         \
         int64_t want = burst;                                                              \
-        if (cell >= 0 && x->counts[cell] > 0 && x->s_n[cell * x->depth] - n > want)        \
+        if (x->catch_up && cell >= 0 && x->counts[cell] > 0 && x->s_n[cell * x->depth] - n > want)\
             want = x->s_n[cell * x->depth] - n;                                            \
         if (want > x->max_burst) want = x->max_burst;                                      \
         for (int64_t k = 0; k < want; k++) drift_request_##T(x, geno, uid, n + k);         \
-        if (cell >= 0 && x->counts[cell] == x->depth) drift_speculate_members_##T(x, cell);\
+        if (x->speculate && cell >= 0 && x->counts[cell] == x->depth)                      \
+            drift_speculate_members_##T(x, cell);                                          \
+    }                                                                                      \
+                                                                                           \
+    /* The next offspring, each with what its first cell suggests it will need. */        \
+    static void drift_lookahead_##T(drift_ctx_##T *x) {                                    \
+        for (int64_t q = x->queue_next; q < x->queue_end && q < x->queue_next + x->lookahead; q++) {\
+            int64_t o = x->queue[q];                                                       \
+            int64_t first = x->x_dead[o] ? -1 : drift_cell_##T(x, x->x_sumbd + o * x->d, x->x_n[o]);\
+            if (first >= 0)                                                                \
+                drift_speculate_##T(x, x->x_geno + o * x->G, x->x_uid[o], x->x_n[o], first, x->first_burst);\
+        }                                                                                  \
     }                                                                                      \
                                                                                            \
     /* The table slot of (uid, k); on a miss, one fetch for it and the likely next ones.   \
@@ -595,18 +607,22 @@ typedef int64_t (*fetch_callback)(int64_t n);
         if (h >= 0) return h;                                                              \
         x->nreq = 0;                                                                       \
         drift_speculate_##T(x, y->geno, y->uid, y->n, cell, burst);                        \
-        /* the next offspring, each with what its first cell suggests it will need */      \
-        for (int64_t q = x->queue_next; q < x->queue_end && q < x->queue_next + x->lookahead; q++) {\
-            int64_t o = x->queue[q];                                                       \
-            int64_t first = x->x_dead[o] ? -1 : drift_cell_##T(x, x->x_sumbd + o * x->d, x->x_n[o]);\
-            if (first >= 0)                                                                \
-                drift_speculate_##T(x, x->x_geno + o * x->G, x->x_uid[o], x->x_n[o], first, x->first_burst);\
-        }                                                                                  \
+        drift_lookahead_##T(x);                                                            \
         for (int64_t r = 0; r < x->nreq; r++) x->seen[x->seen_slot[r]] = -1;               \
         if (x->fetch(x->nreq) != 0) { x->failed = 1; return -1; }                          \
         h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], y->uid, y->n);\
         if (h < 0) x->failed = 1;                                                          \
         return h;                                                                          \
+    }                                                                                      \
+                                                                                           \
+    /* The members' samples a challenge of cell needs (and the usual extras), fetched. */  \
+    static int64_t drift_fetch_members_##T(drift_ctx_##T *x, int64_t cell) {               \
+        x->nreq = 0;                                                                       \
+        drift_speculate_members_##T(x, cell);                                              \
+        drift_lookahead_##T(x);                                                            \
+        for (int64_t r = 0; r < x->nreq; r++) x->seen[x->seen_slot[r]] = -1;               \
+        if (x->fetch(x->nreq) != 0) { x->failed = 1; return -1; }                          \
+        return 0;                                                                          \
     }                                                                                      \
                                                                                            \
     static void drift_take_##T(drift_ctx_##T *x, int64_t h, int64_t *n, double *sumf,      \
@@ -640,8 +656,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
         for (int64_t m = 0; m < count; m++) { /* all missing samples in one fetch */        \
             int64_t s = base + m;                                                          \
             if (table_find(x->table_state[4], (const int64_t *)x->table_state[0], x->s_uid[s], x->s_n[s]) < 0) {\
-                drift_ind_##T member = {x->s_geno + s * G, x->s_uid[s], x->s_n[s], 0, NULL, 0};\
-                if (drift_sample_slot_##T(x, &member, c, 1) < 0) return;                   \
+                if (drift_fetch_members_##T(x, c) < 0) return;                             \
                 break;                                                                     \
             }                                                                              \
         }                                                                                  \
@@ -726,7 +741,7 @@ DRIFT(f64)
 #define DRIFT_RUN(NAME, T)                                                                 \
     int64_t NAME(int64_t n_lanes, int64_t depth, int64_t G, int64_t d, int64_t cells_per_rep,\
                  int64_t max_burst, int64_t first_burst, int64_t lookahead,                \
-                 const double *scale, const double *last, const int64_t *strides,          \
+                 int64_t member_extra, int64_t catch_up, int64_t speculate, const double *scale, const double *last, const int64_t *strides,          \
                  int64_t round_binning,                                                    \
                  const int64_t *lane_start, const int64_t *lane_end, const int64_t *queue,  \
                  const int64_t *lane_rep,                                                  \
@@ -741,7 +756,7 @@ DRIFT(f64)
                  int64_t *w_order, T *w_geno, int64_t *w_uid, int64_t *w_n,                \
                  double *w_sumf, double *w_sumbd) {                                        \
         drift_ctx_##T x = {depth, G, d, cells_per_rep, max_burst, first_burst, lookahead,  \
-                           first_burst,                                                    \
+                           member_extra, catch_up, speculate,                              \
                            scale, last, strides, round_binning, counts, s_geno, s_fit,     \
                            s_desc, s_uid, s_n, s_sumf, s_sumbd, table_state, req_cap, 0,   \
                            req_uid, req_k, req_geno, seen, seen_mask, seen_slot, fetch,    \
@@ -777,4 +792,4 @@ CARTESIAN_INDEX(cartesian_index_f32, float, floorf)
 CARTESIAN_INDEX(cartesian_index_f64, double, floor)
 
 /* A version number the loader checks, so a stale cached build is never used. */
-int dgtorch_kernels_version(void) { return 7; }
+int dgtorch_kernels_version(void) { return 8; }
