@@ -318,3 +318,25 @@ def test_adaptive_sampling_is_bit_identical(drift, depth, replications, dtype, k
         assert torch.equal(g[0].get_state(), g[1].get_state())
     assert int(containers[0]._samples.max()) > 10
     assert (int(containers[0].num_rejected.sum()) > 0) == (kind == "flaky")
+
+
+@pytest.mark.parametrize("drift", [False, True])
+def test_an_evaluator_error_inside_the_adaptive_kernels_reaches_the_caller(drift):
+    containers, evaluator, protocol = _adaptive_pair(4, None, torch.float32, "plain", drift)
+    g = torch.Generator().manual_seed(0)
+    data = torch.Generator().manual_seed(1)
+    for _ in range(3):  # fill the cells first
+        protocol(containers[0], torch.rand(40, 3, generator=data) * 0.6, None, evaluator, g)
+    calls = [0]
+
+    def failing(genotypes, generator=None, keys=None):
+        calls[0] += 1
+        if calls[0] == 3:  # the first call is the offspring's first sample; fail inside the kernel
+            raise RuntimeError("simulator crashed")
+        return evaluator(genotypes, keys=keys)
+
+    with pytest.raises(RuntimeError, match="simulator crashed"):
+        protocol(containers[0], torch.rand(40, 3, generator=data) * 0.6, None, failing, g)
+    container = containers[0]
+    state = container.state_dict()
+    container.load_state_dict(state)  # what it holds is still a valid container

@@ -352,7 +352,9 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
     ``lanes``: (start, end, queue, replication) long tensors (each replication's offspring
     in arrival order); ``offspring``: the offspring arrays after their first sample;
     ``fetch(uid, sample, genotypes)`` evaluates requested samples into ``table``. Raises
-    what ``fetch`` raised; the container then holds the offspring done so far."""
+    what ``fetch`` raised, at once: the container is then a valid container, but the
+    offspring in progress and the drifted members waiting for their re-add are lost (a run
+    that stops there resumes from its last checkpoint)."""
     c, dtype = container, container.dtype
     grid = c.grid
     scale, last, strides = grid._tables(torch.device("cpu"), torch.float64)
@@ -401,6 +403,9 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
         *(_ptr(w) for w in work))
     if errors:
         raise errors[0]
+    if failed == 2:
+        raise RuntimeError("adaptive sampling kernel: re-adds of drifted members nested deeper than "
+                           "2000 levels; set DGTORCH_NATIVE=0 to use the batched torch protocol")
     if failed:
         raise RuntimeError("adaptive sampling kernel: a requested sample never arrived")
 

@@ -517,6 +517,11 @@ ADAPTIVE_ADVANCE(adaptive_advance_f64, f64)
 
 typedef int64_t (*fetch_callback)(int64_t n);
 
+/* Re-adds of drifted members nest (a re-add can challenge a cell whose drifted members are
+ * re-added in turn); past this depth the run stops (failed = 2) rather than overflow the
+ * C stack. */
+#define MAX_NESTING 2000
+
 #define DRIFT(T)                                                                           \
     typedef struct {                                                                       \
         int64_t depth, G, d, cells_per_rep, max_burst, first_burst, lookahead, member_extra;\
@@ -533,7 +538,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
         const T *x_geno; const int64_t *x_uid, *x_n; const double *x_sumbd;                \
         const uint8_t *x_dead; const int64_t *queue;                                       \
         int64_t queue_next, queue_end;                                                     \
-        int64_t rep, *evals, *rejected, failed;                                            \
+        int64_t rep, *evals, *rejected, failed, nesting;                                   \
     } drift_ctx_##T;                                                                       \
     typedef struct { T *geno; int64_t uid, n; double sumf; double *sumbd; uint8_t dead; }  \
         drift_ind_##T;                                                                     \
@@ -648,6 +653,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
     }                                                                                      \
                                                                                            \
     static void drift_add_##T(drift_ctx_##T *x, drift_ind_##T *y);                         \
+    static void drift_add_body_##T(drift_ctx_##T *x, drift_ind_##T *y);                    \
                                                                                            \
     /* Every member of cell c sampled once more: drop the invalid, take out the drifted    \
      * (re-added afterwards, in their order in the cell), sort the rest. */                \
@@ -687,6 +693,13 @@ typedef int64_t (*fetch_callback)(int64_t n);
     }                                                                                      \
                                                                                            \
     static void drift_add_##T(drift_ctx_##T *x, drift_ind_##T *y) {                        \
+        if (x->nesting >= MAX_NESTING) { x->failed = 2; return; }                          \
+        x->nesting++;                                                                      \
+        drift_add_body_##T(x, y);                                                          \
+        x->nesting--;                                                                      \
+    }                                                                                      \
+                                                                                           \
+    static void drift_add_body_##T(drift_ctx_##T *x, drift_ind_##T *y) {                   \
         int64_t c = y->dead ? -1 : drift_cell_##T(x, y->sumbd, y->n);                      \
         if (c < 0) { x->rejected[x->rep]++; return; }                                      \
         int64_t cap = 8, used = 1, total = 0, burst = x->first_burst;                      \
@@ -763,7 +776,7 @@ DRIFT(f64)
                            w_order, w_geno, w_uid, w_n,                                    \
                            w_sumf, w_sumbd, x_geno, x_uid, x_n, x_sumbd, x_dead, queue, 0, \
                            0, 0, evals,                                                    \
-                           rejected, 0};                                                   \
+                           rejected, 0, 0};                                                \
         double sumbd[d];                                                                   \
         for (int64_t lane = 0; lane < n_lanes && !x.failed; lane++) {                      \
             x.rep = lane_rep[lane];                                                        \
