@@ -35,6 +35,7 @@ from __future__ import annotations
 import torch
 
 from dgtorch import native
+from dgtorch.checks import finite, finite_rows
 from dgtorch.containers.grouping import first_of_runs, rank_in_runs
 from dgtorch.grids import CartesianGrid
 from dgtorch.noise import key_of
@@ -217,7 +218,7 @@ class AdaptiveSampling:
 def _evaluate(evaluator, genotypes, keys) -> Evaluation:
     """Keyed evaluation; non-finite values make a sample invalid."""
     evaluation = evaluator(genotypes, keys=keys)
-    valid = evaluation.valid & torch.isfinite(evaluation.fitness) & torch.isfinite(evaluation.descriptors).all(1)
+    valid = evaluation.valid & finite(evaluation.fitness) & finite_rows(evaluation.descriptors)
     return Evaluation(evaluation.fitness, evaluation.descriptors, valid)
 
 
