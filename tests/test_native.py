@@ -192,8 +192,8 @@ def test_whole_runs_are_bit_identical(algo, task):
 
 def test_switch_and_failed_build_fall_back_to_torch(monkeypatch, tmp_path):
     assert through(False, native.library) is None
-    monkeypatch.setattr(native, "_library", None)
-    monkeypatch.setattr(native, "_failure", None)
+    monkeypatch.setattr(native.loader, "_library", None)
+    monkeypatch.setattr(native.loader, "_failure", None)
     monkeypatch.setenv("CC", "no-such-compiler-dgtorch")
     monkeypatch.setenv("DGTORCH_CACHE", str(tmp_path))
     with warnings.catch_warnings(record=True) as caught:
@@ -207,13 +207,13 @@ def test_switch_and_failed_build_fall_back_to_torch(monkeypatch, tmp_path):
 
 
 def test_build_is_cached_by_source(monkeypatch, tmp_path):
-    monkeypatch.setattr(native, "_library", None)
-    monkeypatch.setattr(native, "_failure", None)
+    monkeypatch.setattr(native.loader, "_library", None)
+    monkeypatch.setattr(native.loader, "_failure", None)
     monkeypatch.setenv("DGTORCH_CACHE", str(tmp_path))
     assert native.library() is not None
     built = list(tmp_path.glob("kernels-*.so"))
     assert len(built) == 1 and not list(tmp_path.glob("tmp*"))
-    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setattr(native.loader, "_library", None)
     stamp = built[0].stat().st_mtime_ns
     assert native.library() is not None and built[0].stat().st_mtime_ns == stamp  # reused, not rebuilt
 

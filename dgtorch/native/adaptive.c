@@ -1,0 +1,160 @@
+/* Adaptive sampling without drift (docs/variants.md; tests/qd_oracles.py holds the rule as
+ * a sequential program), for a Cartesian grid. An offspring only ever touches the cell of
+ * its first descriptor, so the offspring of one cell form a lane, run in arrival order,
+ * and lanes are independent. A lane that needs a sample it does not find in the table
+ * stops, and records it (with the next ones it will likely need) as a request. The caller
+ * evaluates the requests, adds them to the table and calls again, until no lane is left
+ * waiting. Every sample the sequential protocol takes is counted once, whichever call
+ * computed it. Build with -ffp-contract=off.
+ */
+
+#include "adaptive.h"
+
+void sample_table_insert(int64_t n, int64_t d, int64_t mask, const int64_t *uid, const int64_t *k,
+                         const double *f, const double *bd, const uint8_t *ok,
+                         int64_t *h_key, double *h_f, double *h_bd, uint8_t *h_ok) {
+    for (int64_t i = 0; i < n; i++) {
+        int64_t key = (uid[i] << SAMPLE_BITS) + k[i];
+        int64_t h = (int64_t)(mix64((uint64_t)key) & (uint64_t)mask);
+        while (h_key[h] != -1 && h_key[h] != key) h = (h + 1) & mask;
+        h_key[h] = key;
+        h_f[h] = f[i];
+        for (int64_t e = 0; e < d; e++) h_bd[h * d + e] = bd[i * d + e];
+        h_ok[h] = ok[i];
+    }
+}
+
+
+#define ADAPTIVE_ADVANCE(NAME, T)                                                          \
+    int64_t NAME(int64_t n_lanes, int64_t depth, int64_t G, int64_t d, int64_t max_burst,  \
+                 int64_t speculate, const int64_t *lane_start, const int64_t *lane_end, int64_t *lane_pos,    \
+                 const int64_t *queue,                                                     \
+                 const T *x_geno, const int64_t *x_uid, int64_t *x_n, double *x_sumf,      \
+                 double *x_sumbd, uint8_t *x_dead, const int64_t *x_cell,                  \
+                 const int64_t *x_rep, int64_t *x_burst, int64_t *x_phase,                 \
+                 int64_t *evals, int64_t *rejected,                                        \
+                 int64_t *counts, T *s_geno, T *s_fit, T *s_desc, int64_t *s_uid,          \
+                 int64_t *s_n, double *s_sumf, double *s_sumbd,                            \
+                 int64_t h_mask, const int64_t *h_key, const double *h_f,                  \
+                 const double *h_bd, const uint8_t *h_ok,                                  \
+                 int64_t req_cap, int64_t *req_uid, int64_t *req_k, int64_t *req_src,      \
+                 int64_t *w_order, T *w_geno, int64_t *w_uid, int64_t *w_n,                \
+                 double *w_sumf, double *w_sumbd) {                                        \
+        int64_t nreq = 0;                                                                  \
+        /* a request: sample k of uid, whose genotype is offspring src or slot -(src+1) */ \
+        for (int64_t lane = 0; lane < n_lanes; lane++) {                                   \
+            while (lane_pos[lane] < lane_end[lane]) {                                      \
+                int64_t j = queue[lane_pos[lane]], c = x_cell[j], r = x_rep[j];            \
+                double *xbd = x_sumbd + j * d;                                             \
+                int64_t phase = x_phase[j];                                                \
+                int finished = 0, blocked = 0;                                             \
+                if (phase == A_START) {                                                    \
+                    if (!A_X_VALID()) { rejected[r]++; finished = 1; }                     \
+                    else phase = A_LOOP;                                                   \
+                }                                                                          \
+                while (!finished && !blocked) {                                            \
+                    int64_t count = counts[c], base = c * depth;                           \
+                    if (phase == A_LOOP) {                                                 \
+                        if (count > 0 && x_n[j] >= s_n[base]) {                            \
+                            A_INSERT_X(T);                                                 \
+                            finished = 1;                                                  \
+                            break;                                                         \
+                        }                                                                  \
+                        int64_t h = table_find(h_mask, h_key, x_uid[j], x_n[j]);           \
+                        if (h < 0) {                                                       \
+                            /* x's next samples, and the members' for a challenge */       \
+                            int64_t burst = x_burst[j];                                    \
+                            for (int64_t k = 0; k < burst && nreq < req_cap; k++) {        \
+                                if (k > 0 && table_find(h_mask, h_key, x_uid[j], x_n[j] + k) >= 0) continue;\
+                                req_uid[nreq] = x_uid[j]; req_k[nreq] = x_n[j] + k;        \
+                                req_src[nreq++] = j;                                       \
+                            }                                                              \
+                            x_burst[j] = 2 * burst < max_burst ? 2 * burst : max_burst;    \
+                            if (speculate && count == depth) A_REQUEST_MEMBERS();          \
+                            blocked = 1;                                                   \
+                            break;                                                         \
+                        }                                                                  \
+                        x_n[j] += 1;                                                       \
+                        x_sumf[j] += h_f[h];                                               \
+                        for (int64_t e = 0; e < d; e++) xbd[e] += h_bd[h * d + e];         \
+                        x_dead[j] |= !h_ok[h];                                             \
+                        evals[r]++;                                                        \
+                        if (!A_X_VALID()) { rejected[r]++; finished = 1; break; }          \
+                        if (count == 0) {                                                  \
+                            A_INSERT_X(T);                                                 \
+                            finished = 1;                                                  \
+                            break;                                                         \
+                        }                                                                  \
+                        if (A_BEATEN(count)) phase = A_CHALLENGE;                          \
+                    } else { /* A_CHALLENGE: every member sampled once more */             \
+                        int64_t missing = 0;                                               \
+                        for (int64_t m = 0; m < count; m++)                                \
+                            if (table_find(h_mask, h_key, s_uid[base + m], s_n[base + m]) < 0) missing = 1;\
+                        if (missing) {                                                     \
+                            A_REQUEST_MEMBERS();                                           \
+                            blocked = 1;                                                   \
+                            break;                                                         \
+                        }                                                                  \
+                        int64_t kept = 0;                                                  \
+                        for (int64_t m = 0; m < count; m++) {                              \
+                            int64_t s = base + m;                                          \
+                            int64_t hm = table_find(h_mask, h_key, s_uid[s], s_n[s]);      \
+                            s_n[s] += 1;                                                   \
+                            s_sumf[s] += h_f[hm];                                          \
+                            int ok = h_ok[hm];                                             \
+                            for (int64_t e = 0; e < d; e++) {                              \
+                                s_sumbd[s * d + e] += h_bd[hm * d + e];                    \
+                                double mean = s_sumbd[s * d + e] / s_n[s];                 \
+                                ok = ok && mean >= 0 && mean <= 1;                         \
+                            }                                                              \
+                            if (ok) w_order[kept++] = m;                                   \
+                        }                                                                  \
+                        evals[r] += count;                                                 \
+                        a_resort_##T(c, depth, G, d, count, kept, w_order, s_geno, s_fit,  \
+                                     s_desc, s_uid, s_n, s_sumf, s_sumbd, w_geno, w_uid,   \
+                                     w_n, w_sumf, w_sumbd);                                \
+                        counts[c] = kept;                                                  \
+                        if (kept == 0) {                                                   \
+                            A_INSERT_X(T);                                                 \
+                            finished = 1;                                                  \
+                            break;                                                         \
+                        }                                                                  \
+                        if (A_BEATEN(kept)) { finished = 1; break; } /* lost */            \
+                        phase = A_LOOP;                                                    \
+                    }                                                                      \
+                }                                                                          \
+                x_phase[j] = finished ? A_DONE : phase;                                    \
+                if (blocked) break;                                                        \
+                lane_pos[lane] += 1;                                                       \
+            }                                                                              \
+        }                                                                                  \
+        return nreq;                                                                       \
+    }
+
+/* x into its cell by rank; x no better than the worst of a full cell of count members. */
+#define A_INSERT_X(T)                                                                      \
+    a_insert_##T(j, c, depth, G, d, x_geno, x_uid, x_n, x_sumf, x_sumbd, counts, s_geno,   \
+                 s_fit, s_desc, s_uid, s_n, s_sumf, s_sumbd)
+#define A_BEATEN(count)                                                                    \
+    ((count) == depth && !(x_sumf[j] / x_n[j] > s_sumf[base + (count) - 1] / s_n[base + (count) - 1]))
+
+/* x is valid: no invalid sample, mean descriptor inside [0, 1]^d (on the grid). */
+#define A_X_VALID() a_valid(x_dead[j], xbd, x_n[j], d)
+static inline int a_valid(uint8_t dead, const double *sumbd, int64_t n, int64_t d) {
+    if (dead) return 0;
+    for (int64_t e = 0; e < d; e++) {
+        double mean = sumbd[e] / n;
+        if (!(mean >= 0 && mean <= 1)) return 0;
+    }
+    return 1;
+}
+
+#define A_REQUEST_MEMBERS()                                                                \
+    for (int64_t m = 0; m < count && nreq < req_cap; m++) {                                \
+        int64_t s = base + m;                                                              \
+        if (table_find(h_mask, h_key, s_uid[s], s_n[s]) >= 0) continue;                    \
+        req_uid[nreq] = s_uid[s]; req_k[nreq] = s_n[s]; req_src[nreq++] = -(s + 1);        \
+    }
+
+ADAPTIVE_ADVANCE(adaptive_advance_f32, f32)
+ADAPTIVE_ADVANCE(adaptive_advance_f64, f64)

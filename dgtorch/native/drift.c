@@ -1,0 +1,291 @@
+/* Adaptive sampling with drifting elites: the sequential program itself
+ * (tests/qd_oracles.py, docs/variants.md), recursive re-adds included, run one replication
+ * after another in arrival order. A sample missing from the table is fetched through the
+ * caller's callback, together with the samples the program is likely to ask for next (the
+ * individual's next ones, the members of its cell, the next offspring's first ones), which
+ * the callback evaluates in one batch and adds to the table. The table may be reallocated
+ * by the callback: its pointers are re-read from table_state (key, fitness, descriptors,
+ * validity pointers and mask) after each call. Build with -ffp-contract=off.
+ */
+
+#include "adaptive.h"
+
+typedef int64_t (*fetch_callback)(int64_t n);
+
+/* Re-adds of drifted members nest (a re-add can challenge a cell whose drifted members are
+ * re-added in turn); past this depth the run stops (failed = 2) rather than overflow the
+ * C stack. */
+#define MAX_NESTING 2000
+
+#define DRIFT(T)                                                                           \
+    typedef struct {                                                                       \
+        int64_t depth, G, d, cells_per_rep, max_burst, first_burst, lookahead, member_extra;\
+        int64_t catch_up, speculate;                                                       \
+        const double *scale, *last; const int64_t *strides; int64_t round_binning;         \
+        int64_t *counts; T *s_geno, *s_fit, *s_desc; int64_t *s_uid, *s_n;                 \
+        double *s_sumf, *s_sumbd;                                                          \
+        const int64_t *table_state;                                                        \
+        int64_t req_cap, nreq; int64_t *req_uid, *req_k; T *req_geno;                      \
+        int64_t *seen, seen_mask, *seen_slot; /* this fetch's requests, as a hash set */    \
+        fetch_callback fetch;                                                              \
+        int64_t *w_order; T *w_geno; int64_t *w_uid, *w_n; double *w_sumf, *w_sumbd;       \
+        /* offspring of the replication being run, for look-ahead requests */             \
+        const T *x_geno; const int64_t *x_uid, *x_n; const double *x_sumbd;                \
+        const uint8_t *x_dead; const int64_t *queue;                                       \
+        int64_t queue_next, queue_end;                                                     \
+        int64_t rep, *evals, *rejected, failed, nesting;                                   \
+    } drift_ctx_##T;                                                                       \
+    typedef struct { T *geno; int64_t uid, n; double sumf; double *sumbd; uint8_t dead; }  \
+        drift_ind_##T;                                                                     \
+                                                                                           \
+    static int64_t drift_cell_##T(drift_ctx_##T *x, const double *sumbd, int64_t n) {     \
+        int64_t cell = 0;                                                                  \
+        for (int64_t e = 0; e < x->d; e++) {                                               \
+            double mean = sumbd[e] / n;                                                    \
+            if (!(mean >= 0 && mean <= 1)) return -1;                                      \
+            double scaled = mean * x->scale[e], coord;                                     \
+            if (x->round_binning) coord = floor(scaled + 0.5);                             \
+            else { coord = floor(scaled); if (x->last[e] < coord) coord = x->last[e]; }    \
+            cell += (int64_t)coord * x->strides[e];                                        \
+        }                                                                                  \
+        return x->rep * x->cells_per_rep + cell;                                           \
+    }                                                                                      \
+                                                                                           \
+    static void drift_request_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\
+        if (x->nreq >= x->req_cap) return;                                                 \
+        if (table_find(x->table_state[4], (const int64_t *)x->table_state[0], uid, k) >= 0) return;\
+        int64_t key = (uid << SAMPLE_BITS) + k, h;                                         \
+        for (h = (int64_t)(mix64((uint64_t)key) & (uint64_t)x->seen_mask); x->seen[h] != -1;\
+             h = (h + 1) & x->seen_mask)                                                   \
+            if (x->seen[h] == key) return; /* asked already in this fetch */               \
+        x->seen[h] = key;                                                                  \
+        x->seen_slot[x->nreq] = h;                                                         \
+        x->req_uid[x->nreq] = uid; x->req_k[x->nreq] = k;                                  \
+        for (int64_t g = 0; g < x->G; g++) x->req_geno[x->nreq * x->G + g] = geno[g];      \
+        x->nreq++;                                                                         \
+    }                                                                                      \
+                                                                                           \
+    /* A challenge of cell: each member's next sample, and a few more for a member that    \
+     * drifts out and is re-added elsewhere. */                                            \
+    static void drift_speculate_members_##T(drift_ctx_##T *x, int64_t cell) {              \
+        for (int64_t m = 0; m < x->counts[cell]; m++) {                                    \
+            int64_t s = cell * x->depth + m;                                               \
+            for (int64_t k = 0; k < 1 + (x->speculate ? x->member_extra : 0); k++)         \
+                drift_request_##T(x, x->s_geno + s * x->G, x->s_uid[s], x->s_n[s] + k);    \
+        }                                                                                  \
+    }                                                                                      \
+                                                                                           \
+    /* Requests for an individual aiming at cell: enough of its next samples to catch up   \
+     * with the cell's best member (at least burst, at most max_burst), and the members'   \
+     * next samples when the cell is full (a challenge may follow). */                     \
+    static void drift_speculate_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t n,\
+                                    int64_t cell, int64_t burst) {                         \
+        int64_t want = burst;                                                              \
+        if (x->catch_up && cell >= 0 && x->counts[cell] > 0 && x->s_n[cell * x->depth] - n > want)\
+            want = x->s_n[cell * x->depth] - n;                                            \
+        if (want > x->max_burst) want = x->max_burst;                                      \
+        for (int64_t k = 0; k < want; k++) drift_request_##T(x, geno, uid, n + k);         \
+        if (x->speculate && cell >= 0 && x->counts[cell] == x->depth)                      \
+            drift_speculate_members_##T(x, cell);                                          \
+    }                                                                                      \
+                                                                                           \
+    /* The next offspring, each with what its first cell suggests it will need. */        \
+    static void drift_lookahead_##T(drift_ctx_##T *x) {                                    \
+        for (int64_t q = x->queue_next; q < x->queue_end && q < x->queue_next + x->lookahead; q++) {\
+            int64_t o = x->queue[q];                                                       \
+            int64_t first = x->x_dead[o] ? -1 : drift_cell_##T(x, x->x_sumbd + o * x->d, x->x_n[o]);\
+            if (first >= 0)                                                                \
+                drift_speculate_##T(x, x->x_geno + o * x->G, x->x_uid[o], x->x_n[o], first, x->first_burst);\
+        }                                                                                  \
+    }                                                                                      \
+                                                                                           \
+    /* The table slot of (uid, k); on a miss, one fetch for it and the likely next ones.   \
+     * -1 when the callback failed (the run stops). */                                     \
+    static int64_t drift_sample_slot_##T(drift_ctx_##T *x, drift_ind_##T *y, int64_t cell,\
+                                         int64_t burst) {                                  \
+        int64_t h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], y->uid, y->n);\
+        if (h >= 0) return h;                                                              \
+        x->nreq = 0;                                                                       \
+        drift_speculate_##T(x, y->geno, y->uid, y->n, cell, burst);                        \
+        drift_lookahead_##T(x);                                                            \
+        for (int64_t r = 0; r < x->nreq; r++) x->seen[x->seen_slot[r]] = -1;               \
+        if (x->fetch(x->nreq) != 0) { x->failed = 1; return -1; }                          \
+        h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], y->uid, y->n);\
+        if (h < 0) x->failed = 1;                                                          \
+        return h;                                                                          \
+    }                                                                                      \
+                                                                                           \
+    /* The members' samples a challenge of cell needs (and the usual extras), fetched. */  \
+    static int64_t drift_fetch_members_##T(drift_ctx_##T *x, int64_t cell) {               \
+        x->nreq = 0;                                                                       \
+        drift_speculate_members_##T(x, cell);                                              \
+        drift_lookahead_##T(x);                                                            \
+        for (int64_t r = 0; r < x->nreq; r++) x->seen[x->seen_slot[r]] = -1;               \
+        if (x->fetch(x->nreq) != 0) { x->failed = 1; return -1; }                          \
+        return 0;                                                                          \
+    }                                                                                      \
+                                                                                           \
+    static void drift_take_##T(drift_ctx_##T *x, int64_t h, int64_t *n, double *sumf,      \
+                               double *sumbd, uint8_t *dead) {                             \
+        const double *h_f = (const double *)x->table_state[1];                             \
+        const double *h_bd = (const double *)x->table_state[2];                            \
+        const uint8_t *h_ok = (const uint8_t *)x->table_state[3];                          \
+        *n += 1; *sumf += h_f[h];                                                          \
+        for (int64_t e = 0; e < x->d; e++) sumbd[e] += h_bd[h * x->d + e];                 \
+        *dead |= !h_ok[h];                                                                 \
+        x->evals[x->rep]++;                                                                \
+    }                                                                                      \
+                                                                                           \
+    static void drift_insert_##T(drift_ctx_##T *x, drift_ind_##T *y, int64_t c) {          \
+        a_insert_##T(0, c, x->depth, x->G, x->d, y->geno, &y->uid, &y->n, &y->sumf,        \
+                     y->sumbd, x->counts, x->s_geno, x->s_fit, x->s_desc, x->s_uid,        \
+                     x->s_n, x->s_sumf, x->s_sumbd);                                       \
+    }                                                                                      \
+                                                                                           \
+    static int drift_beaten_##T(drift_ctx_##T *x, drift_ind_##T *y, int64_t c) {           \
+        int64_t count = x->counts[c], w = c * x->depth + count - 1;                        \
+        return count == x->depth && !(y->sumf / y->n > x->s_sumf[w] / x->s_n[w]);           \
+    }                                                                                      \
+                                                                                           \
+    static void drift_add_##T(drift_ctx_##T *x, drift_ind_##T *y);                         \
+    static void drift_add_body_##T(drift_ctx_##T *x, drift_ind_##T *y);                    \
+                                                                                           \
+    /* Every member of cell c sampled once more: drop the invalid, take out the drifted    \
+     * (re-added afterwards, in their order in the cell), sort the rest. */                \
+    static void drift_challenge_##T(drift_ctx_##T *x, int64_t c) {                         \
+        int64_t depth = x->depth, G = x->G, d = x->d, count = x->counts[c], base = c * depth;\
+        for (int64_t m = 0; m < count; m++) { /* all missing samples in one fetch */        \
+            int64_t s = base + m;                                                          \
+            if (table_find(x->table_state[4], (const int64_t *)x->table_state[0], x->s_uid[s], x->s_n[s]) < 0) {\
+                if (drift_fetch_members_##T(x, c) < 0) return;                             \
+                break;                                                                     \
+            }                                                                              \
+        }                                                                                  \
+        T moved_geno[depth * G]; double moved_sumbd[depth * d];                            \
+        drift_ind_##T moved[depth];                                                        \
+        int64_t kept = 0, n_moved = 0;                                                     \
+        for (int64_t m = 0; m < count; m++) {                                              \
+            int64_t s = base + m;                                                          \
+            int64_t h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], x->s_uid[s], x->s_n[s]);\
+            if (h < 0) { x->failed = 1; return; }                                          \
+            uint8_t dead = 0;                                                              \
+            drift_take_##T(x, h, &x->s_n[s], &x->s_sumf[s], x->s_sumbd + s * d, &dead);    \
+            int64_t cell = dead ? -1 : drift_cell_##T(x, x->s_sumbd + s * d, x->s_n[s]);   \
+            if (cell < 0) continue; /* invalid: dropped */                                 \
+            if (cell == c) { x->w_order[kept++] = m; continue; }                           \
+            drift_ind_##T *v = &moved[n_moved];                                            \
+            v->geno = moved_geno + n_moved * G; v->sumbd = moved_sumbd + n_moved * d;      \
+            for (int64_t g = 0; g < G; g++) v->geno[g] = x->s_geno[s * G + g];             \
+            for (int64_t e = 0; e < d; e++) v->sumbd[e] = x->s_sumbd[s * d + e];           \
+            v->uid = x->s_uid[s]; v->n = x->s_n[s]; v->sumf = x->s_sumf[s]; v->dead = 0;   \
+            n_moved++;                                                                     \
+        }                                                                                  \
+        a_resort_##T(c, depth, G, d, count, kept, x->w_order, x->s_geno, x->s_fit,         \
+                     x->s_desc, x->s_uid, x->s_n, x->s_sumf, x->s_sumbd, x->w_geno,        \
+                     x->w_uid, x->w_n, x->w_sumf, x->w_sumbd);                             \
+        x->counts[c] = kept;                                                               \
+        for (int64_t v = 0; v < n_moved && !x->failed; v++) drift_add_##T(x, &moved[v]);   \
+    }                                                                                      \
+                                                                                           \
+    static void drift_add_##T(drift_ctx_##T *x, drift_ind_##T *y) {                        \
+        if (x->nesting >= MAX_NESTING) { x->failed = 2; return; }                          \
+        x->nesting++;                                                                      \
+        drift_add_body_##T(x, y);                                                          \
+        x->nesting--;                                                                      \
+    }                                                                                      \
+                                                                                           \
+    static void drift_add_body_##T(drift_ctx_##T *x, drift_ind_##T *y) {                   \
+        int64_t c = y->dead ? -1 : drift_cell_##T(x, y->sumbd, y->n);                      \
+        if (c < 0) { x->rejected[x->rep]++; return; }                                      \
+        int64_t cap = 8, used = 1, total = 0, burst = x->first_burst;                      \
+        int64_t visit_cell_buf[8], visit_count_buf[8];                                     \
+        int64_t *visit_cell = visit_cell_buf, *visit_count = visit_count_buf;              \
+        visit_cell[0] = c; visit_count[0] = 1;                                             \
+        int outcome = 0; /* 0: loop, 1: insert, 2: gone (rejected, lost, failed) */       \
+        while (!outcome) {                                                                 \
+            int64_t count = x->counts[c];                                                  \
+            if (count > 0 && y->n >= x->s_n[c * x->depth]) break;                          \
+            int64_t h = drift_sample_slot_##T(x, y, c, burst);                             \
+            if (h < 0) { outcome = 2; break; }                                             \
+            burst = 2 * burst < x->max_burst ? 2 * burst : x->max_burst;                   \
+            drift_take_##T(x, h, &y->n, &y->sumf, y->sumbd, &y->dead);                     \
+            c = y->dead ? -1 : drift_cell_##T(x, y->sumbd, y->n);                          \
+            total++;                                                                       \
+            if (c < 0) { x->rejected[x->rep]++; outcome = 2; break; }                      \
+            int64_t v = 0;                                                                 \
+            while (v < used && visit_cell[v] != c) v++;                                    \
+            if (v == used) {                                                               \
+                if (used == cap) { /* grow the visit list */                               \
+                    int64_t *cells = malloc(2 * cap * sizeof(int64_t)), *counts = malloc(2 * cap * sizeof(int64_t));\
+                    if (!cells || !counts) { free(cells); free(counts); x->failed = 1; outcome = 2; break; }\
+                    memcpy(cells, visit_cell, cap * sizeof(int64_t));                      \
+                    memcpy(counts, visit_count, cap * sizeof(int64_t));                    \
+                    if (visit_cell != visit_cell_buf) { free(visit_cell); free(visit_count); }\
+                    visit_cell = cells; visit_count = counts; cap *= 2;                    \
+                }                                                                          \
+                visit_cell[used] = c; visit_count[used++] = 0;                             \
+            }                                                                              \
+            visit_count[v]++;                                                              \
+            if (x->counts[c] == 0) { outcome = 1; break; }                                 \
+            if (drift_beaten_##T(x, y, c)) {                                               \
+                drift_challenge_##T(x, c);                                                 \
+                if (x->failed) { outcome = 2; break; }                                     \
+                if (x->counts[c] == 0) { outcome = 1; break; }                             \
+                if (drift_beaten_##T(x, y, c)) { outcome = 2; break; } /* lost */         \
+            }                                                                              \
+        }                                                                                  \
+        if (!outcome) { /* left the loop level with the best member: the majority rule */  \
+            int64_t v = 0;                                                                 \
+            while (v < used && visit_cell[v] != c) v++;                                    \
+            outcome = v < used && visit_count[v] > total / 2 ? 1 : 2;                      \
+        }                                                                                  \
+        if (visit_cell != visit_cell_buf) { free(visit_cell); free(visit_count); }         \
+        if (outcome == 1) drift_insert_##T(x, y, c);                                       \
+    }
+
+DRIFT(f32)
+DRIFT(f64)
+
+#define DRIFT_RUN(NAME, T)                                                                 \
+    int64_t NAME(int64_t n_lanes, int64_t depth, int64_t G, int64_t d, int64_t cells_per_rep,\
+                 int64_t max_burst, int64_t first_burst, int64_t lookahead,                \
+                 int64_t member_extra, int64_t catch_up, int64_t speculate, const double *scale, const double *last, const int64_t *strides,          \
+                 int64_t round_binning,                                                    \
+                 const int64_t *lane_start, const int64_t *lane_end, const int64_t *queue,  \
+                 const int64_t *lane_rep,                                                  \
+                 const T *x_geno, const int64_t *x_uid, const int64_t *x_n,                \
+                 const double *x_sumf, const double *x_sumbd, const uint8_t *x_dead,       \
+                 int64_t *evals, int64_t *rejected,                                        \
+                 int64_t *counts, T *s_geno, T *s_fit, T *s_desc, int64_t *s_uid,          \
+                 int64_t *s_n, double *s_sumf, double *s_sumbd,                            \
+                 const int64_t *table_state, int64_t req_cap, int64_t *req_uid,            \
+                 int64_t *req_k, T *req_geno, int64_t *seen, int64_t seen_mask,            \
+                 int64_t *seen_slot, fetch_callback fetch,                                 \
+                 int64_t *w_order, T *w_geno, int64_t *w_uid, int64_t *w_n,                \
+                 double *w_sumf, double *w_sumbd) {                                        \
+        drift_ctx_##T x = {depth, G, d, cells_per_rep, max_burst, first_burst, lookahead,  \
+                           member_extra, catch_up, speculate,                              \
+                           scale, last, strides, round_binning, counts, s_geno, s_fit,     \
+                           s_desc, s_uid, s_n, s_sumf, s_sumbd, table_state, req_cap, 0,   \
+                           req_uid, req_k, req_geno, seen, seen_mask, seen_slot, fetch,    \
+                           w_order, w_geno, w_uid, w_n,                                    \
+                           w_sumf, w_sumbd, x_geno, x_uid, x_n, x_sumbd, x_dead, queue, 0, \
+                           0, 0, evals,                                                    \
+                           rejected, 0, 0};                                                \
+        double sumbd[d];                                                                   \
+        for (int64_t lane = 0; lane < n_lanes && !x.failed; lane++) {                      \
+            x.rep = lane_rep[lane];                                                        \
+            x.queue_end = lane_end[lane];                                                  \
+            for (int64_t q = lane_start[lane]; q < lane_end[lane] && !x.failed; q++) {     \
+                int64_t j = queue[q];                                                      \
+                x.queue_next = q + 1;                                                      \
+                for (int64_t e = 0; e < d; e++) sumbd[e] = x_sumbd[j * d + e];             \
+                drift_ind_##T y = {(T *)(x_geno + j * G), x_uid[j], x_n[j], x_sumf[j], sumbd, x_dead[j]};\
+                drift_add_##T(&x, &y);                                                     \
+            }                                                                              \
+        }                                                                                  \
+        return x.failed;                                                                   \
+    }
+
+DRIFT_RUN(adaptive_drift_run_f32, f32)
+DRIFT_RUN(adaptive_drift_run_f64, f64)
