@@ -223,7 +223,11 @@ def suite_paper(args) -> None:
 def suite_variants(args) -> None:
     from dgtorch.variants import VARIANTS
 
+    from dgtorch import native
+
     print("variants on noisy Rastrigin (ratio: against deep-grid at the same batch)")
+    on = args.device == "cpu" and native.library() is not None
+    print(f"  native CPU kernels: {'on (adaptive variants included: Cartesian grid)' if on else 'off'}")
     names = [*VARIANTS, "naive-50"]
     for batch in (100, 4096):
         reference = None
