@@ -19,6 +19,8 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "grid.h"
+
 
 /* Rows ahead whose random addresses are prefetched: the containers outgrow the L2 cache. */
 #define PREFETCH 16
@@ -207,28 +209,13 @@ static int finite_row(const void *row, int64_t width, int is_double) {
         }                                                                                  \
     }
 
-/* CartesianGrid.index: per axis x * scale, then floor(. + 0.5) ("round" binning) or
- * min(floor(.), last) ("floor" binning), in T as torch computes it; the cell is the sum of
- * coordinate * stride, or -1 when an entry lies outside [0, 1] or is NaN. */
-#define CARTESIAN_INDEX(NAME, T, FLOOR)                                                    \
+/* CartesianGrid.index, row by row (grid.h). */
+#define CARTESIAN_INDEX(NAME, T)                                                           \
     void NAME(int64_t n, int64_t dim, const T *descriptors, const T *scale, const T *last, \
               const int64_t *strides, int64_t round_binning, int64_t *cells) {             \
-        for (int64_t i = 0; i < n; i++) {                                                  \
-            int64_t cell = 0, inside = 1;                                                  \
-            for (int64_t k = 0; k < dim; k++) {                                            \
-                T x = descriptors[i * dim + k];                                            \
-                if (!(x >= 0 && x <= 1)) { inside = 0; break; }                            \
-                T scaled = x * scale[k], coord;                                            \
-                if (round_binning) {                                                       \
-                    coord = FLOOR(scaled + (T)0.5);                                        \
-                } else {                                                                   \
-                    coord = FLOOR(scaled);                                                 \
-                    if (last[k] < coord) coord = last[k];                                  \
-                }                                                                          \
-                cell += (int64_t)coord * strides[k];                                       \
-            }                                                                              \
-            cells[i] = inside ? cell : -1;                                                 \
-        }                                                                                  \
+        for (int64_t i = 0; i < n; i++)                                                    \
+            cells[i] = cartesian_cell_##T(descriptors + i * dim, dim, scale, last, strides,\
+                                          round_binning);                                  \
     }
 
 DEEP_GRID_INSERT(deep_grid_insert_f32, float)
@@ -237,8 +224,8 @@ MAP_ELITES_INSERT(map_elites_insert_f32, float)
 MAP_ELITES_INSERT(map_elites_insert_f64, double)
 ROULETTE(roulette_f32, float, nextafterf)
 ROULETTE(roulette_f64, double, nextafter)
-CARTESIAN_INDEX(cartesian_index_f32, float, floorf)
-CARTESIAN_INDEX(cartesian_index_f64, double, floor)
+CARTESIAN_INDEX(cartesian_index_f32, float)
+CARTESIAN_INDEX(cartesian_index_f64, double)
 
 /* A version number the loader checks, so a stale cached build is never used. */
 int dgtorch_kernels_version(void) { return 8; }

@@ -9,6 +9,7 @@
  */
 
 #include "adaptive.h"
+#include "grid.h"
 
 typedef int64_t (*fetch_callback)(int64_t n);
 
@@ -39,16 +40,11 @@ typedef int64_t (*fetch_callback)(int64_t n);
         drift_ind_##T;                                                                     \
                                                                                            \
     static int64_t drift_cell_##T(drift_ctx_##T *x, const double *sumbd, int64_t n) {     \
-        int64_t cell = 0;                                                                  \
-        for (int64_t e = 0; e < x->d; e++) {                                               \
-            double mean = sumbd[e] / n;                                                    \
-            if (!(mean >= 0 && mean <= 1)) return -1;                                      \
-            double scaled = mean * x->scale[e], coord;                                     \
-            if (x->round_binning) coord = floor(scaled + 0.5);                             \
-            else { coord = floor(scaled); if (x->last[e] < coord) coord = x->last[e]; }    \
-            cell += (int64_t)coord * x->strides[e];                                        \
-        }                                                                                  \
-        return x->rep * x->cells_per_rep + cell;                                           \
+        double mean[x->d];                                                                 \
+        for (int64_t e = 0; e < x->d; e++) mean[e] = sumbd[e] / n;                         \
+        int64_t cell = cartesian_cell_double(mean, x->d, x->scale, x->last, x->strides,    \
+                                             x->round_binning);                            \
+        return cell < 0 ? -1 : x->rep * x->cells_per_rep + cell;                           \
     }                                                                                      \
                                                                                            \
     static void drift_request_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\

@@ -22,7 +22,8 @@ from pathlib import Path
 import torch
 
 _FOLDER = Path(__file__).parent
-_SOURCES = ["containers.c", "adaptive.c", "drift.c"]  # one library; adaptive.h is shared
+_SOURCES = ["containers.c", "adaptive.c", "drift.c"]  # one library
+_HEADERS = ["adaptive.h", "grid.h"]  # shared by the sources
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
 _VERSION = 8
 
@@ -65,7 +66,7 @@ def _build() -> ctypes.CDLL:
     compiler = os.environ.get("CC", "cc")
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler ({compiler!r} is not on PATH)")
-    source = b"".join((_FOLDER / name).read_bytes() for name in [*_SOURCES, "adaptive.h"])
+    source = b"".join((_FOLDER / name).read_bytes() for name in [*_SOURCES, *_HEADERS])
     key = hashlib.sha256(source + " ".join([compiler, *_FLAGS, platform.machine()]).encode()).hexdigest()[:16]
     folder = _cache_dir()
     library = folder / f"kernels-{key}.so"

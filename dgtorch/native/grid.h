@@ -1,0 +1,34 @@
+/* The Cartesian grid's cell of one descriptor, shared by containers.c (CartesianGrid.index)
+ * and drift.c (the cell of a mean descriptor): per axis x * scale, then floor(. + 0.5)
+ * ("round" binning) or min(floor(.), last) ("floor" binning), in T as torch computes it;
+ * the cell is the sum of coordinate * stride, or -1 when an entry lies outside [0, 1] or
+ * is NaN. Build with -ffp-contract=off. */
+#ifndef DGTORCH_GRID_H
+#define DGTORCH_GRID_H
+
+#include <math.h>
+#include <stdint.h>
+
+#define CARTESIAN_CELL(T, FLOOR)                                                           \
+    static inline int64_t cartesian_cell_##T(const T *x, int64_t dim, const T *scale,      \
+                                             const T *last, const int64_t *strides,        \
+                                             int64_t round_binning) {                      \
+        int64_t cell = 0;                                                                  \
+        for (int64_t k = 0; k < dim; k++) {                                                \
+            if (!(x[k] >= 0 && x[k] <= 1)) return -1;                                      \
+            T scaled = x[k] * scale[k], coord;                                             \
+            if (round_binning) {                                                           \
+                coord = FLOOR(scaled + (T)0.5);                                            \
+            } else {                                                                       \
+                coord = FLOOR(scaled);                                                     \
+                if (last[k] < coord) coord = last[k];                                      \
+            }                                                                              \
+            cell += (int64_t)coord * strides[k];                                           \
+        }                                                                                  \
+        return cell;                                                                       \
+    }
+
+CARTESIAN_CELL(float, floorf)
+CARTESIAN_CELL(double, floor)
+
+#endif
