@@ -130,7 +130,6 @@ class AdaptiveSampling:
         self.last_rounds = rounds
         return evals
 
-
     def _run_native(self, container, offspring, replication, evaluator, seed) -> torch.Tensor:
         """The protocol without drift on a Cartesian grid through the native kernel: lanes
         of one cell's offspring in arrival order, samples drawn in batches as the lanes ask
@@ -138,10 +137,7 @@ class AdaptiveSampling:
         counts, bit for bit). Returns the evaluations ``(R,)`` after the first ones."""
         n, depth = replication.shape[0], container.depth
         cells = offspring["first"]
-        order = torch.argsort((cells + 1) * n + torch.arange(n))  # by cell, then arrival
-        opens = first_of_runs(cells[order])
-        start = torch.nonzero(opens).squeeze(1)
-        end = torch.cat([start[1:], torch.tensor([n])])
+        start, end, order = _lanes(cells + 1)  # by cell (no cell: one lane of rejects), then arrival
         lanes = (start, end, start.clone(), order)
         g, d, dtype = container.genotype_dim, container.descriptor_dim, container.dtype
         state = {
@@ -157,9 +153,7 @@ class AdaptiveSampling:
         table = native.SampleTable(d, capacity=8 * n)
         cap = n * (self.max_burst + depth)
         requests = tuple(torch.empty(cap, dtype=torch.long) for _ in range(3))
-        work = (torch.empty(depth, dtype=torch.long), torch.empty(depth * g, dtype=dtype),
-                torch.empty(depth, dtype=torch.long), torch.empty(depth, dtype=torch.long),
-                torch.empty(depth, dtype=torch.float64), torch.empty(depth * d, dtype=torch.float64))
+        work = native.cell_workspace(container)
         rounds = 0
         while True:
             rounds += 1
@@ -172,12 +166,10 @@ class AdaptiveSampling:
             genotypes = torch.empty(wanted, g, dtype=dtype)
             genotypes[own] = state["geno"][source[own]]
             genotypes[~own] = container._genotypes[-source[~own] - 1]
-            samples = _evaluate(evaluator, genotypes, key_of(seed, uid, sample))
-            table.add(uid, sample, samples.fitness, samples.descriptors, samples.valid)
+            _sample_into(table, evaluator, seed, uid, sample, genotypes)
         container.num_rejected += state["rejected"]
         self.last_rounds = rounds
         return state["evals"]
-
 
     def _run_native_drift(self, container, offspring, replication, evaluator, seed) -> torch.Tensor:
         """The protocol with drift on a Cartesian grid through the native kernel: the
@@ -185,10 +177,7 @@ class AdaptiveSampling:
         batches (with those it will likely ask for next). Same container and counts as the
         rounds above, bit for bit. Returns the evaluations ``(R,)`` after the first ones."""
         n = replication.shape[0]
-        order = torch.argsort(replication * n + torch.arange(n))  # by replication, then arrival
-        opens = first_of_runs(replication[order])
-        start = torch.nonzero(opens).squeeze(1)
-        end = torch.cat([start[1:], torch.tensor([n])])
+        start, end, order = _lanes(replication)  # by replication, then arrival
         lanes = (start, end, order, replication[order][start].contiguous())
         state = {
             "geno": offspring["geno"].contiguous(), "uid": offspring["uid"].contiguous(),
@@ -202,8 +191,7 @@ class AdaptiveSampling:
 
         def fetch(uid, sample, genotypes):
             fetches[0] += 1
-            samples = _evaluate(evaluator, genotypes, key_of(seed, uid, sample))
-            table.add(uid, sample, samples.fitness, samples.descriptors, samples.valid)
+            _sample_into(table, evaluator, seed, uid, sample, genotypes)
 
         per_individual = self.max_burst + 2 * container.depth
         native.adaptive_drift_run(container, lanes, state, table, fetch, max_burst=self.max_burst,
@@ -213,6 +201,22 @@ class AdaptiveSampling:
         container.num_rejected += state["rejected"]
         self.last_rounds = fetches[0]
         return state["evals"]
+
+
+def _lanes(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rows grouped by non-negative ``keys (n,)``, arrival order kept inside a group:
+    ``order (n,)`` and each group's ``start``/``end`` positions in it."""
+    n = keys.shape[0]
+    order = torch.argsort(keys * n + torch.arange(n, device=keys.device))
+    start = torch.nonzero(first_of_runs(keys[order])).squeeze(1)
+    end = torch.cat([start[1:], torch.tensor([n], device=keys.device)])
+    return start, end, order
+
+
+def _sample_into(table, evaluator, seed, uid, sample, genotypes) -> None:
+    """Evaluate the keyed samples ``(uid, sample)`` of ``genotypes`` into ``table``."""
+    samples = _evaluate(evaluator, genotypes, key_of(seed, uid, sample))
+    table.add(uid, sample, samples.fitness, samples.descriptors, samples.valid)
 
 
 def _evaluate(evaluator, genotypes, keys) -> Evaluation:

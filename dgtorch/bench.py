@@ -221,9 +221,8 @@ def suite_paper(args) -> None:
 
 
 def suite_variants(args) -> None:
-    from dgtorch.variants import VARIANTS
-
     from dgtorch import native
+    from dgtorch.variants import VARIANTS
 
     print("variants on noisy Rastrigin (ratio: against deep-grid at the same batch)")
     on = args.device == "cpu" and native.library() is not None

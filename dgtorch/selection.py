@@ -95,8 +95,8 @@ def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
     is sampled uniformly; a row with count 0 gives slot 0.
 
     ``method="inverse-cdf"`` compares ``u * total`` with the cumulative weights (cumsum +
-    searchsorted, in the rows' dtype, as ``torch.multinomial`` accumulates), one uniform
-    per draw; ``"multinomial"`` calls ``torch.multinomial``. Both are exact categorical
+    searchsorted; torch's CPU cumsum accumulates in double and rounds each prefix to the
+    rows' dtype), one uniform per draw; ``"multinomial"`` calls ``torch.multinomial``. Both are exact categorical
     draws up to the dtype's rounding. ``uniforms`` ``(N,)`` (or ``(N, draws)``) in the
     rows' dtype replaces the inverse-CDF's draw from ``generator``.
     """

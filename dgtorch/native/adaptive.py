@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 
 from dgtorch.native.loader import FETCH, SUFFIX, library, ptr
+from dgtorch.noise import SAMPLE_BITS
 
 
 class SampleTable:
@@ -34,7 +35,7 @@ class SampleTable:
             old = (self.key[used], self.fitness[used], self.descriptors[used], self.valid[used])
             self._allocate(1 << (4 * (self.size + n) - 1).bit_length())
             keys = old[0]
-            self._insert(keys >> 24, keys & ((1 << 24) - 1), *old[1:])
+            self._insert(keys >> SAMPLE_BITS, keys & ((1 << SAMPLE_BITS) - 1), *old[1:])
         self._insert(uid, sample, fitness, descriptors, valid)
         self.size += n
 
@@ -48,13 +49,22 @@ class SampleTable:
                                       ptr(self.descriptors), ptr(self.valid))
 
 
+def cell_workspace(container) -> tuple[torch.Tensor, ...]:
+    """Scratch for re-sorting one cell after a challenge: order, genotypes, uids, sample
+    counts, fitness and descriptor sums of ``depth`` members (the kernels' w_* arrays)."""
+    depth, g, d = container.depth, container.genotype_dim, container.descriptor_dim
+    return (torch.empty(depth, dtype=torch.long), torch.empty(depth * g, dtype=container.dtype),
+            torch.empty(depth, dtype=torch.long), torch.empty(depth, dtype=torch.long),
+            torch.empty(depth, dtype=torch.float64), torch.empty(depth * d, dtype=torch.float64))
+
+
 def adaptive_advance(lanes, offspring, container, table: SampleTable, requests, work, max_burst: int,
                      speculate: bool) -> int:
     """Run every lane of adaptive sampling (no drift) as far as the table's samples go.
 
     ``lanes``: (start, end, position, queue) long tensors; ``offspring``: dict of the
     offspring arrays (see dgtorch.adaptive); ``requests``: (uid, sample, source) long
-    buffers the kernel fills; ``work``: per-cell workspace. Updates everything in place and
+    buffers the kernel fills; ``work``: ``cell_workspace(container)``. Updates everything in place and
     returns how many samples it requests (0: every lane has finished)."""
     c = container
     dtype = c._fitness.dtype
@@ -115,11 +125,9 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
 
     refresh()
     callback = FETCH(on_fetch)
-    work = (torch.empty(depth, dtype=torch.long), torch.empty(depth * g, dtype=dtype),
-            torch.empty(depth, dtype=torch.long), torch.empty(depth, dtype=torch.long),
-            torch.empty(depth, dtype=torch.float64), torch.empty(depth * d, dtype=torch.float64))
+    work = cell_workspace(c)
     failed = getattr(library(), f"adaptive_drift_run_{SUFFIX[dtype]}")(
-        start.shape[0], depth, g, d, c.num_cells, max_burst, first_burst, lookahead, member_extra, 1,
+        start.shape[0], depth, g, d, c.num_cells, max_burst, first_burst, lookahead, member_extra,
         int(speculate),
         ptr(scale), ptr(last), ptr(strides), int(grid.binning == "round"),
         ptr(start), ptr(end), ptr(queue), ptr(lane_rep),

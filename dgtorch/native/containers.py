@@ -30,8 +30,13 @@ def _check_status(status: int, cells: torch.Tensor, num_cells: int) -> None:
                          f"outside [0, {num_cells}) and not -1")
 
 
-def _insert_rows(cells, replication, genotypes, fitness, descriptors, store_fitness, rejected):
+def _insert_rows(cells, replication, genotypes, fitness, descriptors, store_genotypes, store_fitness,
+                 store_descriptors, rejected):
+    """An insert's rows checked against the storage, in its dtype and contiguous."""
     dtype = store_fitness.dtype
+    slots = store_fitness.numel()
+    require(genotypes.shape[1] * slots == store_genotypes.numel(), "genotype width mismatch")
+    require(descriptors.shape[1] * slots == store_descriptors.numel(), "descriptor width mismatch")
     require(cells.dtype == torch.long, "cells must be int64")
     require(rejected.dtype == torch.long and rejected.is_contiguous(), "rejected counts must be contiguous int64")
     if replication is not None:
@@ -60,10 +65,9 @@ def deep_grid_insert(cells, replication, random_slots, genotypes, fitness, descr
     require(store_fitness.numel() == counts.numel() * depth - depth + 1, "storage and counts disagree")
     require(random_slots.dtype == torch.long, "random slots must be int64")
     cells, replication, genotypes, fitness, descriptors = _insert_rows(
-        cells, replication, genotypes, fitness, descriptors, store_fitness, rejected)
+        cells, replication, genotypes, fitness, descriptors, store_genotypes, store_fitness, store_descriptors,
+        rejected)
     random_slots = random_slots.contiguous()
-    require(genotypes.shape[1] * store_fitness.numel() == store_genotypes.numel(), "genotype width mismatch")
-    require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
     target = torch.empty(n, dtype=torch.long)
     valid, survived, first_arrival = (torch.empty(n, dtype=torch.bool) for _ in range(3))
     status = getattr(library(), f"deep_grid_insert_{SUFFIX[store_fitness.dtype]}")(
@@ -90,9 +94,8 @@ def map_elites_insert(cells, replication, genotypes, fitness, descriptors, *, co
              "writer must be a contiguous int32 table with one entry per cell")
     require(store_fitness.numel() == counts.numel(), "depth-1 storage must have one slot per cell")
     cells, replication, genotypes, fitness, descriptors = _insert_rows(
-        cells, replication, genotypes, fitness, descriptors, store_fitness, rejected)
-    require(genotypes.shape[1] * store_fitness.numel() == store_genotypes.numel(), "genotype width mismatch")
-    require(descriptors.shape[1] * store_fitness.numel() == store_descriptors.numel(), "descriptor width mismatch")
+        cells, replication, genotypes, fitness, descriptors, store_genotypes, store_fitness, store_descriptors,
+        rejected)
     valid, survived, newly_filled = (torch.empty(n, dtype=torch.bool) for _ in range(3))
     status = getattr(library(), f"map_elites_insert_{SUFFIX[store_fitness.dtype]}")(
         n, counts.numel() - 1, genotypes.shape[1], descriptors.shape[1],

@@ -21,7 +21,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
 #define DRIFT(T)                                                                           \
     typedef struct {                                                                       \
         int64_t depth, G, d, cells_per_rep, max_burst, first_burst, lookahead, member_extra;\
-        int64_t catch_up, speculate;                                                       \
+        int64_t speculate;                                                                 \
         const double *scale, *last; const int64_t *strides; int64_t round_binning;         \
         int64_t *counts; T *s_geno, *s_fit, *s_desc; int64_t *s_uid, *s_n;                 \
         double *s_sumf, *s_sumbd;                                                          \
@@ -77,7 +77,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
     static void drift_speculate_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t n,\
                                     int64_t cell, int64_t burst) {                         \
         int64_t want = burst;                                                              \
-        if (x->catch_up && cell >= 0 && x->counts[cell] > 0 && x->s_n[cell * x->depth] - n > want)\
+        if (cell >= 0 && x->counts[cell] > 0 && x->s_n[cell * x->depth] - n > want)        \
             want = x->s_n[cell * x->depth] - n;                                            \
         if (want > x->max_burst) want = x->max_burst;                                      \
         for (int64_t k = 0; k < want; k++) drift_request_##T(x, geno, uid, n + k);         \
@@ -245,7 +245,7 @@ DRIFT(f64)
 #define DRIFT_RUN(NAME, T)                                                                 \
     int64_t NAME(int64_t n_lanes, int64_t depth, int64_t G, int64_t d, int64_t cells_per_rep,\
                  int64_t max_burst, int64_t first_burst, int64_t lookahead,                \
-                 int64_t member_extra, int64_t catch_up, int64_t speculate, const double *scale, const double *last, const int64_t *strides,          \
+                 int64_t member_extra, int64_t speculate, const double *scale, const double *last, const int64_t *strides,          \
                  int64_t round_binning,                                                    \
                  const int64_t *lane_start, const int64_t *lane_end, const int64_t *queue,  \
                  const int64_t *lane_rep,                                                  \
@@ -260,7 +260,7 @@ DRIFT(f64)
                  int64_t *w_order, T *w_geno, int64_t *w_uid, int64_t *w_n,                \
                  double *w_sumf, double *w_sumbd) {                                        \
         drift_ctx_##T x = {depth, G, d, cells_per_rep, max_burst, first_burst, lookahead,  \
-                           member_extra, catch_up, speculate,                              \
+                           member_extra, speculate,                                        \
                            scale, last, strides, round_binning, counts, s_geno, s_fit,     \
                            s_desc, s_uid, s_n, s_sumf, s_sumbd, table_state, req_cap, 0,   \
                            req_uid, req_k, req_geno, seen, seen_mask, seen_slot, fetch,    \

@@ -108,7 +108,7 @@ _SIGNATURES = {
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
     "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
     "sample_table_insert": (False, "iii" + "p" * 9, False),
-    "adaptive_drift_run": (True, "i" * 11 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6, True),
+    "adaptive_drift_run": (True, "i" * 10 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6, True),
 }
 FETCH = ctypes.CFUNCTYPE(ctypes.c_int64, ctypes.c_int64)  # the drift kernel's sample callback
 
