@@ -52,26 +52,35 @@ class AdaptiveSampling:
     ``first_burst``/``max_burst``: how many plain re-evaluations of one offspring are
     computed in one go; ``speculate_challenges``: sample a full cell's members along with a
     burst into it; ``lookahead``: with drift on a CPU (the native kernel), how many of the
-    next offspring have their likely samples drawn along with each batch. All trade
-    discarded evaluations for fewer, larger steps; the result is the same either way.
+    next offspring have their likely samples drawn along with each batch;
+    ``optimistic_passes``: with drift on a CPU, how many guessing passes over the whole
+    batch gather the samples it needs before the exact run (see
+    ``native.adaptive_drift_run``). All trade discarded evaluations for fewer, larger
+    steps; the result is the same either way.
     """
 
     name = "adaptive-sampling"
 
     def __init__(self, max_burst: int = 64, first_burst: int = 4, speculate_challenges: bool = True,
-                 lookahead: int = 64):
+                 lookahead: int = 64, optimistic_passes: int = 8):
         if not 1 <= first_burst <= max_burst:
             raise ValueError(f"need 1 <= first_burst <= max_burst, got {first_burst} and {max_burst}")
         if lookahead < 0:
             raise ValueError(f"lookahead must be >= 0, got {lookahead}")
+        if optimistic_passes < 0:
+            raise ValueError(f"optimistic_passes must be >= 0, got {optimistic_passes}")
+        self.optimistic_passes = int(optimistic_passes)
+        self._backup_cells = None  # cells an optimistic pass may edit (None: the kernel's default)
         self.max_burst, self.first_burst = int(max_burst), int(first_burst)
         self.speculate_challenges = bool(speculate_challenges)
         self.lookahead = int(lookahead)
-        self.last_rounds = 0  # rounds the last call needed (diagnostics)
+        self.last_rounds = 0  # rounds (or fetches) the last call needed (diagnostics)
+        self.last_passes = []  # the last call's optimistic passes (diagnostics)
 
     def config(self) -> dict:
         return {"name": self.name, "max_burst": self.max_burst, "first_burst": self.first_burst,
-                "speculate_challenges": self.speculate_challenges, "lookahead": self.lookahead}
+                "speculate_challenges": self.speculate_challenges, "lookahead": self.lookahead,
+                "optimistic_passes": self.optimistic_passes}
 
     def __call__(self, container, genotypes, replication, evaluator, generator=None) -> torch.Tensor:
         if getattr(container, "kind", None) != "adaptive":
@@ -194,10 +203,11 @@ class AdaptiveSampling:
             _sample_into(table, evaluator, seed, uid, sample, genotypes)
 
         per_individual = self.max_burst + 2 * container.depth
-        native.adaptive_drift_run(container, lanes, state, table, fetch, max_burst=self.max_burst,
-                                  first_burst=self.first_burst, lookahead=self.lookahead,
-                                  member_extra=1, speculate=self.speculate_challenges,
-                                  request_capacity=(self.lookahead + 1) * per_individual)
+        self.last_passes = native.adaptive_drift_run(
+            container, lanes, state, table, fetch, max_burst=self.max_burst, first_burst=self.first_burst,
+            lookahead=self.lookahead, member_extra=1, speculate=self.speculate_challenges,
+            request_capacity=(self.lookahead + 1) * per_individual, optimistic_passes=self.optimistic_passes,
+            backup_cells=self._backup_cells)
         container.num_rejected += state["rejected"]
         self.last_rounds = fetches[0]
         return state["evals"]

@@ -320,6 +320,41 @@ def test_adaptive_sampling_is_bit_identical(drift, depth, replications, dtype, k
     assert (int(containers[0].num_rejected.sum()) > 0) == (kind == "flaky")
 
 
+@pytest.mark.parametrize("setting", ["exact run only", "passes, then the exact run", "exact pass kept",
+                                     "backup overflows"])
+def test_optimistic_passes_change_nothing_but_speed(setting):
+    """Drift: the guessing passes before the exact run (undone, or kept when they met no
+    missing sample) give the torch rounds' containers, counts and streams whatever their
+    number, and a pass whose cell backup overflows is undone as well."""
+    containers, evaluator, protocol = _adaptive_pair(10, 2, torch.float32, "drifty", True)
+    protocol.optimistic_passes = {"exact run only": 0, "passes, then the exact run": 2,
+                                  "exact pass kept": 50, "backup overflows": 8}[setting]
+    if setting == "backup overflows":
+        protocol._backup_cells = 3
+    g = [torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)]
+    data = torch.Generator().manual_seed(9)
+    seen = {"kept": 0, "undone": 0, "cut short": 0, "exact run after passes": 0}
+    for step in range(10):
+        genotypes = torch.rand(80, 3, generator=data) * torch.tensor([0.6, 0.6, 1.0])
+        rep = torch.arange(2).repeat_interleave(40)
+        spent = [through(use, lambda c=c, gen=gen: protocol(c, genotypes, rep, evaluator, gen))
+                 for use, c, gen in zip((True, False), containers, g)]
+        assert torch.equal(spent[0], spent[1])
+        assert_same_state(*containers)
+        assert torch.equal(g[0].get_state(), g[1].get_state())
+        passes = protocol.last_passes
+        for p in passes:
+            seen["cut short"] += p["cut_short"]
+            seen["kept" if p["misses"] == 0 and not p["cut_short"] else "undone"] += 1
+        seen["exact run after passes"] += bool(passes) and (passes[-1]["misses"] > 0 or passes[-1]["cut_short"])
+    if setting == "exact run only":
+        assert sum(seen.values()) == 0
+    elif setting == "backup overflows":
+        assert seen["cut short"] == 10
+    else:  # both endings happen: a pass that met no missing sample kept, the exact run after passes
+        assert seen["undone"] >= 10 and seen["kept"] >= 1 and seen["exact run after passes"] >= 1
+
+
 @pytest.mark.parametrize("drift", [False, True])
 def test_an_evaluator_error_inside_the_adaptive_kernels_reaches_the_caller(drift):
     containers, evaluator, protocol = _adaptive_pair(4, None, torch.float32, "plain", drift)

@@ -17,6 +17,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
  * re-added in turn); past this depth the run stops (failed = 2) rather than overflow the
  * C stack. */
 #define MAX_NESTING 2000
+#define GUESS (-2) /* table slot of a guessed sample (optimistic pass) */
 
 #define DRIFT(T)                                                                           \
     typedef struct {                                                                       \
@@ -35,6 +36,12 @@ typedef int64_t (*fetch_callback)(int64_t n);
         const uint8_t *x_dead; const int64_t *queue;                                       \
         int64_t queue_next, queue_end;                                                     \
         int64_t rep, *evals, *rejected, failed, nesting;                                   \
+        /* optimistic > 0: a pass where missing samples are guessed and requested (that   \
+         * many per miss), and every cell is backed up before its first edit so that the   \
+         * pass can be undone */                                                           \
+        int64_t optimistic, misses, n_touched, touched_cap;                                \
+        uint8_t *touched; int64_t *touched_list, *b_count; T *b_geno, *b_fit, *b_desc;    \
+        int64_t *b_uid, *b_n; double *b_sumf, *b_sumbd;                                    \
     } drift_ctx_##T;                                                                       \
     typedef struct { T *geno; int64_t uid, n; double sumf; double *sumbd; uint8_t dead; }  \
         drift_ind_##T;                                                                     \
@@ -95,12 +102,58 @@ typedef int64_t (*fetch_callback)(int64_t n);
         }                                                                                  \
     }                                                                                      \
                                                                                            \
+    /* Optimistic pass, (uid, k) not in the table: ask for it (and the individual's next  \
+     * optimistic - 1 samples) and go on with a guess. */                                  \
+    static int64_t drift_guess_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\
+        for (int64_t j = 0; j < x->optimistic; j++) drift_request_##T(x, geno, uid, k + j);        \
+        x->misses++;                                                                       \
+        return GUESS;                                                                      \
+    }                                                                                      \
+                                                                                           \
+    /* Before the first edit of cell c in an optimistic pass: its count and slots backed  \
+     * up (failed = 3, nothing edited, when the backup is full). */                        \
+    static int drift_touch_##T(drift_ctx_##T *x, int64_t c) {                              \
+        if (!x->optimistic || x->touched[c]) return 0;                                     \
+        if (x->n_touched == x->touched_cap) { x->failed = 3; return -1; }                  \
+        int64_t b = x->n_touched++, depth = x->depth, G = x->G, d = x->d;                  \
+        x->touched[c] = 1; x->touched_list[b] = c; x->b_count[b] = x->counts[c];           \
+        memcpy(x->b_geno + b * depth * G, x->s_geno + c * depth * G, depth * G * sizeof(T));\
+        memcpy(x->b_fit + b * depth, x->s_fit + c * depth, depth * sizeof(T));             \
+        memcpy(x->b_desc + b * depth * d, x->s_desc + c * depth * d, depth * d * sizeof(T));\
+        memcpy(x->b_uid + b * depth, x->s_uid + c * depth, depth * sizeof(int64_t));       \
+        memcpy(x->b_n + b * depth, x->s_n + c * depth, depth * sizeof(int64_t));           \
+        memcpy(x->b_sumf + b * depth, x->s_sumf + c * depth, depth * sizeof(double));      \
+        memcpy(x->b_sumbd + b * depth * d, x->s_sumbd + c * depth * d, depth * d * sizeof(double));\
+        return 0;                                                                          \
+    }                                                                                      \
+                                                                                           \
+    /* The cells an optimistic pass edited, as they were before it (restore) or as they   \
+     * are (keep); the backup emptied either way. */                                       \
+    static void drift_release_##T(drift_ctx_##T *x, int restore) {                         \
+        int64_t depth = x->depth, G = x->G, d = x->d;                                      \
+        for (int64_t b = 0; b < x->n_touched; b++) {                                       \
+            int64_t c = x->touched_list[b];                                                \
+            x->touched[c] = 0;                                                             \
+            if (!restore) continue;                                                        \
+            x->counts[c] = x->b_count[b];                                                  \
+            memcpy(x->s_geno + c * depth * G, x->b_geno + b * depth * G, depth * G * sizeof(T));\
+            memcpy(x->s_fit + c * depth, x->b_fit + b * depth, depth * sizeof(T));         \
+            memcpy(x->s_desc + c * depth * d, x->b_desc + b * depth * d, depth * d * sizeof(T));\
+            memcpy(x->s_uid + c * depth, x->b_uid + b * depth, depth * sizeof(int64_t));   \
+            memcpy(x->s_n + c * depth, x->b_n + b * depth, depth * sizeof(int64_t));       \
+            memcpy(x->s_sumf + c * depth, x->b_sumf + b * depth, depth * sizeof(double));  \
+            memcpy(x->s_sumbd + c * depth * d, x->b_sumbd + b * depth * d, depth * d * sizeof(double));\
+        }                                                                                  \
+        x->n_touched = 0;                                                                  \
+    }                                                                                      \
+                                                                                           \
     /* The table slot of (uid, k); on a miss, one fetch for it and the likely next ones.   \
      * -1 when the callback failed (the run stops). */                                     \
     static int64_t drift_sample_slot_##T(drift_ctx_##T *x, drift_ind_##T *y, int64_t cell,\
                                          int64_t burst) {                                  \
         int64_t h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], y->uid, y->n);\
         if (h >= 0) return h;                                                              \
+        if (x->optimistic) return drift_guess_##T(x, y->geno, y->uid, y->n);               \
         x->nreq = 0;                                                                       \
         drift_speculate_##T(x, y->geno, y->uid, y->n, cell, burst);                        \
         drift_lookahead_##T(x);                                                            \
@@ -126,13 +179,21 @@ typedef int64_t (*fetch_callback)(int64_t n);
         const double *h_f = (const double *)x->table_state[1];                             \
         const double *h_bd = (const double *)x->table_state[2];                            \
         const uint8_t *h_ok = (const uint8_t *)x->table_state[3];                          \
-        *n += 1; *sumf += h_f[h];                                                          \
-        for (int64_t e = 0; e < x->d; e++) sumbd[e] += h_bd[h * x->d + e];                 \
-        *dead |= !h_ok[h];                                                                 \
+        if (h == GUESS) { /* the running means: no drift, no change of rank */            \
+            double k = (double)*n;                                                         \
+            *sumf += *sumf / k;                                                            \
+            for (int64_t e = 0; e < x->d; e++) sumbd[e] += sumbd[e] / k;                   \
+        } else {                                                                           \
+            *sumf += h_f[h];                                                               \
+            for (int64_t e = 0; e < x->d; e++) sumbd[e] += h_bd[h * x->d + e];             \
+            *dead |= !h_ok[h];                                                             \
+        }                                                                                  \
+        *n += 1;                                                                           \
         x->evals[x->rep]++;                                                                \
     }                                                                                      \
                                                                                            \
     static void drift_insert_##T(drift_ctx_##T *x, drift_ind_##T *y, int64_t c) {          \
+        if (drift_touch_##T(x, c) < 0) return;                                             \
         a_insert_##T(0, c, x->depth, x->G, x->d, y->geno, &y->uid, &y->n, &y->sumf,        \
                      y->sumbd, x->counts, x->s_geno, x->s_fit, x->s_desc, x->s_uid,        \
                      x->s_n, x->s_sumf, x->s_sumbd);                                       \
@@ -150,7 +211,8 @@ typedef int64_t (*fetch_callback)(int64_t n);
      * (re-added afterwards, in their order in the cell), sort the rest. */                \
     static void drift_challenge_##T(drift_ctx_##T *x, int64_t c) {                         \
         int64_t depth = x->depth, G = x->G, d = x->d, count = x->counts[c], base = c * depth;\
-        for (int64_t m = 0; m < count; m++) { /* all missing samples in one fetch */        \
+        if (drift_touch_##T(x, c) < 0) return;                                             \
+        for (int64_t m = 0; m < count && !x->optimistic; m++) { /* missing: one fetch */    \
             int64_t s = base + m;                                                          \
             if (table_find(x->table_state[4], (const int64_t *)x->table_state[0], x->s_uid[s], x->s_n[s]) < 0) {\
                 if (drift_fetch_members_##T(x, c) < 0) return;                             \
@@ -163,7 +225,8 @@ typedef int64_t (*fetch_callback)(int64_t n);
         for (int64_t m = 0; m < count; m++) {                                              \
             int64_t s = base + m;                                                          \
             int64_t h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], x->s_uid[s], x->s_n[s]);\
-            if (h < 0) { x->failed = 1; return; }                                          \
+            if (h < 0 && x->optimistic) h = drift_guess_##T(x, x->s_geno + s * G, x->s_uid[s], x->s_n[s]);\
+            if (h == -1) { x->failed = 1; return; }                                        \
             uint8_t dead = 0;                                                              \
             drift_take_##T(x, h, &x->s_n[s], &x->s_sumf[s], x->s_sumbd + s * d, &dead);    \
             int64_t cell = dead ? -1 : drift_cell_##T(x, x->s_sumbd + s * d, x->s_n[s]);   \
@@ -202,7 +265,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
             int64_t count = x->counts[c];                                                  \
             if (count > 0 && y->n >= x->s_n[c * x->depth]) break;                          \
             int64_t h = drift_sample_slot_##T(x, y, c, burst);                             \
-            if (h < 0) { outcome = 2; break; }                                             \
+            if (h == -1) { outcome = 2; break; }                                           \
             burst = 2 * burst < x->max_burst ? 2 * burst : x->max_burst;                   \
             drift_take_##T(x, h, &y->n, &y->sumf, y->sumbd, &y->dead);                     \
             c = y->dead ? -1 : drift_cell_##T(x, y->sumbd, y->n);                          \
@@ -258,7 +321,8 @@ DRIFT(f64)
                  int64_t *req_k, T *req_geno, int64_t *seen, int64_t seen_mask,            \
                  int64_t *seen_slot, fetch_callback fetch,                                 \
                  int64_t *w_order, T *w_geno, int64_t *w_uid, int64_t *w_n,                \
-                 double *w_sumf, double *w_sumbd) {                                        \
+                 double *w_sumf, double *w_sumbd, int64_t optimistic, const int64_t *undo, \
+                 int64_t *stats) {                                                         \
         drift_ctx_##T x = {depth, G, d, cells_per_rep, max_burst, first_burst, lookahead,  \
                            member_extra, speculate,                                        \
                            scale, last, strides, round_binning, counts, s_geno, s_fit,     \
@@ -267,7 +331,15 @@ DRIFT(f64)
                            w_order, w_geno, w_uid, w_n,                                    \
                            w_sumf, w_sumbd, x_geno, x_uid, x_n, x_sumbd, x_dead, queue, 0, \
                            0, 0, evals,                                                    \
-                           rejected, 0, 0};                                                \
+                           rejected, 0, 0, optimistic, 0, 0, 0,                            \
+                           NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};    \
+        if (optimistic) {                                                                  \
+            x.touched = (uint8_t *)undo[0]; x.touched_list = (int64_t *)undo[1];           \
+            x.touched_cap = undo[2]; x.b_count = (int64_t *)undo[3];                       \
+            x.b_geno = (T *)undo[4]; x.b_fit = (T *)undo[5]; x.b_desc = (T *)undo[6];      \
+            x.b_uid = (int64_t *)undo[7]; x.b_n = (int64_t *)undo[8];                      \
+            x.b_sumf = (double *)undo[9]; x.b_sumbd = (double *)undo[10];                  \
+        }                                                                                  \
         double sumbd[d];                                                                   \
         for (int64_t lane = 0; lane < n_lanes && !x.failed; lane++) {                      \
             x.rep = lane_rep[lane];                                                        \
@@ -279,6 +351,11 @@ DRIFT(f64)
                 drift_ind_##T y = {(T *)(x_geno + j * G), x_uid[j], x_n[j], x_sumf[j], sumbd, x_dead[j]};\
                 drift_add_##T(&x, &y);                                                     \
             }                                                                              \
+        }                                                                                  \
+        if (optimistic) { /* requests kept for the caller; the pass undone unless exact */ \
+            for (int64_t r = 0; r < x.nreq; r++) seen[seen_slot[r]] = -1;                  \
+            stats[0] = x.misses; stats[1] = x.nreq; stats[2] = x.n_touched;                \
+            drift_release_##T(&x, x.misses > 0 || x.failed);                               \
         }                                                                                  \
         return x.failed;                                                                   \
     }

@@ -25,7 +25,7 @@ _FOLDER = Path(__file__).parent
 _SOURCES = ["containers.c", "adaptive.c", "drift.c"]  # one library
 _HEADERS = ["adaptive.h", "grid.h"]  # shared by the sources
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 8
+_VERSION = 9
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -108,7 +108,7 @@ _SIGNATURES = {
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
     "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
     "sample_table_insert": (False, "iii" + "p" * 9, False),
-    "adaptive_drift_run": (True, "i" * 10 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6, True),
+    "adaptive_drift_run": (True, "i" * 10 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6 + "ipp", True),
 }
 FETCH = ctypes.CFUNCTYPE(ctypes.c_int64, ctypes.c_int64)  # the drift kernel's sample callback
 
