@@ -231,3 +231,16 @@ def test_compiled_step_matches_eager(request, params):
         assert compiled.run(p[:3]).shape == (3, 7)
     assert counters["stats"]["unique_graphs"] == graphs
     assert compiled.config()["compile"] is True
+
+
+def test_dart_ceiling_compares_dart_with_itself():
+    """The ceiling diagnostic: a 1e-9 m change of the start leaves DART's outcomes as they
+    are (it is deterministic and smooth there); another collision detector moves them."""
+    from tasks.hexapod.crosscheck import CEILING_VARIANTS, dart_ceiling
+
+    report = dart_ceiling(n=12, workers=0, out=None)
+    assert set(report["variants"]) == set(CEILING_VARIANTS)
+    tiny = report["variants"]["start 1e-9 m higher"]
+    assert tiny["median_position_error_m"] < 1e-6 and tiny["same_cell"] == 1.0
+    other = report["variants"]["DART's collision detector"]
+    assert other["p90_position_error_m"] > 1e-4

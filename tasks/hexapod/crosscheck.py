@@ -9,6 +9,14 @@ the fraction of controllers whose torch descriptor falls in the same polar cell 
 or in a neighbouring one, agreement of validity, and evaluations/s of each backend. Writes
 ``hexapod_crosscheck.json`` and ``hexapod_crosscheck.png`` (torch vs DART scatter) to
 ``--out``.
+
+    python -m tasks.hexapod.crosscheck --ceiling --n 1000 --workers 2 --out docs
+
+compares DART with itself instead: the reference set-up against the same set-up with the
+base started 1e-9, 1e-6 and 1e-4 m higher, and with DART's own and FCL's collision
+detectors instead of Bullet (``hexapod_dart_ceiling.json``). It measures how much of the
+agreement any re-implementation can reach: how fast nearby trajectories of this robot part,
+and how far two sound contact implementations of the same simulator are apart.
 """
 
 from __future__ import annotations
@@ -135,6 +143,35 @@ def run(n: int = 1000, workers: int | None = 2, seed: int = 0, batch: int = 1024
     return report
 
 
+# DART against itself: perturbations of the start, and other collision detectors.
+CEILING_VARIANTS = {"start 1e-9 m higher": {"start_height": 0.15 + 1e-9},
+                    "start 1e-6 m higher": {"start_height": 0.15 + 1e-6},
+                    "start 1e-4 m higher": {"start_height": 0.15 + 1e-4},
+                    "DART's collision detector": {"collision": "dart"},
+                    "FCL collision detector": {"collision": "fcl"}}
+
+
+def dart_ceiling(n: int = 1000, workers: int | None = 2, seed: int = 0, out: str | None = "docs") -> dict:
+    """The reference DART set-up against each of ``CEILING_VARIANTS`` on the cross-check's
+    controllers: ``compare`` figures per variant (the reference plays DART's part)."""
+    from tasks.hexapod.dart_sim import DartPool
+
+    params, _ = controllers(n, seed)
+    pool = DartPool(workers=workers)
+    reference = pool.run(params)
+    pool.close()
+    report = {"n": n, "seed": seed, "variants": {}}
+    for name, options in CEILING_VARIANTS.items():
+        pool = DartPool(workers=workers, **options)
+        report["variants"][name] = {"options": options, **compare(reference, pool.run(params))}
+        pool.close()
+    if out:
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "hexapod_dart_ceiling.json"), "w") as f:
+            json.dump(report, f, indent=2)
+    return report
+
+
 def scatter(dart_pose, torch_pose, labels, path, stats) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -169,7 +206,16 @@ def main() -> None:
     parser.add_argument("--out", default="docs")
     parser.add_argument("--compile", action="store_true",
                         help="also cross-check the compiled torch backend (TorchHexapodSimulator(compile=True))")
+    parser.add_argument("--ceiling", action="store_true",
+                        help="compare DART with itself (perturbed start, other collision detectors) instead")
     args = parser.parse_args()
+    if args.ceiling:
+        report = dart_ceiling(args.n, args.workers, args.seed, args.out)
+        for name, figures in report["variants"].items():
+            print(f"{name:28s} r x {figures['pearson_x']:.3f}  r y {figures['pearson_y']:.3f}  "
+                  f"median error {100 * figures['median_position_error_m']:.1f} cm  "
+                  f"same or neighbour cell {100 * figures['same_or_neighbour_cell']:.1f} %")
+        return
     report = run(args.n, args.workers, args.seed, args.batch, args.device, args.out, compile=args.compile)
     print(json.dumps({k: v for k, v in report.items() if k != "hand_made"}, indent=2))
 
