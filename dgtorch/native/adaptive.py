@@ -3,6 +3,8 @@ samples they read."""
 
 from __future__ import annotations
 
+import threading
+
 import torch
 
 from dgtorch.native.loader import FETCH, SUFFIX, library, ptr
@@ -49,6 +51,26 @@ class SampleTable:
                                       ptr(self.descriptors), ptr(self.valid))
 
 
+_scratch = threading.local()  # per thread: the drift kernel's large buffers, reused between calls
+
+
+def _reused(name: str, shape: tuple, dtype: torch.dtype, fill=None) -> torch.Tensor:
+    """A scratch tensor kept between calls (fresh pages for megabytes each generation cost
+    more than the kernel's work on them). ``fill``: its value when first made; the kernel
+    leaves such a tensor as it found it (the request hash set empty, no cell flagged)."""
+    cache = _scratch.__dict__.setdefault("tensors", {})
+    tensor = cache.get(name)
+    if tensor is None or tuple(tensor.shape) != tuple(shape) or tensor.dtype != dtype:
+        tensor = torch.empty(shape, dtype=dtype) if fill is None else torch.full(shape, fill, dtype=dtype)
+        cache[name] = tensor
+    return tensor
+
+
+def _forget_scratch() -> None:
+    """After a failed call: the kept tensors may not be as the kernel expects them."""
+    _scratch.__dict__.pop("tensors", None)
+
+
 def cell_workspace(container) -> tuple[torch.Tensor, ...]:
     """Scratch for re-sorting one cell after a challenge: order, genotypes, uids, sample
     counts, fitness and descriptor sums of ``depth`` members (the kernels' w_* arrays)."""
@@ -93,15 +115,19 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
     in arrival order); ``offspring``: the offspring arrays after their first sample;
     ``fetch(uid, sample, genotypes)`` evaluates requested samples into ``table``.
 
-    First up to ``optimistic_passes`` optimistic passes: the whole program runs with every
-    missing sample replaced by a guess (the individual's running means) and requested
-    (after the first pass with the individual's next two samples), then is undone, and all its requests are fetched in one call. A pass that meets no
-    missing sample was the exact run and is kept. The passes stop once they miss few
-    samples (at most ``max(4, n / 256)`` for ``n`` offspring); the exact run then follows,
-    which stops at each missing sample to fetch it (with those it will likely ask for
-    next). ``backup_cells``: how many cells a pass may edit (default ``2 n + 64``; a pass
-    that needs more is cut short). Returns one dict per optimistic pass (misses,
-    requests, cells touched, whether it was cut short).
+    First up to ``optimistic_passes`` optimistic passes: the program runs with every missing
+    sample replaced by a guess (the individual's running means) and requested (after the
+    first pass with the individual's next two samples); all its requests are then fetched
+    in one call. Until its first miss a pass is the exact run: what it did up to the last
+    offspring boundary before that miss is kept (the next pass starts there), the rest is
+    undone from a backup of every cell it edited. A pass that meets no missing sample is
+    kept whole. The passes stop once they miss few samples (at most ``max(4, n / 256)``
+    for ``n`` offspring); the exact run then goes on from where the last pass stopped being
+    exact, fetching each missing sample when it needs it (with those it will likely ask
+    for next). ``backup_cells``: how many cells a pass may edit after its first miss
+    (default ``2 n + 64``; a pass that needs more is cut short). Returns one dict per
+    optimistic pass (misses, requests, cells backed up, whether it was cut short, the
+    queue position of its first miss, the (lane, position) it was kept until).
 
     Raises what ``fetch`` raised, at once: the container is then a valid container, but
     the offspring in progress and the drifted members waiting for their re-add are lost
@@ -109,17 +135,17 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
     c, dtype = container, container.dtype
     grid = c.grid
     scale, last, strides = grid._tables(torch.device("cpu"), torch.float64)
-    start, end, queue, lane_rep = lanes
+    queue = lanes[2]
     o = offspring
     n = queue.shape[0]
     g, d, depth = c.genotype_dim, c.descriptor_dim, c.depth
     if optimistic_passes:
         request_capacity = max(request_capacity, 16 * n + 1024)
-    req_uid = torch.empty(request_capacity, dtype=torch.long)
-    req_k = torch.empty(request_capacity, dtype=torch.long)
-    req_geno = torch.empty(request_capacity, g, dtype=dtype)
-    seen = torch.full((1 << (2 * request_capacity - 1).bit_length(),), -1, dtype=torch.long)
-    seen_slot = torch.empty(request_capacity, dtype=torch.long)
+    req_uid = _reused("req_uid", (request_capacity,), torch.long)
+    req_k = _reused("req_k", (request_capacity,), torch.long)
+    req_geno = _reused("req_geno", (request_capacity, g), dtype)
+    seen = _reused("seen", (1 << (2 * request_capacity - 1).bit_length(),), torch.long, fill=-1)
+    seen_slot = _reused("seen_slot", (request_capacity,), torch.long)
     state = torch.zeros(5, dtype=torch.long)
     errors = []
 
@@ -143,7 +169,8 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
     work = cell_workspace(c)
     kernel = getattr(library(), f"adaptive_drift_run_{SUFFIX[dtype]}")
 
-    def run(evals, rejected, optimistic, undo, stats):
+    def run(lanes, evals, rejected, optimistic, undo, stats):
+        start, end, queue, lane_rep = lanes
         failed = kernel(
             start.shape[0], depth, g, d, c.num_cells, max_burst, first_burst, lookahead, member_extra,
             int(speculate),
@@ -165,43 +192,65 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
             raise RuntimeError("adaptive sampling kernel: a requested sample never arrived")
         return failed
 
+    try:
+        return _drift_passes(run, on_fetch, errors, c, lanes, o, n, optimistic_passes, backup_cells)
+    except BaseException:
+        _forget_scratch()
+        raise
+
+
+def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_passes, backup_cells) -> list[dict]:
     passes = []
     if optimistic_passes:
-        undo, keep = undo_buffers(c, 2 * n + 64 if backup_cells is None else backup_cells)
-        stats = torch.zeros(3, dtype=torch.long)
+        kept_evals, kept_rejected = torch.zeros_like(o["evals"]), torch.zeros_like(o["rejected"])
+        undo, keep = undo_buffers(container, 2 * n + 64 if backup_cells is None else backup_cells,
+                                  kept_evals, kept_rejected)
+        stats = torch.zeros(6, dtype=torch.long)
         for attempt in range(optimistic_passes):
             evals, rejected = torch.zeros_like(o["evals"]), torch.zeros_like(o["rejected"])
+            kept_evals.zero_()
+            kept_rejected.zero_()
             # Misses after the first pass are mostly paths a wrong guess hid: the individual
             # on such a path will likely want more of its samples, so ask for 3 at a time.
             hedge = 1 if attempt == 0 else 3
-            full = run(evals, rejected, hedge, undo, stats) == 3  # the backup overflowed: pass cut short
-            misses, requests, touched = stats.tolist()
-            passes.append({"misses": misses, "requests": requests, "touched": touched, "cut_short": full})
+            full = run(lanes, evals, rejected, hedge, undo, stats) == 3  # backup overflowed: cut short
+            misses, requests, touched, first, lane, position = stats.tolist()
+            passes.append({"misses": misses, "requests": requests, "touched": touched, "cut_short": full,
+                           "first_miss": first, "kept_until": (lane, position)})
+            # What the pass did before its first miss is exact and stays; the rest is undone.
+            o["evals"] += kept_evals
+            o["rejected"] += kept_rejected
             if not full and misses == 0:  # met no missing sample: it was the exact run
-                o["evals"] += evals
-                o["rejected"] += rejected
                 return passes
+            start, end, queue, lane_rep = lanes
+            start = start[lane:].clone()
+            start[0] = position
+            lanes = (start, end[lane:], queue, lane_rep[lane:])
             if requests and on_fetch(requests):
                 raise errors[0]
             if full or requests == 0 or misses <= max(4, n // 256):
                 break
         del keep
-    run(o["evals"], o["rejected"], False, None, None)
+    run(lanes, o["evals"], o["rejected"], False, None, None)
     return passes
 
 
-def undo_buffers(container, capacity: int) -> tuple[torch.Tensor, list[torch.Tensor]]:
+def undo_buffers(container, capacity: int, kept_evals, kept_rejected) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """Backup of the cells an optimistic pass edits: a flag per cell, the list of edited
-    cells, and each one's count and slots (room for ``capacity`` cells). Returns the
-    pointer table the kernel reads and the tensors."""
+    cells, and each one's count and slots (room for ``capacity`` cells); then where the
+    kernel writes the evaluations and rejections ``(R,)`` of the part of the pass it kept.
+    Returns the pointer table the kernel reads and the tensors."""
     c = container
     depth, g, d = c.depth, c.genotype_dim, c.descriptor_dim
     cells = c._counts.numel()
     cap = max(1, min(cells, int(capacity)))
-    tensors = [torch.zeros(cells, dtype=torch.uint8), torch.empty(cap, dtype=torch.long),
-               torch.empty(cap, dtype=torch.long), torch.empty(cap * depth * g, dtype=c.dtype),
-               torch.empty(cap * depth, dtype=c.dtype), torch.empty(cap * depth * d, dtype=c.dtype),
-               torch.empty(cap * depth, dtype=torch.long), torch.empty(cap * depth, dtype=torch.long),
-               torch.empty(cap * depth, dtype=torch.float64), torch.empty(cap * depth * d, dtype=torch.float64)]
+    shapes = {"touched": ((cells,), torch.uint8), "touched_list": ((cap,), torch.long),
+              "b_count": ((cap,), torch.long), "b_geno": ((cap * depth * g,), c.dtype),
+              "b_fit": ((cap * depth,), c.dtype), "b_desc": ((cap * depth * d,), c.dtype),
+              "b_uid": ((cap * depth,), torch.long), "b_n": ((cap * depth,), torch.long),
+              "b_sumf": ((cap * depth,), torch.float64), "b_sumbd": ((cap * depth * d,), torch.float64)}
+    tensors = [_reused(name, shape, dtype, fill=0 if name == "touched" else None)
+               for name, (shape, dtype) in shapes.items()]
+    tensors += [kept_evals, kept_rejected]
     pointers = [t.data_ptr() for t in tensors[:2]] + [cap] + [t.data_ptr() for t in tensors[2:]]
     return torch.tensor(pointers, dtype=torch.long), tensors

@@ -39,7 +39,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
         /* optimistic > 0: a pass where missing samples are guessed and requested (that   \
          * many per miss), and every cell is backed up before its first edit so that the   \
          * pass can be undone */                                                           \
-        int64_t optimistic, misses, n_touched, touched_cap;                                \
+        int64_t optimistic, misses, n_touched, touched_cap, first_miss;                                \
         uint8_t *touched; int64_t *touched_list, *b_count; T *b_geno, *b_fit, *b_desc;    \
         int64_t *b_uid, *b_n; double *b_sumf, *b_sumbd;                                    \
     } drift_ctx_##T;                                                                       \
@@ -106,24 +106,26 @@ typedef int64_t (*fetch_callback)(int64_t n);
      * optimistic - 1 samples) and go on with a guess. */                                  \
     static int64_t drift_guess_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\
         for (int64_t j = 0; j < x->optimistic; j++) drift_request_##T(x, geno, uid, k + j);        \
+        if (x->misses == 0) x->first_miss = x->queue_next - 1;                             \
         x->misses++;                                                                       \
         return GUESS;                                                                      \
     }                                                                                      \
                                                                                            \
-    /* Before the first edit of cell c in an optimistic pass: its count and slots backed  \
+    /* Before the first edit of cell c in an optimistic pass: its count and members backed\
      * up (failed = 3, nothing edited, when the backup is full). */                        \
     static int drift_touch_##T(drift_ctx_##T *x, int64_t c) {                              \
         if (!x->optimistic || x->touched[c]) return 0;                                     \
         if (x->n_touched == x->touched_cap) { x->failed = 3; return -1; }                  \
-        int64_t b = x->n_touched++, depth = x->depth, G = x->G, d = x->d;                  \
-        x->touched[c] = 1; x->touched_list[b] = c; x->b_count[b] = x->counts[c];           \
-        memcpy(x->b_geno + b * depth * G, x->s_geno + c * depth * G, depth * G * sizeof(T));\
-        memcpy(x->b_fit + b * depth, x->s_fit + c * depth, depth * sizeof(T));             \
-        memcpy(x->b_desc + b * depth * d, x->s_desc + c * depth * d, depth * d * sizeof(T));\
-        memcpy(x->b_uid + b * depth, x->s_uid + c * depth, depth * sizeof(int64_t));       \
-        memcpy(x->b_n + b * depth, x->s_n + c * depth, depth * sizeof(int64_t));           \
-        memcpy(x->b_sumf + b * depth, x->s_sumf + c * depth, depth * sizeof(double));      \
-        memcpy(x->b_sumbd + b * depth * d, x->s_sumbd + c * depth * d, depth * d * sizeof(double));\
+        int64_t b = x->n_touched++, depth = x->depth, G = x->G, d = x->d, k = x->counts[c];\
+        x->touched[c] = 1; x->touched_list[b] = c; x->b_count[b] = k;                      \
+        /* the members only: the slots after them hold the empty values */                 \
+        memcpy(x->b_geno + b * depth * G, x->s_geno + c * depth * G, k * G * sizeof(T));   \
+        memcpy(x->b_fit + b * depth, x->s_fit + c * depth, k * sizeof(T));                 \
+        memcpy(x->b_desc + b * depth * d, x->s_desc + c * depth * d, k * d * sizeof(T));   \
+        memcpy(x->b_uid + b * depth, x->s_uid + c * depth, k * sizeof(int64_t));           \
+        memcpy(x->b_n + b * depth, x->s_n + c * depth, k * sizeof(int64_t));               \
+        memcpy(x->b_sumf + b * depth, x->s_sumf + c * depth, k * sizeof(double));          \
+        memcpy(x->b_sumbd + b * depth * d, x->s_sumbd + c * depth * d, k * d * sizeof(double));\
         return 0;                                                                          \
     }                                                                                      \
                                                                                            \
@@ -135,14 +137,18 @@ typedef int64_t (*fetch_callback)(int64_t n);
             int64_t c = x->touched_list[b];                                                \
             x->touched[c] = 0;                                                             \
             if (!restore) continue;                                                        \
-            x->counts[c] = x->b_count[b];                                                  \
-            memcpy(x->s_geno + c * depth * G, x->b_geno + b * depth * G, depth * G * sizeof(T));\
-            memcpy(x->s_fit + c * depth, x->b_fit + b * depth, depth * sizeof(T));         \
-            memcpy(x->s_desc + c * depth * d, x->b_desc + b * depth * d, depth * d * sizeof(T));\
-            memcpy(x->s_uid + c * depth, x->b_uid + b * depth, depth * sizeof(int64_t));   \
-            memcpy(x->s_n + c * depth, x->b_n + b * depth, depth * sizeof(int64_t));       \
-            memcpy(x->s_sumf + c * depth, x->b_sumf + b * depth, depth * sizeof(double));  \
-            memcpy(x->s_sumbd + c * depth * d, x->b_sumbd + b * depth * d, depth * d * sizeof(double));\
+            int64_t k = x->b_count[b];                                                     \
+            for (int64_t s = c * depth + k; s < c * depth + x->counts[c]; s++)             \
+                a_empty_##T(s, G, d, x->s_geno, x->s_fit, x->s_desc, x->s_uid, x->s_n,     \
+                            x->s_sumf, x->s_sumbd);                                        \
+            x->counts[c] = k;                                                              \
+            memcpy(x->s_geno + c * depth * G, x->b_geno + b * depth * G, k * G * sizeof(T));\
+            memcpy(x->s_fit + c * depth, x->b_fit + b * depth, k * sizeof(T));             \
+            memcpy(x->s_desc + c * depth * d, x->b_desc + b * depth * d, k * d * sizeof(T));\
+            memcpy(x->s_uid + c * depth, x->b_uid + b * depth, k * sizeof(int64_t));       \
+            memcpy(x->s_n + c * depth, x->b_n + b * depth, k * sizeof(int64_t));           \
+            memcpy(x->s_sumf + c * depth, x->b_sumf + b * depth, k * sizeof(double));      \
+            memcpy(x->s_sumbd + c * depth * d, x->b_sumbd + b * depth * d, k * d * sizeof(double));\
         }                                                                                  \
         x->n_touched = 0;                                                                  \
     }                                                                                      \
@@ -331,7 +337,7 @@ DRIFT(f64)
                            w_order, w_geno, w_uid, w_n,                                    \
                            w_sumf, w_sumbd, x_geno, x_uid, x_n, x_sumbd, x_dead, queue, 0, \
                            0, 0, evals,                                                    \
-                           rejected, 0, 0, optimistic, 0, 0, 0,                            \
+                           rejected, 0, 0, optimistic, 0, 0, 0, -1,                            \
                            NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};    \
         if (optimistic) {                                                                  \
             x.touched = (uint8_t *)undo[0]; x.touched_list = (int64_t *)undo[1];           \
@@ -341,10 +347,22 @@ DRIFT(f64)
             x.b_sumf = (double *)undo[9]; x.b_sumbd = (double *)undo[10];                  \
         }                                                                                  \
         double sumbd[d];                                                                   \
+        int64_t *commit_evals = optimistic ? (int64_t *)undo[11] : NULL;                   \
+        int64_t *commit_rejected = optimistic ? (int64_t *)undo[12] : NULL;                \
+        /* Until its first miss, an optimistic pass is the exact run: what it did is kept  \
+         * at each offspring boundary, and the next pass (or the exact run) starts there. */\
+        int64_t commit_lane = 0, commit_q = n_lanes ? lane_start[0] : 0;                   \
         for (int64_t lane = 0; lane < n_lanes && !x.failed; lane++) {                      \
             x.rep = lane_rep[lane];                                                        \
             x.queue_end = lane_end[lane];                                                  \
-            for (int64_t q = lane_start[lane]; q < lane_end[lane] && !x.failed; q++) {     \
+            for (int64_t q = lane_start[lane]; q <= lane_end[lane] && !x.failed; q++) {    \
+                if (optimistic && !x.misses) { /* offspring before q (this lane) exact */   \
+                    drift_release_##T(&x, 0);                                              \
+                    commit_lane = lane; commit_q = q;                                      \
+                    commit_evals[x.rep] = evals[x.rep];                                    \
+                    commit_rejected[x.rep] = rejected[x.rep];                              \
+                }                                                                          \
+                if (q == lane_end[lane]) break;                                            \
                 int64_t j = queue[q];                                                      \
                 x.queue_next = q + 1;                                                      \
                 for (int64_t e = 0; e < d; e++) sumbd[e] = x_sumbd[j * d + e];             \
@@ -355,6 +373,7 @@ DRIFT(f64)
         if (optimistic) { /* requests kept for the caller; the pass undone unless exact */ \
             for (int64_t r = 0; r < x.nreq; r++) seen[seen_slot[r]] = -1;                  \
             stats[0] = x.misses; stats[1] = x.nreq; stats[2] = x.n_touched;                \
+            stats[3] = x.first_miss; stats[4] = commit_lane; stats[5] = commit_q;          \
             drift_release_##T(&x, x.misses > 0 || x.failed);                               \
         }                                                                                  \
         return x.failed;                                                                   \
