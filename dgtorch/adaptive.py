@@ -159,7 +159,7 @@ class AdaptiveSampling:
             "evals": torch.zeros(container.num_replications, dtype=torch.long),
             "rejected": torch.zeros(container.num_replications, dtype=torch.long),
         }
-        table = native.SampleTable(d, capacity=8 * n)
+        table = native.reused_table(d, capacity=8 * n)
         cap = n * (self.max_burst + depth)
         requests = tuple(torch.empty(cap, dtype=torch.long) for _ in range(3))
         work = native.cell_workspace(container)
@@ -195,7 +195,7 @@ class AdaptiveSampling:
             "evals": torch.zeros(container.num_replications, dtype=torch.long),
             "rejected": torch.zeros(container.num_replications, dtype=torch.long),
         }
-        table = native.SampleTable(container.descriptor_dim, capacity=8 * n)
+        table = native.reused_table(container.descriptor_dim, capacity=8 * n)
         fetches = [0]
 
         def fetch(uid, sample, genotypes):

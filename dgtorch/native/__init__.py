@@ -15,10 +15,11 @@ counts (tested), so the choice never changes a run's results, only its speed.
   (no compiler, read-only disk) a warning says why once and the torch path is used.
 """
 
-from dgtorch.native.adaptive import SampleTable, adaptive_advance, adaptive_drift_run, cell_workspace
+from dgtorch.native.adaptive import SampleTable, adaptive_advance, adaptive_drift_run, cell_workspace, reused_table
 from dgtorch.native.containers import cartesian_index, deep_grid_insert, map_elites_insert, roulette
 from dgtorch.native.loader import enabled, library, set_enabled, switched, usable
 
 __all__ = ["SampleTable", "adaptive_advance", "adaptive_drift_run", "cartesian_index", "cell_workspace",
            "deep_grid_insert",
-           "enabled", "library", "map_elites_insert", "roulette", "set_enabled", "switched", "usable"]
+           "enabled", "library", "map_elites_insert", "reused_table", "roulette", "set_enabled", "switched",
+           "usable"]

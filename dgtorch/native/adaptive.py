@@ -29,6 +29,11 @@ class SampleTable:
     def mask(self) -> int:
         return self.key.numel() - 1
 
+    def clear(self) -> None:
+        """Empty the table, keeping its storage."""
+        self.key.fill_(-1)
+        self.size = 0
+
     def add(self, uid, sample, fitness, descriptors, valid) -> None:
         """Store rows ``(n,)`` (``descriptors (n, d)``); keys must be new to the table."""
         n = uid.shape[0]
@@ -51,6 +56,7 @@ class SampleTable:
                                       ptr(self.descriptors), ptr(self.valid))
 
 
+HEDGE = 3  # samples asked per miss after the first pass
 _scratch = threading.local()  # per thread: the drift kernel's large buffers, reused between calls
 
 
@@ -66,9 +72,22 @@ def _reused(name: str, shape: tuple, dtype: torch.dtype, fill=None) -> torch.Ten
     return tensor
 
 
+def reused_table(descriptor_dim: int, capacity: int) -> SampleTable:
+    """An empty ``SampleTable`` for at least ``capacity`` samples: this thread's previous
+    one emptied when it is large enough (emptying costs less than fresh pages), else new."""
+    table = _scratch.__dict__.get("table")
+    if table is None or table.d != descriptor_dim or table.key.numel() < 4 * capacity:
+        table = SampleTable(descriptor_dim, capacity)
+        _scratch.table = table
+    else:
+        table.clear()
+    return table
+
+
 def _forget_scratch() -> None:
     """After a failed call: the kept tensors may not be as the kernel expects them."""
     _scratch.__dict__.pop("tensors", None)
+    _scratch.__dict__.pop("table", None)
 
 
 def cell_workspace(container) -> tuple[torch.Tensor, ...]:
@@ -212,7 +231,7 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
             kept_rejected.zero_()
             # Misses after the first pass are mostly paths a wrong guess hid: the individual
             # on such a path will likely want more of its samples, so ask for 3 at a time.
-            hedge = 1 if attempt == 0 else 3
+            hedge = 1 if attempt == 0 else HEDGE
             full = run(lanes, evals, rejected, hedge, undo, stats) == 3  # backup overflowed: cut short
             misses, requests, touched, first, lane, position = stats.tolist()
             passes.append({"misses": misses, "requests": requests, "touched": touched, "cut_short": full,
