@@ -2,8 +2,9 @@
 
 The C sources beside this file are compiled on first use with ``$CC`` (else ``cc``) into
 ``$DGTORCH_CACHE`` (default ``~/.cache/dgtorch``), one shared library per source hash,
-and loaded with ``ctypes``. A build that fails (no compiler, read-only disk) warns once;
-the callers then take the torch path.
+and loaded with ``ctypes`` (``build_shared``; other native code, e.g. the hexapod's native
+step, builds its own library with it). A build that fails (no compiler, read-only disk)
+warns once; the callers then take the torch path.
 """
 
 from __future__ import annotations
@@ -62,21 +63,29 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dgtorch"
 
 
-def _build() -> ctypes.CDLL:
+def build_shared(name: str, folder: Path, sources: list[str], headers: list[str], flags: list[str],
+                 version_symbol: str, version: int) -> ctypes.CDLL:
+    """Compile ``sources`` (and the ``headers`` they include, both in ``folder``) into one
+    shared library ``<name>-<hash>.so`` in the cache folder, unless a build of the same
+    sources, flags, compiler and machine is already there, and load it. The build goes to
+    a temporary file renamed into place (processes building at once never load a half
+    file); the loaded library's ``version_symbol()`` must return ``version``. Raises
+    RuntimeError (no compiler, compiler error, stale build) or OSError (cache not writable)."""
     compiler = os.environ.get("CC", "cc")
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler ({compiler!r} is not on PATH)")
-    source = b"".join((_FOLDER / name).read_bytes() for name in [*_SOURCES, *_HEADERS])
-    key = hashlib.sha256(source + " ".join([compiler, *_FLAGS, platform.machine()]).encode()).hexdigest()[:16]
-    folder = _cache_dir()
-    library = folder / f"kernels-{key}.so"
+    folder = Path(folder)
+    source = b"".join((folder / file).read_bytes() for file in [*sources, *headers])
+    key = hashlib.sha256(source + " ".join([compiler, *flags, platform.machine()]).encode()).hexdigest()[:16]
+    cache = _cache_dir()
+    library = cache / f"{name}-{key}.so"
     if not library.exists():
-        folder.mkdir(parents=True, exist_ok=True)
+        cache.mkdir(parents=True, exist_ok=True)
         # Build beside the target and rename: processes building at once never load a half file.
-        fd, partial = tempfile.mkstemp(suffix=".so", dir=folder)
+        fd, partial = tempfile.mkstemp(suffix=".so", dir=cache)
         os.close(fd)
         try:
-            result = subprocess.run([compiler, *_FLAGS, *(str(_FOLDER / name) for name in _SOURCES),
+            result = subprocess.run([compiler, *flags, *(str(folder / file) for file in sources),
                                      "-o", partial, "-lm"],
                                     capture_output=True, text=True, timeout=120)
             if result.returncode != 0:
@@ -86,8 +95,13 @@ def _build() -> ctypes.CDLL:
             if os.path.exists(partial):
                 os.unlink(partial)
     lib = ctypes.CDLL(str(library))
-    if lib.dgtorch_kernels_version() != _VERSION:
+    if getattr(lib, version_symbol)() != version:
         raise RuntimeError(f"{library} is a build of another version")
+    return lib
+
+
+def _build() -> ctypes.CDLL:
+    lib = build_shared("kernels", _FOLDER, _SOURCES, _HEADERS, _FLAGS, "dgtorch_kernels_version", _VERSION)
     kinds = {"i": ctypes.c_int64, "p": ctypes.c_void_p, "f": FETCH}
     for name, (returns, signature, typed) in _SIGNATURES.items():
         for function_name in [f"{name}_{suffix}" for suffix in SUFFIX.values()] if typed else [name]:
