@@ -238,8 +238,9 @@ class BatchLastStep:
         lower_row = (qd_free < -vmax) & sim.velocity_limit_rows
         upper_row = (qd_free > vmax) & sim.velocity_limit_rows
         target = torch.where(lower_row, -vmax, torch.where(upper_row, vmax, cmd))
-        lo = torch.where(upper_row, -math.inf, torch.where(lower_row, 0.0, -effort * dt))
-        hi = torch.where(lower_row, math.inf, torch.where(upper_row, 0.0, effort * dt))
+        bound = torch.full_like(qd_free, effort * dt)  # in the state's dtype (scalars alone would make float32)
+        lo = torch.where(upper_row, -math.inf, torch.where(lower_row, 0.0, -bound))
+        hi = torch.where(lower_row, math.inf, torch.where(upper_row, 0.0, bound))
         depth = m.foot_radius - height
         target_n = torch.clamp(sim.erp * depth / dt, max=sim.max_erv)
         shape = (NUM_LEGS, 3, batch)
