@@ -105,12 +105,14 @@ def parser() -> argparse.ArgumentParser:
                             "needs a C++ compiler, compiles for a few seconds at start)")
     tasks.add_argument("--urdf", type=Path, help="arm: illuminate this serial-chain URDF instead of the paper's arm")
     tasks.add_argument("--end-link", help="arm: the URDF link whose planar position is the descriptor")
-    tasks.add_argument("--hexapod-backend", choices=("torch", "dart"),
-                       help="hexapod simulator: the batched torch approximation or DART (default: torch)")
+    tasks.add_argument("--hexapod-backend", choices=("torch", "native", "dart"),
+                       help="hexapod simulator: the batched torch approximation, the same model as native C "
+                            "on the CPU (fastest on a CPU), or DART (default: torch)")
     tasks.add_argument("--workers", type=int,
                        help="hexapod: simulator worker processes, one torch thread each (DART default: "
                             "all CPU cores; torch default: 0, i.e. in this process with --threads threads; "
-                            "on a CPU, --workers 2 beats --threads 2 for batches of 1000 and more)")
+                            "on a CPU, --workers 2 beats --threads 2 for batches of 1000 and more); "
+                            "native backend: its threads (default: all CPU cores)")
     tasks.add_argument("--hexapod-compile", action="store_true",
                        help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
                             "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")
@@ -204,8 +206,8 @@ def run_experiment(experiment: Experiment, quiet: bool) -> int:
     task = config["task"]
     if (task["name"] == "hexapod" and task.get("backend", "torch") == "torch" and config["device"] == "cpu"
             and not task.get("compile") and not task.get("workers")):
-        print("hint: on a CPU, --hexapod-compile --workers 2 simulates the hexapod several times faster "
-              "(docs/hexapod.md)", file=sys.stderr)
+        print("hint: on a CPU, --hexapod-backend native (the same model in C) simulates the hexapod "
+              "20-40x faster (docs/hexapod.md)", file=sys.stderr)
     try:
         summary = experiment.run(progress=not quiet)
     finally:

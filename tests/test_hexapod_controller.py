@@ -100,3 +100,18 @@ def test_servo_law_formula_and_velocity_limit():
     assert float(v[1]) == pytest.approx(float(expected[1]))
     assert float(v[2]) == 0.0
     assert float(v[3]) == 5.0                        # 0.8 / (pi 0.02) = 12.7, clipped
+
+
+def test_convolution_windows_are_the_index_gather_bit_for_bit():
+    # periodic_signals takes the convolution windows as unfold views of the wrapped-around
+    # signal; the products and their sums are those of the direct index gather.
+    g = torch.Generator().manual_seed(0)
+    p = torch.round(torch.rand(64, 6, 2, 3, generator=g, dtype=torch.float64) * 1000) / 1000
+    amplitude, phase, duty = p[..., 0], p[..., 1], p[..., 2]
+    i = torch.arange(100, dtype=torch.float64)
+    square = torch.where(i < torch.floor(100 * duty)[..., None], 1.0, -1.0) * amplitude[..., None]
+    idx = (torch.arange(100)[:, None] + torch.arange(-10, 11)[None, :]) % 100
+    smooth = (square[..., idx] * gaussian_kernel()).sum(dim=-1)
+    shift = torch.floor(100 * phase).long()
+    expected = torch.gather(smooth, -1, (torch.arange(100) + shift[..., None]) % 100)
+    assert torch.equal(periodic_signals(amplitude, phase, duty), expected)

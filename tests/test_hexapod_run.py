@@ -36,3 +36,14 @@ def test_torch_hexapod_in_worker_processes(tmp_path):
     assert summary["evaluations"] == [120] and summary["median"]["corrected_size"] > 0
     task = json.loads((logdir / "config.json").read_text())["task"]
     assert task["backend"] == "torch" and task["workers"] == 2
+
+
+def test_deep_grid_on_the_native_hexapod(tmp_path):
+    import os
+    import shutil
+    if shutil.which(os.environ.get("CC", "cc")) is None:
+        pytest.skip("no C compiler: the native hexapod step cannot be built")
+    logdir, summary = run(tmp_path, "--hexapod-backend", "native", "--workers", "2")
+    assert summary["evaluations"] == [120] and summary["median"]["corrected_size"] > 0
+    task = json.loads((logdir / "config.json").read_text())["task"]
+    assert task["backend"] == "native" and task["workers"] == 2

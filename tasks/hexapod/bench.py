@@ -3,13 +3,17 @@
     python -m tasks.hexapod.bench [--batch-sizes 256 1024] [--dart-n 64] [--workers 2]
     python -m tasks.hexapod.bench --backend torch --compile both --batch-sizes 100 1024 4096
     python -m tasks.hexapod.bench --backend torch --compile yes --batch-sizes 2048 --threads 1 --torch-workers 2
+    python -m tasks.hexapod.bench --backend torch native --compile both --batch-sizes 100 1024 4096
 
 Each figure is a full evaluation (controller signals, 150 steps of 0.02 s, final pose) of
 uniform random controllers. The torch backend is timed per batch size (after a small
 warm-up call), eager and/or compiled (``--compile``; the first compiled call, which
 compiles or loads inductor's cache, is timed and reported on its own); DART on
 ``--dart-n`` controllers spread over a process pool of ``--workers`` (started before the
-timing).
+timing). The native backend (``NativeHexapodSimulator``, C on ``--native-threads`` threads,
+default all cores) is timed per batch size after a warm-up call (which builds the library
+the first time), calls repeated for at least 1 s, and printed with its ratio to the torch
+figures of the same batch size measured in the same run.
 """
 
 from __future__ import annotations
@@ -24,11 +28,13 @@ import torch
 
 def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 64,
               workers: int = 2, device: str = "cpu", threads: int | None = None,
-              seed: int = 0, verbose: bool = True, compile: str = "no", torch_workers: int = 0) -> list[dict]:
+              seed: int = 0, verbose: bool = True, compile: str = "no", torch_workers: int = 0,
+              native_threads: int | None = None) -> list[dict]:
     """Returns one row per measurement: ``{"backend", "batch", "evals_per_s", "seconds", ...}``.
     ``compile``: ``"no"`` (eager), ``"yes"`` (compiled) or ``"both"`` (eager then compiled,
     per batch size). ``torch_workers > 0``: also the torch backend in that many
-    single-threaded processes (``TorchPool``), with its ratio to the in-process figure."""
+    single-threaded processes (``TorchPool``), with its ratio to the in-process figure.
+    ``native_threads``: threads of the native backend (default: all cores)."""
     backends = (backend,) if isinstance(backend, str) else tuple(backend)
     if threads is not None:
         torch.set_num_threads(threads)
@@ -68,6 +74,8 @@ def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 
                     rows.append(_pool_row(pools, torch_workers, compiled, params.numpy(), batch / seconds, verbose))
         for pool in pools.values():
             pool.close()
+    if "native" in backends:
+        rows += _native_rows(batch_sizes, native_threads, seed, rows, verbose)
     if "dart" in backends:
         from tasks.hexapod.dart_sim import DartPool
         pool = DartPool(workers=workers)
@@ -108,10 +116,41 @@ def _pool_row(pools: dict, workers: int, compiled: bool, params: np.ndarray, in_
             "seconds": seconds, "evals_per_s": rate, "ratio_in_process": rate / in_process}
 
 
-def main() -> None:
+def _native_rows(batch_sizes, threads: int | None, seed: int, torch_rows: list[dict], verbose: bool) -> list[dict]:
+    from tasks.hexapod.native_sim import NativeHexapodSimulator
+
+    rng = np.random.default_rng(seed)   # the torch section's controllers (same seed, same order)
+    sim = NativeHexapodSimulator(threads=threads)
+    sim.run(torch.rand(2, 36))          # builds (or loads) the library, starts the threads
+    rows = []
+    for batch in batch_sizes:
+        params = torch.tensor(rng.random((batch, 36)), dtype=torch.float32)
+        calls, start = 0, time.perf_counter()
+        while calls == 0 or time.perf_counter() - start < 1.0:
+            sim.run(params)
+            calls += 1
+        seconds = (time.perf_counter() - start) / calls
+        row = {"backend": "native", "threads": sim.threads, "batch": batch, "seconds": seconds,
+               "evals_per_s": batch / seconds}
+        ratios = []
+        for other in torch_rows:
+            if other.get("backend") == "torch" and other.get("batch") == batch and "workers" not in other:
+                name = "compiled" if other["compile"] else "eager"
+                row[f"ratio_torch_{name}"] = row["evals_per_s"] / other["evals_per_s"]
+                ratios.append(f"{row[f'ratio_torch_{name}']:.1f}x torch {name}")
+        rows.append(row)
+        if verbose:
+            print(f"native threads={sim.threads} batch={batch:6d}: {batch / seconds:8.1f} evals/s "
+                  f"({seconds:.3f} s per call, {calls} calls){', ' if ratios else ''}{', '.join(ratios)}",
+                  flush=True)
+    sim.close()
+    return rows
+
+
+def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024])
-    parser.add_argument("--backend", nargs="+", default=["torch", "dart"], choices=["torch", "dart"])
+    parser.add_argument("--backend", nargs="+", default=["torch", "dart"], choices=["torch", "native", "dart"])
     parser.add_argument("--dart-n", type=int, default=64)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default="cpu")
@@ -120,9 +159,11 @@ def main() -> None:
                         help="torch backend eager, compiled (TorchHexapodSimulator(compile=True)) or both")
     parser.add_argument("--torch-workers", type=int, default=0,
                         help="also time the torch backend in this many single-threaded processes (TorchPool)")
-    args = parser.parse_args()
+    parser.add_argument("--native-threads", type=int, default=None,
+                        help="threads of the native backend (default: all CPU cores)")
+    args = parser.parse_args(argv)
     benchmark(args.batch_sizes, args.backend, args.dart_n, args.workers, args.device, args.threads,
-              compile=args.compile, torch_workers=args.torch_workers)
+              compile=args.compile, torch_workers=args.torch_workers, native_threads=args.native_threads)
 
 
 if __name__ == "__main__":

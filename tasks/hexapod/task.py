@@ -60,12 +60,16 @@ def outcome(pose: torch.Tensor) -> Evaluation:
 
 
 class HexapodTask:
-    """The hexapod task with a batched torch simulator (default) or DART.
+    """The hexapod task with a batched torch simulator (default), its native C port, or DART.
 
     ``backend="torch"``: ``TorchHexapodSimulator`` on the input's device (``model_options``
     go to it: friction, iterations, passes, compute_dtype, compile, ...); with ``workers=N``
     (N > 0) it runs in N single-threaded CPU processes instead (``TorchPool``: on a CPU,
     faster than intra-op threads), outputs back on the input's device.
+    ``backend="native"``: ``NativeHexapodSimulator``, the same model and step in C on the
+    CPU, float64 (``model_options``: friction, iterations, passes, ...); ``workers``: its
+    threads (default, or 0: the CPU cores this process may use); outputs on the input's
+    device in its dtype.
     ``backend="dart"``: a persistent pool of ``workers`` DART processes (default: all CPU
     cores); numpy in, tensors out on the input's device. ``device`` only sets where ``evaluate`` puts outputs when it
     is given non-tensor input; tensors keep their own device.
@@ -88,20 +92,25 @@ class HexapodTask:
             from tasks.hexapod.torch_sim import TorchHexapodSimulator, TorchPool
             self.simulator = (TorchPool(int(workers), **model_options) if workers
                               else TorchHexapodSimulator(**model_options))
+        elif backend == "native":
+            from tasks.hexapod.native_sim import NativeHexapodSimulator
+            if workers is not None and int(workers) < 0:
+                raise ValueError(f"workers (threads of the native backend) must be >= 0, got {workers}")
+            self.simulator = NativeHexapodSimulator(threads=int(workers) if workers else None, **model_options)
         elif backend == "dart":
             from tasks.hexapod.dart_sim import DartPool
             self.simulator = DartPool(workers=workers, **model_options)
         else:
-            raise ValueError(f"unknown hexapod backend {backend!r}; choose 'torch' or 'dart'")
+            raise ValueError(f"unknown hexapod backend {backend!r}; choose 'torch', 'native' or 'dart'")
 
     def config(self) -> dict:
         cfg = {"name": self.name, "backend": self.backend, "grid": self.grid.config(),
                "fitness_range": list(self.fitness_range), "dt": 0.02, "duration": 3.0,
                "model_options": {k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
                                  for k, v in self.model_options.items()}}
-        if self.backend == "torch":
+        if self.backend in ("torch", "native"):
             cfg["simulator"] = self.simulator.config()
-        cfg["workers"] = getattr(self.simulator, "workers", 0)
+        cfg["workers"] = getattr(self.simulator, "workers", getattr(self.simulator, "threads", 0))
         return cfg
 
     def phenotype(self, genotypes: torch.Tensor) -> torch.Tensor:
@@ -127,6 +136,8 @@ class HexapodTask:
         return Evaluation(result.fitness, result.descriptors, result.valid & ~bad)
 
     def close(self) -> None:
-        """Stop the worker processes, if any (also done when the task is garbage-collected)."""
-        if isinstance(self.simulator, SimulatorPool):
-            self.simulator.close()
+        """Stop the worker processes or threads, if any (also done when the task is
+        garbage-collected)."""
+        close = getattr(self.simulator, "close", None)
+        if close is not None:
+            close()
