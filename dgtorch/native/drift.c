@@ -19,6 +19,14 @@ typedef int64_t (*fetch_callback)(int64_t n);
 #define MAX_NESTING 2000
 #define GUESS (-2) /* table slot of a guessed sample (optimistic pass) */
 
+/* The first `bytes` of row c of `cells` to row b of `backup` (save), or back. */
+static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, int64_t row_bytes,
+                             int64_t bytes, int save) {
+    char *cell = (char *)cells + c * row_bytes, *back = (char *)backup + b * row_bytes;
+    if (save) memcpy(back, cell, bytes);
+    else memcpy(cell, back, bytes);
+}
+
 #define DRIFT(T)                                                                           \
     typedef struct {                                                                       \
         int64_t depth, G, d, cells_per_rep, max_burst, first_burst, lookahead, member_extra;\
@@ -111,21 +119,28 @@ typedef int64_t (*fetch_callback)(int64_t n);
         return GUESS;                                                                      \
     }                                                                                      \
                                                                                            \
+    /* The k first members of cell c into backup b (save) or back from it. */            \
+    static void drift_move_members_##T(drift_ctx_##T *x, int64_t c, int64_t b, int64_t k,  \
+                                       int save) {                                         \
+        int64_t depth = x->depth, G = x->G, d = x->d;                                      \
+        move_rows(x->s_geno, x->b_geno, c, b, depth * G * sizeof(T), k * G * sizeof(T), save);\
+        move_rows(x->s_fit, x->b_fit, c, b, depth * sizeof(T), k * sizeof(T), save);        \
+        move_rows(x->s_desc, x->b_desc, c, b, depth * d * sizeof(T), k * d * sizeof(T), save);\
+        int64_t i = sizeof(int64_t), f = sizeof(double);                                   \
+        move_rows(x->s_uid, x->b_uid, c, b, depth * i, k * i, save);                       \
+        move_rows(x->s_n, x->b_n, c, b, depth * i, k * i, save);                           \
+        move_rows(x->s_sumf, x->b_sumf, c, b, depth * f, k * f, save);                     \
+        move_rows(x->s_sumbd, x->b_sumbd, c, b, depth * d * f, k * d * f, save);           \
+    }                                                                                      \
+                                                                                           \
     /* Before the first edit of cell c in an optimistic pass: its count and members backed\
      * up (failed = 3, nothing edited, when the backup is full). */                        \
     static int drift_touch_##T(drift_ctx_##T *x, int64_t c) {                              \
         if (!x->optimistic || x->touched[c]) return 0;                                     \
         if (x->n_touched == x->touched_cap) { x->failed = 3; return -1; }                  \
-        int64_t b = x->n_touched++, depth = x->depth, G = x->G, d = x->d, k = x->counts[c];\
+        int64_t b = x->n_touched++, k = x->counts[c];                                      \
         x->touched[c] = 1; x->touched_list[b] = c; x->b_count[b] = k;                      \
-        /* the members only: the slots after them hold the empty values */                 \
-        memcpy(x->b_geno + b * depth * G, x->s_geno + c * depth * G, k * G * sizeof(T));   \
-        memcpy(x->b_fit + b * depth, x->s_fit + c * depth, k * sizeof(T));                 \
-        memcpy(x->b_desc + b * depth * d, x->s_desc + c * depth * d, k * d * sizeof(T));   \
-        memcpy(x->b_uid + b * depth, x->s_uid + c * depth, k * sizeof(int64_t));           \
-        memcpy(x->b_n + b * depth, x->s_n + c * depth, k * sizeof(int64_t));               \
-        memcpy(x->b_sumf + b * depth, x->s_sumf + c * depth, k * sizeof(double));          \
-        memcpy(x->b_sumbd + b * depth * d, x->s_sumbd + c * depth * d, k * d * sizeof(double));\
+        drift_move_members_##T(x, c, b, k, 1); /* the slots after them hold empty values */\
         return 0;                                                                          \
     }                                                                                      \
                                                                                            \
@@ -142,13 +157,7 @@ typedef int64_t (*fetch_callback)(int64_t n);
                 a_empty_##T(s, G, d, x->s_geno, x->s_fit, x->s_desc, x->s_uid, x->s_n,     \
                             x->s_sumf, x->s_sumbd);                                        \
             x->counts[c] = k;                                                              \
-            memcpy(x->s_geno + c * depth * G, x->b_geno + b * depth * G, k * G * sizeof(T));\
-            memcpy(x->s_fit + c * depth, x->b_fit + b * depth, k * sizeof(T));             \
-            memcpy(x->s_desc + c * depth * d, x->b_desc + b * depth * d, k * d * sizeof(T));\
-            memcpy(x->s_uid + c * depth, x->b_uid + b * depth, k * sizeof(int64_t));       \
-            memcpy(x->s_n + c * depth, x->b_n + b * depth, k * sizeof(int64_t));           \
-            memcpy(x->s_sumf + c * depth, x->b_sumf + b * depth, k * sizeof(double));      \
-            memcpy(x->s_sumbd + c * depth * d, x->b_sumbd + b * depth * d, k * d * sizeof(double));\
+            drift_move_members_##T(x, c, b, k, 0);                                         \
         }                                                                                  \
         x->n_touched = 0;                                                                  \
     }                                                                                      \

@@ -113,6 +113,26 @@ static void matmul3(const double a[3][3], const double b[3][3], double out[3][3]
     memcpy(out, r, sizeof r);
 }
 
+/* Velocity v and velocity-product acceleration a of point p of a link whose origin o moves
+ * with (vo, ao) and which turns with (w, alpha): v = vo + w x (p - o),
+ * a = ao + alpha x (p - o) + w x (v - vo). */
+static void point_motion(const double w[3], const double alpha[3], const double vo[3], const double ao[3],
+                         const double p[3], const double o[3], double v[3], double a[3])
+{
+    double d[3], t1[3], t2[3], t3[3];
+    for (int i = 0; i < 3; i++)
+        d[i] = p[i] - o[i];
+    cross3(w, d, t1);
+    for (int i = 0; i < 3; i++)
+        v[i] = vo[i] + t1[i];
+    cross3(alpha, d, t1);
+    for (int i = 0; i < 3; i++)
+        t3[i] = v[i] - vo[i];
+    cross3(w, t3, t2);
+    for (int i = 0; i < 3; i++)
+        a[i] = ao[i] + t1[i] + t2[i];
+}
+
 /* NaN-propagating clamps, as torch.clamp / minimum / maximum. */
 static double max_nan(double x, double lo) { return (x != x) ? x : (x < lo ? lo : x); }
 static double min_nan(double x, double hi) { return (x != x) ? x : (x > hi ? hi : x); }
@@ -261,7 +281,7 @@ static void dynamics(const double *c, const double rot[3][3], const double pos[3
             t1[i] = vo[i] - v0[i];
         cross3(w0, t1, ao);
         for (int n = 0; n < 3; n++) {
-            double wj[3], wn[3], an[3], dd[3], vc[3], ac[3], t3[3];
+            double wj[3], wn[3], an[3], vc[3], ac[3];
             for (int i = 0; i < 3; i++)
                 wj[i] = ax[n][i] * qd[n];
             for (int i = 0; i < 3; i++)
@@ -269,34 +289,15 @@ static void dynamics(const double *c, const double rot[3][3], const double pos[3
             cross3(wp, wj, t1);
             for (int i = 0; i < 3; i++)
                 an[i] = ap[i] + t1[i];
-            for (int i = 0; i < 3; i++)
-                dd[i] = com[n][i] - org[n][i];
-            cross3(wn, dd, t1);
-            for (int i = 0; i < 3; i++)
-                vc[i] = vo[i] + t1[i];
-            cross3(an, dd, t1);
-            for (int i = 0; i < 3; i++)
-                t3[i] = vc[i] - vo[i];
-            cross3(wn, t3, t2);
-            for (int i = 0; i < 3; i++)
-                ac[i] = ao[i] + t1[i] + t2[i];
+            point_motion(wn, an, vo, ao, com[n], org[n], vc, ac);
             memcpy(lw[n], wn, sizeof wn);
             memcpy(lal[n], an, sizeof an);
             memcpy(la[n], ac, sizeof ac);
             if (n < 2) {  /* next joint origin, a point of this link */
-                double vn[3];
-                for (int i = 0; i < 3; i++)
-                    dd[i] = org[n + 1][i] - org[n][i];
-                cross3(wn, dd, t1);
-                for (int i = 0; i < 3; i++)
-                    vn[i] = vo[i] + t1[i];
-                cross3(an, dd, t1);
-                for (int i = 0; i < 3; i++)
-                    t3[i] = vn[i] - vo[i];
-                cross3(wn, t3, t2);
-                for (int i = 0; i < 3; i++)
-                    ao[i] = ao[i] + t1[i] + t2[i];
+                double vn[3], an_next[3];
+                point_motion(wn, an, vo, ao, org[n + 1], org[n], vn, an_next);
                 memcpy(vo, vn, sizeof vn);
+                memcpy(ao, an_next, sizeof an_next);
             }
             memcpy(wp, wn, sizeof wn);
             memcpy(ap, an, sizeof an);
