@@ -219,6 +219,9 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
 
 
 def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_passes, backup_cells) -> list[dict]:
+    """The optimistic passes, then (unless one was exact) the exact run; see
+    ``adaptive_drift_run``. ``run(lanes, evals, rejected, optimistic, undo, stats)`` calls
+    the kernel."""
     passes = []
     if optimistic_passes:
         kept_evals, kept_rejected = torch.zeros_like(o["evals"]), torch.zeros_like(o["rejected"])
@@ -226,6 +229,7 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
                                   kept_evals, kept_rejected)
         stats = torch.zeros(6, dtype=torch.long)
         for attempt in range(optimistic_passes):
+            # The pass counts into scratch; the kernel copies the counts of the part it keeps.
             evals, rejected = torch.zeros_like(o["evals"]), torch.zeros_like(o["rejected"])
             kept_evals.zero_()
             kept_rejected.zero_()
@@ -256,7 +260,7 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
 
 def undo_buffers(container, capacity: int, kept_evals, kept_rejected) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """Backup of the cells an optimistic pass edits: a flag per cell, the list of edited
-    cells, and each one's count and slots (room for ``capacity`` cells); then where the
+    cells, and each one's count and members (room for ``capacity`` cells); then where the
     kernel writes the evaluations and rejections ``(R,)`` of the part of the pass it kept.
     Returns the pointer table the kernel reads and the tensors."""
     c = container
