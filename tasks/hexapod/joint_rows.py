@@ -1,4 +1,4 @@
-"""The joint rows' active set, shared by the eager and the compiled step.
+"""The joint rows and their active set, shared by the eager and the compiled step.
 
 Elementwise rules only, so they hold for any layout (batch-first in ``torch_sim``,
 batch-last in ``torch_compiled``). Per joint: ``held`` (the row holds the joint at its
@@ -8,9 +8,26 @@ its bound ``hi`` or ``lo``, 0 for a dropped row, inf before the first release).
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 JOINT_SPEED_GUARD = 50.0  # rad/s: released joints are capped there (DART stays below ~10)
+
+
+def joint_rows(qd_free, command, velocity_limit, impulse_bound, velocity_limit_rows=True):
+    """Each joint's row as DART's JointConstraint builds it, from the unconstrained joint
+    velocity ``qd_free``: a servo row (target ``command``, impulse within +-``impulse_bound``)
+    or, when ``qd_free`` is past +-``velocity_limit`` (and ``velocity_limit_rows``), a
+    one-sided velocity-limit row replacing it. Returns ``(target, lo, hi)``, each in
+    ``qd_free``'s shape and dtype."""
+    lower = (qd_free < -velocity_limit) & velocity_limit_rows
+    upper = (qd_free > velocity_limit) & velocity_limit_rows
+    target = torch.where(lower, -velocity_limit, torch.where(upper, velocity_limit, command))
+    bound = torch.full_like(qd_free, impulse_bound)  # in the state's dtype (scalars alone make float32)
+    lo = torch.where(upper, -math.inf, torch.where(lower, 0.0, -bound))
+    hi = torch.where(lower, math.inf, torch.where(upper, 0.0, bound))
+    return target, lo, hi
 
 
 def update_active_set(held, free, fixed, lam_joint, v_q, target, hi, lo):

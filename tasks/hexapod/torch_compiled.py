@@ -23,12 +23,11 @@ agree to ~1e-4 m in float32 over 3 s, see tests/test_hexapod_sim.py).
 
 from __future__ import annotations
 
-import math
 
 import torch
 
 from tasks.hexapod.controller import servo_velocity
-from tasks.hexapod.joint_rows import project_released, update_active_set
+from tasks.hexapod.joint_rows import joint_rows, project_released, update_active_set
 from tasks.hexapod.model import NUM_LEGS
 
 GRAVITY = 9.81
@@ -235,12 +234,7 @@ class BatchLastStep:
         acc_b, acc_q = self.solve_factored(self.factor(m_bb, m_bq, m_qq, all_free), g_b, g_q)
         v_free = v + dt * torch.cat([acc_b, acc_q.reshape(18, batch)], 0)
         qd_free = v_free[6:]
-        lower_row = (qd_free < -vmax) & sim.velocity_limit_rows
-        upper_row = (qd_free > vmax) & sim.velocity_limit_rows
-        target = torch.where(lower_row, -vmax, torch.where(upper_row, vmax, cmd))
-        bound = torch.full_like(qd_free, effort * dt)  # in the state's dtype (scalars alone would make float32)
-        lo = torch.where(upper_row, -math.inf, torch.where(lower_row, 0.0, -bound))
-        hi = torch.where(lower_row, math.inf, torch.where(upper_row, 0.0, bound))
+        target, lo, hi = joint_rows(qd_free, cmd, vmax, effort * dt, sim.velocity_limit_rows)
         depth = m.foot_radius - height
         target_n = torch.clamp(sim.erp * depth / dt, max=sim.max_erv)
         shape = (NUM_LEGS, 3, batch)

@@ -29,7 +29,6 @@ the cross-check's, see docs/hexapod.md) rather than DART's 1.0.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +36,7 @@ import torch
 
 from tasks.hexapod.controller import check_params, control_schedule, joint_target_table, servo_velocity
 from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
-from tasks.hexapod.joint_rows import project_released, update_active_set
+from tasks.hexapod.joint_rows import joint_rows, project_released, update_active_set
 from tasks.hexapod.pool import SimulatorPool
 
 GRAVITY = 9.81
@@ -408,12 +407,7 @@ class TorchHexapodSimulator:
         acc_b, acc_q = self._solve_factored(self._factor(dyn, all_free), dyn.g_b, dyn.g_q)
         v_free = v + dt * torch.cat([acc_b, acc_q.reshape(batch, 18)], 1)
         qd_free = v_free[:, 6:]
-        lower_row = (qd_free < -vmax) & self.velocity_limit_rows
-        upper_row = (qd_free > vmax) & self.velocity_limit_rows
-        target = torch.where(lower_row, -vmax, torch.where(upper_row, vmax, cmd))
-        bound = torch.full_like(qd_free, effort * dt)  # in the state's dtype (scalars alone would make float32)
-        lo = torch.where(upper_row, -math.inf, torch.where(lower_row, 0.0, -bound))
-        hi = torch.where(lower_row, math.inf, torch.where(upper_row, 0.0, bound))
+        target, lo, hi = joint_rows(qd_free, cmd, vmax, effort * dt, self.velocity_limit_rows)
         depth = m.foot_radius - dyn.height
         target_n = torch.clamp(self.erp * depth / dt, max=self.max_erv)
         target = target.reshape(batch, NUM_LEGS, 3)
