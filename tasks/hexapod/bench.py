@@ -1,6 +1,6 @@
 """Evaluations per second of the hexapod backends, measured in one run.
 
-    python -m tasks.hexapod.bench [--batch-sizes 256 1024] [--dart-n 64] [--workers 2]
+    python -m tasks.hexapod.bench [--batch-sizes 100 1024] [--dart-n 64] [--workers 2]   # torch, native, DART
     python -m tasks.hexapod.bench --backend torch --compile both --batch-sizes 100 1024 4096
     python -m tasks.hexapod.bench --backend torch --compile yes --batch-sizes 2048 --threads 1 --torch-workers 2
     python -m tasks.hexapod.bench --backend torch native --compile both --batch-sizes 100 1024 4096
@@ -149,8 +149,8 @@ def _native_rows(batch_sizes, threads: int | None, seed: int, torch_rows: list[d
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024])
-    parser.add_argument("--backend", nargs="+", default=["torch", "dart"], choices=["torch", "native", "dart"])
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[100, 1024])
+    parser.add_argument("--backend", nargs="+", default=["torch", "native", "dart"], choices=["torch", "native", "dart"])
     parser.add_argument("--dart-n", type=int, default=64)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default="cpu")
