@@ -146,7 +146,7 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
     for next). ``backup_cells``: how many cells a pass may edit after its first miss
     (default ``2 n + 64``; a pass that needs more is cut short). Returns one dict per
     optimistic pass (misses, requests, cells backed up, whether it was cut short, the
-    queue position of its first miss, the (lane, position) it was kept until).
+    (lane, queue position) it was kept until: its first miss was in that offspring).
 
     Raises what ``fetch`` raised, at once: the container is then a valid container, but
     the offspring in progress and the drifted members waiting for their re-add are lost
@@ -225,9 +225,9 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
     passes = []
     if optimistic_passes:
         kept_evals, kept_rejected = torch.zeros_like(o["evals"]), torch.zeros_like(o["rejected"])
-        undo, keep = undo_buffers(container, 2 * n + 64 if backup_cells is None else backup_cells,
+        undo, _buffers = undo_buffers(container, 2 * n + 64 if backup_cells is None else backup_cells,
                                   kept_evals, kept_rejected)
-        stats = torch.zeros(6, dtype=torch.long)
+        stats = torch.zeros(5, dtype=torch.long)
         for attempt in range(optimistic_passes):
             # The pass counts into scratch; the kernel copies the counts of the part it keeps.
             evals, rejected = torch.zeros_like(o["evals"]), torch.zeros_like(o["rejected"])
@@ -237,9 +237,9 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
             # on such a path will likely want more of its samples, so ask for 3 at a time.
             hedge = 1 if attempt == 0 else HEDGE
             full = run(lanes, evals, rejected, hedge, undo, stats) == 3  # backup overflowed: cut short
-            misses, requests, touched, first, lane, position = stats.tolist()
+            misses, requests, touched, lane, position = stats.tolist()
             passes.append({"misses": misses, "requests": requests, "touched": touched, "cut_short": full,
-                           "first_miss": first, "kept_until": (lane, position)})
+                           "kept_until": (lane, position)})
             # What the pass did before its first miss is exact and stays; the rest is undone.
             o["evals"] += kept_evals
             o["rejected"] += kept_rejected
@@ -253,7 +253,6 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
                 raise errors[0]
             if full or requests == 0 or misses <= max(4, n // 256):
                 break
-        del keep
     run(lanes, o["evals"], o["rejected"], False, None, None)
     return passes
 

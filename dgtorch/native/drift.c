@@ -5,7 +5,13 @@
  * individual's next ones, the members of its cell, the next offspring's first ones), which
  * the callback evaluates in one batch and adds to the table. The table may be reallocated
  * by the callback: its pointers are re-read from table_state (key, fitness, descriptors,
- * validity pointers and mask) after each call. Build with -ffp-contract=off.
+ * validity pointers and mask) after each call.
+ *
+ * The same program also runs as an optimistic pass (optimistic > 0): a missing sample is
+ * requested and replaced by a guess instead of fetched, every cell is backed up before its
+ * first edit after the first miss, and at the end what the pass did after its last
+ * offspring boundary before that miss is restored (native/adaptive.py fetches the requests
+ * and runs the next pass from there). Build with -ffp-contract=off.
  */
 
 #include "adaptive.h"
@@ -47,7 +53,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         /* optimistic > 0: a pass where missing samples are guessed and requested (that   \
          * many per miss), and every cell is backed up before its first edit so that the   \
          * pass can be undone */                                                           \
-        int64_t optimistic, misses, n_touched, touched_cap, first_miss;                                \
+        int64_t optimistic, misses, n_touched, touched_cap;                                \
         uint8_t *touched; int64_t *touched_list, *b_count; T *b_geno, *b_fit, *b_desc;    \
         int64_t *b_uid, *b_n; double *b_sumf, *b_sumbd;                                    \
     } drift_ctx_##T;                                                                       \
@@ -113,8 +119,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
     /* Optimistic pass, (uid, k) not in the table: ask for it (and the individual's next  \
      * optimistic - 1 samples) and go on with a guess. */                                  \
     static int64_t drift_guess_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\
-        for (int64_t j = 0; j < x->optimistic; j++) drift_request_##T(x, geno, uid, k + j);        \
-        if (x->misses == 0) x->first_miss = x->queue_next - 1;                             \
+        for (int64_t j = 0; j < x->optimistic; j++) drift_request_##T(x, geno, uid, k + j);\
         x->misses++;                                                                       \
         return GUESS;                                                                      \
     }                                                                                      \
@@ -382,7 +387,7 @@ DRIFT(f64)
         if (optimistic) { /* requests kept for the caller; the pass undone unless exact */ \
             for (int64_t r = 0; r < x.nreq; r++) seen[seen_slot[r]] = -1;                  \
             stats[0] = x.misses; stats[1] = x.nreq; stats[2] = x.n_touched;                \
-            stats[3] = x.first_miss; stats[4] = commit_lane; stats[5] = commit_q;          \
+            stats[3] = commit_lane; stats[4] = commit_q;                                   \
             drift_release_##T(&x, x.misses > 0 || x.failed);                               \
         }                                                                                  \
         return x.failed;                                                                   \
