@@ -133,6 +133,18 @@ static void point_motion(const double w[3], const double alpha[3], const double 
         a[i] = ao[i] + t1[i] + t2[i];
 }
 
+/* A body's inertia (3 x 3, row-major, in its own axes) in the world: R I R^T. */
+static void rotated_inertia(const double rot[3][3], const double *body_inertia, double out[3][3])
+{
+    double body[3][3], tmp[3][3], rt[3][3];
+    memcpy(body, body_inertia, sizeof body);
+    matmul3(rot, (const double (*)[3])body, tmp);
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            rt[i][j] = rot[j][i];
+    matmul3((const double (*)[3])tmp, (const double (*)[3])rt, out);
+}
+
 /* NaN-propagating clamps, as torch.clamp / minimum / maximum. */
 static double max_nan(double x, double lo) { return (x != x) ? x : (x < lo ? lo : x); }
 static double min_nan(double x, double hi) { return (x != x) ? x : (x > hi ? hi : x); }
@@ -255,13 +267,7 @@ static void dynamics(const double *c, const double rot[3][3], const double pos[3
             matvec3(rl[n], c + C_COMS + 9 * l + 3 * n, lc);
             for (int i = 0; i < 3; i++)
                 com[n][i] = org[n][i] + lc[i];
-            double body[3][3], tmp[3][3], rt[3][3];
-            memcpy(body, c + C_INERTIAS + 27 * l + 9 * n, sizeof body);
-            matmul3(rl[n], body, tmp);
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++)
-                    rt[i][j] = rl[n][j][i];
-            matmul3(tmp, rt, inert[n]);
+            rotated_inertia((const double (*)[3])rl[n], c + C_INERTIAS + 27 * l + 9 * n, inert[n]);
         }
         for (int i = 0; i < 3; i++)
             feet[i] = org[2][i] + fx * rl[2][i][0] + fz * rl[2][i][2];
@@ -394,13 +400,8 @@ static void dynamics(const double *c, const double rot[3][3], const double pos[3
     }
 
     /* Trunk (CoM at the base origin). */
-    double it[3][3], tmp[3][3], rt[3][3], body[3][3];
-    memcpy(body, c + C_TRUNK_INERTIA, sizeof body);
-    matmul3(rot, body, tmp);
-    for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++)
-            rt[i][j] = rot[j][i];
-    matmul3(tmp, rt, it);
+    double it[3][3];
+    rotated_inertia(rot, c + C_TRUNK_INERTIA, it);
     double mt = c[C_TRUNK_MASS], lm = c[C_LEG_MASS];
     double skew[3][3] = {{0.0, -first[2], first[1]}, {first[2], 0.0, -first[0]}, {-first[1], first[0], 0.0}};
     for (int i = 0; i < 3; i++) {
@@ -638,9 +639,7 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
             lm[nr] = nw;
             double bound = mu * nw;
             for (int r = nr - 2; r < nr; r++) {
-                double fr = lm[r] - vel[r] * inv_diag[r];
-                fr = (fr != fr) ? fr : (fr < -bound ? -bound : fr);
-                fr = (fr != fr) ? fr : (fr > bound ? bound : fr);
+                double fr = clamp_nan(lm[r] - vel[r] * inv_diag[r], -bound, bound);
                 delta = fr - lm[r];
                 for (int a = 0; a < n; a++)
                     vel[a] = vel[a] + wt[r][a] * delta;
