@@ -26,7 +26,11 @@ import numpy as np
 import torch
 
 
-def benchmark(batch_sizes=(256, 1024), backend=("torch", "dart"), dart_n: int = 64,
+BATCH_SIZES = (100, 1024)  # the paper's batch, and a large one
+BACKENDS = ("torch", "native", "dart")
+
+
+def benchmark(batch_sizes=BATCH_SIZES, backend=BACKENDS, dart_n: int = 64,
               workers: int = 2, device: str = "cpu", threads: int | None = None,
               seed: int = 0, verbose: bool = True, compile: str = "no", torch_workers: int = 0,
               native_threads: int | None = None) -> list[dict]:
@@ -149,8 +153,8 @@ def _native_rows(batch_sizes, threads: int | None, seed: int, torch_rows: list[d
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[100, 1024])
-    parser.add_argument("--backend", nargs="+", default=["torch", "native", "dart"], choices=["torch", "native", "dart"])
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=list(BATCH_SIZES))
+    parser.add_argument("--backend", nargs="+", default=list(BACKENDS), choices=BACKENDS)
     parser.add_argument("--dart-n", type=int, default=64)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default="cpu")
