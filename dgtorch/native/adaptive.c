@@ -15,8 +15,8 @@ void sample_table_insert(int64_t n, int64_t d, int64_t mask, const int64_t *uid,
                          int64_t *h_key, double *h_f, double *h_bd, uint8_t *h_ok) {
     for (int64_t i = 0; i < n; i++) {
         int64_t key = (uid[i] << SAMPLE_BITS) + k[i];
-        int64_t h = (int64_t)(mix64((uint64_t)key) & (uint64_t)mask);
-        while (h_key[h] != -1 && h_key[h] != key) h = (h + 1) & mask;
+        int64_t h = table_first_slot(mask, uid[i], k[i]);
+        while (h_key[h] != -1 && h_key[h] != key) h = table_next_slot(mask, h);
         h_key[h] = key;
         h_f[h] = f[i];
         for (int64_t e = 0; e < d; e++) h_bd[h * d + e] = bd[i * d + e];

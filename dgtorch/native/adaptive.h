@@ -23,10 +23,24 @@ static inline uint64_t mix64(uint64_t z) {
     return z ^ (z >> 31);
 }
 
-/* Slot of (uid, k) in the open-addressing table (keys -1 where free), or -1. */
+/* The sample table: open addressing over blocks of TABLE_BLOCK slots. Sample k of an
+ * individual lives at offset k % TABLE_BLOCK of a block found by hashing (uid, k /
+ * TABLE_BLOCK) and probing block after block, so the consecutive samples the protocol
+ * takes of one individual share cache lines (each offset is its own open-addressing table
+ * over the blocks; the caller keeps every offset's load under 1/2). Keys are -1 where free. */
+#define TABLE_BLOCK 8
+
+static inline int64_t table_first_slot(int64_t mask, int64_t uid, int64_t k) {
+    uint64_t block = mix64(((uint64_t)uid << SAMPLE_BITS) + (uint64_t)(k / TABLE_BLOCK));
+    return (int64_t)((block * TABLE_BLOCK + (uint64_t)(k % TABLE_BLOCK)) & (uint64_t)mask);
+}
+
+static inline int64_t table_next_slot(int64_t mask, int64_t h) { return (h + TABLE_BLOCK) & mask; }
+
+/* Slot of (uid, k), or -1. */
 static inline int64_t table_find(int64_t mask, const int64_t *h_key, int64_t uid, int64_t k) {
     int64_t key = (uid << SAMPLE_BITS) + k;
-    for (int64_t h = (int64_t)(mix64((uint64_t)key) & (uint64_t)mask);; h = (h + 1) & mask) {
+    for (int64_t h = table_first_slot(mask, uid, k);; h = table_next_slot(mask, h)) {
         if (h_key[h] == key) return h;
         if (h_key[h] == -1) return -1;
     }

@@ -11,19 +11,25 @@ from dgtorch.native.loader import FETCH, SUFFIX, library, ptr
 from dgtorch.noise import SAMPLE_BITS
 
 
+TABLE_BLOCK = 8  # as in adaptive.h: sample k of an individual sits at offset k % 8 of a block
+
+
 class SampleTable:
     """Samples keyed by (uid, sample number): fitness, descriptor (float64) and validity,
-    in an open-addressing table the adaptive kernel reads. Grows by rehashing."""
+    in an open-addressing table the adaptive kernels read (adaptive.h: consecutive samples
+    of an individual share a block of slots). Grows by rehashing, keeping the load of every
+    offset in a block under 1/2."""
 
     def __init__(self, descriptor_dim: int, capacity: int = 1024):
         self.d, self.size = int(descriptor_dim), 0
-        self._allocate(max(64, 1 << (4 * max(capacity, 1) - 1).bit_length()))
+        self._allocate(max(8 * TABLE_BLOCK, 1 << (4 * max(capacity, 1) - 1).bit_length()))
 
     def _allocate(self, slots: int) -> None:
         self.key = torch.full((slots,), -1, dtype=torch.long)
         self.fitness = torch.empty(slots, dtype=torch.float64)
         self.descriptors = torch.empty(slots, self.d, dtype=torch.float64)
         self.valid = torch.empty(slots, dtype=torch.bool)
+        self.offset_load = [0] * TABLE_BLOCK  # samples stored at each offset of a block
 
     @property
     def mask(self) -> int:
@@ -33,14 +39,18 @@ class SampleTable:
         """Empty the table, keeping its storage."""
         self.key.fill_(-1)
         self.size = 0
+        self.offset_load = [0] * TABLE_BLOCK
 
     def add(self, uid, sample, fitness, descriptors, valid) -> None:
         """Store rows ``(n,)`` (``descriptors (n, d)``); keys must be new to the table."""
         n = uid.shape[0]
-        if 2 * (self.size + n) > self.key.numel():  # keep the load under 1/2
+        per_offset = torch.bincount(sample % TABLE_BLOCK, minlength=TABLE_BLOCK).tolist()
+        load = max(a + b for a, b in zip(self.offset_load, per_offset))
+        if 2 * load * TABLE_BLOCK > self.key.numel():
             used = self.key >= 0
             old = (self.key[used], self.fitness[used], self.descriptors[used], self.valid[used])
-            self._allocate(1 << (4 * (self.size + n) - 1).bit_length())
+            self._allocate(max(1 << (4 * (self.size + n) - 1).bit_length(),
+                               TABLE_BLOCK << (4 * load - 1).bit_length()))  # loads then <= 1/4
             keys = old[0]
             self._insert(keys >> SAMPLE_BITS, keys & ((1 << SAMPLE_BITS) - 1), *old[1:])
         self._insert(uid, sample, fitness, descriptors, valid)
@@ -48,6 +58,8 @@ class SampleTable:
 
     def _insert(self, uid, sample, fitness, descriptors, valid) -> None:
         uid, sample = uid.contiguous(), sample.contiguous()
+        for offset, count in enumerate(torch.bincount(sample % TABLE_BLOCK, minlength=TABLE_BLOCK).tolist()):
+            self.offset_load[offset] += count
         fitness = fitness.to(torch.float64).contiguous()
         descriptors = descriptors.to(torch.float64).contiguous()
         valid = valid.contiguous()
