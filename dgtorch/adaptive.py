@@ -224,8 +224,9 @@ def _lanes(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor
 
 
 def _sample_into(table, evaluator, seed, uid, sample, genotypes) -> None:
-    """Evaluate the keyed samples ``(uid, sample)`` of ``genotypes`` into ``table``."""
-    samples = _evaluate(evaluator, genotypes, key_of(seed, uid, sample))
+    """Evaluate the keyed samples ``(uid, sample)`` of ``genotypes`` into ``table`` (which
+    stores non-finite samples as invalid, as ``_evaluate`` marks them)."""
+    samples = evaluator(genotypes, keys=key_of(seed, uid, sample))
     table.add(uid, sample, samples.fitness, samples.descriptors, samples.valid)
 
 

@@ -51,14 +51,29 @@ def key_of(seed: int, uids: torch.Tensor, samples: torch.Tensor | int) -> torch.
 def keyed_normal(keys: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
     """``(B,)`` int64 keys -> ``(B, count)`` standard normals, a fixed function of each key."""
     pairs = (count + 1) // 2
+    u1, angle = _box_muller_inputs(keys, pairs)  # (B, pairs) each
+    radius = torch.sqrt(-2.0 * torch.log(u1))
+    normals = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], dim=2).reshape(-1, 2 * pairs)
+    return normals[:, :count].to(dtype)
+
+
+def _box_muller_inputs(keys: torch.Tensor, pairs: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``1 - u`` (in (0, 1]) and the angle ``2 pi u'`` of each key's ``pairs`` uniform pairs
+    ``(B, pairs)``: the integer half of ``keyed_normal``, in one native loop on a CPU
+    (same bits; it is most of the cost of a small batch's ~25 tensor ops)."""
+    from dgtorch.native import loader  # here: dgtorch.native imports this module
+
+    keys = keys.contiguous()
+    if keys.device.type == "cpu" and keys.dtype == torch.long and loader.library() is not None:
+        u1 = torch.empty(keys.shape[0], pairs, dtype=torch.float64)
+        angle = torch.empty(keys.shape[0], pairs, dtype=torch.float64)
+        loader.library().keyed_box_muller_inputs(keys.shape[0], pairs, keys.data_ptr(), 2 * math.pi,
+                                                 u1.data_ptr(), angle.data_ptr())
+        return u1, angle
     lanes = torch.arange(2 * pairs, device=keys.device, dtype=torch.long)
     bits = splitmix64(keys[:, None] * (2 * pairs + 1) + lanes)
     uniform = _shift_right(bits, 11).to(torch.float64) * (1.0 / (1 << 53))  # [0, 1)
-    u1, u2 = 1.0 - uniform[:, 0::2], uniform[:, 1::2]  # u1 in (0, 1]
-    radius = torch.sqrt(-2.0 * torch.log(u1))
-    angle = (2 * math.pi) * u2
-    normals = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], dim=2).reshape(-1, 2 * pairs)
-    return normals[:, :count].to(dtype)
+    return 1.0 - uniform[:, 0::2], (2 * math.pi) * uniform[:, 1::2]
 
 
 class NoisyEvaluator:

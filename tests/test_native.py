@@ -244,6 +244,20 @@ def test_cartesian_index_is_bit_identical(shape, binning, dtype):
     assert torch.equal(grid.index(descriptors[:, :].t().contiguous().t()), ours)  # layout does not matter
 
 
+@pytest.mark.parametrize("count", [1, 2, 3, 5])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_keyed_noise_is_bit_identical(count, dtype):
+    from dgtorch.noise import keyed_normal
+
+    g = torch.Generator().manual_seed(count)
+    keys = torch.cat([torch.randint(-(2 ** 63), 2 ** 63 - 1, (5000,), generator=g),
+                      torch.tensor([0, -1, 2 ** 63 - 1, -(2 ** 63)])])  # the wrap-around corners
+    ours = keyed_normal(keys, count, dtype)
+    assert torch.equal(ours, through(False, lambda: keyed_normal(keys, count, dtype)))
+    assert torch.equal(keyed_normal(keys[::2], count, dtype), ours[::2])  # a strided input
+    assert keyed_normal(keys[:0], count, dtype).shape == (0, count)
+
+
 class _BrokenGrid(CartesianGrid):
     """A custom grid with a bug: one descriptor maps past the last cell."""
 
@@ -286,6 +300,12 @@ def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False):
         if evaluator_kind == "flaky":  # one sample in 5 invalid: members and newcomers drop out
             falls = splitmix64(keys) % 5 == 0
             return type(evaluation)(evaluation.fitness, evaluation.descriptors, evaluation.valid & ~falls)
+        if evaluator_kind == "nonfinite":  # NaN fitness or an infinite descriptor, still "valid"
+            bad = splitmix64(keys) % 11
+            fitness = torch.where(bad == 0, float("nan"), evaluation.fitness)
+            descriptors = evaluation.descriptors.clone()
+            descriptors[bad == 1, 1] = float("inf")
+            return type(evaluation)(fitness, descriptors, evaluation.valid)
         if evaluator_kind == "tied":  # coarse fitness: members tie, and their order must hold
             return type(evaluation)(torch.round(evaluation.fitness * 4) / 4, evaluation.descriptors,
                                     evaluation.valid)
@@ -301,7 +321,8 @@ def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False):
     (False, 2, None, torch.float64, "flaky"), (False, 4, None, torch.float32, "tied"),
     (True, 10, None, torch.float32, "plain"), (True, 3, 2, torch.float32, "flaky"),
     (True, 4, None, torch.float64, "tied"), (True, 10, None, torch.float32, "drifty"),
-    (True, 6, 2, torch.float32, "drifty")])
+    (True, 6, 2, torch.float32, "drifty"), (False, 3, None, torch.float64, "nonfinite"),
+    (True, 5, None, torch.float32, "nonfinite")])
 def test_adaptive_sampling_is_bit_identical(drift, depth, replications, dtype, kind):
     """The native kernels against the batched torch rounds: same containers, counts, streams."""
     containers, evaluator, protocol = _adaptive_pair(depth, replications, dtype, kind, drift)
@@ -317,7 +338,7 @@ def test_adaptive_sampling_is_bit_identical(drift, depth, replications, dtype, k
         assert_same_state(*containers)
         assert torch.equal(g[0].get_state(), g[1].get_state())
     assert int(containers[0]._samples.max()) > 10
-    assert (int(containers[0].num_rejected.sum()) > 0) == (kind == "flaky")
+    assert (int(containers[0].num_rejected.sum()) > 0) == (kind in ("flaky", "nonfinite"))
 
 
 @pytest.mark.parametrize("setting", ["exact run only", "passes, then the exact run", "exact pass kept",

@@ -1,4 +1,5 @@
-"""Native CPU kernels for the hot paths: inserts, roulette, Cartesian cell ids, adaptive sampling.
+"""Native CPU kernels for the hot paths: inserts, roulette, Cartesian cell ids, adaptive sampling,
+the integer half of the keyed noise.
 
 The containers' batched torch code is the reference; on a CPU it spends most of a large
 batch's time in the fixed cost of ~20 tensor ops per call. The C sources hold the same

@@ -10,19 +10,31 @@
 
 #include "adaptive.h"
 
-void sample_table_insert(int64_t n, int64_t d, int64_t mask, const int64_t *uid, const int64_t *k,
-                         const double *f, const double *bd, const uint8_t *ok,
-                         int64_t *h_key, double *h_f, double *h_bd, uint8_t *h_ok) {
-    for (int64_t i = 0; i < n; i++) {
-        int64_t key = (uid[i] << SAMPLE_BITS) + k[i];
-        int64_t h = table_first_slot(mask, uid[i], k[i]);
-        while (h_key[h] != -1 && h_key[h] != key) h = table_next_slot(mask, h);
-        h_key[h] = key;
-        h_f[h] = f[i];
-        for (int64_t e = 0; e < d; e++) h_bd[h * d + e] = bd[i * d + e];
-        h_ok[h] = ok[i];
+/* Rows (uid, k) into the sample table (adaptive.h), fitness and descriptors stored as
+ * double; a row is stored invalid when the evaluator said so or a value is not finite.
+ * offset_load counts the samples at each offset of a block (the caller's growth rule). */
+#define SAMPLE_TABLE_INSERT(NAME, T)                                                       \
+    void NAME(int64_t n, int64_t d, int64_t mask, const int64_t *uid, const int64_t *k,    \
+              const T *f, const T *bd, const uint8_t *ok, int64_t *h_key, double *h_f,     \
+              double *h_bd, uint8_t *h_ok, int64_t *offset_load) {                         \
+        for (int64_t i = 0; i < n; i++) {                                                  \
+            int64_t key = (uid[i] << SAMPLE_BITS) + k[i];                                  \
+            int64_t h = table_first_slot(mask, uid[i], k[i]);                              \
+            while (h_key[h] != -1 && h_key[h] != key) h = table_next_slot(mask, h);        \
+            int finite = isfinite(f[i]);                                                   \
+            h_key[h] = key;                                                                \
+            h_f[h] = (double)f[i];                                                         \
+            for (int64_t e = 0; e < d; e++) {                                              \
+                h_bd[h * d + e] = (double)bd[i * d + e];                                   \
+                finite &= isfinite(bd[i * d + e]);                                         \
+            }                                                                              \
+            h_ok[h] = ok[i] && finite;                                                     \
+            offset_load[k[i] % TABLE_BLOCK]++;                                             \
+        }                                                                                  \
     }
-}
+
+SAMPLE_TABLE_INSERT(sample_table_insert_f32, float)
+SAMPLE_TABLE_INSERT(sample_table_insert_f64, double)
 
 
 #define ADAPTIVE_ADVANCE(NAME, T)                                                          \

@@ -14,14 +14,10 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "hash.h"
+
 #define SAMPLE_BITS 24
 enum { A_START = 0, A_LOOP = 1, A_CHALLENGE = 2, A_DONE = 3 };
-
-static inline uint64_t mix64(uint64_t z) {
-    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
-    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
-    return z ^ (z >> 31);
-}
 
 /* The sample table: open addressing over blocks of TABLE_BLOCK slots. Sample k of an
  * individual lives at offset k % TABLE_BLOCK of a block found by hashing (uid, k /

@@ -29,7 +29,7 @@ class SampleTable:
         self.fitness = torch.empty(slots, dtype=torch.float64)
         self.descriptors = torch.empty(slots, self.d, dtype=torch.float64)
         self.valid = torch.empty(slots, dtype=torch.bool)
-        self.offset_load = [0] * TABLE_BLOCK  # samples stored at each offset of a block
+        self.offset_load = torch.zeros(TABLE_BLOCK, dtype=torch.long)  # samples at each offset of a block
 
     @property
     def mask(self) -> int:
@@ -38,14 +38,21 @@ class SampleTable:
     def clear(self) -> None:
         """Empty the table, keeping its storage."""
         self.key.fill_(-1)
+        self.offset_load.zero_()
         self.size = 0
-        self.offset_load = [0] * TABLE_BLOCK
 
     def add(self, uid, sample, fitness, descriptors, valid) -> None:
-        """Store rows ``(n,)`` (``descriptors (n, d)``); keys must be new to the table."""
+        """Store rows ``(n,)`` (``descriptors (n, d)``); keys must be new to the table. A
+        row whose fitness or descriptor is not finite is stored as invalid."""
         n = uid.shape[0]
-        per_offset = torch.bincount(sample % TABLE_BLOCK, minlength=TABLE_BLOCK).tolist()
-        load = max(a + b for a, b in zip(self.offset_load, per_offset))
+        if not (sample.shape == fitness.shape == valid.shape == (n,) and descriptors.shape == (n, self.d)
+                and fitness.is_floating_point() and descriptors.is_floating_point()):
+            raise ValueError(f"sample table: need uid, sample, fitness, valid of shape ({n},) and float "
+                             f"descriptors ({n}, {self.d}); got {tuple(sample.shape)}, {tuple(fitness.shape)}, "
+                             f"{tuple(valid.shape)}, {tuple(descriptors.shape)}")
+        load = max(self.offset_load.tolist()) + n  # at most: every new row on one offset
+        if 2 * load * TABLE_BLOCK > self.key.numel():  # may pass 1/2: count exactly
+            load = int((self.offset_load + torch.bincount(sample % TABLE_BLOCK, minlength=TABLE_BLOCK)).max())
         if 2 * load * TABLE_BLOCK > self.key.numel():
             used = self.key >= 0
             old = (self.key[used], self.fitness[used], self.descriptors[used], self.valid[used])
@@ -57,15 +64,13 @@ class SampleTable:
         self.size += n
 
     def _insert(self, uid, sample, fitness, descriptors, valid) -> None:
-        uid, sample = uid.contiguous(), sample.contiguous()
-        for offset, count in enumerate(torch.bincount(sample % TABLE_BLOCK, minlength=TABLE_BLOCK).tolist()):
-            self.offset_load[offset] += count
-        fitness = fitness.to(torch.float64).contiguous()
-        descriptors = descriptors.to(torch.float64).contiguous()
-        valid = valid.contiguous()
-        library().sample_table_insert(uid.shape[0], self.d, self.mask, ptr(uid), ptr(sample), ptr(fitness),
-                                      ptr(descriptors), ptr(valid), ptr(self.key), ptr(self.fitness),
-                                      ptr(self.descriptors), ptr(self.valid))
+        if fitness.dtype != descriptors.dtype or fitness.dtype not in SUFFIX:
+            fitness, descriptors = fitness.to(torch.float64), descriptors.to(torch.float64)
+        uid, sample, valid = uid.contiguous(), sample.contiguous(), valid.to(torch.bool).contiguous()
+        fitness, descriptors = fitness.contiguous(), descriptors.contiguous()
+        getattr(library(), f"sample_table_insert_{SUFFIX[fitness.dtype]}")(
+            uid.shape[0], self.d, self.mask, ptr(uid), ptr(sample), ptr(fitness), ptr(descriptors), ptr(valid),
+            ptr(self.key), ptr(self.fitness), ptr(self.descriptors), ptr(self.valid), ptr(self.offset_load))
 
 
 HEDGE = 3  # samples asked per miss after the first pass

@@ -23,10 +23,10 @@ from pathlib import Path
 import torch
 
 _FOLDER = Path(__file__).parent
-_SOURCES = ["containers.c", "adaptive.c", "drift.c"]  # one library
-_HEADERS = ["adaptive.h", "grid.h"]  # shared by the sources
+_SOURCES = ["containers.c", "adaptive.c", "drift.c", "noise.c"]  # one library
+_HEADERS = ["adaptive.h", "grid.h", "hash.h"]  # shared by the sources
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 10
+_VERSION = 12
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -102,7 +102,7 @@ def build_shared(name: str, folder: Path, sources: list[str], headers: list[str]
 
 def _build() -> ctypes.CDLL:
     lib = build_shared("kernels", _FOLDER, _SOURCES, _HEADERS, _FLAGS, "dgtorch_kernels_version", _VERSION)
-    kinds = {"i": ctypes.c_int64, "p": ctypes.c_void_p, "f": FETCH}
+    kinds = {"i": ctypes.c_int64, "p": ctypes.c_void_p, "d": ctypes.c_double, "f": FETCH}
     for name, (returns, signature, typed) in _SIGNATURES.items():
         for function_name in [f"{name}_{suffix}" for suffix in SUFFIX.values()] if typed else [name]:
             function = getattr(lib, function_name)
@@ -113,7 +113,8 @@ def _build() -> ctypes.CDLL:
     return lib
 
 
-# Argument kinds of each kernel, as in the C sources: i = int64, p = pointer, f = FETCH callback.
+# Argument kinds of each kernel, as in the C sources: i = int64, p = pointer, d = double,
+# f = FETCH callback.
 # (returns int64, argument kinds, one version per float dtype) of each kernel.
 _SIGNATURES = {
     "deep_grid_insert": (True, "iiiii" + "p" * 16, True),
@@ -121,7 +122,8 @@ _SIGNATURES = {
     "roulette": (False, "ii" + "p" * 6, True),
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
     "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
-    "sample_table_insert": (False, "iii" + "p" * 9, False),
+    "sample_table_insert": (False, "iii" + "p" * 10, True),
+    "keyed_box_muller_inputs": (False, "iipdpp", False),
     "adaptive_drift_run": (True, "i" * 10 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6 + "ipp", True),
 }
 FETCH = ctypes.CFUNCTYPE(ctypes.c_int64, ctypes.c_int64)  # the drift kernel's sample callback
