@@ -73,7 +73,7 @@ class SampleTable:
             ptr(self.key), ptr(self.fitness), ptr(self.descriptors), ptr(self.valid), ptr(self.offset_load))
 
 
-HEDGE = 3  # samples asked per miss after the first pass
+HEDGE = 2  # samples asked per miss after the first pass
 _scratch = threading.local()  # per thread: the drift kernel's large buffers, reused between calls
 
 
@@ -268,7 +268,7 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
             lanes = (start, end[lane:], queue, lane_rep[lane:])
             if requests and on_fetch(requests):
                 raise errors[0]
-            if full or requests == 0 or misses <= max(4, n // 256):
+            if full or requests == 0 or misses <= max(4, n // 16):
                 break
     run(lanes, o["evals"], o["rejected"], False, None, None)
     return passes

@@ -60,12 +60,17 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
     typedef struct { T *geno; int64_t uid, n; double sumf; double *sumbd; uint8_t dead; }  \
         drift_ind_##T;                                                                     \
                                                                                            \
-    static int64_t drift_cell_##T(drift_ctx_##T *x, const double *sumbd, int64_t n) {     \
-        double mean[x->d];                                                                 \
-        for (int64_t e = 0; e < x->d; e++) mean[e] = sumbd[e] / n;                         \
-        int64_t cell = cartesian_cell_double(mean, x->d, x->scale, x->last, x->strides,    \
-                                             x->round_binning);                            \
-        return cell < 0 ? -1 : x->rep * x->cells_per_rep + cell;                           \
+    /* The cell of the mean descriptor sumbd / n (as cartesian_cell_double, the division   \
+     * done axis by axis: no array of means in between). */                               \
+    static inline int64_t drift_cell_##T(drift_ctx_##T *x, const double *sumbd, int64_t n) {\
+        int64_t cell = 0;                                                                  \
+        for (int64_t e = 0; e < x->d; e++) {                                               \
+            double mean = sumbd[e] / n;                                                    \
+            if (!(mean >= 0 && mean <= 1)) return -1;                                      \
+            cell += cartesian_coordinate_double(mean, x->scale[e], x->last[e], x->round_binning)\
+                    * x->strides[e];                                                       \
+        }                                                                                  \
+        return x->rep * x->cells_per_rep + cell;                                           \
     }                                                                                      \
                                                                                            \
     static void drift_request_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\

@@ -10,20 +10,26 @@
 #include <stdint.h>
 
 #define CARTESIAN_CELL(T, FLOOR)                                                           \
+    /* The coordinate on one axis of an entry v in [0, 1]. */                              \
+    static inline int64_t cartesian_coordinate_##T(T v, T scale, T last,                   \
+                                                   int64_t round_binning) {                \
+        T scaled = v * scale, coord;                                                       \
+        if (round_binning) {                                                               \
+            coord = FLOOR(scaled + (T)0.5);                                                \
+        } else {                                                                           \
+            coord = FLOOR(scaled);                                                         \
+            if (last < coord) coord = last;                                                \
+        }                                                                                  \
+        return (int64_t)coord;                                                             \
+    }                                                                                      \
+                                                                                           \
     static inline int64_t cartesian_cell_##T(const T *x, int64_t dim, const T *scale,      \
                                              const T *last, const int64_t *strides,        \
                                              int64_t round_binning) {                      \
         int64_t cell = 0;                                                                  \
         for (int64_t k = 0; k < dim; k++) {                                                \
             if (!(x[k] >= 0 && x[k] <= 1)) return -1;                                      \
-            T scaled = x[k] * scale[k], coord;                                             \
-            if (round_binning) {                                                           \
-                coord = FLOOR(scaled + (T)0.5);                                            \
-            } else {                                                                       \
-                coord = FLOOR(scaled);                                                     \
-                if (last[k] < coord) coord = last[k];                                      \
-            }                                                                              \
-            cell += (int64_t)coord * strides[k];                                           \
+            cell += cartesian_coordinate_##T(x[k], scale[k], last[k], round_binning) * strides[k];\
         }                                                                                  \
         return cell;                                                                       \
     }
