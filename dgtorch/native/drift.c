@@ -57,7 +57,10 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         uint8_t *touched; int64_t *touched_list, *b_count; T *b_geno, *b_fit, *b_desc;    \
         int64_t *b_uid, *b_n; double *b_sumf, *b_sumbd;                                    \
     } drift_ctx_##T;                                                                       \
-    typedef struct { T *geno; int64_t uid, n; double sumf; double *sumbd; uint8_t dead; }  \
+    /* slot: the table slot of the individual's last sample (its next one is usually the  \
+     * next slot of the same block), -1 if none */                                        \
+    typedef struct { T *geno; int64_t uid, n; double sumf; double *sumbd; uint8_t dead;    \
+                     int64_t slot; }                                                       \
         drift_ind_##T;                                                                     \
                                                                                            \
     /* The cell of the mean descriptor sumbd / n (as cartesian_cell_double, the division   \
@@ -176,7 +179,11 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
      * -1 when the callback failed (the run stops). */                                     \
     static int64_t drift_sample_slot_##T(drift_ctx_##T *x, drift_ind_##T *y, int64_t cell,\
                                          int64_t burst) {                                  \
-        int64_t h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], y->uid, y->n);\
+        const int64_t *h_key = (const int64_t *)x->table_state[0];                         \
+        if (y->slot >= 0 && y->n % TABLE_BLOCK != 0 && h_key[y->slot + 1] == (y->uid << SAMPLE_BITS) + y->n)\
+            return ++y->slot;                                                              \
+        int64_t h = table_find(x->table_state[4], h_key, y->uid, y->n);                    \
+        y->slot = h;                                                                       \
         if (h >= 0) return h;                                                              \
         if (x->optimistic) return drift_guess_##T(x, y->geno, y->uid, y->n);               \
         x->nreq = 0;                                                                       \
@@ -185,6 +192,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         for (int64_t r = 0; r < x->nreq; r++) x->seen[x->seen_slot[r]] = -1;               \
         if (x->fetch(x->nreq) != 0) { x->failed = 1; return -1; }                          \
         h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], y->uid, y->n);\
+        y->slot = h;                                                                       \
         if (h < 0) x->failed = 1;                                                          \
         return h;                                                                          \
     }                                                                                      \
@@ -262,6 +270,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
             for (int64_t g = 0; g < G; g++) v->geno[g] = x->s_geno[s * G + g];             \
             for (int64_t e = 0; e < d; e++) v->sumbd[e] = x->s_sumbd[s * d + e];           \
             v->uid = x->s_uid[s]; v->n = x->s_n[s]; v->sumf = x->s_sumf[s]; v->dead = 0;   \
+            v->slot = -1;                                                                  \
             n_moved++;                                                                     \
         }                                                                                  \
         a_resort_##T(c, depth, G, d, count, kept, x->w_order, x->s_geno, x->s_fit,         \
@@ -385,7 +394,7 @@ DRIFT(f64)
                 int64_t j = queue[q];                                                      \
                 x.queue_next = q + 1;                                                      \
                 for (int64_t e = 0; e < d; e++) sumbd[e] = x_sumbd[j * d + e];             \
-                drift_ind_##T y = {(T *)(x_geno + j * G), x_uid[j], x_n[j], x_sumf[j], sumbd, x_dead[j]};\
+                drift_ind_##T y = {(T *)(x_geno + j * G), x_uid[j], x_n[j], x_sumf[j], sumbd, x_dead[j], -1};\
                 drift_add_##T(&x, &y);                                                     \
             }                                                                              \
         }                                                                                  \
