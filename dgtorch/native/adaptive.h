@@ -27,11 +27,21 @@ enum { A_START = 0, A_LOOP = 1, A_CHALLENGE = 2, A_DONE = 3 };
 #define TABLE_BLOCK 8
 
 static inline int64_t table_first_slot(int64_t mask, int64_t uid, int64_t k) {
-    uint64_t block = mix64(((uint64_t)uid << SAMPLE_BITS) + (uint64_t)(k / TABLE_BLOCK));
-    return (int64_t)((block * TABLE_BLOCK + (uint64_t)(k % TABLE_BLOCK)) & (uint64_t)mask);
+    uint64_t block = mix64(((uint64_t)uid << SAMPLE_BITS) + (uint64_t)k / TABLE_BLOCK);
+    return (int64_t)((block * TABLE_BLOCK + (uint64_t)k % TABLE_BLOCK) & (uint64_t)mask);
 }
 
 static inline int64_t table_next_slot(int64_t mask, int64_t h) { return (h + TABLE_BLOCK) & mask; }
+
+/* Start loading the first slot of (uid, k) of the table in table_state (key, fitness,
+ * descriptor and validity pointers, then the mask), for a lookup soon after. */
+static inline void table_prefetch(const int64_t *table_state, int64_t d, int64_t uid, int64_t k) {
+    int64_t h = table_first_slot(table_state[4], uid, k);
+    __builtin_prefetch((const int64_t *)table_state[0] + h);
+    __builtin_prefetch((const double *)table_state[1] + h);
+    __builtin_prefetch((const double *)table_state[2] + h * d);
+    __builtin_prefetch((const uint8_t *)table_state[3] + h);
+}
 
 /* Slot of (uid, k), or -1. */
 static inline int64_t table_find(int64_t mask, const int64_t *h_key, int64_t uid, int64_t k) {

@@ -244,6 +244,8 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
      * (re-added afterwards, in their order in the cell), sort the rest. */                \
     static void drift_challenge_##T(drift_ctx_##T *x, int64_t c) {                         \
         int64_t depth = x->depth, G = x->G, d = x->d, count = x->counts[c], base = c * depth;\
+        for (int64_t m = 0; m < count; m++) /* the members' samples: misses in parallel */ \
+            table_prefetch(x->table_state, d, x->s_uid[base + m], x->s_n[base + m]);        \
         if (drift_touch_##T(x, c) < 0) return;                                             \
         for (int64_t m = 0; m < count && !x->optimistic; m++) { /* missing: one fetch */    \
             int64_t s = base + m;                                                          \
