@@ -153,11 +153,11 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
 
     First up to ``optimistic_passes`` optimistic passes: the program runs with every missing
     sample replaced by a guess (the individual's running means) and requested (after the
-    first pass with the individual's next two samples); all its requests are then fetched
+    first pass with the individual's next sample); all its requests are then fetched
     in one call. Until its first miss a pass is the exact run: what it did up to the last
     offspring boundary before that miss is kept (the next pass starts there), the rest is
     undone from a backup of every cell it edited. A pass that meets no missing sample is
-    kept whole. The passes stop once they miss few samples (at most ``max(4, n / 256)``
+    kept whole. The passes stop once they miss few samples (at most ``max(4, n / 16)``
     for ``n`` offspring); the exact run then goes on from where the last pass stopped being
     exact, fetching each missing sample when it needs it (with those it will likely ask
     for next). ``backup_cells``: how many cells a pass may edit after its first miss
@@ -251,7 +251,7 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
             kept_evals.zero_()
             kept_rejected.zero_()
             # Misses after the first pass are mostly paths a wrong guess hid: the individual
-            # on such a path will likely want more of its samples, so ask for 3 at a time.
+            # on such a path will likely want more of its samples, so ask for 2 at a time.
             hedge = 1 if attempt == 0 else HEDGE
             full = run(lanes, evals, rejected, hedge, undo, stats) == 3  # backup overflowed: cut short
             misses, requests, touched, lane, position = stats.tolist()
