@@ -258,6 +258,43 @@ def test_keyed_noise_is_bit_identical(count, dtype):
     assert keyed_normal(keys[:0], count, dtype).shape == (0, count)
 
 
+def test_sample_table_keeps_every_sample_through_growth():
+    from dgtorch.native import SampleTable
+    from dgtorch.native.adaptive import TABLE_BLOCK
+    from dgtorch.noise import SAMPLE_BITS
+
+    table = SampleTable(2, capacity=16)
+    g = torch.Generator().manual_seed(3)
+    uid = torch.arange(300).repeat_interleave(40)  # 40 consecutive samples of 300 individuals
+    sample = torch.arange(40).repeat(300) + 5
+    sample[::7] = 8 * torch.arange(sample[::7].numel()) + 3  # and many on one offset of a block
+    uid[::7] += 1000
+    order = torch.randperm(uid.numel(), generator=g)
+    uid, sample = uid[order], sample[order]
+    fitness = torch.rand(uid.numel(), generator=g)
+    descriptors = torch.rand(uid.numel(), 2, generator=g)
+    valid = torch.rand(uid.numel(), generator=g) > 0.1
+    fitness[::11] = float("nan")
+    descriptors[::13, 1] = float("inf")
+    for part in torch.arange(uid.numel()).chunk(37):  # fetch after fetch; the table grows
+        table.add(uid[part], sample[part], fitness[part], descriptors[part], valid[part])
+    assert table.size == uid.numel() and table.key.numel() > 64 * uid.numel() // 40
+    key = (uid << SAMPLE_BITS) + sample
+    slot_of = {int(k): s for s, k in enumerate(table.key.tolist()) if k >= 0}
+    assert len(slot_of) == key.numel() and set(slot_of) == set(key.tolist())  # each sample once
+    slots = torch.tensor([slot_of[int(k)] for k in key])
+    assert torch.equal(slots % TABLE_BLOCK, sample % TABLE_BLOCK)  # its offset in a block
+    blocks = table.key.numel() // TABLE_BLOCK
+    assert int(torch.bincount(sample % TABLE_BLOCK).max()) <= blocks // 2  # every offset's load <= 1/2
+    stored_ok = valid & torch.isfinite(fitness) & torch.isfinite(descriptors).all(1)
+    assert torch.equal(table.valid[slots], stored_ok)
+    finite = torch.isfinite(fitness)
+    assert torch.equal(table.fitness[slots][finite], fitness.double()[finite])
+    assert torch.equal(table.descriptors[slots][::13, 0], descriptors.double()[::13, 0])
+    with pytest.raises(ValueError, match="sample table"):
+        table.add(uid[:3], sample[:3], fitness[:2], descriptors[:3], valid[:3])
+
+
 class _BrokenGrid(CartesianGrid):
     """A custom grid with a bug: one descriptor maps past the last cell."""
 

@@ -12,15 +12,21 @@
 
 /* Rows (uid, k) into the sample table (adaptive.h), fitness and descriptors stored as
  * double; a row is stored invalid when the evaluator said so or a value is not finite.
- * offset_load counts the samples at each offset of a block (the caller's growth rule). */
+ * offset_load counts the samples at each offset of a block (the caller's growth rule).
+ * Returns 0, or -1 when an offset has no free slot left (the growth rule was broken;
+ * rows before that one are in). */
 #define SAMPLE_TABLE_INSERT(NAME, T)                                                       \
-    void NAME(int64_t n, int64_t d, int64_t mask, const int64_t *uid, const int64_t *k,    \
-              const T *f, const T *bd, const uint8_t *ok, int64_t *h_key, double *h_f,     \
-              double *h_bd, uint8_t *h_ok, int64_t *offset_load) {                         \
+    int64_t NAME(int64_t n, int64_t d, int64_t mask, const int64_t *uid, const int64_t *k, \
+                 const T *f, const T *bd, const uint8_t *ok, int64_t *h_key, double *h_f,  \
+                 double *h_bd, uint8_t *h_ok, int64_t *offset_load) {                      \
+        int64_t blocks = (mask + 1) / TABLE_BLOCK;                                         \
         for (int64_t i = 0; i < n; i++) {                                                  \
             int64_t key = (uid[i] << SAMPLE_BITS) + k[i];                                  \
-            int64_t h = table_first_slot(mask, uid[i], k[i]);                              \
-            while (h_key[h] != -1 && h_key[h] != key) h = table_next_slot(mask, h);        \
+            int64_t h = table_first_slot(mask, uid[i], k[i]), probes = 0;                  \
+            while (h_key[h] != -1 && h_key[h] != key) {                                    \
+                if (++probes == blocks) return -1;                                         \
+                h = table_next_slot(mask, h);                                              \
+            }                                                                              \
             int finite = isfinite(f[i]);                                                   \
             h_key[h] = key;                                                                \
             h_f[h] = (double)f[i];                                                         \
@@ -31,6 +37,7 @@
             h_ok[h] = ok[i] && finite;                                                     \
             offset_load[k[i] % TABLE_BLOCK]++;                                             \
         }                                                                                  \
+        return 0;                                                                          \
     }
 
 SAMPLE_TABLE_INSERT(sample_table_insert_f32, float)

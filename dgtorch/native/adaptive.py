@@ -68,9 +68,12 @@ class SampleTable:
             fitness, descriptors = fitness.to(torch.float64), descriptors.to(torch.float64)
         uid, sample, valid = uid.contiguous(), sample.contiguous(), valid.to(torch.bool).contiguous()
         fitness, descriptors = fitness.contiguous(), descriptors.contiguous()
-        getattr(library(), f"sample_table_insert_{SUFFIX[fitness.dtype]}")(
+        full = getattr(library(), f"sample_table_insert_{SUFFIX[fitness.dtype]}")(
             uid.shape[0], self.d, self.mask, ptr(uid), ptr(sample), ptr(fitness), ptr(descriptors), ptr(valid),
             ptr(self.key), ptr(self.fitness), ptr(self.descriptors), ptr(self.valid), ptr(self.offset_load))
+        if full:  # the growth rule keeps every offset at most half full: a bug if reached
+            raise RuntimeError(f"sample table: no free slot at one offset ({self.offset_load.tolist()} "
+                               f"of {self.key.numel() // TABLE_BLOCK} each)")
 
 
 HEDGE = 2  # samples asked per miss after the first pass

@@ -26,7 +26,7 @@ _FOLDER = Path(__file__).parent
 _SOURCES = ["containers.c", "adaptive.c", "drift.c", "noise.c"]  # one library
 _HEADERS = ["adaptive.h", "grid.h", "hash.h"]  # shared by the sources
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 13
+_VERSION = 14
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -122,7 +122,7 @@ _SIGNATURES = {
     "roulette": (False, "ii" + "p" * 6, True),
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
     "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
-    "sample_table_insert": (False, "iii" + "p" * 10, True),
+    "sample_table_insert": (True, "iii" + "p" * 10, True),
     "keyed_box_muller_inputs": (False, "iipdpp", False),
     "adaptive_drift_run": (True, "i" * 10 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6 + "ipp", True),
 }
