@@ -21,7 +21,7 @@
                  double *h_bd, uint8_t *h_ok, int64_t *offset_load) {                      \
         int64_t blocks = (mask + 1) / TABLE_BLOCK;                                         \
         for (int64_t i = 0; i < n; i++) {                                                  \
-            int64_t key = (uid[i] << SAMPLE_BITS) + k[i];                                  \
+            int64_t key = table_key(uid[i], k[i]);                                         \
             int64_t h = table_first_slot(mask, uid[i], k[i]), probes = 0;                  \
             while (h_key[h] != -1 && h_key[h] != key) {                                    \
                 if (++probes == blocks) return -1;                                         \

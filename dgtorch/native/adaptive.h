@@ -43,13 +43,23 @@ static inline void table_prefetch(const int64_t *table_state, int64_t d, int64_t
     __builtin_prefetch((const uint8_t *)table_state[3] + h);
 }
 
+static inline int64_t table_key(int64_t uid, int64_t k) { return (uid << SAMPLE_BITS) + k; }
+
 /* Slot of (uid, k), or -1. */
 static inline int64_t table_find(int64_t mask, const int64_t *h_key, int64_t uid, int64_t k) {
-    int64_t key = (uid << SAMPLE_BITS) + k;
+    int64_t key = table_key(uid, k);
     for (int64_t h = table_first_slot(mask, uid, k);; h = table_next_slot(mask, h)) {
         if (h_key[h] == key) return h;
         if (h_key[h] == -1) return -1;
     }
+}
+
+/* Slot of (uid, k), or -1, given the slot of (uid, k - 1) (-1 if unknown): usually the
+ * next slot of the same block, which spares the hash and the probe. */
+static inline int64_t table_find_after(int64_t mask, const int64_t *h_key, int64_t uid, int64_t k,
+                                       int64_t previous) {
+    if (previous >= 0 && k % TABLE_BLOCK != 0 && h_key[previous + 1] == table_key(uid, k)) return previous + 1;
+    return table_find(mask, h_key, uid, k);
 }
 
 /* Members kept after a challenge (w_order, in slot order) re-sorted by mean fitness,

@@ -21,7 +21,7 @@ class SampleTable:
     offset in a block under 1/2."""
 
     def __init__(self, descriptor_dim: int, capacity: int = 1024):
-        self.d, self.size = int(descriptor_dim), 0
+        self.d = int(descriptor_dim)
         self._allocate(max(8 * TABLE_BLOCK, 1 << (4 * max(capacity, 1) - 1).bit_length()))
 
     def _allocate(self, slots: int) -> None:
@@ -35,11 +35,15 @@ class SampleTable:
     def mask(self) -> int:
         return self.key.numel() - 1
 
+    @property
+    def size(self) -> int:
+        """Samples stored."""
+        return int(self.offset_load.sum())
+
     def clear(self) -> None:
         """Empty the table, keeping its storage."""
         self.key.fill_(-1)
         self.offset_load.zero_()
-        self.size = 0
 
     def add(self, uid, sample, fitness, descriptors, valid) -> None:
         """Store rows ``(n,)`` (``descriptors (n, d)``); keys must be new to the table. A
@@ -56,12 +60,10 @@ class SampleTable:
         if 2 * load * TABLE_BLOCK > self.key.numel():
             used = self.key >= 0
             old = (self.key[used], self.fitness[used], self.descriptors[used], self.valid[used])
-            self._allocate(max(1 << (4 * (self.size + n) - 1).bit_length(),
-                               TABLE_BLOCK << (4 * load - 1).bit_length()))  # loads then <= 1/4
+            self._allocate(TABLE_BLOCK << (4 * load - 1).bit_length())  # every offset's load then <= 1/4
             keys = old[0]
             self._insert(keys >> SAMPLE_BITS, keys & ((1 << SAMPLE_BITS) - 1), *old[1:])
         self._insert(uid, sample, fitness, descriptors, valid)
-        self.size += n
 
     def _insert(self, uid, sample, fitness, descriptors, valid) -> None:
         if fitness.dtype != descriptors.dtype or fitness.dtype not in SUFFIX:

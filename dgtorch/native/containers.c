@@ -228,4 +228,4 @@ CARTESIAN_INDEX(cartesian_index_f32, float)
 CARTESIAN_INDEX(cartesian_index_f64, double)
 
 /* A version number the loader checks, so a stale cached build is never used. */
-int dgtorch_kernels_version(void) { return 14; }
+int dgtorch_kernels_version(void) { return 15; }

@@ -76,10 +76,15 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         return x->rep * x->cells_per_rep + cell;                                           \
     }                                                                                      \
                                                                                            \
+    /* The table slot of (uid, k), or -1 (the table as the callback last left it). */    \
+    static inline int64_t drift_find_##T(drift_ctx_##T *x, int64_t uid, int64_t k) {      \
+        return table_find(x->table_state[4], (const int64_t *)x->table_state[0], uid, k);  \
+    }                                                                                      \
+                                                                                           \
     static void drift_request_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\
         if (x->nreq >= x->req_cap) return;                                                 \
-        if (table_find(x->table_state[4], (const int64_t *)x->table_state[0], uid, k) >= 0) return;\
-        int64_t key = (uid << SAMPLE_BITS) + k, h;                                         \
+        if (drift_find_##T(x, uid, k) >= 0) return;                                        \
+        int64_t key = table_key(uid, k), h;                                                \
         for (h = (int64_t)(mix64((uint64_t)key) & (uint64_t)x->seen_mask); x->seen[h] != -1;\
              h = (h + 1) & x->seen_mask)                                                   \
             if (x->seen[h] == key) return; /* asked already in this fetch */               \
@@ -88,6 +93,11 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         x->req_uid[x->nreq] = uid; x->req_k[x->nreq] = k;                                  \
         for (int64_t g = 0; g < x->G; g++) x->req_geno[x->nreq * x->G + g] = geno[g];      \
         x->nreq++;                                                                         \
+    }                                                                                      \
+                                                                                           \
+    /* The request set emptied (its slots known from the requests). */                   \
+    static void drift_forget_requests_##T(drift_ctx_##T *x) {                              \
+        for (int64_t r = 0; r < x->nreq; r++) x->seen[x->seen_slot[r]] = -1;               \
     }                                                                                      \
                                                                                            \
     /* A challenge of cell: each member's next sample, and a few more for a member that    \
@@ -122,6 +132,15 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
             if (first >= 0)                                                                \
                 drift_speculate_##T(x, x->x_geno + o * x->G, x->x_uid[o], x->x_n[o], first, x->first_burst);\
         }                                                                                  \
+    }                                                                                      \
+                                                                                           \
+    /* The requests made so far and the look-ahead's, evaluated by the callback (-1 and   \
+     * failed = 1 when it failed). */                                                      \
+    static int64_t drift_fetch_##T(drift_ctx_##T *x) {                                     \
+        drift_lookahead_##T(x);                                                            \
+        drift_forget_requests_##T(x);                                                      \
+        if (x->fetch(x->nreq) != 0) { x->failed = 1; return -1; }                          \
+        return 0;                                                                          \
     }                                                                                      \
                                                                                            \
     /* Optimistic pass, (uid, k) not in the table: ask for it (and the individual's next  \
@@ -179,19 +198,15 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
      * -1 when the callback failed (the run stops). */                                     \
     static int64_t drift_sample_slot_##T(drift_ctx_##T *x, drift_ind_##T *y, int64_t cell,\
                                          int64_t burst) {                                  \
-        const int64_t *h_key = (const int64_t *)x->table_state[0];                         \
-        if (y->slot >= 0 && y->n % TABLE_BLOCK != 0 && h_key[y->slot + 1] == (y->uid << SAMPLE_BITS) + y->n)\
-            return ++y->slot;                                                              \
-        int64_t h = table_find(x->table_state[4], h_key, y->uid, y->n);                    \
+        int64_t h = table_find_after(x->table_state[4], (const int64_t *)x->table_state[0], y->uid,\
+                                     y->n, y->slot);                                       \
         y->slot = h;                                                                       \
         if (h >= 0) return h;                                                              \
         if (x->optimistic) return drift_guess_##T(x, y->geno, y->uid, y->n);               \
         x->nreq = 0;                                                                       \
         drift_speculate_##T(x, y->geno, y->uid, y->n, cell, burst);                        \
-        drift_lookahead_##T(x);                                                            \
-        for (int64_t r = 0; r < x->nreq; r++) x->seen[x->seen_slot[r]] = -1;               \
-        if (x->fetch(x->nreq) != 0) { x->failed = 1; return -1; }                          \
-        h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], y->uid, y->n);\
+        if (drift_fetch_##T(x) < 0) return -1;                                             \
+        h = drift_find_##T(x, y->uid, y->n);                                               \
         y->slot = h;                                                                       \
         if (h < 0) x->failed = 1;                                                          \
         return h;                                                                          \
@@ -201,10 +216,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
     static int64_t drift_fetch_members_##T(drift_ctx_##T *x, int64_t cell) {               \
         x->nreq = 0;                                                                       \
         drift_speculate_members_##T(x, cell);                                              \
-        drift_lookahead_##T(x);                                                            \
-        for (int64_t r = 0; r < x->nreq; r++) x->seen[x->seen_slot[r]] = -1;               \
-        if (x->fetch(x->nreq) != 0) { x->failed = 1; return -1; }                          \
-        return 0;                                                                          \
+        return drift_fetch_##T(x);                                                         \
     }                                                                                      \
                                                                                            \
     static void drift_take_##T(drift_ctx_##T *x, int64_t h, int64_t *n, double *sumf,      \
@@ -249,7 +261,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         if (drift_touch_##T(x, c) < 0) return;                                             \
         for (int64_t m = 0; m < count && !x->optimistic; m++) { /* missing: one fetch */    \
             int64_t s = base + m;                                                          \
-            if (table_find(x->table_state[4], (const int64_t *)x->table_state[0], x->s_uid[s], x->s_n[s]) < 0) {\
+            if (drift_find_##T(x, x->s_uid[s], x->s_n[s]) < 0) {                           \
                 if (drift_fetch_members_##T(x, c) < 0) return;                             \
                 break;                                                                     \
             }                                                                              \
@@ -259,7 +271,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         int64_t kept = 0, n_moved = 0;                                                     \
         for (int64_t m = 0; m < count; m++) {                                              \
             int64_t s = base + m;                                                          \
-            int64_t h = table_find(x->table_state[4], (const int64_t *)x->table_state[0], x->s_uid[s], x->s_n[s]);\
+            int64_t h = drift_find_##T(x, x->s_uid[s], x->s_n[s]);                         \
             if (h < 0 && x->optimistic) h = drift_guess_##T(x, x->s_geno + s * G, x->s_uid[s], x->s_n[s]);\
             if (h == -1) { x->failed = 1; return; }                                        \
             uint8_t dead = 0;                                                              \
@@ -401,7 +413,7 @@ DRIFT(f64)
             }                                                                              \
         }                                                                                  \
         if (optimistic) { /* requests kept for the caller; the pass undone unless exact */ \
-            for (int64_t r = 0; r < x.nreq; r++) seen[seen_slot[r]] = -1;                  \
+            drift_forget_requests_##T(&x);                                                 \
             stats[0] = x.misses; stats[1] = x.nreq; stats[2] = x.n_touched;                \
             stats[3] = commit_lane; stats[4] = commit_q;                                   \
             drift_release_##T(&x, x.misses > 0 || x.failed);                               \

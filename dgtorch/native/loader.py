@@ -26,7 +26,7 @@ _FOLDER = Path(__file__).parent
 _SOURCES = ["containers.c", "adaptive.c", "drift.c", "noise.c"]  # one library
 _HEADERS = ["adaptive.h", "grid.h", "hash.h"]  # shared by the sources
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 14
+_VERSION = 15
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
