@@ -64,11 +64,12 @@ def _box_muller_inputs(keys: torch.Tensor, pairs: int) -> tuple[torch.Tensor, to
     from dgtorch.native import loader  # here: dgtorch.native imports this module
 
     keys = keys.contiguous()
-    if keys.device.type == "cpu" and keys.dtype == torch.long and loader.library() is not None:
+    library = loader.library() if keys.device.type == "cpu" and keys.dtype == torch.long else None
+    if library is not None:
         u1 = torch.empty(keys.shape[0], pairs, dtype=torch.float64)
         angle = torch.empty(keys.shape[0], pairs, dtype=torch.float64)
-        loader.library().keyed_box_muller_inputs(keys.shape[0], pairs, keys.data_ptr(), 2 * math.pi,
-                                                 u1.data_ptr(), angle.data_ptr())
+        library.keyed_box_muller_inputs(keys.shape[0], pairs, keys.data_ptr(), 2 * math.pi,
+                                        u1.data_ptr(), angle.data_ptr())
         return u1, angle
     lanes = torch.arange(2 * pairs, device=keys.device, dtype=torch.long)
     bits = splitmix64(keys[:, None] * (2 * pairs + 1) + lanes)
