@@ -23,7 +23,6 @@ agree to ~1e-4 m in float32 over 3 s, see tests/test_hexapod_sim.py).
 
 from __future__ import annotations
 
-
 import torch
 
 from tasks.hexapod.controller import servo_velocity
