@@ -13,7 +13,8 @@ from typing import Sequence
 
 import torch
 
-from dgtorch import native
+from dgtorch.interfaces import Grid
+from dgtorch.kernels import native_form
 
 INVALID_CELL = -1
 
@@ -30,6 +31,22 @@ def _check_descriptors(descriptors: torch.Tensor, dim: int) -> None:
 def _round_half_up(x: torch.Tensor) -> torch.Tensor:
     # C's round() on non-negative numbers; torch.round rounds half to even.
     return torch.floor(x + 0.5)
+
+
+@native_form("cartesian_index", reads=lambda descriptors, *tables: (descriptors,))
+def cartesian_index(descriptors: torch.Tensor, scale: torch.Tensor, last: torch.Tensor, strides: torch.Tensor,
+                    round_binning: bool) -> torch.Tensor:
+    """The Cartesian cell of each descriptor ``(B, d)`` -> ``(B,)`` long, -1 outside
+    ``[0, 1]^d`` or NaN, given the grid's ``scale (d,)`` and ``last (d,)`` (in the
+    descriptors' dtype) and row-major ``strides (d,)``."""
+    scaled = descriptors * scale
+    if round_binning:
+        coords = scaled.add_(0.5).floor_()  # C's round() for x >= 0
+    else:
+        coords = torch.minimum(scaled.floor_(), last)
+    inside = ((descriptors >= 0) & (descriptors <= 1)).all(dim=1)  # False for NaN
+    cells = (coords.long() * strides).sum(dim=1)  # garbage where outside: masked below
+    return cells.masked_fill_(~inside, INVALID_CELL)
 
 
 class CartesianGrid:
@@ -76,16 +93,7 @@ class CartesianGrid:
         """``(B, d)`` descriptors -> ``(B,)`` cell ids, ``-1`` outside ``[0, 1]^d`` or NaN."""
         _check_descriptors(descriptors, self.descriptor_dim)
         scale, last, strides = self._tables(descriptors.device, descriptors.dtype)
-        if native.usable(descriptors):  # the same arithmetic in one loop (~12 ops fewer)
-            return native.cartesian_index(descriptors, scale, last, strides, self.binning == "round")
-        scaled = descriptors * scale
-        if self.binning == "round":
-            coords = scaled.add_(0.5).floor_()  # C's round() for x >= 0
-        else:
-            coords = torch.minimum(scaled.floor_(), last)
-        inside = ((descriptors >= 0) & (descriptors <= 1)).all(dim=1)  # False for NaN
-        cells = (coords.long() * strides).sum(dim=1)  # garbage where outside: masked below
-        return cells.masked_fill_(~inside, INVALID_CELL)
+        return cartesian_index(descriptors, scale, last, strides, self.binning == "round")
 
     def centers(self, device=None, dtype=torch.float32) -> torch.Tensor:
         """``(C, d)`` descriptor at the centre of each cell."""
@@ -174,7 +182,7 @@ class PolarGrid:
         return xy.to(device=device, dtype=dtype)
 
 
-def grid_from_config(config: dict):
+def grid_from_config(config: dict) -> Grid:
     """Rebuild a grid from its ``config()`` dict (used by checkpoints)."""
     kind = config.get("type")
     if kind == "cartesian":

@@ -13,67 +13,31 @@ import math
 
 import torch
 
+from dgtorch.kernels import native_form
+from dgtorch.keys import SAMPLE_BITS, key_of, shift_right, splitmix64
+from dgtorch.interfaces import Task
 from dgtorch.task import Evaluation, check_evaluation
 
-
-def _signed(value: int) -> int:
-    """A 64-bit constant as the signed int64 torch stores."""
-    return value - (1 << 64) if value >= 1 << 63 else value
-
-
-_GOLDEN = _signed(0x9E3779B97F4A7C15)
-_MIX1 = _signed(0xBF58476D1CE4E5B9)
-_MIX2 = _signed(0x94D049BB133111EB)
-
-
-def _shift_right(x: torch.Tensor, bits: int) -> torch.Tensor:
-    """Logical right shift of int64 (torch's >> is arithmetic)."""
-    return (x >> bits) & ((1 << (64 - bits)) - 1)
-
-
-def splitmix64(x: torch.Tensor) -> torch.Tensor:
-    """The splitmix64 finaliser on int64 tensors (wrapping arithmetic), elementwise."""
-    z = x + _GOLDEN
-    z = (z ^ _shift_right(z, 30)) * _MIX1
-    z = (z ^ _shift_right(z, 27)) * _MIX2
-    return z ^ _shift_right(z, 31)
-
-
-SAMPLE_BITS = 24  # a key holds the sample number in its low 24 bits
-
-
-def key_of(seed: int, uids: torch.Tensor, samples: torch.Tensor | int) -> torch.Tensor:
-    """The noise key of sample ``samples`` (< 2^24) of individuals ``uids`` (< 2^39) under
-    ``seed``: distinct (uid, sample) pairs get distinct keys; ``keyed_normal`` mixes them."""
-    return ((uids << SAMPLE_BITS) + samples) ^ int(seed)
+__all__ = ["NoisyEvaluator", "SAMPLE_BITS", "key_of", "keyed_normal", "splitmix64"]
 
 
 def keyed_normal(keys: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
     """``(B,)`` int64 keys -> ``(B, count)`` standard normals, a fixed function of each key."""
     pairs = (count + 1) // 2
-    u1, angle = _box_muller_inputs(keys, pairs)  # (B, pairs) each
+    u1, angle = box_muller_inputs(keys, pairs)  # (B, pairs) each
     radius = torch.sqrt(-2.0 * torch.log(u1))
     normals = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], dim=2).reshape(-1, 2 * pairs)
     return normals[:, :count].to(dtype)
 
 
-def _box_muller_inputs(keys: torch.Tensor, pairs: int) -> tuple[torch.Tensor, torch.Tensor]:
+@native_form("keyed_box_muller_inputs", reads=lambda keys, pairs: (keys,))
+def box_muller_inputs(keys: torch.Tensor, pairs: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``1 - u`` (in (0, 1]) and the angle ``2 pi u'`` of each key's ``pairs`` uniform pairs
-    ``(B, pairs)``: the integer half of ``keyed_normal``, in one native loop on a CPU
-    (same bits; it is most of the cost of a small batch's ~25 tensor ops)."""
-    from dgtorch.native import loader  # here: dgtorch.native imports this module
-
-    keys = keys.contiguous()
-    library = loader.library() if keys.device.type == "cpu" and keys.dtype == torch.long else None
-    if library is not None:
-        u1 = torch.empty(keys.shape[0], pairs, dtype=torch.float64)
-        angle = torch.empty(keys.shape[0], pairs, dtype=torch.float64)
-        library.keyed_box_muller_inputs(keys.shape[0], pairs, keys.data_ptr(), 2 * math.pi,
-                                        u1.data_ptr(), angle.data_ptr())
-        return u1, angle
+    ``(B, pairs)`` float64: the integer half of ``keyed_normal`` (on a CPU it is most of a
+    small batch's cost, hence its native form)."""
     lanes = torch.arange(2 * pairs, device=keys.device, dtype=torch.long)
     bits = splitmix64(keys[:, None] * (2 * pairs + 1) + lanes)
-    uniform = _shift_right(bits, 11).to(torch.float64) * (1.0 / (1 << 53))  # [0, 1)
+    uniform = shift_right(bits, 11).to(torch.float64) * (1.0 / (1 << 53))  # [0, 1)
     return 1.0 - uniform[:, 0::2], (2 * math.pi) * uniform[:, 1::2]
 
 
@@ -87,7 +51,7 @@ class NoisyEvaluator:
     run is reproducible from its seed.
     """
 
-    def __init__(self, task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01):
+    def __init__(self, task: Task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01):
         if fitness_noise < 0 or descriptor_noise < 0:
             raise ValueError("noise standard deviations must be >= 0")
         lo, hi = task.fitness_range

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import torch
 
+from dgtorch.interfaces import Container, Evaluator
 from dgtorch.task import Evaluation
 
 
@@ -23,7 +24,7 @@ def evaluations_per_replication(replication: torch.Tensor, per_row: int | torch.
     return counts.index_add_(0, replication, per_row.long())
 
 
-def _insert(container, genotypes, evaluation: Evaluation, replication, generator):
+def _insert(container: Container, genotypes, evaluation: Evaluation, replication, generator):
     fitness = evaluation.fitness.masked_fill(~evaluation.valid, float("nan"))
     rep = replication if container.replications is not None else None
     return container.add(genotypes, fitness, evaluation.descriptors, rep, generator=generator)
@@ -34,7 +35,8 @@ class SingleEvaluation:
 
     name = "single"
 
-    def __call__(self, container, genotypes, replication, evaluator, generator=None) -> torch.Tensor:
+    def __call__(self, container: Container, genotypes: torch.Tensor, replication: torch.Tensor,
+                 evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
         evaluation = evaluator(genotypes, generator)
         _insert(container, genotypes, evaluation, replication, generator)
         return evaluations_per_replication(replication, 1, container.num_replications)
@@ -55,7 +57,8 @@ class ExplicitAveraging:
             raise ValueError(f"samples must be >= 1, got {samples}")
         self.samples = int(samples)
 
-    def __call__(self, container, genotypes, replication, evaluator, generator=None) -> torch.Tensor:
+    def __call__(self, container: Container, genotypes: torch.Tensor, replication: torch.Tensor,
+                 evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
         n = genotypes.shape[0]
         repeated = genotypes.repeat(self.samples, 1)  # (samples * B, G), sample-major
         evaluation = evaluator(repeated, generator)

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
-from dgtorch import native
+from dgtorch.interfaces import Container
+from dgtorch.kernels import native_form
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,15 @@ def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
     return slots.squeeze(1) if draws is None else slots
 
 
+@native_form("roulette", reads=lambda cells, uniforms, fitness, counts: (fitness,))
+def roulette_in_cells(cells: torch.Tensor, uniforms: torch.Tensor, fitness: torch.Tensor,
+                      counts: torch.Tensor) -> torch.Tensor:
+    """The inverse-CDF roulette of ``roulette_slots`` in flat ``cells (N,)`` of a container's
+    ``fitness (R*C, D)`` and ``counts (R*C,)``, with the draw's ``uniforms (N,)`` given ->
+    slots ``(N,)``. (Its native form reads the rows in place: no ``(N, D)`` block.)"""
+    return roulette_slots(fitness.index_select(0, cells), counts.index_select(0, cells), uniforms=uniforms)
+
+
 def best_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
                generator: torch.Generator | None = None) -> torch.Tensor:
     """The best member of each cell (lowest slot on ties): ``(N, D), (N,) -> (N,)``."""
@@ -164,7 +174,7 @@ class CellSelector:
                              generator)
         return slots.view(n, draws)
 
-    def __call__(self, container, n: int, generator: torch.Generator | None = None) -> Selection:
+    def __call__(self, container: Container, n: int, generator: torch.Generator | None = None) -> Selection:
         """Draw ``n`` parents per replication from ``container``."""
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
@@ -176,7 +186,7 @@ class CellSelector:
         return Selection(genotypes, cells, slots, _replication_ids(container.num_replications, n, cells.device),
                          valid)
 
-    def _slots(self, container, cells: torch.Tensor, generator=None) -> torch.Tensor:
+    def _slots(self, container: Container, cells: torch.Tensor, generator=None) -> torch.Tensor:
         """``in_cell`` on the rows of flat ``cells (N,)`` -> slots ``(N,)``."""
         return self.in_cell(container.flat_fitness.index_select(0, cells),
                             container.flat_counts.index_select(0, cells), generator)
@@ -198,14 +208,13 @@ class RouletteSelector(CellSelector):
     def in_cell(self, fitness_rows, counts_rows, generator=None):
         return roulette_slots(fitness_rows, counts_rows, generator, self.method)
 
-    def _slots(self, container, cells, generator=None):
-        fitness, counts = container.flat_fitness, container.flat_counts
-        if self.method == "inverse-cdf" and native.usable(fitness):
-            # The same draw as roulette_slots (one uniform per row, in the fitness dtype)
-            # read straight from the container: no (N, D) block is gathered.
-            u = torch.rand(cells.shape[0], generator=generator, device=cells.device, dtype=fitness.dtype)
-            return native.roulette(cells, u, depth=fitness.shape[1], counts=counts, store_fitness=fitness)
-        return super()._slots(container, cells, generator)
+    def _slots(self, container: Container, cells, generator=None):
+        if self.method != "inverse-cdf":
+            return super()._slots(container, cells, generator)
+        fitness = container.flat_fitness
+        # The draw roulette_slots would take: one uniform per row, in the fitness dtype.
+        uniforms = torch.rand(cells.shape[0], generator=generator, device=cells.device, dtype=fitness.dtype)
+        return roulette_in_cells(cells, uniforms, fitness, container.flat_counts)
 
     def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
         return roulette_slots(fitness_rows, counts_rows, generator, self.method, draws=draws)
@@ -222,7 +231,7 @@ class EliteSelector(CellSelector):
     def in_cell(self, fitness_rows, counts_rows, generator=None):
         return best_slots(fitness_rows, counts_rows)
 
-    def _slots(self, container, cells, generator=None):
+    def _slots(self, container: Container, cells, generator=None):
         if container.depth == 1:  # a cell's only slot is its best (slot 0 of an empty one too)
             return torch.zeros_like(cells)
         return super()._slots(container, cells, generator)
@@ -244,6 +253,17 @@ class UniformSelector(CellSelector):
 
 
 SELECTORS = {"roulette": RouletteSelector, "elite": EliteSelector, "uniform": UniformSelector}
+
+
+# The in-cell rule each container kind is used with in the paper (Table 1): the one place
+# a container's default selector is decided (a variant may name another, see variants).
+PAPER_SELECTORS = {"deep-grid": "roulette", "map-elites": "elite", "adaptive": "elite"}
+
+
+def default_selector(container: Container) -> CellSelector:
+    """The paper's selector for ``container``'s kind (``PAPER_SELECTORS``; uniform for a
+    kind it does not name)."""
+    return make_selector(PAPER_SELECTORS.get(getattr(container, "kind", None), "uniform"))
 
 
 def make_selector(name: str, **options) -> CellSelector:

@@ -201,7 +201,7 @@ def test_library_is_cached_beside_the_kernels(monkeypatch, tmp_path):
     monkeypatch.setattr(native_sim, "_library", None)
     monkeypatch.setattr(native_sim, "_failure", None)
     monkeypatch.setenv("DGTORCH_CACHE", str(tmp_path))
-    assert native_sim.library().hexapod_native_version() == 1
+    assert native_sim.library().hexapod_state_size() == native_sim.STATE_SIZE
     assert len(list(tmp_path.glob("hexapod-*.so"))) == 1 and not list(tmp_path.glob("tmp*"))
 
 

@@ -14,6 +14,7 @@ from dgtorch import native
 from dgtorch.containers import DeepGrid, MapElitesGrid
 from dgtorch.grids import CartesianGrid, PolarGrid
 from dgtorch.selection import RouletteSelector, roulette_slots
+from dgtorch.task import Evaluation
 from dgtorch.variants import build_loop
 from tasks.rastrigin import RastriginTask
 
@@ -147,8 +148,7 @@ def test_roulette_covers_flat_single_member_and_extreme_cells():
     for seed in range(3):
         # roulette_slots draws its n uniforms first from the generator: replay them.
         u = torch.rand(cells.shape[0], 1, generator=torch.Generator().manual_seed(seed)).view(-1)
-        ours = native.roulette(cells, u, depth=4, counts=container.flat_counts,
-                               store_fitness=container.flat_fitness)
+        ours = native.roulette(cells, u, container.flat_fitness, container.flat_counts)
         reference = roulette_slots(rows, counts, torch.Generator().manual_seed(seed))
         assert torch.equal(ours, reference)
     assert set(ours[cells == 0].tolist()) == {0}
@@ -167,7 +167,7 @@ def test_roulette_rounds_as_torch_on_crafted_cells():
         container.add(torch.zeros(len(values), 1), torch.tensor(values), d, generator=torch.Generator())
     u = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0 - 2 ** -24, 0.9999999, 0.99999994, 0.5, 0.1])
     rows = torch.tensor([0, 0, 0, 0, 0, 1, 1, 1, 1])
-    ours = native.roulette(rows, u, depth=50, counts=container.flat_counts, store_fitness=container.flat_fitness)
+    ours = native.roulette(rows, u, container.flat_fitness, container.flat_counts)
     reference = roulette_slots(container.flat_fitness[rows], container.flat_counts[rows], uniforms=u)
     assert torch.equal(ours, reference)
     assert ours[:5].tolist() == [1, 2, 3, 3, 3]  # weights 0, 1, 1, 2: x = 1 and x = 2 go right
@@ -259,9 +259,9 @@ def test_keyed_noise_is_bit_identical(count, dtype):
 
 
 def test_sample_table_keeps_every_sample_through_growth():
-    from dgtorch.native import SampleTable
-    from dgtorch.native.adaptive import TABLE_BLOCK
-    from dgtorch.noise import SAMPLE_BITS
+    from dgtorch.keys import SAMPLE_BITS
+    from dgtorch.native.adaptive import DEAD, SampleTable
+    from dgtorch.native.loader import TABLE_BLOCK
 
     table = SampleTable(2, capacity=16)
     g = torch.Generator().manual_seed(3)
@@ -274,10 +274,12 @@ def test_sample_table_keeps_every_sample_through_growth():
     fitness = torch.rand(uid.numel(), generator=g)
     descriptors = torch.rand(uid.numel(), 2, generator=g)
     valid = torch.rand(uid.numel(), generator=g) > 0.1
+    sums = torch.rand(uid.numel(), 2, generator=g, dtype=torch.float64)
+    cells = torch.randint(-1, 50, (uid.numel(),), generator=g)
     fitness[::11] = float("nan")
     descriptors[::13, 1] = float("inf")
     for part in torch.arange(uid.numel()).chunk(37):  # fetch after fetch; the table grows
-        table.add(uid[part], sample[part], fitness[part], descriptors[part], valid[part])
+        table.add(uid[part], sample[part], fitness[part], descriptors[part], valid[part], sums[part], cells[part], 50)
     assert table.size == uid.numel() and table.key.numel() > 64 * uid.numel() // 40
     key = (uid << SAMPLE_BITS) + sample
     slot_of = {int(k): s for s, k in enumerate(table.key.tolist()) if k >= 0}
@@ -287,12 +289,50 @@ def test_sample_table_keeps_every_sample_through_growth():
     blocks = table.key.numel() // TABLE_BLOCK
     assert int(torch.bincount(sample % TABLE_BLOCK).max()) <= blocks // 2  # every offset's load <= 1/2
     stored_ok = valid & torch.isfinite(fitness) & torch.isfinite(descriptors).all(1)
-    assert torch.equal(table.valid[slots], stored_ok)
+    assert torch.equal(table.code[slots].long(), torch.where(stored_ok, cells, DEAD))  # kept through rehashes
     finite = torch.isfinite(fitness)
     assert torch.equal(table.fitness[slots][finite], fitness.double()[finite])
-    assert torch.equal(table.descriptors[slots][::13, 0], descriptors.double()[::13, 0])
+    assert torch.equal(table.sums[slots], sums)
     with pytest.raises(ValueError, match="sample table"):
-        table.add(uid[:3], sample[:3], fitness[:2], descriptors[:3], valid[:3])
+        table.add(uid[:3], sample[:3], fitness[:2], descriptors[:3], valid[:3], sums[:3], cells[:3], 50)
+    with pytest.raises(ValueError, match="cell id 50 for row 1"):
+        table.add(uid[:3] + 5000, sample[:3], fitness[:3], descriptors[:3], valid[:3], sums[:3],
+                  torch.tensor([3, 50, -1]), 50)
+    assert table.size == uid.numel()  # refused before any write
+
+
+def test_a_fetch_forms_the_running_sums_in_the_kernels_order():
+    """Requests of one individual chain (each after the previous one's sums), others start
+    from the sums the kernel handed over; each slot gets the grid's cell of its mean."""
+    from dgtorch.native.adaptive import DEAD, SampleTable
+
+    grid = PolarGrid(rings=4, outer_sectors=10)
+    table = SampleTable(2, capacity=16)
+    g = torch.Generator().manual_seed(0)
+    values = torch.rand(9, 2, generator=g) * 1.2 - 0.1
+    values[4, 0] = float("nan")
+
+    def evaluator(genotypes, keys=None):
+        return Evaluation(genotypes[:, 0].clone(), values[: genotypes.shape[0]].clone(),
+                          torch.ones(genotypes.shape[0], dtype=torch.bool))
+
+    uid = torch.tensor([7, 7, 7, 3, 3, 7, 9, 9, 9])
+    sample = torch.tensor([3, 4, 5, 1, 2, 6, 8, 9, 10])
+    pred = torch.tensor([-1, 0, 1, -1, 3, 2, -1, 6, 7])
+    base = torch.rand(9, 2, generator=g, dtype=torch.float64) * 3
+    table.fill(evaluator, 0, grid, grid.num_cells, uid, sample, torch.rand(9, 3, generator=g), pred, base)
+    expected = torch.empty(9, 2, dtype=torch.float64)
+    for i in range(9):  # sequential float64 adds, as the kernels take the samples
+        before = base[i] if pred[i] < 0 else expected[pred[i]]
+        expected[i] = before + values[i].double()
+    slots = [int(torch.nonzero(table.key == (u << 24) + k)[0, 0]) for u, k in zip(uid.tolist(), sample.tolist())]
+    assert torch.equal(table.sums[slots][[0, 1, 2, 3, 5, 6, 7, 8]], expected[[0, 1, 2, 3, 5, 6, 7, 8]])
+    cells = grid.index(expected / (sample[:, None] + 1).double())
+    assert torch.equal(table.code[slots].long(), torch.where(torch.arange(9) == 4, DEAD, cells))
+    assert bool((cells == -1).any()) and bool((cells >= 0).any())
+    with pytest.raises(RuntimeError, match="links to request"):
+        table.fill(evaluator, 0, grid, grid.num_cells, uid + 100, sample, torch.rand(9, 3), torch.tensor(
+            [-1, 1, 1, -1, 3, 2, -1, 6, 7]), base)
 
 
 class _BrokenGrid(CartesianGrid):
@@ -320,13 +360,28 @@ def test_cell_ids_off_the_grid_are_refused_before_any_write(cls):
         assert torch.equal(value.nan_to_num(nan=-7.0), after["tensors"][name].nan_to_num(nan=-7.0)), name
 
 
-def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False):
+class _BandGrid:
+    """A user's grid (no dgtorch base class): 7 vertical bands over x, only for y below
+    0.8; -1 elsewhere and for NaN."""
+
+    descriptor_dim, num_cells = 2, 7
+
+    def config(self):
+        return {"type": "bands"}
+
+    def index(self, descriptors):
+        x, y = descriptors[:, 0], descriptors[:, 1]
+        inside = (x >= 0) & (x < 1) & (y >= 0) & (y < 0.8)
+        return torch.where(inside, (x.clamp(0, 0.999) * 7).long(), -1)
+
+
+def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False, grid=None):
     from dgtorch.adaptive import AdaptiveSampling
     from dgtorch.containers import AdaptiveGrid
     from dgtorch.noise import NoisyEvaluator, splitmix64
     from toy_tasks import ReadOutTask
 
-    grid = CartesianGrid((5, 5), binning="floor")
+    grid = grid or CartesianGrid((5, 5), binning="floor")
     task = ReadOutTask()
     task.grid = grid
     # "drifty": members wander between cells, several per challenge, re-added in order
@@ -337,11 +392,12 @@ def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False):
         if evaluator_kind == "flaky":  # one sample in 5 invalid: members and newcomers drop out
             falls = splitmix64(keys) % 5 == 0
             return type(evaluation)(evaluation.fitness, evaluation.descriptors, evaluation.valid & ~falls)
-        if evaluator_kind == "nonfinite":  # NaN fitness or an infinite descriptor, still "valid"
+        if evaluator_kind == "nonfinite":  # NaN fitness, an infinite or NaN descriptor, still "valid"
             bad = splitmix64(keys) % 11
             fitness = torch.where(bad == 0, float("nan"), evaluation.fitness)
             descriptors = evaluation.descriptors.clone()
             descriptors[bad == 1, 1] = float("inf")
+            descriptors[bad == 2, 0] = float("nan")
             return type(evaluation)(fitness, descriptors, evaluation.valid)
         if evaluator_kind == "tied":  # coarse fitness: members tie, and their order must hold
             return type(evaluation)(torch.round(evaluation.fitness * 4) / 4, evaluation.descriptors,
@@ -374,8 +430,63 @@ def test_adaptive_sampling_is_bit_identical(drift, depth, replications, dtype, k
         assert torch.equal(spent[0], spent[1])
         assert_same_state(*containers)
         assert torch.equal(g[0].get_state(), g[1].get_state())
-    assert int(containers[0]._samples.max()) > 10
+    assert int(containers[0].store.samples.max()) > (5 if kind == "nonfinite" else 10)
     assert (int(containers[0].num_rejected.sum()) > 0) == (kind in ("flaky", "nonfinite"))
+
+
+@pytest.mark.parametrize("drift,depth,replications,dtype,kind", [
+    (False, 1, None, torch.float32, "plain"), (False, 3, 2, torch.float32, "flaky"),
+    (False, 2, None, torch.float64, "nonfinite"), (False, 4, None, torch.float32, "drifty"),
+    (True, 10, None, torch.float32, "drifty"), (True, 3, 2, torch.float32, "flaky"),
+    (True, 4, None, torch.float64, "nonfinite"), (True, 6, 2, torch.float32, "drifty"),
+    (True, 5, None, torch.float32, "tied"), (False, 2, None, torch.float32, "bands"),
+    (True, 4, 2, torch.float32, "bands")])
+def test_adaptive_sampling_is_bit_identical_on_other_grids(drift, depth, replications, dtype, kind):
+    """The kernels hold no grid arithmetic: on the polar grid (descriptors all over the
+    unit square, so off the disk often, first samples and running means alike) and on a
+    user's grid with nothing but ``index``, the same containers, counts and streams as the
+    torch rounds."""
+    grid = _BandGrid() if kind == "bands" else PolarGrid(rings=4, outer_sectors=10)
+    noise = "drifty" if kind == "bands" else kind
+    containers, evaluator, protocol = _adaptive_pair(depth, replications, dtype, noise, drift, grid)
+    r = replications or 1
+    g = [torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)]
+    data = torch.Generator().manual_seed(9)
+    moved = 0
+    for step in range(10):
+        genotypes = torch.rand(40 * r, 3, generator=data, dtype=dtype) * 1.1 - 0.05
+        rep = None if replications is None else torch.arange(r).repeat_interleave(40)
+        spent = [through(use, lambda c=c, gen=gen: protocol(c, genotypes, rep, evaluator, gen))
+                 for use, c, gen in zip((True, False), containers, g)]
+        assert torch.equal(spent[0], spent[1])
+        assert_same_state(*containers)
+        assert torch.equal(g[0].get_state(), g[1].get_state())
+        store = containers[0].store
+        occupied = store.uids[:-1] >= 0
+        cells = torch.arange(store.uids.numel() - 1) // depth % grid.num_cells
+        means = store.sum_descriptors[:-1][occupied] / store.samples[:-1][occupied, None]
+        moved += int((grid.index(means) != cells[occupied]).sum())  # without drift: first cell kept
+    assert int(containers[0].store.samples.max()) >= 3  # members re-evaluated in challenges
+    assert int(containers[0].num_rejected.sum()) > 0  # off the grid, at least
+    assert (moved == 0) == drift  # with drift members sit in their mean's cell; without, not always
+
+
+@pytest.mark.parametrize("drift", [False, True])
+def test_cell_ids_off_a_users_grid_stop_the_adaptive_kernels(drift):
+    """A grid that returns an id past its last cell (here for running means, not first
+    samples) is refused with the id, not used to index the container."""
+
+    class Broken(_BandGrid):
+        def index(self, descriptors):
+            cells = super().index(descriptors)
+            return torch.where((descriptors[:, 1] > 0.3) & (descriptors[:, 1] < 0.31), 9, cells)
+
+    containers, evaluator, protocol = _adaptive_pair(4, None, torch.float32, "drifty", drift, Broken())
+    data = torch.Generator().manual_seed(1)
+    with pytest.raises(ValueError, match="cell id 9"):
+        for _ in range(20):
+            protocol(containers[0], torch.rand(40, 3, generator=data), None, evaluator, torch.Generator())
+    containers[0].load_state_dict(containers[0].state_dict())  # still a valid container
 
 
 @pytest.mark.parametrize("setting", ["exact run only", "passes, then the exact run", "exact pass kept",
@@ -388,7 +499,7 @@ def test_optimistic_passes_change_nothing_but_speed(setting):
     protocol.optimistic_passes = {"exact run only": 0, "passes, then the exact run": 2,
                                   "exact pass kept": 50, "backup overflows": 8}[setting]
     if setting == "backup overflows":
-        protocol._backup_cells = 3
+        protocol.backup_cells = 3
     g = [torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)]
     data = torch.Generator().manual_seed(9)
     seen = {"kept": 0, "undone": 0, "cut short": 0, "exact run after passes": 0}

@@ -12,8 +12,24 @@ from __future__ import annotations
 
 import torch
 
-from dgtorch.containers.base import CellContainer
-from dgtorch.selection import EliteSelector, uniform_filled_cells
+from dataclasses import dataclass
+
+from dgtorch.containers.base import CellContainer, CellStore
+from dgtorch.interfaces import Grid
+from dgtorch.selection import uniform_filled_cells
+
+
+@dataclass(frozen=True)
+class SampledStore(CellStore):
+    """``CellStore`` plus the per-member running state of adaptive sampling, flat over
+    slots ``(S + 1,)``: ``samples`` (n, long), ``uids`` (long, -1 in empty slots),
+    ``sum_fitness`` and ``sum_descriptors (S + 1, d)`` (float64). ``fitness`` and
+    ``descriptors`` hold the means."""
+
+    samples: torch.Tensor
+    uids: torch.Tensor
+    sum_fitness: torch.Tensor
+    sum_descriptors: torch.Tensor
 
 
 class AdaptiveGrid(CellContainer):
@@ -27,11 +43,10 @@ class AdaptiveGrid(CellContainer):
     kind = "adaptive"
     uses_filled_list = False
 
-    def __init__(self, grid, depth: int, genotype_dim: int, replications: int | None = None,
+    def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
                  device=None, dtype: torch.dtype = torch.float32, drift: bool = False):
         self.drift = bool(drift)
         super().__init__(grid, depth, genotype_dim, replications, device, dtype)
-        self.selector = EliteSelector()
 
     def _extra_allocate(self, device) -> None:
         slots = self._fitness.shape[0]
@@ -41,6 +56,12 @@ class AdaptiveGrid(CellContainer):
         self._sum_fitness = torch.zeros(slots, dtype=torch.float64, device=device)
         self._sum_descriptors = torch.zeros(slots, self.descriptor_dim, dtype=torch.float64, device=device)
         self.next_uid = torch.zeros((), dtype=torch.long, device=device)
+
+    @property
+    def store(self) -> SampledStore:
+        return SampledStore(self._genotypes, self._fitness, self._descriptors, self._counts, self.num_rejected,
+                            self.depth, self.num_cells, self._samples, self._uids, self._sum_fitness,
+                            self._sum_descriptors)
 
     @property
     def samples(self) -> torch.Tensor:

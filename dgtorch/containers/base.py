@@ -23,6 +23,33 @@ import torch
 from dgtorch.checks import finite, finite_rows
 from dgtorch.containers.grouping import first_of_runs
 from dgtorch.grids import grid_from_config
+from dgtorch.interfaces import Grid, Selector
+from dgtorch.selection import default_selector
+
+
+@dataclass(frozen=True)
+class CellStore:
+    """A container's flat storage: the one documented view that kernels, protocols and
+    exporters read (they never reach into a container's private attributes).
+
+    ``S = R*C*D`` slots and ``R*C`` cells, each buffer with one scratch row at the end
+    (the last slot / cell) that batched writes aim discarded rows at and nothing reads:
+
+    - ``genotypes (S + 1, G)``, ``fitness (S + 1,)`` (NaN in empty slots),
+      ``descriptors (S + 1, d)``, all in the container's dtype;
+    - ``counts (R*C + 1,)`` long: members of each cell, in slots ``0 .. counts-1``;
+    - ``rejected (R,)`` long: invalid rows refused so far, per replication.
+
+    The tensors are the container's own (writing to them writes the container).
+    """
+
+    genotypes: torch.Tensor
+    fitness: torch.Tensor
+    descriptors: torch.Tensor
+    counts: torch.Tensor
+    rejected: torch.Tensor
+    depth: int
+    num_cells: int  # C, cells of one replication
 
 
 @dataclass(frozen=True)
@@ -46,7 +73,7 @@ class CellContainer:
     kind = "cells"
     uses_filled_list = True  # False where cells can empty again (counts are then the truth)
 
-    def __init__(self, grid, depth: int, genotype_dim: int, replications: int | None = None,
+    def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
                  device=None, dtype: torch.dtype = torch.float32):
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
@@ -87,6 +114,12 @@ class CellContainer:
     @property
     def device(self) -> torch.device:
         return self._genotypes.device
+
+    @property
+    def store(self) -> CellStore:
+        """The flat storage (see ``CellStore``)."""
+        return CellStore(self._genotypes, self._fitness, self._descriptors, self._counts, self.num_rejected,
+                         self.depth, self.num_cells)
 
     @property
     def scratch_slot(self) -> int:
@@ -144,9 +177,10 @@ class CellContainer:
         return self._descriptors.index_select(0, cells * self.depth + slots)
 
     # -------------------------------------------------------------- sampling
-    def sample(self, n: int, generator: torch.Generator | None = None):
-        """Draw ``n`` parents per replication with this container's selector -> ``Selection``."""
-        return self.selector(self, n, generator)
+    def sample(self, n: int, generator: torch.Generator | None = None, selector: Selector | None = None):
+        """Draw ``n`` parents per replication -> ``Selection``, with ``selector`` (default:
+        the paper's for this container, ``dgtorch.selection.default_selector``)."""
+        return (selector or default_selector(self))(self, n, generator)
 
     def random_filled_cells(self, n: int, generator: torch.Generator | None = None):
         """``n`` filled cells per replication, uniformly -> flat ids ``(R*n,)``, valid ``(R*n,)``.
@@ -253,35 +287,13 @@ class CellContainer:
             raise ValueError(f"replication indices must lie in [0, {self.num_replications})")
         return replication
 
-    def _cells_and_validity(self, genotypes, fitness, descriptors, replication):
-        """Flat cell ids ``(B,)`` (scratch cell for invalid rows) and validity ``(B,)``.
-
-        ``replication`` is None for a container without replications."""
-        cells = self.grid.index(descriptors)
-        # Checked in the container's dtype: a float64 value beyond float32's range is not stored as inf.
-        valid = (cells >= 0) & finite(_as(fitness, self.dtype)) & finite_rows(_as(genotypes, self.dtype))
-        invalid = ~valid
-        if replication is None:
-            flat = cells
-            self.num_rejected += invalid.sum()
-        else:
-            flat = replication * self.num_cells + cells
-            self.num_rejected.index_add_(0, replication, invalid.long())
-        return flat.masked_fill_(invalid, self.scratch_cell), valid
-
-    def _native_cells(self, descriptors, replication):
-        """Flat cell ids ``(B,)`` for the native inserts, -1 where the descriptor has no
-        cell (the kernels check the rest of a row's validity and count rejections)."""
+    def flat_cells(self, descriptors: torch.Tensor, replication: torch.Tensor | None) -> torch.Tensor:
+        """Flat cell ids ``(B,)`` of a batch's descriptors (``replication * C + cell``), -1
+        where the descriptor has no cell."""
         cells = self.grid.index(descriptors)
         if replication is None:
             return cells
         return torch.where(cells >= 0, cells + replication * self.num_cells, cells)
-
-    def _write(self, targets: torch.Tensor, genotypes, fitness, descriptors) -> None:
-        """Store each row at flat slot ``targets (B,)``; losers point at the scratch slot."""
-        self._genotypes.index_copy_(0, targets, _as(genotypes, self.dtype))
-        self._fitness.index_copy_(0, targets, _as(fitness, self.dtype))
-        self._descriptors.index_copy_(0, targets, _as(descriptors, self.dtype))
 
     # -------------------------------------------------------- serialisation
     def config(self) -> dict:
@@ -344,6 +356,29 @@ class CellContainer:
         reps = "" if self.replications is None else f", replications={self.replications}"
         return (f"{type(self).__name__}({self.grid!r}, depth={self.depth}, "
                 f"genotype_dim={self.genotype_dim}{reps}, device={self.device})")
+
+
+def valid_rows_of(store: CellStore, cells: torch.Tensor, replication: torch.Tensor | None,
+                  genotypes: torch.Tensor, fitness: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: the row has a cell (``cells >= 0``) and finite fitness and genotype;
+    the others are counted in ``store.rejected`` (per ``replication``, or all in one)."""
+    dtype = store.fitness.dtype
+    # Checked in the container's dtype: a float64 value beyond float32's range is not stored as inf.
+    valid = (cells >= 0) & finite(_as(fitness, dtype)) & finite_rows(_as(genotypes, dtype))
+    invalid = ~valid
+    if replication is None:
+        store.rejected.add_(invalid.sum())
+    else:
+        store.rejected.index_add_(0, replication, invalid.long())
+    return valid
+
+
+def write_rows(store: CellStore, targets: torch.Tensor, genotypes, fitness, descriptors) -> None:
+    """Store each row at flat slot ``targets (B,)``; losers point at the scratch slot."""
+    dtype = store.fitness.dtype
+    store.genotypes.index_copy_(0, targets, _as(genotypes, dtype))
+    store.fitness.index_copy_(0, targets, _as(fitness, dtype))
+    store.descriptors.index_copy_(0, targets, _as(descriptors, dtype))
 
 
 def _check_cell_state(counts, filled_list, num_filled, fitness, depth, replications, cells,

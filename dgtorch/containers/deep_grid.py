@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from dgtorch import native
-from dgtorch.containers.base import AddResult, CellContainer
+from dgtorch.containers.base import AddResult, CellContainer, CellStore, valid_rows_of, write_rows
 from dgtorch.containers.grouping import first_of_runs, rank_in_runs
-from dgtorch.selection import RouletteSelector
+from dgtorch.kernels import native_form
 
 
 class DeepGrid(CellContainer):
@@ -16,19 +15,14 @@ class DeepGrid(CellContainer):
     ``add`` follows the Deep-Grid rule with no fitness test: a cell with a free slot
     appends the newcomer; a full cell replaces a uniformly random member. A batch is
     processed exactly as if its rows arrived one by one in order (see ``add``).
-    ``sample`` draws parents with the paper's selector (uniform filled cell, then
-    roulette on ``f - min f`` inside it).
+    Parents are drawn with the paper's selector (``dgtorch.selection.RouletteSelector``:
+    uniform filled cell, then roulette on ``f - min f`` inside it).
 
     Tensors (``C = grid.num_cells``; a leading ``R`` with ``replications=R``):
     genotypes ``(C, D, G)``, fitness ``(C, D)``, descriptors ``(C, D, d)``, counts ``(C,)``.
     """
 
     kind = "deep-grid"
-
-    def __init__(self, grid, depth: int, genotype_dim: int, replications: int | None = None,
-                 device=None, dtype: torch.dtype = torch.float32):
-        super().__init__(grid, depth, genotype_dim, replications, device, dtype)
-        self.selector = RouletteSelector()
 
     def _extra_allocate(self, device) -> None:
         # "Latest writer per slot" table, at -1 between calls (each add resets what it set).
@@ -50,56 +44,66 @@ class DeepGrid(CellContainer):
         ``replications=R``.
         """
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
-        n, depth = fitness.shape[0], self.depth
-        random_slots = torch.randint(0, depth, (n,), generator=generator, device=self.device)
-        if native.usable(self._fitness):
-            return self._add_native(replication, random_slots, genotypes, fitness, descriptors)
-        cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
-        position = torch.arange(n, device=self.device)
-        before = self._counts.index_select(0, cells)
-
-        # Rows whose cell still has free slots append in arrival order: only they need their
-        # rank among the batch's arrivals to their cell (once a run has filled its grid,
-        # few do). Sort them by (cell, arrival): an unstable sort of unique keys.
-        opening = torch.nonzero(valid & (before < depth)).squeeze(1)
-        slot = random_slots
-        new = None
-        if opening.numel():
-            o_cells = cells.index_select(0, opening)
-            order = torch.argsort(o_cells * n + opening)
-            rows, o_cells = opening.index_select(0, order), o_cells.index_select(0, order)
-            first = first_of_runs(o_cells)
-            o_before = before.index_select(0, rows)
-            o_slot = o_before + rank_in_runs(o_cells, first)
-            slot = random_slots.clone().index_copy_(
-                0, rows, torch.where(o_slot < depth, o_slot, random_slots.index_select(0, rows)))
-            new = (o_cells, first & (o_before == 0))  # first arrivals to empty cells
-
-        # Among arrivals aimed at one slot, the latest wins: a scatter-max of arrival
-        # positions on a slot-sized table finds it without sorting.
-        target = torch.where(valid, cells * depth + slot, self.scratch_slot)
-        stamp = position.to(torch.int32)
-        self._writer.scatter_reduce_(0, target, stamp, reduce="amax")
-        survived = (self._writer.index_select(0, target) == stamp) & valid
-        self._writer.index_fill_(0, target, -1)
-
-        self._write(torch.where(survived, target, self.scratch_slot), genotypes, fitness, descriptors)
-        self._counts.index_add_(0, cells, valid.long())
-        self._counts.index_copy_(0, cells, self._counts.index_select(0, cells).clamp_(max=depth))  # scratch stays 0
-        if new is not None:
-            self._register_filled(new[0], new[1], grouped=True)
+        random_slots = torch.randint(0, self.depth, (fitness.shape[0],), generator=generator, device=self.device)
+        cells = self.flat_cells(descriptors, replication)
+        valid, survived, opened, opened_flags = deep_grid_insert(
+            self.store, self._writer, cells, replication, random_slots, genotypes, fitness, descriptors)
+        self._register_filled(opened, opened_flags, grouped=True)
         return AddResult(inserted=valid, survived=survived, rejected=~valid)
 
-    def _add_native(self, replication, random_slots, genotypes, fitness, descriptors) -> AddResult:
-        """``add`` through the native kernel: the same rule on the same random slots, so the
-        same container as the torch code above, bit for bit."""
-        cells = self._native_cells(descriptors, replication)
-        valid, survived, first_arrival = native.deep_grid_insert(
-            cells, replication, random_slots, genotypes, fitness, descriptors, depth=self.depth,
-            counts=self._counts, writer=self._writer, store_genotypes=self._genotypes,
-            store_fitness=self._fitness, store_descriptors=self._descriptors, rejected=self.num_rejected)
-        if bool(first_arrival.any()):
-            # The torch code registers newly filled cells in ascending flat id order.
-            new_cells = cells[first_arrival].sort().values
-            self._register_filled(new_cells, torch.ones_like(new_cells, dtype=torch.bool), grouped=True)
-        return AddResult(inserted=valid, survived=survived, rejected=~valid)
+
+@native_form("deep_grid_insert", reads=lambda store, *rest: (store.fitness,))
+def deep_grid_insert(store: CellStore, writer: torch.Tensor, cells: torch.Tensor, replication: torch.Tensor | None,
+                     random_slots: torch.Tensor, genotypes: torch.Tensor, fitness: torch.Tensor,
+                     descriptors: torch.Tensor):
+    """The Deep-Grid insert of ``B`` rows, batched, into ``store`` (in place).
+
+    Args:
+        store: the container's flat storage (``CellStore``); invalid rows are counted in
+            ``store.rejected``.
+        writer: ``(S + 1,)`` int32 scratch at -1 (left at -1).
+        cells: ``(B,)`` flat cell ids (replication offset included), -1 for no cell.
+        replication: ``(B,)`` or None; random_slots: ``(B,)`` the slot each row replaces
+            if its cell is full; genotypes ``(B, G)``, fitness ``(B,)``, descriptors ``(B, d)``.
+
+    Returns:
+        ``valid (B,)``, ``survived (B,)`` (still in the container after the batch), and the
+        cells the batch filled first, ``(cells (K,), flags (K,))``: flagged ones are newly
+        filled, in ascending flat id order.
+    """
+    depth, n = store.depth, cells.shape[0]
+    scratch_slot, scratch_cell = store.fitness.shape[0] - 1, store.counts.shape[0] - 1
+    valid = valid_rows_of(store, cells, replication, genotypes, fitness)
+    cells = cells.masked_fill(~valid, scratch_cell)
+    position = torch.arange(n, device=cells.device)
+    before = store.counts.index_select(0, cells)
+
+    # Rows whose cell still has free slots append in arrival order: only they need their
+    # rank among the batch's arrivals to their cell (once a run has filled its grid,
+    # few do). Sort them by (cell, arrival): an unstable sort of unique keys.
+    opening = torch.nonzero(valid & (before < depth)).squeeze(1)
+    slot = random_slots
+    opened = cells[:0], valid[:0]
+    if opening.numel():
+        opening_cells = cells.index_select(0, opening)
+        order = torch.argsort(opening_cells * n + opening)
+        rows, opening_cells = opening.index_select(0, order), opening_cells.index_select(0, order)
+        first = first_of_runs(opening_cells)
+        opening_before = before.index_select(0, rows)
+        opening_slot = opening_before + rank_in_runs(opening_cells, first)
+        slot = random_slots.clone().index_copy_(
+            0, rows, torch.where(opening_slot < depth, opening_slot, random_slots.index_select(0, rows)))
+        opened = opening_cells, first & (opening_before == 0)  # first arrivals to empty cells
+
+    # Among arrivals aimed at one slot, the latest wins: a scatter-max of arrival
+    # positions on a slot-sized table finds it without sorting.
+    target = torch.where(valid, cells * depth + slot, scratch_slot)
+    stamp = position.to(torch.int32)
+    writer.scatter_reduce_(0, target, stamp, reduce="amax")
+    survived = (writer.index_select(0, target) == stamp) & valid
+    writer.index_fill_(0, target, -1)
+
+    write_rows(store, torch.where(survived, target, scratch_slot), genotypes, fitness, descriptors)
+    store.counts.index_add_(0, cells, valid.long())
+    store.counts.index_copy_(0, cells, store.counts.index_select(0, cells).clamp_(max=depth))  # scratch stays 0
+    return valid, survived, *opened

@@ -2,11 +2,24 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from dgtorch import native
-from dgtorch.containers.base import AddResult, CellContainer
-from dgtorch.selection import EliteSelector
+from dgtorch.containers.base import AddResult, CellContainer, CellStore, valid_rows_of, write_rows
+from dgtorch.interfaces import Grid
+from dgtorch.kernels import native_form
+
+
+@dataclass(frozen=True)
+class EliteScratch:
+    """Per-cell scratch of the MAP-Elites insert, ``(R*C + 1,)`` each, kept at its neutral
+    value between calls so that an insert touches only its rows' cells: the batch's best
+    fitness (-inf), its earliest best row (int64 max), and the native form's writer (-1)."""
+
+    best: torch.Tensor
+    first: torch.Tensor
+    writer: torch.Tensor
 
 
 class MapElitesGrid(CellContainer):
@@ -15,25 +28,29 @@ class MapElitesGrid(CellContainer):
     ``add`` keeps, per cell, the best of the current elite and the batch. That is exactly
     the sequential rule "replace only if strictly better" applied to the rows in order:
     the batch's best row wins its cell (ties go to the earliest row), and it replaces the
-    elite only if strictly better. ``sample`` picks a uniform filled cell.
+    elite only if strictly better. Parents: a uniform filled cell's elite.
     """
 
     kind = "map-elites"
 
-    def __init__(self, grid, genotype_dim: int, replications: int | None = None,
+    def __init__(self, grid: Grid, genotype_dim: int, replications: int | None = None,
                  device=None, dtype: torch.dtype = torch.float32, depth: int = 1):
         if depth != 1:
             raise ValueError("MapElitesGrid has depth 1")
         super().__init__(grid, 1, genotype_dim, replications, device, dtype)
-        self.selector = EliteSelector()
 
     def _extra_allocate(self, device) -> None:
-        # Per-cell scratch for the batch's best fitness and its earliest row, kept at their
-        # neutral values between calls so each add touches only the rows' cells.
         cells = self._counts.shape[0]
-        self._batch_best = torch.full((cells,), float("-inf"), dtype=self.dtype, device=device)
-        self._batch_first = torch.full((cells,), torch.iinfo(torch.long).max, dtype=torch.long, device=device)
-        self._writer = torch.full((cells,), -1, dtype=torch.int32, device=device)  # native insert's table
+        self._scratch = EliteScratch(
+            best=torch.full((cells,), float("-inf"), dtype=self.dtype, device=device),
+            first=torch.full((cells,), torch.iinfo(torch.long).max, dtype=torch.long, device=device),
+            writer=torch.full((cells,), -1, dtype=torch.int32, device=device))
+
+    def to(self, device) -> "MapElitesGrid":
+        super().to(device)
+        self._scratch = EliteScratch(*(t.to(device) for t in (self._scratch.best, self._scratch.first,
+                                                              self._scratch.writer)))
+        return self
 
     def add(self, genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
             replication: torch.Tensor | None = None,
@@ -43,31 +60,38 @@ class MapElitesGrid(CellContainer):
         ``generator`` is accepted for a uniform container interface and not used.
         """
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
-        if native.usable(self._fitness):
-            # The sequential rule in a native loop: the same container as below, bit for bit.
-            cells = self._native_cells(descriptors, replication)
-            valid, survived, newly_filled = native.map_elites_insert(
-                cells, replication, genotypes, fitness, descriptors, counts=self._counts,
-                writer=self._writer, store_genotypes=self._genotypes, store_fitness=self._fitness,
-                store_descriptors=self._descriptors, rejected=self.num_rejected)
-            if bool(newly_filled.any()):
-                self._register_filled(cells.clamp(min=0), newly_filled, grouped=False)
-            return AddResult(inserted=survived, survived=survived, rejected=~valid)
-        cells, valid = self._cells_and_validity(genotypes, fitness, descriptors, replication)
-        n = fitness.shape[0]
-        key = torch.where(valid, fitness.to(self.dtype), float("-inf"))
-        self._batch_best.scatter_reduce_(0, cells, key, reduce="amax")
-        best_in_batch = valid & (key == self._batch_best.index_select(0, cells))
-        row = torch.arange(n, device=self.device)
-        self._batch_first.scatter_reduce_(0, cells, torch.where(best_in_batch, row, n), reduce="amin")
-        first_best = best_in_batch & (self._batch_first.index_select(0, cells) == row)
-        self._batch_best.index_fill_(0, cells, float("-inf"))
-        self._batch_first.index_fill_(0, cells, torch.iinfo(torch.long).max)
+        cells = self.flat_cells(descriptors, replication)
+        valid, survived, cells, newly_filled = map_elites_insert(
+            self.store, self._scratch, cells, replication, genotypes, fitness, descriptors)
+        self._register_filled(cells, newly_filled, grouped=False)
+        return AddResult(inserted=survived, survived=survived, rejected=~valid)
 
-        empty = self._counts.index_select(0, cells) == 0
-        wins = first_best & (empty | (key > self._fitness.index_select(0, cells)))  # depth 1: slot == cell
-        target = torch.where(wins, cells, self.scratch_slot)
-        self._write(target, genotypes, fitness, descriptors)
-        self._counts.scatter_reduce_(0, cells, wins.long(), reduce="amax")  # scratch stays 0
-        self._register_filled(cells, wins & empty, grouped=False)
-        return AddResult(inserted=wins, survived=wins, rejected=~valid)
+
+@native_form("map_elites_insert", reads=lambda store, *rest: (store.fitness,))
+def map_elites_insert(store: CellStore, scratch: EliteScratch, cells: torch.Tensor,
+                      replication: torch.Tensor | None, genotypes: torch.Tensor, fitness: torch.Tensor,
+                      descriptors: torch.Tensor):
+    """The MAP-Elites insert (depth 1, strictly better replaces) of ``B`` rows, batched,
+    into ``store`` (in place); arguments as ``deep_grid_insert``.
+
+    Returns ``valid (B,)``, ``survived (B,)`` (the row is its cell's elite afterwards) and
+    ``(cells (B,), newly_filled (B,))``: the rows' flat cells and which of them the batch
+    filled for the first time.
+    """
+    valid = valid_rows_of(store, cells, replication, genotypes, fitness)
+    cells = cells.masked_fill(~valid, store.counts.shape[0] - 1)
+    n = fitness.shape[0]
+    key = torch.where(valid, fitness.to(store.fitness.dtype), float("-inf"))
+    scratch.best.scatter_reduce_(0, cells, key, reduce="amax")
+    best_in_batch = valid & (key == scratch.best.index_select(0, cells))
+    row = torch.arange(n, device=cells.device)
+    scratch.first.scatter_reduce_(0, cells, torch.where(best_in_batch, row, n), reduce="amin")
+    first_best = best_in_batch & (scratch.first.index_select(0, cells) == row)
+    scratch.best.index_fill_(0, cells, float("-inf"))
+    scratch.first.index_fill_(0, cells, torch.iinfo(torch.long).max)
+
+    empty = store.counts.index_select(0, cells) == 0
+    wins = first_best & (empty | (key > store.fitness.index_select(0, cells)))  # depth 1: slot == cell
+    write_rows(store, torch.where(wins, cells, store.fitness.shape[0] - 1), genotypes, fitness, descriptors)
+    store.counts.scatter_reduce_(0, cells, wins.long(), reduce="amax")  # scratch stays 0
+    return valid, wins, cells, wins & empty

@@ -5,6 +5,10 @@
  * first; empty slots hold genotype 0, uid -1, 0 samples, zero sums, NaN fitness and zero
  * descriptors. Sums are in double and the stored means are (T)(sum / n), as in torch.
  * Samples are keyed by (uid, sample number) in an open-addressing table the caller fills.
+ *
+ * No grid arithmetic here: the caller's fetch stores with each sample the cell of the
+ * individual's running mean after it (its grid's own index), so one program serves every
+ * grid (native/adaptive.py).
  */
 #ifndef DGTORCH_ADAPTIVE_H
 #define DGTORCH_ADAPTIVE_H
@@ -16,15 +20,32 @@
 
 #include "hash.h"
 
-#define SAMPLE_BITS 24
+/* Constants shared with Python, defined once there and passed by the loader
+ * (dgtorch/native/loader.py, DEFINES). */
+#ifndef DGTORCH_SAMPLE_BITS
+#error "DGTORCH_SAMPLE_BITS undefined: build through dgtorch/native/loader.py (dgtorch.keys.SAMPLE_BITS)"
+#endif
+#ifndef DGTORCH_TABLE_BLOCK
+#error "DGTORCH_TABLE_BLOCK undefined: build through dgtorch/native/loader.py (loader.TABLE_BLOCK)"
+#endif
+#define SAMPLE_BITS DGTORCH_SAMPLE_BITS
+#define TABLE_BLOCK DGTORCH_TABLE_BLOCK
 enum { A_START = 0, A_LOOP = 1, A_CHALLENGE = 2, A_DONE = 3 };
 
 /* The sample table: open addressing over blocks of TABLE_BLOCK slots. Sample k of an
  * individual lives at offset k % TABLE_BLOCK of a block found by hashing (uid, k /
  * TABLE_BLOCK) and probing block after block, so the consecutive samples the protocol
  * takes of one individual share cache lines (each offset is its own open-addressing table
- * over the blocks; the caller keeps every offset's load under 1/2). Keys are -1 where free. */
-#define TABLE_BLOCK 8
+ * over the blocks; the caller keeps every offset's load under 1/2). Keys are -1 where free.
+ *
+ * A slot holds the sample's fitness, the individual's descriptor sums after it (the sums
+ * before it, as the kernel handed them over with the request, plus the sample, added in
+ * double as the kernel adds) and its code: the cell of the mean descriptor sums / (k + 1)
+ * by the container's grid, GRID_OFF (-1) off the grid, or A_DEAD when the sample itself
+ * is invalid. An individual's samples in one call are taken in order from one exact state
+ * (sums before a sample are a fixed function of the ones before it), so a slot's sums and
+ * cell always apply to the individual that takes it. */
+#define A_DEAD (-2)
 
 static inline int64_t table_first_slot(int64_t mask, int64_t uid, int64_t k) {
     uint64_t block = mix64(((uint64_t)uid << SAMPLE_BITS) + (uint64_t)k / TABLE_BLOCK);
@@ -34,13 +55,13 @@ static inline int64_t table_first_slot(int64_t mask, int64_t uid, int64_t k) {
 static inline int64_t table_next_slot(int64_t mask, int64_t h) { return (h + TABLE_BLOCK) & mask; }
 
 /* Start loading the first slot of (uid, k) of the table in table_state (key, fitness,
- * descriptor and validity pointers, then the mask), for a lookup soon after. */
+ * descriptor sums and code pointers, then the mask), for a lookup soon after. */
 static inline void table_prefetch(const int64_t *table_state, int64_t d, int64_t uid, int64_t k) {
     int64_t h = table_first_slot(table_state[4], uid, k);
     __builtin_prefetch((const int64_t *)table_state[0] + h);
     __builtin_prefetch((const double *)table_state[1] + h);
     __builtin_prefetch((const double *)table_state[2] + h * d);
-    __builtin_prefetch((const uint8_t *)table_state[3] + h);
+    __builtin_prefetch((const int32_t *)table_state[3] + h);
 }
 
 static inline int64_t table_key(int64_t uid, int64_t k) { return (uid << SAMPLE_BITS) + k; }

@@ -1,5 +1,17 @@
-"""Wrappers of the adaptive-sampling kernels (adaptive.c, drift.c) and the table of keyed
-samples they read."""
+"""Native forms of adaptive sampling (adaptive.c without drift, drift.c with drift) and the
+table of keyed samples they read.
+
+``adaptive_advance`` and ``adaptive_drift_run`` take the arguments of the torch rounds they
+stand in for (``dgtorch.adaptive``: the protocol, the container, the offspring after their
+first sample, their replications, the evaluator and the call's noise seed) and give the
+same container, counts and random streams, bit for bit, for any grid: the kernels hold no
+grid arithmetic. When a kernel asks for sample k of an individual it hands over the
+individual's descriptor sums before it (or links the request to the one of the sample
+before, made in the same fetch); the fetch (``SampleTable.fill``) evaluates the samples,
+forms the running sums in the kernels' order, divides by k + 1 as they do and asks the
+container's grid for the cell of each mean, which it stores with the sample. The kernels
+read the cell (or -1: off the grid) from the table.
+"""
 
 from __future__ import annotations
 
@@ -7,18 +19,19 @@ import threading
 
 import torch
 
-from dgtorch.native.loader import FETCH, SUFFIX, library, ptr
-from dgtorch.noise import SAMPLE_BITS
+from dgtorch.keys import SAMPLE_BITS, key_of
+from dgtorch.native.loader import FETCH, SUFFIX, TABLE_BLOCK, library, ptr
 
-
-TABLE_BLOCK = 8  # as in adaptive.h: sample k of an individual sits at offset k % 8 of a block
+DEAD = -2  # a slot's code for an invalid sample (adaptive.h: A_DEAD); else its cell, or -1
 
 
 class SampleTable:
-    """Samples keyed by (uid, sample number): fitness, descriptor (float64) and validity,
-    in an open-addressing table the adaptive kernels read (adaptive.h: consecutive samples
-    of an individual share a block of slots). Grows by rehashing, keeping the load of every
-    offset in a block under 1/2."""
+    """Samples keyed by (uid, sample number), in an open-addressing table the adaptive
+    kernels read (adaptive.h: consecutive samples of an individual share a block of
+    slots). A slot holds the sample's fitness (float64), the individual's descriptor sums
+    after it (``sums``, float64) and a code: the grid's cell of the mean those sums give,
+    -1 when it is off the grid, ``DEAD`` when the sample is invalid. Grows by rehashing,
+    keeping the load of every offset in a block under 1/2."""
 
     def __init__(self, descriptor_dim: int, capacity: int = 1024):
         self.d = int(descriptor_dim)
@@ -27,8 +40,8 @@ class SampleTable:
     def _allocate(self, slots: int) -> None:
         self.key = torch.full((slots,), -1, dtype=torch.long)
         self.fitness = torch.empty(slots, dtype=torch.float64)
-        self.descriptors = torch.empty(slots, self.d, dtype=torch.float64)
-        self.valid = torch.empty(slots, dtype=torch.bool)
+        self.sums = torch.empty(slots, self.d, dtype=torch.float64)
+        self.code = torch.empty(slots, dtype=torch.int32)
         self.offset_load = torch.zeros(TABLE_BLOCK, dtype=torch.long)  # samples at each offset of a block
 
     @property
@@ -45,37 +58,82 @@ class SampleTable:
         self.key.fill_(-1)
         self.offset_load.zero_()
 
-    def add(self, uid, sample, fitness, descriptors, valid) -> None:
-        """Store rows ``(n,)`` (``descriptors (n, d)``); keys must be new to the table. A
-        row whose fitness or descriptor is not finite is stored as invalid."""
+    def fill(self, evaluator, seed: int, grid, num_cells: int, uid, sample, genotypes, pred, base) -> None:
+        """Evaluate the keyed samples ``(uid, sample)`` of ``genotypes`` and store them.
+
+        The sums before row i's sample are ``base[i]`` (``pred[i] == -1``) or the sums
+        row ``pred[i]`` (an earlier row: the individual's previous sample) leads to; each
+        row's sums after its sample are formed in that order, in float64, as the kernels
+        add, and ``grid.index`` gives the cell of each mean ``sums / (sample + 1)``
+        (ids in ``[0, num_cells)``, or -1)."""
+        samples = evaluator(genotypes, keys=key_of(seed, uid, sample))
+        fitness, descriptors = _floats(samples.fitness, samples.descriptors)
         n = uid.shape[0]
-        if not (sample.shape == fitness.shape == valid.shape == (n,) and descriptors.shape == (n, self.d)
-                and fitness.is_floating_point() and descriptors.is_floating_point()):
-            raise ValueError(f"sample table: need uid, sample, fitness, valid of shape ({n},) and float "
-                             f"descriptors ({n}, {self.d}); got {tuple(sample.shape)}, {tuple(fitness.shape)}, "
-                             f"{tuple(valid.shape)}, {tuple(descriptors.shape)}")
+        _check_rows(n, self.d, sample, fitness, descriptors, samples.valid)
+        pred, base = pred.contiguous(), base.contiguous()
+        sums = torch.empty(n, self.d, dtype=torch.float64)
+        means = torch.empty(n, self.d, dtype=torch.float64)
+        status = getattr(library(), f"running_sums_{SUFFIX[fitness.dtype]}")(
+            n, self.d, ptr(sample), ptr(pred), ptr(base), ptr(descriptors), ptr(sums), ptr(means))
+        if status:
+            raise RuntimeError(f"sample table: request {status - 1} links to request "
+                               f"{int(pred[status - 1])}, not an earlier one")
+        cells = grid.index(means)
+        self._add(uid, sample, fitness, descriptors, samples.valid, sums, cells, num_cells, means)
+
+    def add(self, uid, sample, fitness, descriptors, valid, sums, cells, num_cells: int) -> None:
+        """Store rows ``(n,)``: keys new to the table, the samples' fitness and
+        ``descriptors (n, d)`` (a row with a non-finite value is stored as invalid), the
+        descriptor ``sums (n, d)`` after each and the cell ``cells (n,)`` of their mean
+        (in ``[0, num_cells)`` or -1)."""
+        fitness, descriptors = _floats(fitness, descriptors)
+        _check_rows(uid.shape[0], self.d, sample, fitness, descriptors, valid)
+        self._add(uid, sample, fitness, descriptors, valid, sums, cells, num_cells, None)
+
+    def _add(self, uid, sample, fitness, descriptors, valid, sums, cells, num_cells, means) -> None:
+        n = uid.shape[0]
         load = max(self.offset_load.tolist()) + n  # at most: every new row on one offset
         if 2 * load * TABLE_BLOCK > self.key.numel():  # may pass 1/2: count exactly
             load = int((self.offset_load + torch.bincount(sample % TABLE_BLOCK, minlength=TABLE_BLOCK)).max())
         if 2 * load * TABLE_BLOCK > self.key.numel():
             used = self.key >= 0
-            old = (self.key[used], self.fitness[used], self.descriptors[used], self.valid[used])
+            keys, old_fitness, old_sums, code = self.key[used], self.fitness[used], self.sums[used], self.code[used]
             self._allocate(TABLE_BLOCK << (4 * load - 1).bit_length())  # every offset's load then <= 1/4
-            keys = old[0]
-            self._insert(keys >> SAMPLE_BITS, keys & ((1 << SAMPLE_BITS) - 1), *old[1:])
-        self._insert(uid, sample, fitness, descriptors, valid)
+            self._insert(keys >> SAMPLE_BITS, keys & ((1 << SAMPLE_BITS) - 1), old_fitness, None, code != DEAD,
+                         old_sums, code.clamp(min=-1).long(), 1 << 62)
+        status = self._insert(uid, sample, fitness, descriptors, valid, sums, cells, num_cells)
+        if status:
+            where = "" if means is None else f" (mean descriptor {means[status - 1].tolist()})"
+            raise ValueError(f"the grid returned cell id {int(cells[status - 1])} for row {status - 1}{where}, "
+                             f"outside [0, {num_cells}) and not -1")
 
-    def _insert(self, uid, sample, fitness, descriptors, valid) -> None:
-        if fitness.dtype != descriptors.dtype or fitness.dtype not in SUFFIX:
-            fitness, descriptors = fitness.to(torch.float64), descriptors.to(torch.float64)
+    def _insert(self, uid, sample, fitness, descriptors, valid, sums, cells, num_cells) -> int:
         uid, sample, valid = uid.contiguous(), sample.contiguous(), valid.to(torch.bool).contiguous()
-        fitness, descriptors = fitness.contiguous(), descriptors.contiguous()
-        full = getattr(library(), f"sample_table_insert_{SUFFIX[fitness.dtype]}")(
-            uid.shape[0], self.d, self.mask, ptr(uid), ptr(sample), ptr(fitness), ptr(descriptors), ptr(valid),
-            ptr(self.key), ptr(self.fitness), ptr(self.descriptors), ptr(self.valid), ptr(self.offset_load))
-        if full:  # the growth rule keeps every offset at most half full: a bug if reached
+        sums, cells = sums.to(torch.float64).contiguous(), cells.to(torch.long).contiguous()
+        status = getattr(library(), f"sample_table_insert_{SUFFIX[fitness.dtype]}")(
+            uid.shape[0], self.d, self.mask, num_cells, ptr(uid), ptr(sample), ptr(fitness), ptr(descriptors),
+            ptr(valid), ptr(sums), ptr(cells), ptr(self.key), ptr(self.fitness), ptr(self.sums), ptr(self.code),
+            ptr(self.offset_load))
+        if status < 0:  # the growth rule keeps every offset at most half full: a bug if reached
             raise RuntimeError(f"sample table: no free slot at one offset ({self.offset_load.tolist()} "
                                f"of {self.key.numel() // TABLE_BLOCK} each)")
+        return status
+
+
+def _floats(fitness, descriptors):
+    """Fitness and descriptors in one kernel dtype (float64 unless both are float32),
+    contiguous."""
+    if fitness.dtype != descriptors.dtype or fitness.dtype not in SUFFIX:
+        fitness, descriptors = fitness.to(torch.float64), descriptors.to(torch.float64)
+    return fitness.contiguous(), descriptors.contiguous()
+
+
+def _check_rows(n, d, sample, fitness, descriptors, valid) -> None:
+    if not (sample.shape == fitness.shape == valid.shape == (n,) and descriptors.shape == (n, d)
+            and fitness.is_floating_point() and descriptors.is_floating_point()):
+        raise ValueError(f"sample table: need uid, sample, fitness, valid of shape ({n},) and float "
+                         f"descriptors ({n}, {d}); got {tuple(sample.shape)}, {tuple(fitness.shape)}, "
+                         f"{tuple(valid.shape)}, {tuple(descriptors.shape)}")
 
 
 HEDGE = 2  # samples asked per miss after the first pass
@@ -88,17 +146,23 @@ def _reused(name: str, shape: tuple, dtype: torch.dtype, fill=None) -> torch.Ten
     leaves such a tensor as it found it (the request hash set empty, no cell flagged)."""
     cache = _scratch.__dict__.setdefault("tensors", {})
     tensor = cache.get(name)
-    if tensor is None or tuple(tensor.shape) != tuple(shape) or tensor.dtype != dtype:
+    if tensor is None or tuple(tensor.shape) != tuple(shape) or tensor.dtype != dtype or _stale(tensor):
         tensor = torch.empty(shape, dtype=dtype) if fill is None else torch.full(shape, fill, dtype=dtype)
         cache[name] = tensor
     return tensor
+
+
+def _stale(tensor: torch.Tensor) -> bool:
+    """A tensor made under ``torch.inference_mode`` cannot be written outside it: a loop
+    run with ``inference_mode=False`` after one run with it needs fresh scratch."""
+    return tensor.is_inference() and not torch.is_inference_mode_enabled()
 
 
 def reused_table(descriptor_dim: int, capacity: int) -> SampleTable:
     """An empty ``SampleTable`` for at least ``capacity`` samples: this thread's previous
     one emptied when it is large enough (emptying costs less than fresh pages), else new."""
     table = _scratch.__dict__.get("table")
-    if table is None or table.d != descriptor_dim or table.key.numel() < 4 * capacity:
+    if table is None or table.d != descriptor_dim or table.key.numel() < 4 * capacity or _stale(table.key):
         table = SampleTable(descriptor_dim, capacity)
         _scratch.table = table
     else:
@@ -121,83 +185,141 @@ def cell_workspace(container) -> tuple[torch.Tensor, ...]:
             torch.empty(depth, dtype=torch.float64), torch.empty(depth * d, dtype=torch.float64))
 
 
-def adaptive_advance(lanes, offspring, container, table: SampleTable, requests, work, max_burst: int,
-                     speculate: bool) -> int:
-    """Run every lane of adaptive sampling (no drift) as far as the table's samples go.
-
-    ``lanes``: (start, end, position, queue) long tensors; ``offspring``: dict of the
-    offspring arrays (see dgtorch.adaptive); ``requests``: (uid, sample, source) long
-    buffers the kernel fills; ``work``: ``cell_workspace(container)``. Updates everything in place and
-    returns how many samples it requests (0: every lane has finished)."""
-    c = container
-    dtype = c._fitness.dtype
-    start, end, position, queue = lanes
-    o = offspring
-    uid, sample, source = requests
-    return getattr(library(), f"adaptive_advance_{SUFFIX[dtype]}")(
-        start.shape[0], c.depth, c.genotype_dim, c.descriptor_dim, max_burst, int(speculate),
-        ptr(start), ptr(end), ptr(position), ptr(queue),
-        ptr(o["geno"]), ptr(o["uid"]), ptr(o["n"]), ptr(o["sumf"]), ptr(o["sumbd"]), ptr(o["dead"]),
-        ptr(o["cell"]), ptr(o["rep"]), ptr(o["burst"]), ptr(o["phase"]), ptr(o["evals"]), ptr(o["rejected"]),
-        ptr(c._counts), ptr(c._genotypes), ptr(c._fitness), ptr(c._descriptors), ptr(c._uids), ptr(c._samples),
-        ptr(c._sum_fitness), ptr(c._sum_descriptors),
-        table.mask, ptr(table.key), ptr(table.fitness), ptr(table.descriptors), ptr(table.valid),
-        uid.shape[0], ptr(uid), ptr(sample), ptr(source),
-        *(ptr(w) for w in work))
+def _lanes(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rows grouped by non-negative ``keys (n,)``, arrival order kept inside a group:
+    ``order (n,)`` and each group's ``start``/``end`` positions in it."""
+    n = keys.shape[0]
+    order = torch.argsort(keys * n + torch.arange(n))
+    sorted_keys = keys[order]
+    first = torch.ones(n, dtype=torch.bool)
+    first[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    start = torch.nonzero(first).squeeze(1)
+    end = torch.cat([start[1:], torch.tensor([n])])
+    return start, end, order
 
 
-def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *, max_burst: int,
-                       first_burst: int, lookahead: int, member_extra: int, speculate: bool,
-                       request_capacity: int, optimistic_passes: int = 0,
-                       backup_cells: int | None = None) -> list[dict]:
-    """Adaptive sampling with drift, one replication's offspring after another, in place.
+def _store_pointers(store) -> list[int]:
+    """The container storage the kernels edit: counts, genotypes, fitness, descriptors,
+    uids, sample counts, fitness and descriptor sums."""
+    return [ptr(t) for t in (store.counts, store.genotypes, store.fitness, store.descriptors, store.uids,
+                             store.samples, store.sum_fitness, store.sum_descriptors)]
 
-    ``lanes``: (start, end, queue, replication) long tensors (each replication's offspring
-    in arrival order); ``offspring``: the offspring arrays after their first sample;
-    ``fetch(uid, sample, genotypes)`` evaluates requested samples into ``table``.
 
-    First up to ``optimistic_passes`` optimistic passes: the program runs with every missing
-    sample replaced by a guess (the individual's running means) and requested (after the
-    first pass with the individual's next sample); all its requests are then fetched
-    in one call. Until its first miss a pass is the exact run: what it did up to the last
-    offspring boundary before that miss is kept (the next pass starts there), the rest is
-    undone from a backup of every cell it edited. A pass that meets no missing sample is
-    kept whole. The passes stop once they miss few samples (at most ``max(4, n / 16)``
-    for ``n`` offspring); the exact run then goes on from where the last pass stopped being
-    exact, fetching each missing sample when it needs it (with those it will likely ask
-    for next). ``backup_cells``: how many cells a pass may edit after its first miss
-    (default ``2 n + 64``; a pass that needs more is cut short). Returns one dict per
-    optimistic pass (misses, requests, cells backed up, whether it was cut short, the
-    (lane, queue position) it was kept until: its first miss was in that offspring).
+def adaptive_advance(protocol, container, offspring, replication, evaluator, seed: int) -> torch.Tensor:
+    """Adaptive sampling without drift (adaptive.c): lanes of one cell's offspring in
+    arrival order, run as far as the table's samples go; the lanes' requests are then
+    evaluated in one call, and the lanes go on, until every lane has finished. Returns
+    the evaluations ``(R,)`` after the first ones (``protocol.last_rounds``: the calls)."""
+    store = container.store
+    n, depth, dtype = replication.shape[0], container.depth, container.dtype
+    g, d = container.genotype_dim, container.descriptor_dim
+    cells = offspring.first_cell.contiguous()
+    start, end, order = _lanes(cells + 1)  # by cell (no cell: one lane of rejects), then arrival
+    position = start.clone()
+    genotypes = offspring.genotypes.contiguous()
+    uid = offspring.uids.contiguous()
+    x_n, x_sumf = offspring.samples.clone(), offspring.sum_fitness.clone()
+    x_sumbd, x_dead = offspring.sum_descriptors.clone().contiguous(), offspring.dead.clone()
+    rep = replication.contiguous()
+    burst = torch.full((n,), protocol.first_burst, dtype=torch.long)
+    phase = torch.zeros(n, dtype=torch.long)
+    evals = torch.zeros(container.num_replications, dtype=torch.long)
+    rejected = torch.zeros(container.num_replications, dtype=torch.long)
+    table = reused_table(d, capacity=8 * n)
+    cap = n * (protocol.max_burst + depth)
+    req_uid, req_k, req_src, req_pred = (torch.empty(cap, dtype=torch.long) for _ in range(4))
+    req_base = torch.empty(cap, d, dtype=torch.float64)
+    work = cell_workspace(container)
+    kernel = getattr(library(), f"adaptive_advance_{SUFFIX[dtype]}")
+    # The arguments, made once (a call per round): only the table's storage can change.
+    before = (start.shape[0], depth, g, d, protocol.max_burst, int(protocol.speculate_challenges),
+              *(ptr(t) for t in (start, end, position, order, genotypes, uid, x_n, x_sumf, x_sumbd, x_dead,
+                                 cells, rep, burst, phase, evals, rejected)), *_store_pointers(store))
+    after = (cap, *(ptr(t) for t in (req_uid, req_k, req_src, req_pred, req_base, *work)))
+    arguments, table_storage = None, None
+    rounds = 0
+    while True:
+        rounds += 1
+        if table_storage != table.key.data_ptr():
+            table_storage = table.key.data_ptr()
+            arguments = (*before, table.mask, *(ptr(t) for t in (table.key, table.fitness, table.sums, table.code)),
+                         *after)
+        wanted = kernel(*arguments)
+        if wanted == 0:
+            break
+        source = req_src[:wanted]
+        own = source >= 0
+        rows = torch.empty(wanted, g, dtype=dtype)
+        rows[own] = genotypes[source[own]]
+        rows[~own] = store.genotypes[-source[~own] - 1]
+        table.fill(evaluator, seed, container.grid, container.num_cells, req_uid[:wanted], req_k[:wanted], rows,
+                   req_pred[:wanted], req_base[:wanted])
+    store.rejected.add_(rejected)
+    protocol.last_rounds = rounds
+    return evals
 
-    Raises what ``fetch`` raised, at once: the container is then a valid container, but
-    the offspring in progress and the drifted members waiting for their re-add are lost
-    (a run that stops there resumes from its last checkpoint)."""
-    c, dtype = container, container.dtype
-    grid = c.grid
-    scale, last, strides = grid._tables(torch.device("cpu"), torch.float64)
-    queue = lanes[2]
-    o = offspring
-    n = queue.shape[0]
-    g, d, depth = c.genotype_dim, c.descriptor_dim, c.depth
-    if optimistic_passes:
+
+def adaptive_drift_run(protocol, container, offspring, replication, evaluator, seed: int) -> torch.Tensor:
+    """Adaptive sampling with drift (drift.c): the sequential program, one replication's
+    offspring after another in arrival order, in place.
+
+    First up to ``protocol.optimistic_passes`` optimistic passes: the program runs with
+    every missing sample replaced by a guess (the individual's running means) and
+    requested (after the first pass with the individual's next sample); all its requests
+    are then fetched in one call. Until its first miss a pass is the exact run: what it
+    did up to the last offspring boundary before that miss is kept (the next pass starts
+    there), the rest is undone from a backup of every cell it edited. A pass that meets no
+    missing sample is kept whole. The passes stop once they miss few samples (at most
+    ``max(4, n / 16)`` for ``n`` offspring); the exact run then goes on from where the
+    last pass stopped being exact, fetching each missing sample when it needs it (with
+    those it will likely ask for next: ``protocol.lookahead`` offspring ahead).
+    ``protocol.backup_cells``: how many cells a pass may edit after its first miss
+    (None: ``2 n + 64``; a pass that needs more is cut short). Sets
+    ``protocol.last_passes`` (one dict per pass: misses, requests, cells backed up,
+    whether it was cut short, the (lane, queue position) it was kept until) and
+    ``protocol.last_rounds`` (evaluator calls). Returns the evaluations ``(R,)`` after
+    the first ones.
+
+    Raises what the evaluator raised, at once: the container is then a valid container,
+    but the offspring in progress and the drifted members waiting for their re-add are
+    lost (a run that stops there resumes from its last checkpoint)."""
+    store, dtype = container.store, container.dtype
+    g, d, depth = container.genotype_dim, container.descriptor_dim, container.depth
+    n = replication.shape[0]
+    start, end, queue = _lanes(replication)  # by replication, then arrival
+    lanes = (start, end, queue, replication[queue][start].contiguous())
+    o = {"geno": offspring.genotypes.contiguous(), "uid": offspring.uids.contiguous(),
+         "n": offspring.samples.contiguous(), "sumf": offspring.sum_fitness.contiguous(),
+         "sumbd": offspring.sum_descriptors.contiguous(), "dead": offspring.dead.contiguous(),
+         "cell": offspring.first_cell.contiguous(),
+         "evals": torch.zeros(container.num_replications, dtype=torch.long),
+         "rejected": torch.zeros(container.num_replications, dtype=torch.long)}
+    table = reused_table(d, capacity=8 * n)
+    request_capacity = (protocol.lookahead + 1) * (protocol.max_burst + 2 * depth)
+    if protocol.optimistic_passes:
         request_capacity = max(request_capacity, 16 * n + 1024)
     req_uid = _reused("req_uid", (request_capacity,), torch.long)
     req_k = _reused("req_k", (request_capacity,), torch.long)
     req_geno = _reused("req_geno", (request_capacity, g), dtype)
+    req_pred = _reused("req_pred", (request_capacity,), torch.long)
+    req_base = _reused("req_base", (request_capacity, d), torch.float64)
     seen = _reused("seen", (1 << (2 * request_capacity - 1).bit_length(),), torch.long, fill=-1)
+    seen_row = _reused("seen_row", seen.shape, torch.long)
     seen_slot = _reused("seen_slot", (request_capacity,), torch.long)
-    state = torch.zeros(5, dtype=torch.long)
-    errors = []
+    table_state = torch.zeros(5, dtype=torch.long)
+    errors, fetches = [], [0]
 
     def refresh():
-        state.copy_(torch.tensor([table.key.data_ptr(), table.fitness.data_ptr(),
-                                  table.descriptors.data_ptr(), table.valid.data_ptr(), table.mask]))
+        table_state.copy_(torch.tensor([table.key.data_ptr(), table.fitness.data_ptr(), table.sums.data_ptr(),
+                                        table.code.data_ptr(), table.mask]))
 
     def on_fetch(count):
         try:
+            fetches[0] += 1
             slots = table.key.numel()
-            fetch(req_uid[:count], req_k[:count], req_geno[:count])  # views: consumed before the next fetch
+            # views: consumed before the next fetch
+            table.fill(evaluator, seed, container.grid, container.num_cells, req_uid[:count], req_k[:count],
+                       req_geno[:count], req_pred[:count], req_base[:count])
             if table.key.numel() != slots:  # the table grew: new storage
                 refresh()
             return 0
@@ -207,22 +329,19 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
 
     refresh()
     callback = FETCH(on_fetch)
-    work = cell_workspace(c)
+    work = cell_workspace(container)
     kernel = getattr(library(), f"adaptive_drift_run_{SUFFIX[dtype]}")
 
     def run(lanes, evals, rejected, optimistic, undo, stats):
         start, end, queue, lane_rep = lanes
         failed = kernel(
-            start.shape[0], depth, g, d, c.num_cells, max_burst, first_burst, lookahead, member_extra,
-            int(speculate),
-            ptr(scale), ptr(last), ptr(strides), int(grid.binning == "round"),
+            start.shape[0], depth, g, d, container.num_cells, protocol.max_burst, protocol.first_burst,
+            protocol.lookahead, 1, int(protocol.speculate_challenges),
             ptr(start), ptr(end), ptr(queue), ptr(lane_rep),
             ptr(o["geno"]), ptr(o["uid"]), ptr(o["n"]), ptr(o["sumf"]), ptr(o["sumbd"]), ptr(o["dead"]),
-            ptr(evals), ptr(rejected),
-            ptr(c._counts), ptr(c._genotypes), ptr(c._fitness), ptr(c._descriptors), ptr(c._uids), ptr(c._samples),
-            ptr(c._sum_fitness), ptr(c._sum_descriptors),
-            ptr(state), request_capacity, ptr(req_uid), ptr(req_k), ptr(req_geno),
-            ptr(seen), seen.numel() - 1, ptr(seen_slot), callback,
+            ptr(o["cell"]), ptr(evals), ptr(rejected), *_store_pointers(store),
+            ptr(table_state), request_capacity, ptr(req_uid), ptr(req_k), ptr(req_geno), ptr(req_pred),
+            ptr(req_base), ptr(seen), seen.numel() - 1, ptr(seen_slot), ptr(seen_row), callback,
             *(ptr(w) for w in work), int(optimistic), ptr(undo), ptr(stats))
         if errors:
             raise errors[0]
@@ -234,10 +353,14 @@ def adaptive_drift_run(container, lanes, offspring, table: SampleTable, fetch, *
         return failed
 
     try:
-        return _drift_passes(run, on_fetch, errors, c, lanes, o, n, optimistic_passes, backup_cells)
+        protocol.last_passes = _drift_passes(run, on_fetch, errors, container, lanes, o, n,
+                                             protocol.optimistic_passes, protocol.backup_cells)
     except BaseException:
         _forget_scratch()
         raise
+    store.rejected.add_(o["rejected"])
+    protocol.last_rounds = fetches[0]
+    return o["evals"]
 
 
 def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_passes, backup_cells) -> list[dict]:
@@ -286,7 +409,7 @@ def undo_buffers(container, capacity: int, kept_evals, kept_rejected) -> tuple[t
     Returns the pointer table the kernel reads and the tensors."""
     c = container
     depth, g, d = c.depth, c.genotype_dim, c.descriptor_dim
-    cells = c._counts.numel()
+    cells = c.store.counts.numel()
     cap = max(1, min(cells, int(capacity)))
     shapes = {"touched": ((cells,), torch.uint8), "touched_list": ((cap,), torch.long),
               "b_count": ((cap,), torch.long), "b_geno": ((cap * depth * g,), c.dtype),

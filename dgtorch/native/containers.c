@@ -224,8 +224,8 @@ MAP_ELITES_INSERT(map_elites_insert_f32, float)
 MAP_ELITES_INSERT(map_elites_insert_f64, double)
 ROULETTE(roulette_f32, float, nextafterf)
 ROULETTE(roulette_f64, double, nextafter)
+
+/* Rows the roulette advances together: its caller sizes the work array from it. */
+int64_t roulette_lanes(void) { return LANES; }
 CARTESIAN_INDEX(cartesian_index_f32, float)
 CARTESIAN_INDEX(cartesian_index_f64, double)
-
-/* A version number the loader checks, so a stale cached build is never used. */
-int dgtorch_kernels_version(void) { return 15; }

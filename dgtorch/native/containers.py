@@ -1,6 +1,10 @@
-"""Wrappers of the container kernels (containers.c): Deep-Grid and MAP-Elites inserts,
-Deep-Grid's roulette, the Cartesian cell index. Each checks what the kernel assumes
-(dtypes, contiguity, sizes) and allocates the outputs."""
+"""Native forms of the container rules (containers.c): the Deep-Grid and MAP-Elites
+inserts, Deep-Grid's in-cell roulette and the Cartesian cell index.
+
+Each function takes the arguments of the torch rule it stands in for (named below) and
+returns the same values; it checks what its loop assumes (dtypes, contiguity, sizes) and
+allocates the outputs. ``store`` is a container's ``CellStore`` (public flat buffers).
+"""
 
 from __future__ import annotations
 
@@ -8,20 +12,14 @@ import torch
 
 from dgtorch.native.loader import SUFFIX, library, ptr, require
 
-_LANES = 4  # LANES in containers.c
 
-
-def _rows(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    return values.to(dtype=dtype).contiguous()
-
-
-def _check_store(store_genotypes, store_fitness, store_descriptors, counts):
-    dtype = store_fitness.dtype
+def _check_store(store) -> None:
+    dtype = store.fitness.dtype
     require(dtype in SUFFIX, f"container dtype must be float32 or float64, got {dtype}")
-    for t in (store_genotypes, store_fitness, store_descriptors, counts):
-        require(t.is_contiguous() and t.device.type == "cpu", "container storage must be contiguous CPU tensors")
-    require(store_genotypes.dtype == dtype and store_descriptors.dtype == dtype, "mixed container dtypes")
-    require(counts.dtype == torch.long, "counts must be int64")
+    for tensor in (store.genotypes, store.fitness, store.descriptors, store.counts, store.rejected):
+        require(tensor.is_contiguous() and tensor.device.type == "cpu", "container storage must be contiguous CPU tensors")
+    require(store.genotypes.dtype == dtype and store.descriptors.dtype == dtype, "mixed container dtypes")
+    require(store.counts.dtype == torch.long and store.rejected.dtype == torch.long, "counts must be int64")
 
 
 def _check_status(status: int, cells: torch.Tensor, num_cells: int) -> None:
@@ -30,105 +28,93 @@ def _check_status(status: int, cells: torch.Tensor, num_cells: int) -> None:
                          f"outside [0, {num_cells}) and not -1")
 
 
-def _insert_rows(cells, replication, genotypes, fitness, descriptors, store_genotypes, store_fitness,
-                 store_descriptors, rejected):
+def _insert_rows(store, cells, replication, genotypes, fitness, descriptors):
     """An insert's rows checked against the storage, in its dtype and contiguous."""
-    dtype = store_fitness.dtype
-    slots = store_fitness.numel()
-    require(genotypes.shape[1] * slots == store_genotypes.numel(), "genotype width mismatch")
-    require(descriptors.shape[1] * slots == store_descriptors.numel(), "descriptor width mismatch")
+    _check_store(store)
+    dtype = store.fitness.dtype
+    slots = store.fitness.numel()
+    require(genotypes.shape[1] * slots == store.genotypes.numel(), "genotype width mismatch")
+    require(descriptors.shape[1] * slots == store.descriptors.numel(), "descriptor width mismatch")
     require(cells.dtype == torch.long, "cells must be int64")
-    require(rejected.dtype == torch.long and rejected.is_contiguous(), "rejected counts must be contiguous int64")
     if replication is not None:
         require(replication.dtype == torch.long, "replication must be int64")
         replication = replication.contiguous()
-    return (cells.contiguous(), replication, _rows(genotypes, dtype), _rows(fitness, dtype),
-            _rows(descriptors, dtype))
+    rows = (genotypes.to(dtype=dtype).contiguous(), fitness.to(dtype=dtype).contiguous(),
+            descriptors.to(dtype=dtype).contiguous())
+    return cells.contiguous(), replication, *rows
 
 
-def deep_grid_insert(cells, replication, random_slots, genotypes, fitness, descriptors, *, depth,
-                     counts, writer, store_genotypes, store_fitness, store_descriptors, rejected):
-    """Deep-Grid insert of ``B`` rows, in order, into the flat storage (in place).
+def deep_grid_insert(store, writer, cells, replication, random_slots, genotypes, fitness, descriptors):
+    """``dgtorch.containers.deep_grid.deep_grid_insert`` as one loop over the rows in order.
 
-    ``cells (B,)`` flat cell ids, -1 where the descriptor has no cell; ``replication (B,)``
-    or None; ``random_slots (B,)`` the slot each row replaces if its cell is full; rows
-    ``genotypes (B, G)``, ``fitness (B,)``, ``descriptors (B, d)``. Storage: ``counts``
-    (cells,) long, ``writer`` (slots,) int32 at -1, ``store_*`` (slots, ...); invalid rows
-    (no cell, non-finite fitness or genotype) are counted in ``rejected (R,)``.
-    Returns ``valid``, ``survived`` and ``first_arrival`` (first arrival to a cell empty
-    before the batch), each ``(B,)`` bool.
-    """
-    _check_store(store_genotypes, store_fitness, store_descriptors, counts)
-    n = cells.shape[0]
-    require(writer.dtype == torch.int32 and writer.is_contiguous() and writer.numel() == store_fitness.numel(),
-             "writer must be a contiguous int32 table with one entry per slot")
-    require(store_fitness.numel() == counts.numel() * depth - depth + 1, "storage and counts disagree")
+    Returns ``valid``, ``survived`` ``(B,)`` bool and the newly filled cells (flat ids in
+    ascending order, all flagged): ``(cells (K,), flags (K,))``."""
+    depth = store.depth
+    require(writer.dtype == torch.int32 and writer.is_contiguous() and writer.numel() == store.fitness.numel(),
+            "writer must be a contiguous int32 table with one entry per slot")
+    require(store.fitness.numel() == store.counts.numel() * depth - depth + 1, "storage and counts disagree")
     require(random_slots.dtype == torch.long, "random slots must be int64")
     cells, replication, genotypes, fitness, descriptors = _insert_rows(
-        cells, replication, genotypes, fitness, descriptors, store_genotypes, store_fitness, store_descriptors,
-        rejected)
+        store, cells, replication, genotypes, fitness, descriptors)
     random_slots = random_slots.contiguous()
+    n = cells.shape[0]
     target = torch.empty(n, dtype=torch.long)
     valid, survived, first_arrival = (torch.empty(n, dtype=torch.bool) for _ in range(3))
-    status = getattr(library(), f"deep_grid_insert_{SUFFIX[store_fitness.dtype]}")(
-        n, counts.numel() - 1, depth, genotypes.shape[1],
+    status = getattr(library(), f"deep_grid_insert_{SUFFIX[store.fitness.dtype]}")(
+        n, store.counts.numel() - 1, depth, genotypes.shape[1],
         descriptors.shape[1], ptr(cells), ptr(replication), ptr(random_slots),
-        ptr(genotypes), ptr(fitness), ptr(descriptors), ptr(counts), ptr(writer), ptr(target),
-        ptr(store_genotypes), ptr(store_fitness), ptr(store_descriptors),
-        ptr(valid), ptr(rejected), ptr(survived), ptr(first_arrival))
-    _check_status(status, cells, counts.numel() - 1)
-    return valid, survived, first_arrival
+        ptr(genotypes), ptr(fitness), ptr(descriptors), ptr(store.counts), ptr(writer), ptr(target),
+        ptr(store.genotypes), ptr(store.fitness), ptr(store.descriptors),
+        ptr(valid), ptr(store.rejected), ptr(survived), ptr(first_arrival))
+    _check_status(status, cells, store.counts.numel() - 1)
+    # The torch rule lists newly filled cells in ascending order (and most batches have none).
+    opened = cells[first_arrival].sort().values if bool(first_arrival.any()) else cells[:0]
+    return valid, survived, opened, torch.ones_like(opened, dtype=torch.bool)
 
 
-def map_elites_insert(cells, replication, genotypes, fitness, descriptors, *, counts, writer,
-                      store_genotypes, store_fitness, store_descriptors, rejected):
-    """MAP-Elites insert (depth 1, strictly-better replacement) of ``B`` rows, in order.
-
-    Arguments as ``deep_grid_insert`` with one slot per cell; ``writer`` (cells,) int32 at
-    -1. Returns ``valid``, ``survived`` (the row is its cell's elite afterwards) and
-    ``newly_filled`` (survived, and its cell was empty before), each ``(B,)`` bool.
-    """
-    _check_store(store_genotypes, store_fitness, store_descriptors, counts)
-    n = cells.shape[0]
-    require(writer.dtype == torch.int32 and writer.is_contiguous() and writer.numel() == counts.numel(),
-             "writer must be a contiguous int32 table with one entry per cell")
-    require(store_fitness.numel() == counts.numel(), "depth-1 storage must have one slot per cell")
+def map_elites_insert(store, scratch, cells, replication, genotypes, fitness, descriptors):
+    """``dgtorch.containers.map_elites.map_elites_insert`` as one loop over the rows in
+    order (``scratch.writer`` is its table). Returns ``valid``, ``survived`` ``(B,)`` and
+    ``(cells (B,), newly_filled (B,))``."""
+    writer = scratch.writer
+    require(writer.dtype == torch.int32 and writer.is_contiguous() and writer.numel() == store.counts.numel(),
+            "writer must be a contiguous int32 table with one entry per cell")
+    require(store.fitness.numel() == store.counts.numel(), "depth-1 storage must have one slot per cell")
     cells, replication, genotypes, fitness, descriptors = _insert_rows(
-        cells, replication, genotypes, fitness, descriptors, store_genotypes, store_fitness, store_descriptors,
-        rejected)
+        store, cells, replication, genotypes, fitness, descriptors)
+    n = cells.shape[0]
     valid, survived, newly_filled = (torch.empty(n, dtype=torch.bool) for _ in range(3))
-    status = getattr(library(), f"map_elites_insert_{SUFFIX[store_fitness.dtype]}")(
-        n, counts.numel() - 1, genotypes.shape[1], descriptors.shape[1],
+    status = getattr(library(), f"map_elites_insert_{SUFFIX[store.fitness.dtype]}")(
+        n, store.counts.numel() - 1, genotypes.shape[1], descriptors.shape[1],
         ptr(cells), ptr(replication), ptr(genotypes), ptr(fitness), ptr(descriptors),
-        ptr(counts), ptr(writer), ptr(store_genotypes), ptr(store_fitness), ptr(store_descriptors),
-        ptr(valid), ptr(rejected), ptr(survived), ptr(newly_filled))
-    _check_status(status, cells, counts.numel() - 1)
-    return valid, survived, newly_filled
+        ptr(store.counts), ptr(writer), ptr(store.genotypes), ptr(store.fitness), ptr(store.descriptors),
+        ptr(valid), ptr(store.rejected), ptr(survived), ptr(newly_filled))
+    _check_status(status, cells, store.counts.numel() - 1)
+    return valid, survived, cells.clamp(min=0), newly_filled
 
 
-def roulette(cells, u, *, depth, counts, store_fitness):
-    """Deep-Grid's in-cell roulette on cells ``(N,)`` read from flat ``store_fitness``
-    ``(cells*depth + 1,)`` with ``counts``; ``u (N,)`` uniforms in the fitness dtype.
-    Returns slots ``(N,)`` long, bit-identical to ``roulette_slots`` given the same ``u``.
-    """
-    dtype = store_fitness.dtype
+def roulette(cells, uniforms, fitness, counts):
+    """``dgtorch.selection.roulette_in_cells`` read in place from ``fitness (R*C, D)`` (a
+    contiguous view of the container's storage) and ``counts (R*C,)``. Returns slots
+    ``(N,)`` long."""
+    dtype = fitness.dtype
     require(dtype in SUFFIX, f"container dtype must be float32 or float64, got {dtype}")
-    require(store_fitness.is_contiguous() and counts.is_contiguous() and counts.dtype == torch.long,
-             "storage must be contiguous, counts int64")
-    require(u.dtype == dtype and cells.dtype == torch.long, "u must have the fitness dtype, cells int64")
-    cells, u = cells.contiguous(), u.contiguous()
+    require(fitness.is_contiguous() and counts.is_contiguous() and counts.dtype == torch.long,
+            "storage must be contiguous, counts int64")
+    require(uniforms.dtype == dtype and cells.dtype == torch.long, "uniforms must have the fitness dtype, cells int64")
+    cells, uniforms = cells.contiguous(), uniforms.contiguous()
+    depth = fitness.shape[1]
     slots = torch.empty(cells.shape[0], dtype=torch.long)
-    work = torch.empty(_LANES * depth, dtype=dtype)
-    getattr(library(), f"roulette_{SUFFIX[dtype]}")(
-        cells.shape[0], depth, ptr(cells), ptr(store_fitness),
-        ptr(counts), ptr(u), ptr(slots), ptr(work))
+    lib = library()
+    work = torch.empty(lib.roulette_lanes() * depth, dtype=dtype)
+    getattr(lib, f"roulette_{SUFFIX[dtype]}")(
+        cells.shape[0], depth, ptr(cells), ptr(fitness), ptr(counts), ptr(uniforms), ptr(slots), ptr(work))
     return slots
 
 
 def cartesian_index(descriptors, scale, last, strides, round_binning: bool):
-    """``CartesianGrid.index`` of ``descriptors (B, d)`` (float32/float64) with the grid's
-    tables ``scale (d,)`` and ``last (d,)`` in their dtype and ``strides (d,)`` long.
-    Returns cells ``(B,)`` long, -1 outside ``[0, 1]^d`` or NaN, bit-identical to torch's."""
+    """``dgtorch.grids.cartesian_index`` in one loop (float32/float64 descriptors, tables
+    in their dtype, strides long). Returns cells ``(B,)`` long."""
     dtype = descriptors.dtype
     require(dtype in SUFFIX, f"descriptors must be float32 or float64, got {dtype}")
     require(scale.dtype == dtype and last.dtype == dtype and strides.dtype == torch.long, "grid tables")
@@ -139,5 +125,3 @@ def cartesian_index(descriptors, scale, last, strides, round_binning: bool):
         ptr(scale.contiguous()), ptr(last.contiguous()), ptr(strides.contiguous()),
         int(round_binning), ptr(cells))
     return cells
-
-

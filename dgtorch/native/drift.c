@@ -11,11 +11,18 @@
  * requested and replaced by a guess instead of fetched, every cell is backed up before its
  * first edit after the first miss, and at the end what the pass did after its last
  * offspring boundary before that miss is restored (native/adaptive.py fetches the requests
- * and runs the next pass from there). Build with -ffp-contract=off.
+ * and runs the next pass from there).
+ *
+ * No grid arithmetic: an individual's cell is the one its last sample's slot holds (the
+ * caller's fetch looked it up with the container's grid), the offspring's first cells
+ * come from the caller, and a guessed sample leaves the cell as it was. A request hands
+ * over the descriptor sums before its sample (or chains to the request of the
+ * individual's previous sample, made in the same fetch): a state that took a guess is
+ * never sent (its next samples chain to the guessed one's request). Build with
+ * -ffp-contract=off.
  */
 
 #include "adaptive.h"
-#include "grid.h"
 
 typedef int64_t (*fetch_callback)(int64_t n);
 
@@ -37,17 +44,18 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
     typedef struct {                                                                       \
         int64_t depth, G, d, cells_per_rep, max_burst, first_burst, lookahead, member_extra;\
         int64_t speculate;                                                                 \
-        const double *scale, *last; const int64_t *strides; int64_t round_binning;         \
         int64_t *counts; T *s_geno, *s_fit, *s_desc; int64_t *s_uid, *s_n;                 \
         double *s_sumf, *s_sumbd;                                                          \
         const int64_t *table_state;                                                        \
         int64_t req_cap, nreq; int64_t *req_uid, *req_k; T *req_geno;                      \
-        int64_t *seen, seen_mask, *seen_slot; /* this fetch's requests, as a hash set */    \
+        int64_t *req_pred; double *req_base; /* the sums before each request's sample */   \
+        /* this fetch's requests, as a hash set: keys, and the row of each key */          \
+        int64_t *seen, seen_mask, *seen_slot, *seen_row;                                   \
         fetch_callback fetch;                                                              \
         int64_t *w_order; T *w_geno; int64_t *w_uid, *w_n; double *w_sumf, *w_sumbd;       \
         /* offspring of the replication being run, for look-ahead requests */             \
         const T *x_geno; const int64_t *x_uid, *x_n; const double *x_sumbd;                \
-        const uint8_t *x_dead; const int64_t *queue;                                       \
+        const uint8_t *x_dead; const int64_t *x_cell, *queue;                              \
         int64_t queue_next, queue_end;                                                     \
         int64_t rep, *evals, *rejected, failed, nesting;                                   \
         /* optimistic > 0: a pass where missing samples are guessed and requested (that   \
@@ -58,41 +66,56 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         int64_t *b_uid, *b_n; double *b_sumf, *b_sumbd;                                    \
     } drift_ctx_##T;                                                                       \
     /* slot: the table slot of the individual's last sample (its next one is usually the  \
-     * next slot of the same block), -1 if none */                                        \
+     * next slot of the same block), -1 if none; cell: the flat cell of its mean           \
+     * descriptor, -1 when off the grid */                                                 \
     typedef struct { T *geno; int64_t uid, n; double sumf; double *sumbd; uint8_t dead;    \
-                     int64_t slot; }                                                       \
+                     int64_t slot, cell; }                                                 \
         drift_ind_##T;                                                                     \
-                                                                                           \
-    /* The cell of the mean descriptor sumbd / n (as cartesian_cell_double, the division   \
-     * done axis by axis: no array of means in between). */                               \
-    static inline int64_t drift_cell_##T(drift_ctx_##T *x, const double *sumbd, int64_t n) {\
-        int64_t cell = 0;                                                                  \
-        for (int64_t e = 0; e < x->d; e++) {                                               \
-            double mean = sumbd[e] / n;                                                    \
-            if (!(mean >= 0 && mean <= 1)) return -1;                                      \
-            cell += cartesian_coordinate_double(mean, x->scale[e], x->last[e], x->round_binning)\
-                    * x->strides[e];                                                       \
-        }                                                                                  \
-        return x->rep * x->cells_per_rep + cell;                                           \
-    }                                                                                      \
                                                                                            \
     /* The table slot of (uid, k), or -1 (the table as the callback last left it). */    \
     static inline int64_t drift_find_##T(drift_ctx_##T *x, int64_t uid, int64_t k) {      \
         return table_find(x->table_state[4], (const int64_t *)x->table_state[0], uid, k);  \
     }                                                                                      \
                                                                                            \
-    static void drift_request_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\
-        if (x->nreq >= x->req_cap) return;                                                 \
-        if (drift_find_##T(x, uid, k) >= 0) return;                                        \
-        int64_t key = table_key(uid, k), h;                                                \
-        for (h = (int64_t)(mix64((uint64_t)key) & (uint64_t)x->seen_mask); x->seen[h] != -1;\
-             h = (h + 1) & x->seen_mask)                                                   \
-            if (x->seen[h] == key) return; /* asked already in this fetch */               \
-        x->seen[h] = key;                                                                  \
-        x->seen_slot[x->nreq] = h;                                                         \
-        x->req_uid[x->nreq] = uid; x->req_k[x->nreq] = k;                                  \
-        for (int64_t g = 0; g < x->G; g++) x->req_geno[x->nreq * x->G + g] = geno[g];      \
-        x->nreq++;                                                                         \
+    /* The request set's slot of (uid, k): where it is, or the free slot it would take. */\
+    static inline int64_t drift_seen_slot_##T(drift_ctx_##T *x, int64_t key) {            \
+        int64_t h = (int64_t)(mix64((uint64_t)key) & (uint64_t)x->seen_mask);              \
+        while (x->seen[h] != -1 && x->seen[h] != key) h = (h + 1) & x->seen_mask;          \
+        return h;                                                                          \
+    }                                                                                      \
+                                                                                           \
+    /* The row of this fetch's request of (uid, k), or -1. */                              \
+    static inline int64_t drift_requested_##T(drift_ctx_##T *x, int64_t uid, int64_t k) {  \
+        int64_t h = drift_seen_slot_##T(x, table_key(uid, k));                             \
+        return x->seen[h] == -1 ? -1 : x->seen_row[h];                                     \
+    }                                                                                      \
+                                                                                           \
+    /* Requests for samples n .. n + count - 1 of an individual holding n samples with     \
+     * descriptor sums sumbd: those not in the table nor asked already in this fetch. Each \
+     * carries the sums before its sample: sumbd for sample n, a slot's for the sample     \
+     * after one in the table, else a link to the request of the previous sample. In an    \
+     * optimistic pass an individual whose last sample was a guess has that sample         \
+     * requested in this pass (guessed samples are requested, and its next ones cannot be  \
+     * in the table when that one is not): its requests chain to it, and its own sums,     \
+     * built on the guess, are never sent. */                                              \
+    static void drift_request_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t n,\
+                                  const double *sumbd, int64_t count) {                    \
+        int64_t pred = x->optimistic && n > 0 ? drift_requested_##T(x, uid, n - 1) : -1;   \
+        const double *before = sumbd;                                                      \
+        const double *h_sums = (const double *)x->table_state[2];                          \
+        for (int64_t k = n; k < n + count && x->nreq < x->req_cap; k++) {                  \
+            int64_t h = drift_find_##T(x, uid, k);                                         \
+            if (h >= 0) { before = h_sums + h * x->d; pred = -1; continue; }               \
+            int64_t key = table_key(uid, k), s = drift_seen_slot_##T(x, key);              \
+            if (x->seen[s] != -1) { pred = x->seen_row[s]; continue; } /* asked already */ \
+            int64_t r = x->nreq++;                                                         \
+            x->seen[s] = key; x->seen_row[s] = r; x->seen_slot[r] = s;                     \
+            x->req_uid[r] = uid; x->req_k[r] = k; x->req_pred[r] = pred;                   \
+            if (pred < 0)                                                                  \
+                for (int64_t e = 0; e < x->d; e++) x->req_base[r * x->d + e] = before[e];  \
+            for (int64_t g = 0; g < x->G; g++) x->req_geno[r * x->G + g] = geno[g];        \
+            pred = r;                                                                      \
+        }                                                                                  \
     }                                                                                      \
                                                                                            \
     /* The request set emptied (its slots known from the requests). */                   \
@@ -105,8 +128,8 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
     static void drift_speculate_members_##T(drift_ctx_##T *x, int64_t cell) {              \
         for (int64_t m = 0; m < x->counts[cell]; m++) {                                    \
             int64_t s = cell * x->depth + m;                                               \
-            for (int64_t k = 0; k < 1 + (x->speculate ? x->member_extra : 0); k++)         \
-                drift_request_##T(x, x->s_geno + s * x->G, x->s_uid[s], x->s_n[s] + k);    \
+            drift_request_##T(x, x->s_geno + s * x->G, x->s_uid[s], x->s_n[s], x->s_sumbd + s * x->d,\
+                              1 + (x->speculate ? x->member_extra : 0));                   \
         }                                                                                  \
     }                                                                                      \
                                                                                            \
@@ -114,12 +137,12 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
      * with the cell's best member (at least burst, at most max_burst), and the members'   \
      * next samples when the cell is full (a challenge may follow). */                     \
     static void drift_speculate_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t n,\
-                                    int64_t cell, int64_t burst) {                         \
+                                    const double *sumbd, int64_t cell, int64_t burst) {    \
         int64_t want = burst;                                                              \
         if (cell >= 0 && x->counts[cell] > 0 && x->s_n[cell * x->depth] - n > want)        \
             want = x->s_n[cell * x->depth] - n;                                            \
         if (want > x->max_burst) want = x->max_burst;                                      \
-        for (int64_t k = 0; k < want; k++) drift_request_##T(x, geno, uid, n + k);         \
+        drift_request_##T(x, geno, uid, n, sumbd, want);                                   \
         if (x->speculate && cell >= 0 && x->counts[cell] == x->depth)                      \
             drift_speculate_members_##T(x, cell);                                          \
     }                                                                                      \
@@ -128,9 +151,10 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
     static void drift_lookahead_##T(drift_ctx_##T *x) {                                    \
         for (int64_t q = x->queue_next; q < x->queue_end && q < x->queue_next + x->lookahead; q++) {\
             int64_t o = x->queue[q];                                                       \
-            int64_t first = x->x_dead[o] ? -1 : drift_cell_##T(x, x->x_sumbd + o * x->d, x->x_n[o]);\
+            int64_t first = x->x_dead[o] ? -1 : x->x_cell[o];                              \
             if (first >= 0)                                                                \
-                drift_speculate_##T(x, x->x_geno + o * x->G, x->x_uid[o], x->x_n[o], first, x->first_burst);\
+                drift_speculate_##T(x, x->x_geno + o * x->G, x->x_uid[o], x->x_n[o],       \
+                                    x->x_sumbd + o * x->d, first, x->first_burst);         \
         }                                                                                  \
     }                                                                                      \
                                                                                            \
@@ -143,10 +167,11 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         return 0;                                                                          \
     }                                                                                      \
                                                                                            \
-    /* Optimistic pass, (uid, k) not in the table: ask for it (and the individual's next  \
-     * optimistic - 1 samples) and go on with a guess. */                                  \
-    static int64_t drift_guess_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t k) {\
-        for (int64_t j = 0; j < x->optimistic; j++) drift_request_##T(x, geno, uid, k + j);\
+    /* Optimistic pass, sample n of an individual (n samples, sums sumbd) not in the      \
+     * table: ask for it (and its next optimistic - 1 samples) and go on with a guess. */  \
+    static int64_t drift_guess_##T(drift_ctx_##T *x, const T *geno, int64_t uid, int64_t n,\
+                                   const double *sumbd) {                                  \
+        drift_request_##T(x, geno, uid, n, sumbd, x->optimistic);                          \
         x->misses++;                                                                       \
         return GUESS;                                                                      \
     }                                                                                      \
@@ -202,9 +227,9 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
                                      y->n, y->slot);                                       \
         y->slot = h;                                                                       \
         if (h >= 0) return h;                                                              \
-        if (x->optimistic) return drift_guess_##T(x, y->geno, y->uid, y->n);               \
+        if (x->optimistic) return drift_guess_##T(x, y->geno, y->uid, y->n, y->sumbd);     \
         x->nreq = 0;                                                                       \
-        drift_speculate_##T(x, y->geno, y->uid, y->n, cell, burst);                        \
+        drift_speculate_##T(x, y->geno, y->uid, y->n, y->sumbd, cell, burst);              \
         if (drift_fetch_##T(x) < 0) return -1;                                             \
         h = drift_find_##T(x, y->uid, y->n);                                               \
         y->slot = h;                                                                       \
@@ -219,19 +244,23 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         return drift_fetch_##T(x);                                                         \
     }                                                                                      \
                                                                                            \
+    /* Sample slot h (or a guess) taken: the sums, the count, the flat cell of the new   \
+     * mean (-1 off the grid or once a sample was invalid). */                             \
     static void drift_take_##T(drift_ctx_##T *x, int64_t h, int64_t *n, double *sumf,      \
-                               double *sumbd, uint8_t *dead) {                             \
+                               double *sumbd, uint8_t *dead, int64_t *cell) {              \
         const double *h_f = (const double *)x->table_state[1];                             \
-        const double *h_bd = (const double *)x->table_state[2];                            \
-        const uint8_t *h_ok = (const uint8_t *)x->table_state[3];                          \
-        if (h == GUESS) { /* the running means: no drift, no change of rank */            \
+        const double *h_sums = (const double *)x->table_state[2];                          \
+        const int32_t *h_code = (const int32_t *)x->table_state[3];                        \
+        if (h == GUESS) { /* the running means: no drift (same cell), no change of rank */\
             double k = (double)*n;                                                         \
             *sumf += *sumf / k;                                                            \
             for (int64_t e = 0; e < x->d; e++) sumbd[e] += sumbd[e] / k;                   \
         } else {                                                                           \
             *sumf += h_f[h];                                                               \
-            for (int64_t e = 0; e < x->d; e++) sumbd[e] += h_bd[h * x->d + e];             \
-            *dead |= !h_ok[h];                                                             \
+            for (int64_t e = 0; e < x->d; e++) sumbd[e] = h_sums[h * x->d + e];            \
+            int64_t code = h_code[h];                                                      \
+            *dead |= code == A_DEAD;                                                       \
+            *cell = *dead || code < 0 ? -1 : x->rep * x->cells_per_rep + code;             \
         }                                                                                  \
         *n += 1;                                                                           \
         x->evals[x->rep]++;                                                                \
@@ -272,11 +301,12 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
         for (int64_t m = 0; m < count; m++) {                                              \
             int64_t s = base + m;                                                          \
             int64_t h = drift_find_##T(x, x->s_uid[s], x->s_n[s]);                         \
-            if (h < 0 && x->optimistic) h = drift_guess_##T(x, x->s_geno + s * G, x->s_uid[s], x->s_n[s]);\
+            if (h < 0 && x->optimistic)                                                    \
+                h = drift_guess_##T(x, x->s_geno + s * G, x->s_uid[s], x->s_n[s], x->s_sumbd + s * d);\
             if (h == -1) { x->failed = 1; return; }                                        \
             uint8_t dead = 0;                                                              \
-            drift_take_##T(x, h, &x->s_n[s], &x->s_sumf[s], x->s_sumbd + s * d, &dead);    \
-            int64_t cell = dead ? -1 : drift_cell_##T(x, x->s_sumbd + s * d, x->s_n[s]);   \
+            int64_t cell = c; /* a member's mean lies in its cell */                       \
+            drift_take_##T(x, h, &x->s_n[s], &x->s_sumf[s], x->s_sumbd + s * d, &dead, &cell);\
             if (cell < 0) continue; /* invalid: dropped */                                 \
             if (cell == c) { x->w_order[kept++] = m; continue; }                           \
             drift_ind_##T *v = &moved[n_moved];                                            \
@@ -284,7 +314,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
             for (int64_t g = 0; g < G; g++) v->geno[g] = x->s_geno[s * G + g];             \
             for (int64_t e = 0; e < d; e++) v->sumbd[e] = x->s_sumbd[s * d + e];           \
             v->uid = x->s_uid[s]; v->n = x->s_n[s]; v->sumf = x->s_sumf[s]; v->dead = 0;   \
-            v->slot = -1;                                                                  \
+            v->slot = -1; v->cell = cell;                                                  \
             n_moved++;                                                                     \
         }                                                                                  \
         a_resort_##T(c, depth, G, d, count, kept, x->w_order, x->s_geno, x->s_fit,         \
@@ -302,7 +332,7 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
     }                                                                                      \
                                                                                            \
     static void drift_add_body_##T(drift_ctx_##T *x, drift_ind_##T *y) {                   \
-        int64_t c = y->dead ? -1 : drift_cell_##T(x, y->sumbd, y->n);                      \
+        int64_t c = y->dead ? -1 : y->cell;                                                \
         if (c < 0) { x->rejected[x->rep]++; return; }                                      \
         int64_t cap = 8, used = 1, total = 0, burst = x->first_burst;                      \
         int64_t visit_cell_buf[8], visit_count_buf[8];                                     \
@@ -315,8 +345,8 @@ static inline void move_rows(void *cells, void *backup, int64_t c, int64_t b, in
             int64_t h = drift_sample_slot_##T(x, y, c, burst);                             \
             if (h == -1) { outcome = 2; break; }                                           \
             burst = 2 * burst < x->max_burst ? 2 * burst : x->max_burst;                   \
-            drift_take_##T(x, h, &y->n, &y->sumf, y->sumbd, &y->dead);                     \
-            c = y->dead ? -1 : drift_cell_##T(x, y->sumbd, y->n);                          \
+            drift_take_##T(x, h, &y->n, &y->sumf, y->sumbd, &y->dead, &y->cell);           \
+            c = y->dead ? -1 : y->cell;                                                    \
             total++;                                                                       \
             if (c < 0) { x->rejected[x->rep]++; outcome = 2; break; }                      \
             int64_t v = 0;                                                                 \
@@ -356,30 +386,31 @@ DRIFT(f64)
 #define DRIFT_RUN(NAME, T)                                                                 \
     int64_t NAME(int64_t n_lanes, int64_t depth, int64_t G, int64_t d, int64_t cells_per_rep,\
                  int64_t max_burst, int64_t first_burst, int64_t lookahead,                \
-                 int64_t member_extra, int64_t speculate, const double *scale, const double *last, const int64_t *strides,          \
-                 int64_t round_binning,                                                    \
+                 int64_t member_extra, int64_t speculate,                                  \
                  const int64_t *lane_start, const int64_t *lane_end, const int64_t *queue,  \
                  const int64_t *lane_rep,                                                  \
                  const T *x_geno, const int64_t *x_uid, const int64_t *x_n,                \
                  const double *x_sumf, const double *x_sumbd, const uint8_t *x_dead,       \
-                 int64_t *evals, int64_t *rejected,                                        \
+                 const int64_t *x_cell, int64_t *evals, int64_t *rejected,                 \
                  int64_t *counts, T *s_geno, T *s_fit, T *s_desc, int64_t *s_uid,          \
                  int64_t *s_n, double *s_sumf, double *s_sumbd,                            \
                  const int64_t *table_state, int64_t req_cap, int64_t *req_uid,            \
-                 int64_t *req_k, T *req_geno, int64_t *seen, int64_t seen_mask,            \
-                 int64_t *seen_slot, fetch_callback fetch,                                 \
+                 int64_t *req_k, T *req_geno, int64_t *req_pred, double *req_base,         \
+                 int64_t *seen, int64_t seen_mask, int64_t *seen_slot, int64_t *seen_row,  \
+                 fetch_callback fetch,                                                     \
                  int64_t *w_order, T *w_geno, int64_t *w_uid, int64_t *w_n,                \
                  double *w_sumf, double *w_sumbd, int64_t optimistic, const int64_t *undo, \
                  int64_t *stats) {                                                         \
         drift_ctx_##T x = {depth, G, d, cells_per_rep, max_burst, first_burst, lookahead,  \
                            member_extra, speculate,                                        \
-                           scale, last, strides, round_binning, counts, s_geno, s_fit,     \
+                           counts, s_geno, s_fit,                                          \
                            s_desc, s_uid, s_n, s_sumf, s_sumbd, table_state, req_cap, 0,   \
-                           req_uid, req_k, req_geno, seen, seen_mask, seen_slot, fetch,    \
+                           req_uid, req_k, req_geno, req_pred, req_base,                   \
+                           seen, seen_mask, seen_slot, seen_row, fetch,                    \
                            w_order, w_geno, w_uid, w_n,                                    \
-                           w_sumf, w_sumbd, x_geno, x_uid, x_n, x_sumbd, x_dead, queue, 0, \
-                           0, 0, evals,                                                    \
-                           rejected, 0, 0, optimistic, 0, 0, 0, -1,                            \
+                           w_sumf, w_sumbd, x_geno, x_uid, x_n, x_sumbd, x_dead, x_cell,   \
+                           queue, 0, 0, 0, evals,                                          \
+                           rejected, 0, 0, optimistic, 0, 0, 0,                            \
                            NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};    \
         if (optimistic) {                                                                  \
             x.touched = (uint8_t *)undo[0]; x.touched_list = (int64_t *)undo[1];           \
@@ -408,7 +439,8 @@ DRIFT(f64)
                 int64_t j = queue[q];                                                      \
                 x.queue_next = q + 1;                                                      \
                 for (int64_t e = 0; e < d; e++) sumbd[e] = x_sumbd[j * d + e];             \
-                drift_ind_##T y = {(T *)(x_geno + j * G), x_uid[j], x_n[j], x_sumf[j], sumbd, x_dead[j], -1};\
+                drift_ind_##T y = {(T *)(x_geno + j * G), x_uid[j], x_n[j], x_sumf[j], sumbd, x_dead[j], -1,\
+                                   x_cell[j]};                                             \
                 drift_add_##T(&x, &y);                                                     \
             }                                                                              \
         }                                                                                  \

@@ -1,5 +1,4 @@
-/* The Cartesian grid's cell of one descriptor, shared by containers.c (CartesianGrid.index)
- * and drift.c (the cell of a mean descriptor): per axis x * scale, then floor(. + 0.5)
+/* The Cartesian grid's cell of one descriptor, for containers.c (CartesianGrid.index): per axis x * scale, then floor(. + 0.5)
  * ("round" binning) or min(floor(.), last) ("floor" binning), in T as torch computes it;
  * the cell is the sum of coordinate * stride, or -1 when an entry lies outside [0, 1] or
  * is NaN. Build with -ffp-contract=off. */

@@ -22,11 +22,18 @@ from pathlib import Path
 
 import torch
 
+from dgtorch.keys import SAMPLE_BITS
+
 _FOLDER = Path(__file__).parent
 _SOURCES = ["containers.c", "adaptive.c", "drift.c", "noise.c"]  # one library
 _HEADERS = ["adaptive.h", "grid.h", "hash.h"]  # shared by the sources
-_FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
-_VERSION = 15
+FLAGS = ["-O3", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared"]
+
+# Constants the C sources share with Python, defined once (here, or in the module named)
+# and passed to the compiler as -D flags; the C side stops with #error without them.
+TABLE_BLOCK = 8  # the sample table's slots per block (adaptive.h; native/adaptive.py)
+DEFINES = {"DGTORCH_SAMPLE_BITS": SAMPLE_BITS,  # sample-number bits of a noise key (dgtorch.keys)
+           "DGTORCH_TABLE_BLOCK": TABLE_BLOCK}
 
 _library = None  # the loaded ctypes library, once built
 _failure: str | None = None  # why it could not be built, once tried
@@ -63,14 +70,14 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dgtorch"
 
 
-def build_shared(name: str, folder: Path, sources: list[str], headers: list[str], flags: list[str],
-                 version_symbol: str, version: int) -> ctypes.CDLL:
+def build_shared(name: str, folder: Path, sources: list[str], headers: list[str], flags: list[str]) -> ctypes.CDLL:
     """Compile ``sources`` (and the ``headers`` they include, both in ``folder``) into one
     shared library ``<name>-<hash>.so`` in the cache folder, unless a build of the same
     sources, flags, compiler and machine is already there, and load it. The build goes to
     a temporary file renamed into place (processes building at once never load a half
-    file); the loaded library's ``version_symbol()`` must return ``version``. Raises
-    RuntimeError (no compiler, compiler error, stale build) or OSError (cache not writable)."""
+    file). The file name carries a hash of everything that goes into the build, so a
+    stale build is never loaded. Raises RuntimeError (no compiler, compiler error) or
+    OSError (cache not writable)."""
     compiler = os.environ.get("CC", "cc")
     if shutil.which(compiler) is None:
         raise RuntimeError(f"no C compiler ({compiler!r} is not on PATH)")
@@ -95,13 +102,12 @@ def build_shared(name: str, folder: Path, sources: list[str], headers: list[str]
             if os.path.exists(partial):
                 os.unlink(partial)
     lib = ctypes.CDLL(str(library))
-    if getattr(lib, version_symbol)() != version:
-        raise RuntimeError(f"{library} is a build of another version")
     return lib
 
 
 def _build() -> ctypes.CDLL:
-    lib = build_shared("kernels", _FOLDER, _SOURCES, _HEADERS, _FLAGS, "dgtorch_kernels_version", _VERSION)
+    defines = [f"-D{name}={value}" for name, value in DEFINES.items()]
+    lib = build_shared("kernels", _FOLDER, _SOURCES, _HEADERS, FLAGS + defines)
     kinds = {"i": ctypes.c_int64, "p": ctypes.c_void_p, "d": ctypes.c_double, "f": FETCH}
     for name, (returns, signature, typed) in _SIGNATURES.items():
         for function_name in [f"{name}_{suffix}" for suffix in SUFFIX.values()] if typed else [name]:
@@ -121,10 +127,11 @@ _SIGNATURES = {
     "map_elites_insert": (True, "iiii" + "p" * 14, True),
     "roulette": (False, "ii" + "p" * 6, True),
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
-    "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 9, True),
-    "sample_table_insert": (True, "iii" + "p" * 10, True),
+    "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 11, True),
+    "sample_table_insert": (True, "iiii" + "p" * 12, True),
+    "running_sums": (True, "ii" + "p" * 6, True),
     "keyed_box_muller_inputs": (False, "iipdpp", False),
-    "adaptive_drift_run": (True, "i" * 10 + "ppp" + "i" + "p" * 20 + "pi" + "ppppipf" + "p" * 6 + "ipp", True),
+    "adaptive_drift_run": (True, "i" * 10 + "p" * 21 + "pi" + "p" * 5 + "pipp" + "f" + "p" * 6 + "ipp", True),
 }
 FETCH = ctypes.CFUNCTYPE(ctypes.c_int64, ctypes.c_int64)  # the drift kernel's sample callback
 

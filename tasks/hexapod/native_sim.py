@@ -38,7 +38,6 @@ from tasks.hexapod.torch_sim import EFFECTIVE_FRICTION, GRAVITY, TorchHexapodSim
 
 _FOLDER = Path(__file__).parent / "native"
 _SOURCES = ["step.c"]
-_VERSION = 1
 TABLE_CHUNK = 32   # controllers per joint_target_table call (its intermediates then stay in cache)
 STATE_SIZE = 72    # per controller: R (9, row-major), r (3), q (18), v (24), contact impulses (18)
 
@@ -53,10 +52,10 @@ def library() -> ctypes.CDLL:
     global _library, _failure
     with _lock:
         if _library is None and _failure is None:
-            from dgtorch.native.loader import _FLAGS, build_shared
+            from dgtorch.native.loader import FLAGS, build_shared
             try:
-                lib = build_shared("hexapod", _FOLDER, _SOURCES, [], _FLAGS, "hexapod_native_version", _VERSION)
-                for name in ("hexapod_native_version", "hexapod_consts_size", "hexapod_options_size",
+                lib = build_shared("hexapod", _FOLDER, _SOURCES, [], FLAGS)
+                for name in ("hexapod_consts_size", "hexapod_options_size",
                              "hexapod_state_size"):
                     getattr(lib, name).restype = ctypes.c_int64
                 lib.hexapod_simulate.restype = ctypes.c_int64
