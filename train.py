@@ -17,36 +17,16 @@ import time
 from pathlib import Path
 
 from dgtorch.checkpoint import CheckpointError
-from dgtorch.experiment import DEFAULTS, Experiment, describe_summary, make_config
-from dgtorch.variants import VARIANT_NAMES
-
-PAPER_VARIANTS = ("noise-free", "map-elites", "naive-50", "adaptive", "adaptive-drift", "deep-grid")
+from dgtorch.experiment import Experiment, describe_summary, make_config
+from dgtorch.settings import add_setting_arguments, count, settings_from_args
 from tasks import TASK_NAMES, make_task
 
-
-def count(text: str) -> int:
-    """A count written as an integer or in scientific notation (2e7)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value.is_integer() or value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text!r}")
-    return int(value)
-
-
-def non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
+PAPER_VARIANTS = ("noise-free", "map-elites", "naive-50", "adaptive", "adaptive-drift", "deep-grid")
 
 
 def parser() -> argparse.ArgumentParser:
-    d = DEFAULTS
+    """The command line: the experiment settings' flags (``dgtorch.settings``) with this
+    program's own (threads, output, resume, task options) among them."""
     p = argparse.ArgumentParser(
         description="Deep-Grid MAP-Elites and its comparison variants on the paper's noisy tasks.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -56,15 +36,8 @@ def parser() -> argparse.ArgumentParser:
                "depth 10); all but deep-grid mutate at 0.1 (docs/variants.md).\n"
                "Counts accept scientific notation: --evals 2e7.")
     run = p.add_argument_group("experiment")
-    run.add_argument("--task", choices=TASK_NAMES, help="benchmark task (default: rastrigin)")
-    run.add_argument("--algo", metavar="NAME",
-                     help=f"variant: {', '.join(VARIANT_NAMES)}, or all (the paper's six, one after the "
-                          f"other, then compared) (default: {d['algo']})")
-    run.add_argument("--evals", type=count, help=f"evaluation budget per replication (default: {d['evals']:.0e})")
-    run.add_argument("--seed", type=int, help=f"random seed (default: {d['seed']})")
-    run.add_argument("--replications", type=count,
-                     help="independent runs advanced together in one batched program (default: 1)")
-    run.add_argument("--device", help="torch device, e.g. cpu, cuda, cuda:1 (default: cpu)")
+    add_setting_arguments(run, "experiment", choices={"task": TASK_NAMES}, help_extra={
+        "algo": "or all (the paper's six, one after the other, then compared)"})
     run.add_argument("--threads", type=count, default=1,
                      help="torch intra-op CPU threads (default: 1, fastest for the paper's batches of "
                           "100; more can pay for large batches)")
@@ -72,31 +45,9 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", type=Path, metavar="PATH",
                      help="continue the run saved in PATH (a run folder or its checkpoint.pt); "
                           "--evals may raise its budget, settings that shape the search must match")
-
-    algo = p.add_argument_group("algorithm (defaults follow the reference code)")
-    algo.add_argument("--batch-size", type=count, help=f"offspring per generation (default: {d['batch_size']})")
-    algo.add_argument("--init-size", type=count, help=f"initial random genotypes (default: {d['init_size']})")
-    algo.add_argument("--depth", type=count, help="cell depth (default: the variant's; deep-grid 50)")
-    algo.add_argument("--mutation", choices=("polynomial", "gaussian"), help="mutation operator (default: polynomial)")
-    algo.add_argument("--mutation-rate", type=non_negative,
-                      help="per-gene mutation probability (default: the variant's; deep-grid 0.05, others 0.1)")
-    algo.add_argument("--eta", type=non_negative, help=f"polynomial mutation eta (default: {d['eta']:g})")
-    algo.add_argument("--sigma", type=non_negative, help=f"gaussian mutation sigma (default: {d['sigma']:g})")
-    algo.add_argument("--selector", choices=("roulette", "elite", "uniform"),
-                      help="in-cell selector (default: the variant's; deep-grid roulette, others elite)")
-    algo.add_argument("--fitness-noise", type=non_negative,
-                      help=f"std of the noise on normalised fitness (default: {d['fitness_noise']})")
-    algo.add_argument("--descriptor-noise", type=non_negative,
-                      help=f"std of the noise on descriptors (default: {d['descriptor_noise']})")
-
+    add_setting_arguments(p.add_argument_group("algorithm (defaults follow the reference code)"), "algorithm")
     out = p.add_argument_group("metrics and output")
-    out.add_argument("--metrics-every", type=count,
-                     help="evaluations between metric points (default: budget/20, budget/4 for the hexapod, "
-                          "whose metric points cost ~10^5 simulations each; the paper: 4e5)")
-    out.add_argument("--n-repeat", type=count,
-                     help=f"re-evaluations per cell for the corrected metrics (default: {d['n_repeat']})")
-    out.add_argument("--checkpoint-every", type=count, help="evaluations between checkpoints (default: budget/10)")
-    out.add_argument("--no-images", action="store_true", help="do not log container images")
+    add_setting_arguments(out, "output")
     out.add_argument("--quiet", action="store_true", help="no progress bar")
 
     tasks = p.add_argument_group("task options")
@@ -117,11 +68,6 @@ def parser() -> argparse.ArgumentParser:
                        help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
                             "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")
     return p
-
-
-SETTING_FLAGS = ("algo", "evals", "seed", "replications", "device", "batch_size", "init_size", "depth",
-                 "mutation", "mutation_rate", "eta", "sigma", "selector", "fitness_noise",
-                 "descriptor_noise", "metrics_every", "n_repeat", "checkpoint_every")
 
 
 def task_config(args) -> dict | None:
@@ -169,9 +115,7 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    settings = {k: getattr(args, k) for k in SETTING_FLAGS if getattr(args, k) is not None}
-    if args.no_images:
-        settings["images"] = False
+    settings = settings_from_args(args)  # only the flags given: a resumed run keeps the rest
     if args.algo == "all":
         return compare_all(args, settings)
     try:

@@ -1,14 +1,16 @@
 """An experiment: one variant on one task for a budget of evaluations, R replications,
 with metrics, TensorBoard output, progress, checkpoints and resume.
 
-``train.py`` is a thin command line over ``Experiment``. The search trajectory depends only
-on the settings in ``TRAJECTORY_KEYS`` and the seed: metrics draw from their own random
+``train.py`` is a thin command line over ``Experiment``; the settings are described in
+``dgtorch.settings``. The search trajectory depends only on the settings in
+``TRAJECTORY_KEYS`` (the seed among them): metrics draw from their own random
 stream, so how often they (or checkpoints) are taken never changes the run, and a run
 resumed from a checkpoint ends bit-identical to one that was never interrupted.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -22,64 +24,13 @@ from dgtorch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from dgtorch.logging import Progress, TensorBoardLog, format_count, format_duration
 from dgtorch.metrics import corrected_container, corrected_metrics, estimate_cells, raw_metrics
 from dgtorch.plots import colourise, plot_containers, rasterise
-from dgtorch.variants import build_loop, variant_spec
+from dgtorch.settings import DEFAULTS, TRAJECTORY_KEYS, Settings, make_config
 
-DEFAULTS = {
-    "task": {"name": "rastrigin"},
-    "algo": "deep-grid",
-    "evals": 2_000_000,
-    "seed": 0,
-    "replications": 1,
-    "device": "cpu",
-    "batch_size": 100,
-    "init_size": 200,
-    "metrics_every": None,  # evaluations; None: the task's metric_points (default 20) over the run
-    "checkpoint_every": None,  # evaluations; None: 10 over the run
-    "n_repeat": 50,
-    "fitness_noise": 0.05,
-    "descriptor_noise": 0.01,
-    "mutation": "polynomial",
-    "eta": 10.0,
-    "sigma": 0.05,
-    "depth": None,  # None: the variant's own
-    "mutation_rate": None,
-    "selector": None,
-    "images": True,
-}
-# Settings that shape the search itself: a checkpoint only resumes a run that agrees on all.
-TRAJECTORY_KEYS = ("task", "algo", "seed", "replications", "device", "batch_size", "init_size",
-                   "n_repeat", "fitness_noise", "descriptor_noise", "mutation", "eta", "sigma",
-                   "depth", "mutation_rate", "selector")
+__all__ = ["DEFAULTS", "TRAJECTORY_KEYS", "Experiment", "Settings", "describe_summary", "make_config",
+           "metric_steps"]  # the settings' names are dgtorch.settings', re-exported
+
 METRIC_NAMES = ("correct_bd", "corrected_size", "corrected_quality", "coverage", "qd_score",
                 "max_fitness", "size", "rejected", "evaluations")
-
-
-def make_config(**settings) -> dict:
-    """``DEFAULTS`` updated with ``settings``; unknown keys and bad values raise ``ValueError``."""
-    unknown = set(settings) - set(DEFAULTS)
-    if unknown:
-        raise ValueError(f"unknown experiment settings: {sorted(unknown)}")
-    config = {**DEFAULTS, **settings}
-    config["evals"] = int(config["evals"])
-    for key in ("evals", "replications", "batch_size", "init_size", "n_repeat"):
-        if int(config[key]) < 1:
-            raise ValueError(f"{key} must be >= 1, got {config[key]}")
-        config[key] = int(config[key])
-    for key in ("metrics_every", "checkpoint_every"):
-        if config[key] is not None:
-            config[key] = int(config[key])
-            if config[key] < 1:
-                raise ValueError(f"{key} must be >= 1 evaluations, got {config[key]}")
-    for key in ("fitness_noise", "descriptor_noise"):
-        if not (float(config[key]) >= 0 and math.isfinite(float(config[key]))):
-            raise ValueError(f"{key} must be a finite number >= 0, got {config[key]}")
-    if not isinstance(config["task"], dict) or "name" not in config["task"]:
-        raise ValueError("task must be a dict with a 'name'")
-    variant_spec(config["algo"], depth=config["depth"], mutation_rate=config["mutation_rate"],
-                 selector=config["selector"])  # validates the algorithm name and overrides
-    return config
-
-
 DEFAULT_METRIC_POINTS = 20
 
 
@@ -95,26 +46,24 @@ def metric_steps(config: dict, points: int = DEFAULT_METRIC_POINTS) -> list[int]
 class Experiment:
     """Build (or restore) a run and drive it to its budget.
 
-    ``task``: a task object (see ``dgtorch.task``) matching ``config["task"]``.
-    ``logdir``: where TensorBoard events, ``config.json``, ``checkpoint.pt`` and
-    ``summary.json`` go.
+    Args:
+        config: the settings, as a config dict (``make_config``) or a ``Settings``.
+        task: a task object (see ``dgtorch.task``) matching the ``task`` setting.
+        logdir: where TensorBoard events, ``config.json``, ``checkpoint.pt`` and
+            ``summary.json`` go.
+        state: a checkpoint's state to continue from (see ``resume``).
     """
 
-    def __init__(self, config: dict, task, logdir, state: dict | None = None):
-        self.config = config
+    def __init__(self, config: dict | Settings, task, logdir, state: dict | None = None):
+        self.settings = config if isinstance(config, Settings) else Settings.from_config(config)
+        self.config = self.settings.as_config()
         self.task = task
         self.logdir = Path(logdir)
-        self.loop = build_loop(
-            config["algo"], task, replications=config["replications"], device=config["device"],
-            seed=config["seed"], batch_size=config["batch_size"], init_size=config["init_size"],
-            fitness_noise=config["fitness_noise"], descriptor_noise=config["descriptor_noise"],
-            mutation=config["mutation"], eta=config["eta"], sigma=config["sigma"],
-            depth=config["depth"], mutation_rate=config["mutation_rate"], selector=config["selector"])
+        self.loop = self.settings.build_loop(task)
         # A task whose evaluations are costly takes fewer metric points by default: each one
         # re-evaluates every filled cell n_repeat times.
-        self.steps = metric_steps(config, getattr(task, "metric_points", DEFAULT_METRIC_POINTS))
-        r = config["replications"]
-        self.next_metric = [0] * r  # per replication: index into self.steps
+        self.steps = metric_steps(self.config, getattr(task, "metric_points", DEFAULT_METRIC_POINTS))
+        self.next_metric = [0] * self.settings.replications  # per replication: index into self.steps
         self.history: dict[int, dict] = {}  # step -> {"values": {metric: [per rep]}, ...}
         self.logged_through = 0
         self.pending_images: dict[int, dict[str, torch.Tensor]] = {}
@@ -269,7 +218,10 @@ class Experiment:
         """Run to the budget (or, for interruption rehearsals, until every replication has
         spent ``stop_after_evals``); returns the summary (also in ``summary.json``).
 
-        SIGINT/SIGTERM stop the run after the current generation with a checkpoint.
+        The generations are ``MapElitesLoop.run``'s; metrics, checkpoints, the progress line
+        and stop requests happen in its callback (``_RunCallback``), between generations, so
+        they never change the search. SIGINT/SIGTERM stop the run after the current
+        generation with a checkpoint.
         """
         self.logdir.mkdir(parents=True, exist_ok=True)
         _write_json(self.logdir / "config.json", self.config)
@@ -278,50 +230,21 @@ class Experiment:
             log.config(self.config)
         loop, budget, r = self.loop, self.config["evals"], self.config["replications"]
         label = f"{self.task.name}/{self.config['algo']}" + (f" x{r}" if r > 1 else "")
-        start_count = int(loop.evaluations.sum())
-        bar = Progress(budget * r, label, start=start_count, enabled=progress)
-        every = self.config["checkpoint_every"] or max(1, budget // 10)
-        next_checkpoint = (int(loop.evaluations.min()) // every + 1) * every
-        stop = {"signal": None}
-        previous = {s: signal.signal(s, lambda num, frame: stop.update(signal=num))
-                    for s in (signal.SIGINT, signal.SIGTERM)} if _main_thread() else {}
+        bar = Progress(budget * r, label, start=int(loop.evaluations.sum()), enabled=progress)
         limit = budget if stop_after_evals is None else min(budget, int(stop_after_evals))
-        status = "finished"
-        try:
-            while True:
-                active = loop.evaluations < limit
-                if not bool(active.any()):
-                    break
-                tick = time.perf_counter()
-                loop.step(active if loop.generation > 0 else None)
-                self.search_seconds += time.perf_counter() - tick
-                due = self._due()
-                if due:
-                    counts = loop.container.flat_counts.view(loop.num_replications, -1)[due]
-                    filled = int((counts > 0).sum())
-                    bar.update(int(loop.evaluations.sum()), force=True,
-                               note=f"metrics: re-evaluating {filled:,} cells x {self.config['n_repeat']}")
-                    self._take_metrics(due)
-                    self._write_complete(log)
-                    bar.note = self._note()
-                done = int(loop.evaluations.min())
-                if done >= next_checkpoint:
-                    self.save()
-                    next_checkpoint = (done // every + 1) * every
-                bar.update(int(loop.evaluations.sum()))
-                if stop["signal"] is not None:
-                    status = "interrupted"
-                    break
-        except BaseException:
-            # The generation in flight may be half applied: keep the last good checkpoint.
-            bar.close(int(loop.evaluations.sum()))
-            log.close()
-            raise
-        finally:
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-        if status == "finished" and int(loop.evaluations.min()) < budget:
-            status = "stopped"
+        with _stop_requests() as stop:
+            callback = _RunCallback(self, log, bar, stop)
+            try:
+                loop.run(limit, callback=callback)
+            except BaseException:
+                # The generation in flight may be half applied: keep the last good checkpoint.
+                bar.close(int(loop.evaluations.sum()))
+                log.close()
+                raise
+        if callback.interrupted:
+            status = "interrupted"
+        else:
+            status = "finished" if int(loop.evaluations.min()) >= budget else "stopped"
         bar.close(int(loop.evaluations.sum()))
         self.save()
         log.flush()
@@ -331,6 +254,20 @@ class Experiment:
         log.close()
         _write_json(self.logdir / "summary.json", summary)
         return summary
+
+    def after_generation(self, log: TensorBoardLog, bar: Progress) -> None:
+        """Metrics due after a generation: take them, log the complete points, show them."""
+        due = self._due()
+        if not due:
+            return
+        loop = self.loop
+        counts = loop.container.flat_counts.view(loop.num_replications, -1)[due]
+        filled = int((counts > 0).sum())
+        bar.update(int(loop.evaluations.sum()), force=True,
+                   note=f"metrics: re-evaluating {filled:,} cells x {self.config['n_repeat']}")
+        self._take_metrics(due)
+        self._write_complete(log)
+        bar.note = self._note()
 
     def _note(self) -> str:
         last = max(self.history)
@@ -388,6 +325,48 @@ def _write_json(path: Path, data) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(data, indent=1) + "\n")
     tmp.replace(path)
+
+
+class _RunCallback:
+    """``Experiment.run``'s callback for ``MapElitesLoop.run``: after each generation it
+    counts the generation's time as search, takes due metrics, checkpoints every
+    ``checkpoint_every`` evaluations, updates the progress line and stops the loop when a
+    stop was requested."""
+
+    def __init__(self, experiment: Experiment, log: TensorBoardLog, bar: Progress, stop: dict):
+        self.experiment, self.log, self.bar, self.stop = experiment, log, bar, stop
+        budget = experiment.config["evals"]
+        self.every = experiment.config["checkpoint_every"] or max(1, budget // 10)
+        self.next_checkpoint = (int(experiment.loop.evaluations.min()) // self.every + 1) * self.every
+        self.interrupted = False
+        self.tick = time.perf_counter()  # the search clock: restarted after each callback
+
+    def __call__(self, loop) -> bool:
+        experiment = self.experiment
+        experiment.search_seconds += time.perf_counter() - self.tick
+        experiment.after_generation(self.log, self.bar)
+        done = int(loop.evaluations.min())
+        if done >= self.next_checkpoint:
+            experiment.save()
+            self.next_checkpoint = (done // self.every + 1) * self.every
+        self.bar.update(int(loop.evaluations.sum()))
+        self.interrupted = self.stop["signal"] is not None
+        self.tick = time.perf_counter()
+        return self.interrupted
+
+
+@contextlib.contextmanager
+def _stop_requests():
+    """SIGINT/SIGTERM, while inside, only record the signal in the yielded dict's
+    ``"signal"`` (in the main thread; elsewhere signals cannot be caught)."""
+    stop = {"signal": None}
+    previous = {s: signal.signal(s, lambda num, frame: stop.update(signal=num))
+                for s in (signal.SIGINT, signal.SIGTERM)} if _main_thread() else {}
+    try:
+        yield stop
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _main_thread() -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from dgtorch.protocols import SingleEvaluation, evaluations_per_replication
+from dgtorch.selection import default_selector
 
 SEED_MIX = 0x9E3779B97F4A7C15  # decorrelates the metrics stream from the search stream
 
@@ -29,7 +30,8 @@ class MapElitesLoop:
     - ``evaluator``: ``NoisyEvaluator`` (or any ``(B, G) -> Evaluation`` callable taking a
       generator).
     - ``mutation``: ``(B, G) -> (B, G)`` callable taking a generator.
-    - ``selector``: defaults to the container's own (``container.selector``).
+    - ``selector``: parent selector (default: the paper's for the container's kind,
+      ``dgtorch.selection.default_selector``).
     - ``protocol``: how offspring are evaluated and inserted (default one evaluation each).
     - ``batch_size``: offspring per generation per replication (reference: 100).
     - ``init_size``: uniform random genotypes evaluated first (reference: 200).
@@ -50,7 +52,7 @@ class MapElitesLoop:
         self.container = container
         self.evaluator = evaluator
         self.mutation = mutation
-        self.selector = selector if selector is not None else container.selector
+        self.selector = selector if selector is not None else default_selector(container)
         self.protocol = protocol if protocol is not None else SingleEvaluation()
         self.batch_size = int(batch_size)
         self.init_size = int(init_size)
@@ -115,18 +117,29 @@ class MapElitesLoop:
         self.evaluations += self.protocol(self.container, offspring, replication, self.evaluator,
                                           self.generator)
 
-    def run(self, budget: int, callback=None) -> None:
+    def run(self, budget: int, callback=None) -> bool:
         """Step until every replication has spent ``budget`` evaluations.
 
-        Replications that reach the budget stop; ``callback(loop)`` runs after each step.
+        Replications that reach the budget sit out the following generations. This is the
+        one budget loop: ``Experiment.run`` drives its metrics, checkpoints and stop
+        requests through ``callback``.
+
+        Args:
+            budget: evaluations per replication.
+            callback: ``callback(loop)`` runs after each step; a true return value stops
+                the run there.
+
+        Returns:
+            True when every replication reached ``budget``, False when ``callback``
+            stopped the run first.
         """
         while True:
             active = self.evaluations < budget
             if not bool(active.any()):
-                return
+                return True
             self.step(active if self.generation > 0 else None)
-            if callback is not None:
-                callback(self)
+            if callback is not None and callback(self):
+                return False
 
     # --------------------------------------------------------------- state
     def state_dict(self) -> dict:

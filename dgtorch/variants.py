@@ -12,6 +12,10 @@ naive-N           explicit averaging over N samples (N=50)      1      0.1      
 adaptive          adaptive sampling (Justesen et al. 2019)      1      0.1       elite
 adaptive-drift    adaptive sampling with drifting elites        10     0.1       best member
 ================  ============================================  =====  ========  ============
+
+The in-cell selector is the paper's for the variant's container
+(``dgtorch.selection.PAPER_SELECTORS``) unless a variant or ``build_loop`` names another;
+``build_loop`` is where a variant's selector is decided and handed to the loop.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from dgtorch.containers import AdaptiveGrid, DeepGrid, MapElitesGrid
 from dgtorch.loop import MapElitesLoop
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.protocols import ExplicitAveraging, SingleEvaluation
-from dgtorch.selection import make_selector
+from dgtorch.selection import default_selector, make_selector
 from dgtorch.variation import make_mutation
 
 
@@ -36,7 +40,7 @@ class VariantSpec:
     container: str  # "deep-grid" | "map-elites" | "adaptive"
     depth: int
     mutation_rate: float
-    selector: str  # in-cell selector name, see dgtorch.selection
+    selector: str | None = None  # in-cell selector name (dgtorch.selection); None: the paper's for the container
     noisy: bool = True
     samples: int = 1  # evaluations per offspring (explicit averaging when > 1)
     drift: bool = False  # adaptive sampling: cells follow the mean descriptor
@@ -46,11 +50,11 @@ class VariantSpec:
 
 
 VARIANTS = {
-    "deep-grid": VariantSpec("deep-grid", "deep-grid", 50, 0.05, "roulette"),
-    "map-elites": VariantSpec("map-elites", "map-elites", 1, 0.1, "elite"),
-    "noise-free": VariantSpec("noise-free", "map-elites", 1, 0.1, "elite", noisy=False),
-    "adaptive": VariantSpec("adaptive", "adaptive", 1, 0.1, "elite"),
-    "adaptive-drift": VariantSpec("adaptive-drift", "adaptive", 10, 0.1, "elite", drift=True),
+    "deep-grid": VariantSpec("deep-grid", "deep-grid", 50, 0.05),
+    "map-elites": VariantSpec("map-elites", "map-elites", 1, 0.1),
+    "noise-free": VariantSpec("noise-free", "map-elites", 1, 0.1, noisy=False),
+    "adaptive": VariantSpec("adaptive", "adaptive", 1, 0.1),
+    "adaptive-drift": VariantSpec("adaptive-drift", "adaptive", 10, 0.1, drift=True),
 }
 NAIVE = re.compile(r"naive-(\d+)$")
 VARIANT_NAMES = ("deep-grid", "map-elites", "noise-free", "naive-N", "adaptive", "adaptive-drift")
@@ -64,7 +68,7 @@ def variant_spec(name: str, **overrides) -> VariantSpec:
         samples = int(match.group(1))
         if samples < 1:
             raise ValueError("naive-N needs N >= 1")
-        spec = VariantSpec(name, "map-elites", 1, 0.1, "elite", samples=samples)
+        spec = VariantSpec(name, "map-elites", 1, 0.1, samples=samples)
     elif name in VARIANTS:
         spec = VARIANTS[name]
     else:
@@ -104,19 +108,53 @@ def build_protocol(spec: VariantSpec):
     return ExplicitAveraging(spec.samples) if spec.samples > 1 else SingleEvaluation()
 
 
-def build_loop(name: str, task, replications=None, device=None, seed: int = 0, batch_size: int = 100,
-               init_size: int = 200, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
-               mutation: str = "polynomial", eta: float = 10.0, sigma: float = 0.05,
-               dtype=None, **overrides) -> MapElitesLoop:
-    """A ``MapElitesLoop`` for variant ``name`` on ``task``; ``overrides`` change fields of
-    the variant's ``VariantSpec`` (``depth``, ``mutation_rate``, ``selector``, ...)."""
-    spec = variant_spec(name, **overrides)
+@dataclass(frozen=True)
+class SearchOptions:
+    """The search options of a loop besides its variant, with the reference's defaults
+    (``dgtorch.settings.Settings`` takes its defaults for them from here)."""
+
+    seed: int = 0
+    batch_size: int = 100  # offspring per generation per replication
+    init_size: int = 200  # initial uniform random genotypes
+    fitness_noise: float = 0.05  # std of the noise on normalised fitness
+    descriptor_noise: float = 0.01  # std of the noise on descriptors
+    mutation: str = "polynomial"
+    eta: float = 10.0  # polynomial mutation
+    sigma: float = 0.05  # gaussian mutation
+
+
+def build_selector(spec: VariantSpec, container):
+    """The variant's in-cell selector: the one it names, else the paper's for ``container``."""
+    return make_selector(spec.selector) if spec.selector is not None else default_selector(container)
+
+
+def build_loop(name: str, task, replications: int | None = None, device=None, dtype=None,
+               **options) -> MapElitesLoop:
+    """A ``MapElitesLoop`` for variant ``name`` on ``task``.
+
+    Args:
+        name: a variant (``VARIANT_NAMES``; ``naive-N`` for any N >= 1).
+        task: the task (``dgtorch.task``): grid, genotype size, evaluation.
+        replications: ``R`` replications in one program (``None``: one, without the
+            replication axis).
+        device, dtype: the container's (default: CPU, float32).
+        options: the search settings of ``dgtorch.settings.Settings`` that reach the loop
+            (the fields of ``SearchOptions``, with its defaults), and overrides of
+            the variant's ``VariantSpec`` fields (``depth``, ``mutation_rate``,
+            ``selector``, ``noisy``, ...; ``None``: the variant's).
+
+    Returns:
+        A fresh (uninitialised) loop.
+    """
+    names = set(SearchOptions.__dataclass_fields__)
+    search = SearchOptions(**{k: v for k, v in options.items() if k in names})
+    spec = variant_spec(name, **{k: v for k, v in options.items() if k not in names})
     container = build_container(spec, task, replications, device, dtype)
-    container.selector = make_selector(spec.selector)
     return MapElitesLoop(
         container=container,
-        evaluator=build_evaluator(spec, task, fitness_noise, descriptor_noise),
-        mutation=make_mutation(mutation, spec.mutation_rate, eta=eta, sigma=sigma),
+        evaluator=build_evaluator(spec, task, search.fitness_noise, search.descriptor_noise),
+        mutation=make_mutation(search.mutation, spec.mutation_rate, eta=search.eta, sigma=search.sigma),
+        selector=build_selector(spec, container),
         protocol=build_protocol(spec),
-        batch_size=batch_size, init_size=init_size, seed=seed,
+        batch_size=search.batch_size, init_size=search.init_size, seed=search.seed,
     )

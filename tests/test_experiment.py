@@ -221,3 +221,177 @@ def test_crashed_run_resumes_from_its_last_checkpoint(tmp_path):
     acc = events(tmp_path / "crash")
     logged = [(e.step, e.value) for e in acc.Scalars("coverage/median")]
     assert logged == [(e.step, e.value) for e in events(tmp_path / "whole").Scalars("coverage/median")]
+
+
+# ------------------------------------------------------------------ settings, described once
+# The settings as they were before dgtorch.settings described them: defaults, and the keys a
+# resumed run must keep. Checkpoints written then must still resume.
+LEGACY_DEFAULTS = {
+    "task": {"name": "rastrigin"}, "algo": "deep-grid", "evals": 2_000_000, "seed": 0, "replications": 1,
+    "device": "cpu", "batch_size": 100, "init_size": 200, "metrics_every": None, "checkpoint_every": None,
+    "n_repeat": 50, "fitness_noise": 0.05, "descriptor_noise": 0.01, "mutation": "polynomial", "eta": 10.0,
+    "sigma": 0.05, "depth": None, "mutation_rate": None, "selector": None, "images": True,
+}
+LEGACY_TRAJECTORY_KEYS = {"task", "algo", "seed", "replications", "device", "batch_size", "init_size", "n_repeat",
+                          "fitness_noise", "descriptor_noise", "mutation", "eta", "sigma", "depth",
+                          "mutation_rate", "selector"}
+# A valid value other than the default, for every setting.
+CHANGED = {"task": {"name": "arm"}, "algo": "adaptive-drift", "evals": 5000, "seed": 1, "replications": 2,
+           "device": "cpu:0", "batch_size": 51, "init_size": 101, "metrics_every": 700, "checkpoint_every": 900,
+           "n_repeat": 5, "fitness_noise": 0.1, "descriptor_noise": 0.02, "mutation": "gaussian", "eta": 5.0,
+           "sigma": 0.1, "depth": 10, "mutation_rate": 0.2, "selector": "uniform", "images": False}
+
+
+def test_settings_defaults_and_trajectory_keys_are_the_legacy_ones():
+    from dgtorch.experiment import DEFAULTS, TRAJECTORY_KEYS
+    from dgtorch.settings import Settings
+
+    assert DEFAULTS == LEGACY_DEFAULTS
+    assert make_config() == LEGACY_DEFAULTS and Settings().as_config() == LEGACY_DEFAULTS
+    assert set(TRAJECTORY_KEYS) == LEGACY_TRAJECTORY_KEYS
+    assert set(CHANGED) == set(DEFAULTS)
+    # every setting that reaches the loop shapes the search
+    from dgtorch.settings import LOOP_KEYS
+
+    assert set(LOOP_KEYS) <= set(TRAJECTORY_KEYS)
+
+
+def test_every_setting_is_a_flag_of_train_with_its_default_in_the_help():
+    from dgtorch.settings import DEFAULTS, SETTING_FIELDS, flag_name, settings_from_args
+
+    cli = train.parser()
+    flags = {flag: action for action in cli._actions for flag in action.option_strings}
+    for name, meta in SETTING_FIELDS.items():
+        action = flags[flag_name(name)]
+        assert action.dest == name and action.default is None, name  # not given: keep the run's own
+        assert meta.help in action.help, name
+        if meta.default_help is None:
+            assert f"(default: {format(DEFAULTS[name], meta.default_format)})" in action.help, name
+    # every flag given reaches make_config as the setting of the same name
+    argv = []
+    for name, value in CHANGED.items():
+        if name == "images":
+            argv.append("--no-images")
+        else:
+            argv += [flag_name(name), value["name"] if name == "task" else str(value)]
+    given = settings_from_args(cli.parse_args(argv))
+    assert given == CHANGED
+    assert make_config(**{**given, "task": {"name": "rastrigin"}}) == {**CHANGED, "task": {"name": "rastrigin"}}
+    assert settings_from_args(cli.parse_args([])) == {}
+
+
+@pytest.mark.parametrize("settings,message", [
+    (dict(evals=0), "evals must be >= 1, got 0"),
+    (dict(batch_size=-3), "batch_size must be >= 1"),
+    (dict(n_repeat=0), "n_repeat must be >= 1"),
+    (dict(metrics_every=0), "metrics_every must be >= 1 evaluations"),
+    (dict(checkpoint_every=-1), "checkpoint_every must be >= 1 evaluations"),
+    (dict(fitness_noise=-0.1), "fitness_noise must be a finite number >= 0"),
+    (dict(descriptor_noise=float("inf")), "descriptor_noise must be a finite number >= 0"),
+    (dict(task="rastrigin"), "task must be a dict with a 'name'"),
+    (dict(algo="cma-me"), "unknown algorithm"),
+    (dict(algo="map-elites", depth=4), "depth-1"),
+    (dict(mutation="cauchy"), "mutation must be one of polynomial, gaussian"),
+    (dict(selector="tournament"), "selector must be one of roulette, elite, uniform"),
+])
+def test_make_config_names_the_bad_setting(settings, message):
+    with pytest.raises(ValueError, match=message):
+        make_config(**settings)
+
+
+def test_make_config_normalises_counts():
+    config = make_config(evals=2e3, replications=2.0, metrics_every=500.0)
+    assert (config["evals"], config["replications"], config["metrics_every"]) == (2000, 2, 500)
+    assert all(type(config[k]) is int for k in ("evals", "replications", "metrics_every"))
+
+
+@pytest.mark.parametrize("key", sorted(LEGACY_TRAJECTORY_KEYS))
+def test_resume_refuses_any_change_of_a_trajectory_setting(tmp_path, key):
+    from dgtorch.experiment import TRAJECTORY_KEYS
+
+    assert key in TRAJECTORY_KEYS
+    path = tmp_path / "ck" / "checkpoint.pt"
+    if not path.exists():
+        experiment = Experiment(make_config(**{**SMALL, "evals": 200}), RastriginTask(), tmp_path / "ck")
+        experiment.loop.run(100)
+        experiment.save()
+    with pytest.raises(CheckpointError, match=f"made with {key}="):
+        Experiment.resume(path, lambda task: RastriginTask(), overrides={key: CHANGED[key]})
+    # the same value is no change
+    same = Experiment.resume(path, lambda task: RastriginTask(), overrides={key: make_config(**SMALL)[key]})
+    assert same.loop.evaluations.tolist() == [100]
+
+
+def test_resume_takes_the_settings_that_do_not_shape_the_search(tmp_path):
+    experiment = Experiment(make_config(**SMALL), RastriginTask(), tmp_path / "r")
+    experiment.loop.run(100)
+    experiment.save()
+    free = {k: CHANGED[k] for k in CHANGED if k not in LEGACY_TRAJECTORY_KEYS}
+    assert set(free) == {"evals", "metrics_every", "checkpoint_every", "images"}
+    resumed = Experiment.resume(tmp_path / "r", lambda task: RastriginTask(), overrides=free)
+    assert {k: resumed.config[k] for k in free} == free
+
+
+def test_an_experiment_accepts_settings_or_their_config():
+    from dgtorch.settings import Settings
+
+    settings = Settings(**SMALL, algo="adaptive")
+    a = Experiment(settings, RastriginTask(), "/nonexistent/a")
+    b = Experiment(settings.as_config(), RastriginTask(), "/nonexistent/b")
+    assert a.config == b.config == make_config(**SMALL, algo="adaptive")
+    with pytest.raises(ValueError, match="unknown experiment settings"):
+        Experiment({**SMALL, "budget": 3}, RastriginTask(), "/nonexistent/c")
+
+
+# ------------------------------------------------------------------------ one budget loop
+@pytest.mark.parametrize("algo,replications", [("deep-grid", 2), ("adaptive-drift", 1), ("naive-3", 1)])
+def test_an_experiment_runs_the_same_search_as_a_bare_loop(tmp_path, algo, replications):
+    from dgtorch.settings import Settings
+
+    selector = "uniform" if algo == "naive-3" else None  # a variant's selector override too
+    settings = Settings(**SMALL, algo=algo, replications=replications, selector=selector)
+    experiment = Experiment(settings, RastriginTask(), tmp_path / "e")
+    summary = experiment.run(progress=False)
+    bare = settings.build_loop(RastriginTask())
+    assert bare.run(settings.evals) is True
+    a, b = experiment.loop.state_dict(), bare.state_dict()
+    for name, tensor in a["container"]["tensors"].items():
+        assert identical(tensor, b["container"]["tensors"][name]), name
+    assert torch.equal(a["generator"], b["generator"])
+    assert a["evaluations"].tolist() == b["evaluations"].tolist() == summary["evaluations"]
+    assert experiment.loop.generation == bare.generation == summary["generations"]
+    # metrics drew from their own stream only
+    assert not torch.equal(a["metrics_generator"], b["metrics_generator"])
+
+
+def test_stop_after_evals_stops_the_one_loop_between_generations(tmp_path):
+    experiment, _ = run(tmp_path, "full")
+    part = Experiment(make_config(**SMALL), RastriginTask(), tmp_path / "part")
+    summary = part.run(progress=False, stop_after_evals=1234)
+    assert summary["status"] == "stopped"
+    assert summary["evaluations"] == [1250]  # 100 + 23 generations of 50: the first count past 1234
+    assert summary["generations"] == 24
+    assert sorted(part.history) == [1000]
+
+
+def test_a_stop_request_interrupts_after_the_generation_with_a_checkpoint(tmp_path, monkeypatch):
+    import signal
+
+    experiment = Experiment(make_config(**SMALL), RastriginTask(), tmp_path / "sig")
+    step = experiment.loop.step
+
+    def step_then_signal(active=None):
+        step(active)
+        if experiment.loop.evaluations.item() == 600:
+            signal.raise_signal(signal.SIGINT)  # as Ctrl-C: handled, recorded, the loop stops
+
+    monkeypatch.setattr(experiment.loop, "step", step_then_signal)
+    previous = signal.getsignal(signal.SIGINT)
+    summary = experiment.run(progress=False)
+    assert summary["status"] == "interrupted" and summary["evaluations"] == [600]
+    assert signal.getsignal(signal.SIGINT) is previous  # handlers restored
+    assert load_checkpoint(tmp_path / "sig")["loop"]["evaluations"].tolist() == [600]
+    resumed = Experiment.resume(tmp_path / "sig", lambda task: RastriginTask())
+    assert resumed.run(progress=False)["status"] == "finished"
+    whole, _ = run(tmp_path, "whole")
+    assert_same_run(whole, resumed)

@@ -4,9 +4,10 @@ import pytest
 import torch
 from scipy import stats
 
-from dgtorch.containers import DeepGrid
+from dgtorch.containers import AdaptiveGrid, DeepGrid, MapElitesGrid
 from dgtorch.loop import MapElitesLoop
 from dgtorch.noise import NoisyEvaluator
+from dgtorch.selection import EliteSelector, RouletteSelector, UniformSelector
 from dgtorch.variants import VARIANTS, build_loop, variant_spec
 from dgtorch.variation import PolynomialMutation
 from qd_oracles import identical
@@ -18,9 +19,9 @@ TASK = RastriginTask()
 
 def test_variant_settings_follow_the_reference():
     deep = variant_spec("deep-grid")
-    assert (deep.depth, deep.mutation_rate, deep.selector, deep.noisy) == (50, 0.05, "roulette", True)
+    assert (deep.depth, deep.mutation_rate, deep.selector, deep.noisy) == (50, 0.05, None, True)
     me = variant_spec("map-elites")
-    assert (me.depth, me.mutation_rate, me.selector, me.noisy) == (1, 0.1, "elite", True)
+    assert (me.depth, me.mutation_rate, me.selector, me.noisy) == (1, 0.1, None, True)
     assert variant_spec("noise-free").noisy is False
     assert variant_spec("naive-50").samples == 50
     assert variant_spec("deep-grid", depth=10).depth == 10
@@ -30,6 +31,67 @@ def test_variant_settings_follow_the_reference():
         variant_spec("map-elites", depth=5)
     with pytest.raises(ValueError, match="unknown variant settings"):
         variant_spec("deep-grid", colour="red")
+
+
+# A variant's selector, decided in build_loop: the paper's for its container (None in the
+# spec), or the one it is given.
+@pytest.mark.parametrize("algo,selector", [("deep-grid", None), ("map-elites", None), ("noise-free", None),
+                                           ("naive-3", None), ("adaptive", None), ("adaptive-drift", None),
+                                           ("deep-grid", "uniform"), ("map-elites", "roulette"),
+                                           ("adaptive-drift", "uniform")])
+def test_build_loop_decides_the_variants_selector(algo, selector):
+    paper = RouletteSelector if algo == "deep-grid" else EliteSelector
+    expected = {"roulette": RouletteSelector, "uniform": UniformSelector}.get(selector, paper)
+    assert type(build_loop(algo, TASK, selector=selector).selector) is expected
+
+
+def test_the_loop_draws_parents_with_the_selector_build_loop_gave_it():
+    def final(selector):
+        loop = build_loop("deep-grid", TASK, seed=2, batch_size=20, init_size=20, selector=selector)
+        loop.run(budget=400)
+        return loop.container.state_dict()["tensors"]["fitness"]
+
+    assert identical(final(None), final("roulette"))
+    assert not identical(final(None), final("uniform"))
+
+
+@pytest.mark.parametrize("container,selector", [(DeepGrid(TASK.grid, 3, 6), RouletteSelector),
+                                                (MapElitesGrid(TASK.grid, 6), EliteSelector),
+                                                (AdaptiveGrid(TASK.grid, 2, 6), EliteSelector)])
+def test_a_bare_loop_takes_the_papers_selector_for_its_container(container, selector):
+    loop = MapElitesLoop(container, NoisyEvaluator(TASK), PolynomialMutation(0.1))
+    assert type(loop.selector) is selector
+    given = UniformSelector()
+    assert MapElitesLoop(container, NoisyEvaluator(TASK), PolynomialMutation(0.1), selector=given).selector is given
+
+
+def test_build_loop_defaults_are_the_settings():
+    from dgtorch.settings import Settings
+
+    settings = Settings()
+    loop = build_loop("deep-grid", TASK)
+    assert (loop.batch_size, loop.init_size, loop.seed) == (settings.batch_size, settings.init_size, settings.seed)
+    assert (loop.evaluator.fitness_noise, loop.evaluator.descriptor_noise) == (settings.fitness_noise,
+                                                                               settings.descriptor_noise)
+    assert (loop.mutation.eta, loop.mutation.rate) == (settings.eta, 0.05)
+    tuned = build_loop("map-elites", TASK, batch_size=7, mutation="gaussian", sigma=0.2, mutation_rate=0.3)
+    assert tuned.batch_size == 7 and (tuned.mutation.sigma, tuned.mutation.rate) == (0.2, 0.3)
+    with pytest.raises(ValueError, match="unknown variant settings"):
+        build_loop("deep-grid", TASK, colour="red")
+
+
+def test_run_stops_when_its_callback_says_so():
+    seen = []
+
+    def stop_at_third(loop):
+        seen.append(int(loop.evaluations.item()))
+        return len(seen) == 3
+
+    loop = build_loop("deep-grid", TASK, batch_size=50, init_size=100)
+    assert loop.run(budget=1000, callback=stop_at_third) is False
+    assert seen == [100, 150, 200] and loop.generation == 3
+    assert loop.run(budget=1000, callback=lambda loop: None) is True  # continues to the budget
+    assert loop.evaluations.item() == 1000
 
 
 @pytest.mark.parametrize("algo,per_offspring", [("deep-grid", 1), ("map-elites", 1), ("noise-free", 1),
