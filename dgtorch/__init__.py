@@ -9,10 +9,14 @@ The pieces, each usable on its own on any torch device:
 - noise: ``NoisyEvaluator``; tasks return an ``Evaluation``
 - the loop: ``MapElitesLoop``; variants by name: ``build_loop``
 - metrics: ``raw_metrics``, ``estimate_cells``, ``corrected_metrics``, ``all_metrics``
+- extension points, as typed protocols (``dgtorch.interfaces``): ``Task``, ``Grid``,
+  ``Container``, ``Selector``, ``Evaluator``, ``Mutation``, ``EvaluationProtocol``
 """
 
 from dgtorch.containers import AddResult, CellContainer, DeepGrid, MapElitesGrid
 from dgtorch.grids import CartesianGrid, PolarGrid
+from dgtorch.interfaces import (Container, EvaluationProtocol, Evaluator, Grid, KeyedEvaluator, Mutation,
+                                Selector, Task)
 from dgtorch.loop import MapElitesLoop
 from dgtorch.metrics import all_metrics, corrected_container, corrected_metrics, estimate_cells, raw_metrics
 from dgtorch.noise import NoisyEvaluator
@@ -25,10 +29,10 @@ from dgtorch.variation import GaussianMutation, PolynomialMutation, gaussian_mut
 __version__ = "0.1.0"
 
 __all__ = [
-    "AddResult", "CartesianGrid", "CellContainer", "DeepGrid", "EliteSelector", "Evaluation",
-    "ExplicitAveraging", "GaussianMutation", "MapElitesGrid", "MapElitesLoop", "NoisyEvaluator",
-    "PolarGrid", "PolynomialMutation", "RouletteSelector", "Selection", "SingleEvaluation",
-    "UniformSelector", "VARIANTS", "all_metrics", "build_loop", "corrected_container",
-    "corrected_metrics", "estimate_cells", "gaussian_mutation", "polynomial_mutation", "raw_metrics",
-    "variant_spec",
+    "AddResult", "CartesianGrid", "CellContainer", "Container", "DeepGrid", "EliteSelector", "Evaluation",
+    "EvaluationProtocol", "Evaluator", "ExplicitAveraging", "GaussianMutation", "Grid", "KeyedEvaluator",
+    "MapElitesGrid", "MapElitesLoop", "Mutation", "NoisyEvaluator", "PolarGrid", "PolynomialMutation",
+    "RouletteSelector", "Selection", "Selector", "SingleEvaluation", "Task", "UniformSelector", "VARIANTS",
+    "all_metrics", "build_loop", "corrected_container", "corrected_metrics", "estimate_cells",
+    "gaussian_mutation", "polynomial_mutation", "raw_metrics", "variant_spec",
 ]

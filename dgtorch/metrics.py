@@ -16,11 +16,13 @@ from dataclasses import dataclass
 
 import torch
 
+from dgtorch.interfaces import Container, Evaluator, Selector
+
 CORRECTED_METRICS = ("correct_bd", "corrected_size", "corrected_quality")
 RAW_METRICS = ("coverage", "qd_score", "max_fitness", "size")
 
 
-def raw_metrics(container) -> dict[str, torch.Tensor]:
+def raw_metrics(container: Container) -> dict[str, torch.Tensor]:
     """Coverage (fraction of cells filled), QD-score (sum over filled cells of the best
     member's stored normalised fitness), max fitness and number of individuals; ``(R,)``."""
     r, c = container.num_replications, container.num_cells
@@ -49,7 +51,7 @@ class CellEstimates:
     corrected_cells: torch.Tensor
 
 
-def estimate_cells(container, selector, evaluator, n_repeat: int = 50,
+def estimate_cells(container: Container, selector: Selector, evaluator: Evaluator, n_repeat: int = 50,
                    generator: torch.Generator | None = None, replications: torch.Tensor | None = None,
                    chunk_rows: int = 1 << 18) -> CellEstimates:
     """Draw ``n_repeat`` members of every filled cell with ``selector.in_cell_draws`` and
@@ -86,7 +88,7 @@ def estimate_cells(container, selector, evaluator, n_repeat: int = 50,
     return CellEstimates(cells, quality, descriptors, corrected)
 
 
-def corrected_metrics(container, estimates: CellEstimates) -> dict[str, torch.Tensor]:
+def corrected_metrics(container: Container, estimates: CellEstimates) -> dict[str, torch.Tensor]:
     """The paper's three metrics from ``estimate_cells``, ``(R,)`` each.
 
     ``correct_bd``: cells whose corrected descriptor maps back to their own cell.
@@ -107,7 +109,7 @@ def corrected_metrics(container, estimates: CellEstimates) -> dict[str, torch.Te
     }
 
 
-def corrected_container(container, estimates: CellEstimates) -> torch.Tensor:
+def corrected_container(container: Container, estimates: CellEstimates) -> torch.Tensor:
     """``(R, C)`` quality of the corrected container, NaN where no cell landed."""
     r, c = container.num_replications, container.num_cells
     ok = estimates.corrected_cells >= 0
@@ -118,7 +120,7 @@ def corrected_container(container, estimates: CellEstimates) -> torch.Tensor:
     return out.view(r, c)
 
 
-def all_metrics(container, selector, evaluator, n_repeat: int = 50,
+def all_metrics(container: Container, selector: Selector, evaluator: Evaluator, n_repeat: int = 50,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """Raw and corrected metrics together, ``(R,)`` each."""
     estimates = estimate_cells(container, selector, evaluator, n_repeat, generator)

@@ -9,8 +9,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from dgtorch.interfaces import Grid
 
-def rasterise(grid, values: torch.Tensor, resolution: int = 256) -> np.ndarray:
+
+def rasterise(grid: Grid, values: torch.Tensor, resolution: int = 256) -> np.ndarray:
     """``(C,)`` values per cell -> ``(resolution, resolution)`` float array, NaN outside
     the grid or for NaN cells. Row 0 is the top (descriptor y = 1)."""
     if grid.descriptor_dim != 2:
@@ -35,7 +37,7 @@ def colourise(image: np.ndarray, vmin: float = 0.0, vmax: float = 1.0, cmap: str
     return (rgba[..., :3] * 255).astype(np.uint8).transpose(2, 0, 1)
 
 
-def plot_containers(grid, panels: dict[str, torch.Tensor], path=None, vmin=0.0, vmax=1.0,
+def plot_containers(grid: Grid, panels: dict[str, torch.Tensor], path=None, vmin=0.0, vmax=1.0,
                     resolution: int = 400, title: str | None = None):
     """Side-by-side container plots (one per entry of ``panels``, each ``(C,)``) with a
     shared colour bar; saved to ``path`` when given. Returns the matplotlib figure."""

@@ -11,7 +11,8 @@ A task is any object with these attributes (see ``tasks/`` for the benchmark tas
 - ``evaluate(phenotypes)``: ``(B, P)`` -> ``Evaluation`` of raw fitness ``(B,)``,
   descriptors ``(B, d)`` in ``[0, 1]`` and validity ``(B,)``.
 
-Tasks work on the device and dtype of their input.
+Tasks work on the device and dtype of their input. ``dgtorch.interfaces.Task`` is this
+contract as a typed protocol (``isinstance(task, Task)`` checks the members exist).
 """
 
 from __future__ import annotations

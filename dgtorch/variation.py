@@ -6,6 +6,8 @@ import math
 
 import torch
 
+from dgtorch.interfaces import Mutation
+
 
 def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
                         generator: torch.Generator | None = None) -> torch.Tensor:
@@ -98,7 +100,7 @@ class PolynomialMutation:
             raise ValueError(f"eta must be >= 0, got {eta}")
         self.rate, self.eta = float(rate), float(eta)
 
-    def __call__(self, genotypes, generator=None):
+    def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return polynomial_mutation(genotypes, self.rate, self.eta, generator)
 
     def config(self) -> dict:
@@ -117,14 +119,15 @@ class GaussianMutation:
             raise ValueError(f"mutation rate must lie in [0, 1], got {rate}")
         self.sigma, self.rate = float(sigma), float(rate)
 
-    def __call__(self, genotypes, generator=None):
+    def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return gaussian_mutation(genotypes, self.sigma, self.rate, generator)
 
     def config(self) -> dict:
         return {"name": self.name, "sigma": self.sigma, "rate": self.rate}
 
 
-def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05):
+def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05) -> Mutation:
+    """The mutation called ``name`` (``polynomial`` or ``gaussian``) with its settings."""
     if name == "polynomial":
         return PolynomialMutation(rate, eta)
     if name == "gaussian":

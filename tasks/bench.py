@@ -1,10 +1,10 @@
 """Benchmarks: evaluations per second, with ratios against baselines measured in the same run.
 
-    python -m dgtorch.bench                       # core suite (run from the repository root)
-    python -m dgtorch.bench --suite all --threads 1
-    python -m dgtorch.bench --suite paper --full  # time a whole paper-configuration replication
+    python -m tasks.bench                       # core suite (run from the repository root)
+    python -m tasks.bench --suite all --threads 1
+    python -m tasks.bench --suite paper --full  # time a whole paper-configuration replication
 
-Suites: ``core`` (deep-grid and map-elites on noisy 6-D Rastrigin at batch 100 and 4096,
+Suites: ``kernels`` (each native form's gain in the whole loop), ``core`` (deep-grid and map-elites on noisy 6-D Rastrigin at batch 100 and 4096,
 against a bare vectorised torch MAP-Elites loop and, when installed, pyribs), ``replications``
 (R runs in one batched program against R lone runs), ``metrics`` (one corrected-metrics
 point), ``paper`` (projected cost of the paper's Rastrigin protocol), ``variants`` (every
@@ -12,23 +12,37 @@ variant at batch 100 and 4096), ``arm`` and ``hexapod`` (the robot tasks' own be
 
 Each figure is the best of ``--repeats`` timed windows after a warm-up; the machine's other
 load makes single timings noisy, ratios within one run are what to compare.
+
+This is harness code (it needs the tasks), so it lives beside them rather than in the
+library; it reaches the native forms only through the seam's switches (``dgtorch.kernels``:
+``native_available()``, ``native_switched(False)`` to time the torch rules, ``without(NAME)``
+to time the loop without one form).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import tempfile
 import time
 
 import torch
 
+from dgtorch import kernels
+from dgtorch.experiment import Experiment, make_config
 from dgtorch.logging import format_count
+from dgtorch.metrics import all_metrics
+from dgtorch.variants import VARIANTS, build_loop
+from tasks.rastrigin import RastriginTask
 
 
-def _rastrigin():
-    from tasks.rastrigin import RastriginTask
-
+def _rastrigin() -> RastriginTask:
     return RastriginTask()
+
+
+def native_kernels_used(device: str) -> bool:
+    """True when the loops timed on ``device`` take the native CPU kernels."""
+    return device == "cpu" and kernels.native_available()
 
 
 def best_rate(step, evals_per_step: int | None, seconds: float, repeats: int, spent=None) -> float:
@@ -59,8 +73,8 @@ def best_rate(step, evals_per_step: int | None, seconds: float, repeats: int, sp
 
 def loop_rate(algo: str, batch: int, replications=None, seconds=1.0, repeats=3, device="cpu",
               warm_evals: int = 200_000, task=None) -> float:
-    from dgtorch.variants import build_loop
-
+    """Evaluations per second of variant ``algo``'s loop (on noisy Rastrigin unless ``task``
+    is given) after ``warm_evals`` evaluations per replication have filled its container."""
     task = task or _rastrigin()
     loop = build_loop(algo, task, replications=replications, device=device, seed=0, batch_size=batch)
     loop.initialise()
@@ -139,9 +153,7 @@ def _row(label: str, rate: float, baseline: float | None, extra: str = "") -> st
 
 
 def suite_core(args) -> None:
-    from dgtorch import native
-
-    native_used = args.device == "cpu" and native.library() is not None
+    native_used = native_kernels_used(args.device)
     print("core: noisy 6-D Rastrigin, 100x100 grid (ratio: against the bare torch loop, same batch)")
     print(f"  native CPU kernels: {'on (each row also times the torch path)' if native_used else 'off'}")
     for batch in (100, 4096):
@@ -155,7 +167,7 @@ def suite_core(args) -> None:
             rate = loop_rate(algo, batch, seconds=args.seconds, repeats=args.repeats, device=args.device)
             extra = ""
             if native_used:
-                with native.switched(False):
+                with kernels.native_switched(False):
                     torch_path = loop_rate(algo, batch, seconds=args.seconds, repeats=args.repeats,
                                            device=args.device)
                 extra = f"torch path {format_count(torch_path)}: native kernels {rate / torch_path:.2f}x"
@@ -175,9 +187,7 @@ def suite_replications(args) -> None:
 
 
 def metric_seconds(algo: str, replications, device, n_repeat=50, warm_evals=400_000) -> float:
-    from dgtorch.metrics import all_metrics
-    from dgtorch.variants import build_loop
-
+    """Seconds of one corrected-metrics point of ``algo`` on noisy Rastrigin, batch 4096."""
     loop = build_loop(algo, _rastrigin(), replications=replications, device=device, seed=0, batch_size=4096)
     loop.run(budget=warm_evals)
     start = time.perf_counter()
@@ -206,10 +216,6 @@ def suite_paper(args) -> None:
         print(f"  {label:<24} projected {total / 60:6.1f} min (search {search / 60:.1f} min + "
               f"{points} metric points x {metric:.2f} s)")
     if args.full:
-        import tempfile
-
-        from dgtorch.experiment import Experiment, make_config
-
         config = make_config(evals=20_000_000, metrics_every=400_000, checkpoint_every=5_000_000,
                              device=args.device)
         with tempfile.TemporaryDirectory() as folder:
@@ -221,12 +227,9 @@ def suite_paper(args) -> None:
 
 
 def suite_variants(args) -> None:
-    from dgtorch import native
-    from dgtorch.variants import VARIANTS
-
     print("variants on noisy Rastrigin (ratio: against deep-grid at the same batch)")
-    on = args.device == "cpu" and native.library() is not None
-    print(f"  native CPU kernels: {'on (adaptive variants included: Cartesian grid)' if on else 'off'}")
+    on = native_kernels_used(args.device)
+    print(f"  native CPU kernels: {'on' if on else 'off'}")
     names = [*VARIANTS, "naive-50"]
     for batch in (100, 4096):
         reference = None
@@ -257,9 +260,6 @@ def suite_arm(args) -> None:
 
 
 def _metric_seconds_on(task, device, warm_evals=200_000) -> float:
-    from dgtorch.metrics import all_metrics
-    from dgtorch.variants import build_loop
-
     loop = build_loop("deep-grid", task, device=device, seed=0, batch_size=4096)
     loop.run(budget=warm_evals)
     start = time.perf_counter()
@@ -269,14 +269,67 @@ def _metric_seconds_on(task, device, warm_evals=200_000) -> float:
 
 def suite_hexapod(args) -> None:
     try:
-        from tasks.hexapod import bench
+        from tasks.hexapod import bench as hexapod_bench
     except ImportError as error:
         print(f"hexapod: benchmark unavailable ({error})")
         return
-    bench.main([])
+    hexapod_bench.main([])
 
 
-SUITES = {"core": suite_core, "replications": suite_replications, "metrics": suite_metrics,
+
+def _window_rate(loop, seconds: float) -> float:
+    """Evaluations per second of ``loop.step`` over one window of ~``seconds`` (after one
+    step that is not timed)."""
+    loop.step()
+    before, start = int(loop.evaluations.sum()), time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        loop.step()
+    return (int(loop.evaluations.sum()) - before) / (time.perf_counter() - start)
+
+
+def kernel_gains(algo: str, batch: int, seconds: float, repeats: int, task=None,
+                 warm_evals: int = 200_000) -> dict[str, float]:
+    """Evaluations per second of one warm loop with every native form on, with each one
+    off in turn, and with all off (the torch rules only): best of ``repeats`` rounds of
+    windows taken in turn on the same loop, so that all see the same container."""
+    loop = build_loop(algo, task or _rastrigin(), seed=0, batch_size=batch)
+    loop.initialise()
+    while int(loop.evaluations.min()) < warm_evals:
+        loop.step()
+    settings = {"all on": (), **{name: (name,) for name in kernels.FORMS}, "torch only": tuple(kernels.FORMS)}
+    best = dict.fromkeys(settings, 0.0)
+    for _ in range(repeats):
+        for label, off in settings.items():
+            with kernels.without(*off):
+                best[label] = max(best[label], _window_rate(loop, seconds))
+    return best
+
+
+def suite_kernels(args) -> None:
+    """Each native form's gain in the whole loop: the loop's rate with every form on over
+    its rate with that form off (1.00: the form buys nothing in this loop)."""
+    if not native_kernels_used(args.device):
+        print("kernels: native forms not built or not on this device; nothing to measure")
+        return
+    from tasks.arm import ArmTask
+
+    print("native forms: whole-loop rate with all forms on / with the named form off")
+    print("  (windows of each setting taken in turn on one warm loop; best of --repeats)")
+    cases = [("rastrigin", None, algo, batch) for algo in ("deep-grid", "map-elites", "adaptive", "adaptive-drift")
+             for batch in (100, 4096)]
+    cases += [("arm", ArmTask(), algo, 100) for algo in ("deep-grid", "adaptive-drift")]
+    header = None
+    for task_name, task, algo, batch in cases:
+        rates = kernel_gains(algo, batch, args.seconds / 2, args.repeats, task=task,
+                             warm_evals=100_000 if task_name == "arm" else 200_000)
+        names = [k for k in rates if k != "all on"]
+        if header is None:
+            header = f"  {'loop':<32} {'evals/s':>9}  " + "  ".join(f"{n:>16}" for n in names)
+            print(header)
+        gains = "  ".join(f"{rates['all on'] / rates[n]:>15.2f}x" for n in names)
+        print(f"  {f'{task_name} {algo}, batch {batch}':<32} {format_count(rates['all on']):>9}  {gains}")
+
+SUITES = {"kernels": suite_kernels, "core": suite_core, "replications": suite_replications, "metrics": suite_metrics,
           "paper": suite_paper, "variants": suite_variants, "arm": suite_arm, "hexapod": suite_hexapod}
 
 
