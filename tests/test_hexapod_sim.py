@@ -216,8 +216,8 @@ def test_compiled_step_matches_eager(request, params):
     expected = eager.run(p).double().numpy()
     got = compiled.run(p).double().numpy()
     err = np.abs(got[:, :2] - expected[:, :2]).max(1)
-    # Same model, batch-last and fused: float32 rounding differs, and a few controllers near
-    # an active-set switch amplify it to millimetres over 3 s.
+    # The same functions (HexapodStep), fused by inductor: float32 rounding differs, and a few
+    # controllers near an active-set switch amplify it to millimetres over 3 s.
     assert np.median(err) < 1e-5 and np.percentile(err, 90) < 1e-3 and err.max() < 0.02, err
     assert np.abs(got[:, 3] - expected[:, 3]).max() < 0.05
     graphs = counters["stats"]["unique_graphs"]

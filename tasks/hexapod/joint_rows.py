@@ -1,9 +1,9 @@
-"""The joint rows and their active set, shared by the eager and the compiled step.
+"""The joint rows and their active set, as used by the torch step (``torch_sim.HexapodStep``).
 
-Elementwise rules only, so they hold for any layout (batch-first in ``torch_sim``,
-batch-last in ``torch_compiled``). Per joint: ``held`` (the row holds the joint at its
-``target`` velocity), ``free`` (= not held), ``fixed`` (the impulse a released row applies:
-its bound ``hi`` or ``lo``, 0 for a dropped row, inf before the first release).
+Elementwise rules only, so they hold for any layout (the step passes ``(6, 3, B)``
+batch-last tensors, eager and compiled alike). Per joint: ``held`` (the row holds the joint
+at its ``target`` velocity), ``free`` (= not held), ``fixed`` (the impulse a released row
+applies: its bound ``hi`` or ``lo``, 0 for a dropped row, inf before the first release).
 """
 
 from __future__ import annotations

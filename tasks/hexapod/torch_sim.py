@@ -25,11 +25,21 @@ joints. It does not reproduce DART's Dantzig pivoting (nor Bullet's cached multi
 contacts), so individual trajectories drift apart; the friction coefficient is therefore
 an effective one (default 0.6, calibrated against DART on random controllers other than
 the cross-check's, see docs/hexapod.md) rather than DART's 1.0.
+
+One formulation, two ways to run it: the step's functions (``HexapodStep``) run as they are
+(eager) or, with ``compile=True``, through torch.compile (``torch_compiled.py`` only marks
+the batch dynamic and pads it). Every tensor inside the step is batch-last, ``(legs, 3, 3,
+B)``: inductor's C++ loops then run over the batch with full 16-wide vectors (batch-first,
+they vectorised the innermost size-3 axes into masked 3-lane vectors: ~2x instead of ~4x),
+and eager PyTorch is also faster that way (each op streams contiguous batch rows; measured
+1.1-1.8x the earlier batch-first eager code). Small matrix products and the 3 x 3 / 6 x 6
+inverses are elementwise code: no BLAS or LAPACK call per tiny matrix. The public state
+(``initial_state``, ``simulate``) stays batch-first.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -45,13 +55,90 @@ EFFECTIVE_FRICTION = 0.6
 COMPILED_CHUNK = 1024
 
 
-@dataclass
-class Dynamics:
-    """The tree's dynamics at one state, by blocks (base = 6 DoF, each leg = 3 joints):
-    ``m_bb`` (B, 6, 6), ``m_bq`` (B, 6 legs, 6, 3), ``m_qq`` (B, 6, 3, 3) of the mass matrix;
-    ``g_b`` (B, 6), ``g_q`` (B, 6, 3) of ``g - C v``; foot contact Jacobians ``jc_base``
-    (B, 6, 3, 6) and ``jc_leg`` (B, 6, 3, 3) (rows world x, y, z); foot centre heights
-    ``height`` (B, 6)."""
+# ---- batch-last algebra: (..., n, m, B) matrices, (..., n, B) vectors ------------------------
+
+def _mv(mat, vec):
+    """``(..., n, m, B) x (..., m, B) -> (..., n, B)``."""
+    return (mat * vec.unsqueeze(-3)).sum(-2)
+
+
+def _mm(left, right):
+    """``(..., n, k, B) x (..., k, m, B) -> (..., n, m, B)``."""
+    return (left.unsqueeze(-2) * right.unsqueeze(-4)).sum(-3)
+
+
+def _tr(mat):
+    """``(..., n, m, B) -> (..., m, n, B)``."""
+    return mat.transpose(-2, -3)
+
+
+def _cross(a, b):
+    """Cross products of ``(..., 3, B)`` vectors."""
+    return torch.linalg.cross(a, b, dim=-2)
+
+
+def _skew(vec):
+    """``(..., 3, B)`` -> ``(..., 3, 3, B)`` cross-product matrices."""
+    x, y, z = vec.unbind(-2)
+    zero = torch.zeros_like(x)
+    return torch.stack([torch.stack([zero, -z, y], -2), torch.stack([z, zero, -x], -2),
+                        torch.stack([-y, x, zero], -2)], -3)
+
+
+def _inv3(mat):
+    """``(..., 3, 3, B)`` inverses by cofactors."""
+    a00, a01, a02 = mat[..., 0, 0, :], mat[..., 0, 1, :], mat[..., 0, 2, :]
+    a10, a11, a12 = mat[..., 1, 0, :], mat[..., 1, 1, :], mat[..., 1, 2, :]
+    a20, a21, a22 = mat[..., 2, 0, :], mat[..., 2, 1, :], mat[..., 2, 2, :]
+    c00, c01, c02 = a11 * a22 - a12 * a21, a12 * a20 - a10 * a22, a10 * a21 - a11 * a20
+    c10, c11, c12 = a02 * a21 - a01 * a22, a00 * a22 - a02 * a20, a01 * a20 - a00 * a21
+    c20, c21, c22 = a01 * a12 - a02 * a11, a02 * a10 - a00 * a12, a00 * a11 - a01 * a10
+    inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    return torch.stack([torch.stack([c00, c10, c20], -2), torch.stack([c01, c11, c21], -2),
+                        torch.stack([c02, c12, c22], -2)], -3) * inv_det[..., None, None, :]
+
+
+def _inv6(mat):
+    """``(..., 6, 6, B)`` symmetric positive definite inverses by 3 x 3 blocks."""
+    upper, coupling, lower = mat[..., :3, :3, :], mat[..., :3, 3:, :], mat[..., 3:, 3:, :]
+    lower_inv = _inv3(lower)
+    bd = _mm(coupling, lower_inv)                             # B D^-1
+    schur_inv = _inv3(upper - _mm(bd, _tr(coupling)))         # (A - B D^-1 B^T)^-1
+    off = -_mm(schur_inv, bd)
+    corner = lower_inv - _mm(_tr(bd), off)
+    return torch.cat([torch.cat([schur_inv, off], -2), torch.cat([_tr(off), corner], -2)], -3)
+
+
+def _rodrigues(rotvec):
+    """``(3, B)`` rotation vectors -> ``(3, 3, B)`` rotation matrices."""
+    theta = torch.linalg.vector_norm(rotvec, dim=0)[None, None]
+    skew = _skew(rotvec)
+    small = theta < 1e-8
+    safe = torch.where(small, torch.ones_like(theta), theta)
+    sin_term = torch.where(small, 1.0 - theta ** 2 / 6, torch.sin(safe) / safe)
+    cos_term = torch.where(small, 0.5 - theta ** 2 / 24, (1.0 - torch.cos(safe)) / safe ** 2)
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)[..., None]
+    return eye + sin_term * skew + cos_term * _mm(skew, skew)
+
+
+def _batch_last(x: torch.Tensor) -> torch.Tensor:
+    """``(B, ...)`` -> contiguous ``(..., B)``."""
+    return x.permute(*range(1, x.dim()), 0).contiguous()
+
+
+def _batch_first(x: torch.Tensor) -> torch.Tensor:
+    """``(..., B)`` -> ``(B, ...)`` (a view)."""
+    return x.permute(x.dim() - 1, *range(x.dim() - 1))
+
+
+# ---- what the step's functions pass each other ------------------------------------------------
+
+class Dynamics(NamedTuple):
+    """The tree's dynamics at one state, by blocks (base = 6 DoF, each leg = 3 joints),
+    batch-last: ``m_bb`` (6, 6, B), ``m_bq`` (6 legs, 6, 3, B), ``m_qq`` (6, 3, 3, B) of the
+    mass matrix; ``g_b`` (6, B), ``g_q`` (6, 3, B) of ``g - C v``; foot contact Jacobians
+    ``jc_base`` (6, 3, 6, B) and ``jc_leg`` (6, 3, 3, B) (rows world x, y, z); foot centre
+    heights ``height`` (6, B)."""
 
     m_bb: torch.Tensor
     m_bq: torch.Tensor
@@ -64,58 +151,372 @@ class Dynamics:
 
     def mass_matrix(self) -> torch.Tensor:
         """Assembled ``(B, 24, 24)`` (DART's order: base angular, base linear, joints)."""
-        batch = self.m_bb.shape[0]
-        mass = torch.zeros(batch, NDOF, NDOF, dtype=self.m_bb.dtype, device=self.m_bb.device)
-        mass[:, :6, :6] = self.m_bb
+        batch = self.m_bb.shape[-1]
+        mass = self.m_bb.new_zeros(batch, NDOF, NDOF)
+        mass[:, :6, :6] = _batch_first(self.m_bb)
         for leg in range(NUM_LEGS):
-            s = slice(6 + 3 * leg, 9 + 3 * leg)
-            mass[:, :6, s] = self.m_bq[:, leg]
-            mass[:, s, :6] = self.m_bq[:, leg].transpose(1, 2)
-            mass[:, s, s] = self.m_qq[:, leg]
+            cols = slice(6 + 3 * leg, 9 + 3 * leg)
+            coupling = _batch_first(self.m_bq[leg])
+            mass[:, :6, cols] = coupling
+            mass[:, cols, :6] = coupling.transpose(1, 2)
+            mass[:, cols, cols] = _batch_first(self.m_qq[leg])
         return mass
 
     def forces(self) -> torch.Tensor:
         """``g - C v`` assembled, ``(B, 24)``."""
-        return torch.cat([self.g_b, self.g_q.reshape(-1, 18)], 1)
+        return torch.cat([self.g_b, self.g_q.reshape(18, -1)], 0).t()
 
     def contact_jacobian(self) -> torch.Tensor:
         """``(B, 6, 3, 24)``."""
-        batch = self.m_bb.shape[0]
-        jc = torch.zeros(batch, NUM_LEGS, 3, NDOF, dtype=self.m_bb.dtype, device=self.m_bb.device)
-        jc[..., :6] = self.jc_base
+        batch = self.m_bb.shape[-1]
+        jac = self.m_bb.new_zeros(batch, NUM_LEGS, 3, NDOF)
+        jac[..., :6] = _batch_first(self.jc_base)
         for leg in range(NUM_LEGS):
-            jc[:, leg, :, 6 + 3 * leg:9 + 3 * leg] = self.jc_leg[:, leg]
-        return jc
+            jac[:, leg, :, 6 + 3 * leg:9 + 3 * leg] = _batch_first(self.jc_leg[leg])
+        return jac
 
 
-def _mv(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """``(..., n, m) x (..., m) -> (..., n)`` as multiply-and-sum over the last axis (faster
-    than a batched matmul for these tiny blocks on CPU)."""
-    return (a * x[..., None, :]).sum(-1)
+class PassContext(NamedTuple):
+    """What every active-set pass of a step starts from, batch-last: the mass-matrix blocks
+    and contact Jacobians of ``Dynamics``, the momenta ``p_b`` (6, B), ``p_q`` (6, 3, B) of
+    the unconstrained velocity, the joint rows' ``target``, ``lo``, ``hi`` (6, 3, B) and the
+    contacts' ``active`` (feet penetrating) and normal velocity targets ``target_n`` (6, B)."""
+
+    m_bb: torch.Tensor
+    m_bq: torch.Tensor
+    m_qq: torch.Tensor
+    jc_base: torch.Tensor
+    jc_leg: torch.Tensor
+    p_b: torch.Tensor
+    p_q: torch.Tensor
+    target: torch.Tensor
+    lo: torch.Tensor
+    hi: torch.Tensor
+    active: torch.Tensor
+    target_n: torch.Tensor
 
 
-def _tr(a: torch.Tensor) -> torch.Tensor:
-    return a.transpose(-1, -2)
+class PassAlgebra(NamedTuple):
+    """An active-set pass's velocities without contact impulses (``base_vel`` (6, B),
+    ``joint_vel`` (6, 3, B)) and the maps from contact impulses to velocity changes:
+    ``contact_map`` (6, 3, 6, B) and ``base_inv`` (6, 6, B); with released joints also
+    ``leg_inv`` (6, 3, 3, B), ``free_m_bq`` (6, 6, 3, B) and ``free_jc_leg`` (6, 3, 3, B)
+    (None in the first pass, where every joint is held)."""
+
+    base_vel: torch.Tensor
+    joint_vel: torch.Tensor
+    contact_map: torch.Tensor
+    base_inv: torch.Tensor
+    leg_inv: torch.Tensor | None = None
+    free_m_bq: torch.Tensor | None = None
+    free_jc_leg: torch.Tensor | None = None
 
 
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    """``(..., 3)`` -> ``(..., 3, 3)`` cross-product matrices."""
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([torch.stack([o, -z, y], -1), torch.stack([z, o, -x], -1),
-                        torch.stack([-y, x, o], -1)], -2)
+class ContactProblem(NamedTuple):
+    """``vel = u + W impulse`` over the 18 contact rows (foot, x/y/normal), for ``sweep``:
+    ``delassus_t`` (column, row, B) = W transposed, so that a column is contiguous;
+    ``vel``, ``impulse``, normal ``goal`` and ``inv_diag`` (0 for feet off the floor), each
+    (18, B)."""
+
+    delassus_t: torch.Tensor
+    vel: torch.Tensor
+    impulse: torch.Tensor
+    goal: torch.Tensor
+    inv_diag: torch.Tensor
 
 
-def _rodrigues(w: torch.Tensor) -> torch.Tensor:
-    """``(B, 3)`` rotation vectors -> ``(B, 3, 3)`` rotation matrices."""
-    theta = torch.linalg.vector_norm(w, dim=-1, keepdim=True)[..., None]
-    k = _skew(w)
-    small = theta < 1e-8
-    t = torch.where(small, torch.ones_like(theta), theta)
-    a = torch.where(small, 1.0 - theta ** 2 / 6, torch.sin(t) / t)
-    b = torch.where(small, 0.5 - theta ** 2 / 24, (1.0 - torch.cos(t)) / t ** 2)
-    eye = torch.eye(3, dtype=w.dtype, device=w.device)
-    return eye + a * k + b * (k @ k)
+class HexapodStep:
+    """The time step's functions, batch-last, for the model and options of ``sim`` (a
+    ``TorchHexapodSimulator``). ``TorchHexapodSimulator._step`` calls ``front``, ``sweep`` x
+    iterations and ``pass_finish`` for the first active-set pass, ``gather``,
+    ``pass_setup``, ``sweep`` and ``pass_finish`` for each later pass, then ``integrate``:
+    these methods as they are (eager), or the same methods compiled (``torch_compiled``).
+    State: ``rot`` (3, 3, B), ``pos`` (3, B), ``q`` (18, B), ``v`` (24, B); contact impulses
+    ``impulse`` (18, B)."""
+
+    def __init__(self, sim: "TorchHexapodSimulator"):
+        self.sim = sim
+
+    # The seam with the compiled path (``torch_compiled.CompiledStep``): eager, no padding.
+    @staticmethod
+    def padded(batch: int) -> int:
+        return batch
+
+    @staticmethod
+    def pad_rows(rows: torch.Tensor) -> torch.Tensor:
+        return rows
+
+    # ---- dynamics ---------------------------------------------------------------------------
+
+    def leg_frames(self, rot, pos, q):
+        """World-frame kinematics of the legs: link rotations (6 legs, 3 links, 3, 3, B), joint
+        origins (6, 3 joints, 3, B), joint axes (6, 3 joints, 3, B), link CoMs (6, 3 links, 3,
+        B), foot centres and foot bottoms (6, 3, B), link inertias about their CoMs (6, 3 links,
+        3, 3, B)."""
+        consts, model = self.sim._consts(q.dtype, q.device), self.sim.model
+        batch = q.shape[-1]
+        leg_q = q.reshape(NUM_LEGS, 3, batch)
+        yaw = leg_q[:, 0] + consts["hip_yaw"][:, None]
+        cos_yaw, sin_yaw = torch.cos(yaw), torch.sin(yaw)
+        zeros, ones = torch.zeros_like(cos_yaw), torch.ones_like(cos_yaw)
+
+        def yaw_pitch(cos_p, sin_p):  # Rz(yaw) Ry(p), (6, 3, 3, B)
+            return torch.stack([torch.stack([cos_yaw * cos_p, -sin_yaw, cos_yaw * sin_p], -2),
+                                torch.stack([sin_yaw * cos_p, cos_yaw, sin_yaw * sin_p], -2),
+                                torch.stack([-sin_p, zeros, cos_p], -2)], -3)
+
+        femur_pitch, tibia_pitch = leg_q[:, 1], leg_q[:, 1] - leg_q[:, 2]
+        link_rot = torch.stack([yaw_pitch(ones, zeros),
+                                yaw_pitch(torch.cos(femur_pitch), torch.sin(femur_pitch)),
+                                yaw_pitch(torch.cos(tibia_pitch), torch.sin(tibia_pitch))], 1)
+        link_rot = _mm(rot[None, None], link_rot)                              # base -> world
+        hip = torch.cat([consts["hip_xy"][..., None].expand(NUM_LEGS, 2, batch), zeros[:, None]], 1)
+        yaw_origin = pos[None] + _mv(rot[None], hip)                            # (6, 3, B)
+        pitch_origin = yaw_origin + model.hip_length * link_rot[:, 0, :, 0]
+        knee_origin = pitch_origin + model.femur_length * link_rot[:, 1, :, 0]
+        origins = torch.stack([yaw_origin, pitch_origin, knee_origin], 1)
+        zaxis = rot[None, :, 2].expand(NUM_LEGS, 3, batch)
+        axes = torch.stack([zaxis, link_rot[:, 0, :, 1], -link_rot[:, 0, :, 1]], 1)
+        coms = origins + _mv(link_rot, consts["coms"][..., None])
+        fx, _, fz = model.foot_offset
+        feet = knee_origin + fx * link_rot[:, 2, :, 0] + fz * link_rot[:, 2, :, 2]
+        bottom = torch.cat([feet[:, :2], feet[:, 2:] - model.foot_radius], 1)
+        inertias = _mm(_mm(link_rot, consts["inertias"][..., None]), _tr(link_rot))
+        return link_rot, origins, axes, coms, feet, bottom, inertias
+
+    def dynamics(self, rot, pos, q, v) -> Dynamics:
+        """``Dynamics`` of the tree at base pose ``rot``, ``pos``, joints ``q`` and velocities
+        ``v`` (world-frame base velocities, as DART's FreeJoint), all batch-last."""
+        consts, model = self.sim._consts(q.dtype, q.device), self.sim.model
+        batch, dtype, dev = q.shape[-1], q.dtype, q.device
+        eye = torch.eye(3, dtype=dtype, device=dev)
+        _, origins, axes, coms, feet, bottom, inertias = self.leg_frames(rot, pos, q)
+        w_base, v_base = v[:3], v[3:6]
+        # Velocities and velocity-product accelerations down each leg.
+        joint_w = axes * v[6:].reshape(NUM_LEGS, 3, batch)[:, :, None]         # (6, 3 joints, 3, B)
+        w_prev, alpha_prev = w_base[None].expand(NUM_LEGS, 3, batch), torch.zeros_like(origins[:, 0])
+        v_origin = v_base[None] + _cross(w_prev, origins[:, 0] - pos[None])
+        a_origin = _cross(w_prev, v_origin - v_base[None])
+        link_w, link_alpha, link_acc = [], [], []
+        for link in range(3):
+            w_link = w_prev + joint_w[:, link]
+            alpha_link = alpha_prev + _cross(w_prev, joint_w[:, link])
+            lever = coms[:, link] - origins[:, link]
+            v_com = v_origin + _cross(w_link, lever)
+            link_acc.append(a_origin + _cross(alpha_link, lever) + _cross(w_link, v_com - v_origin))
+            link_w.append(w_link)
+            link_alpha.append(alpha_link)
+            if link < 2:   # next joint origin, a point of this link
+                lever = origins[:, link + 1] - origins[:, link]
+                v_next = v_origin + _cross(w_link, lever)
+                a_origin = a_origin + _cross(alpha_link, lever) + _cross(w_link, v_next - v_origin)
+                v_origin = v_next
+            w_prev, alpha_prev = w_link, alpha_link
+        link_w, link_alpha, link_acc = (torch.stack(x, 1) for x in (link_w, link_alpha, link_acc))
+        # Mass-matrix blocks from the link motions each joint causes (no 24-column Jacobians):
+        # joint j moves link i >= j with angular velocity a_j and CoM velocity a_j x (p_i - o_j).
+        lower = torch.tensor([[1.0, 0, 0], [1, 1, 0], [1, 1, 1]], dtype=dtype, device=dev)[:, :, None, None]
+        lever = coms[:, :, None] - origins[:, None]                          # (6, i, j, 3, B)
+        axis = axes[:, None].expand_as(lever)
+        ang_motion = axis * lower                                            # per (i, j)
+        lin_motion = _cross(axis, lever) * lower
+        ang_momentum = _mv(inertias[:, :, None], ang_motion)                 # I_i a_j (6, i, j, 3, B)
+        link_mass = consts["masses"][:, :, None, None, None]
+        m_qq = (_mm(ang_motion, _tr(ang_momentum)) + link_mass * _mm(lin_motion, _tr(lin_motion))).sum(1)
+        com_offset = coms - pos[None, None]                                  # (6, i, 3, B)
+        mom_lin = (link_mass * lin_motion).sum(1)                            # (6, j, 3, B)
+        mom_ang = (ang_momentum + link_mass * _cross(com_offset[:, :, None].expand_as(lin_motion),
+                                                     lin_motion)).sum(1)
+        m_bq = _tr(torch.cat([mom_ang, mom_lin], -2))                        # (6 legs, 6, 3, B)
+        # Composite inertia of the legs about the base origin, plus the trunk (CoM at the origin).
+        mass_l = consts["masses"][..., None, None]                           # (6, 3, 1, 1)
+        dist2 = (com_offset * com_offset).sum(-2)[:, :, None, None]
+        outer = com_offset[:, :, :, None] * com_offset[:, :, None]
+        rot_in = (inertias + mass_l[..., None] * (dist2 * eye[..., None] - outer)).sum((0, 1))
+        first_moment = _skew((mass_l * com_offset).sum((0, 1)))              # sum m_i d_i, as a matrix
+        trunk_inertia = _mm(_mm(rot, consts["trunk_inertia"][..., None]), _tr(rot))
+        lin_block = ((consts["leg_mass"] + model.trunk.mass) * eye)[..., None].expand(3, 3, batch)
+        m_bb = torch.cat([torch.cat([rot_in + trunk_inertia, first_moment], -2),
+                          torch.cat([-first_moment, lin_block], -2)], -3)
+        # g - C v: per link, torque -(I alpha + w x I w) and force m (g - a).
+        torque = -(_mv(inertias, link_alpha) + _cross(link_w, _mv(inertias, link_w)))
+        gravity = torch.tensor([0.0, 0.0, -GRAVITY], dtype=dtype, device=dev)[:, None]
+        force = mass_l * (gravity - link_acc)
+        g_q = ((ang_motion * torque[:, :, None]).sum(-2) + (lin_motion * force[:, :, None]).sum(-2)).sum(1)
+        trunk_gyro = _cross(w_base, _mv(trunk_inertia, w_base))
+        g_b = torch.cat([(torque + _cross(com_offset, force)).sum((0, 1)) - trunk_gyro,
+                         force.sum((0, 1)) + model.trunk.mass * gravity], 0)
+        # Contact Jacobians at the sphere bottoms (attached to the tibia): base and leg parts.
+        jc_base = torch.cat([-_skew(bottom - pos[None]),
+                             eye[None, :, :, None].expand(NUM_LEGS, 3, 3, batch)], -2)
+        jc_leg = _tr(_cross(axes, bottom[:, None] - origins))
+        return Dynamics(m_bb, m_bq, m_qq, g_b, g_q, jc_base, jc_leg, feet[:, 2])
+
+    @staticmethod
+    def factor(m_bb, m_bq, m_qq, free):
+        """Schur complement on the base of the mass matrix restricted to the base and the
+        ``free`` joints (6, 3, B) (others held): per-leg 3 x 3 inverses and the 6 x 6 inverse,
+        instead of a 24 x 24 system. Returns (leg inverses (6, 3, 3, B), masked ``m_bq``,
+        base inverse (6, 6, B))."""
+        free_mask = free.to(m_bb.dtype)
+        m_bq = m_bq * free_mask[:, None]
+        pair_mask = free_mask[:, :, None] * free_mask[:, None]
+        eye = torch.eye(3, dtype=m_bb.dtype, device=m_bb.device)[None, :, :, None]
+        leg_inv = _inv3(m_qq * pair_mask + eye * (1 - free_mask)[:, :, None])   # held joints: identity
+        base_inv = _inv6(m_bb - _mm(_mm(m_bq, leg_inv), _tr(m_bq)).sum(0))
+        return leg_inv * pair_mask, m_bq, base_inv
+
+    @staticmethod
+    def solve_factored(factors, y_b, y_q):
+        """``M_ff x = y`` with ``factor``'s output: ``x_b`` (6, B), ``x_q`` (6, 3, B)."""
+        leg_inv, m_bq, base_inv = factors
+        x_b = _mv(base_inv, y_b - _mv(_mm(m_bq, leg_inv), y_q).sum(0))
+        x_q = _mv(leg_inv, y_q - _mv(_tr(m_bq), x_b[None]))
+        return x_b, x_q
+
+    # ---- the step's kernels -----------------------------------------------------------------
+
+    def front(self, rot, pos, q, v, impulse, targets):
+        """Dynamics, unconstrained step, constraint rows and the first active-set pass's set-up,
+        from the state, the previous step's contact impulses (warm start) and the joint
+        targets (18, B). Returns the ``PassContext``, the first pass's ``held`` joints (all,
+        (6, 3, B) bool), the ``fixed`` impulses of released joints (none yet, (6, 3, B)) and
+        its ``pass_setup`` output."""
+        sim, model = self.sim, self.sim.model
+        dt, vmax = sim.dt, model.velocity_limit
+        batch = q.shape[-1]
+        shape = (NUM_LEGS, 3, batch)
+        command = servo_velocity(targets, q, dt, vmax)
+        dyn = self.dynamics(rot, pos, q, v)
+        # Unconstrained step v' = v + dt M^-1 (g - C v).
+        all_free = torch.ones(shape, dtype=torch.bool, device=q.device)
+        factors = self.factor(dyn.m_bb, dyn.m_bq, dyn.m_qq, all_free)
+        acc_b, acc_q = self.solve_factored(factors, dyn.g_b, dyn.g_q)
+        v_free = v + dt * torch.cat([acc_b, acc_q.reshape(18, batch)], 0)
+        target, lo, hi = joint_rows(v_free[6:], command, vmax, model.effort_limit * dt,
+                                    sim.velocity_limit_rows)
+        depth = model.foot_radius - dyn.height
+        target_n = torch.clamp(sim.erp * depth / dt, max=sim.max_erv)
+        # Momentum of the unconstrained velocity, by blocks.
+        vel_b, vel_q = v_free[:6], v_free[6:].reshape(shape)
+        p_b = _mv(dyn.m_bb, vel_b) + _mv(dyn.m_bq, vel_q).sum(0)
+        p_q = _mv(_tr(dyn.m_bq), vel_b[None]) + _mv(dyn.m_qq, vel_q)
+        ctx = PassContext(dyn.m_bb, dyn.m_bq, dyn.m_qq, dyn.jc_base, dyn.jc_leg, p_b, p_q,
+                          target.reshape(shape), lo.reshape(shape), hi.reshape(shape), depth > 0, target_n)
+        held = torch.ones(shape, dtype=torch.bool, device=q.device)
+        fixed = torch.zeros(shape, dtype=q.dtype, device=q.device)
+        algebra, problem = self.pass_setup(ctx, held, fixed, impulse, first=True)
+        return ctx, held, fixed, algebra, problem
+
+    def pass_setup(self, ctx: PassContext, held, fixed, impulse, first: bool = False):
+        """Set-up of one active-set pass: joints in ``held`` (6, 3, B) at their target velocity,
+        released ones pushed by their ``fixed`` impulse (6, 3, B). Returns its ``PassAlgebra``
+        and the ``ContactProblem`` warm-started from ``impulse`` (18, B). ``first``: every
+        joint held, the robot moves as one rigid body (6 x 6 composite inertia)."""
+        batch, dtype = ctx.p_b.shape[-1], ctx.p_b.dtype
+        q_held = ctx.target * held.to(dtype)
+        # Right-hand side with held joints moved over: y = p + fixed - M_{f,h} target_h.
+        y_b = ctx.p_b - _mv(ctx.m_bq, q_held).sum(0)
+        y_q = ctx.p_q + fixed - _mv(ctx.m_qq, q_held)
+        if first:
+            base_inv = _inv6(ctx.m_bb)
+            x_b, x_q = _mv(base_inv, y_b), torch.zeros_like(y_q)
+            contact_map = ctx.jc_base
+            rows = contact_map.reshape(18, 6, batch)
+            delassus = _mm(_mm(rows, base_inv), _tr(rows))
+            algebra = PassAlgebra(x_b, x_q + q_held, contact_map, base_inv)
+        else:
+            free = ~held
+            factors = self.factor(ctx.m_bb, ctx.m_bq, ctx.m_qq, free)
+            leg_inv, free_m_bq, base_inv = factors
+            x_b, x_q = self.solve_factored(factors, y_b, y_q)
+            # Delassus operator of the contacts with the held joints: W = K S^-1 K^T + local.
+            free_jc_leg = ctx.jc_leg * free.to(dtype)[:, None]
+            jc_leg_inv = _mm(free_jc_leg, leg_inv)
+            contact_map = ctx.jc_base - _mm(jc_leg_inv, _tr(free_m_bq))     # (6, 3, 6, B)
+            rows = contact_map.reshape(18, 6, batch)
+            local = _mm(jc_leg_inv, _tr(free_jc_leg))                         # (6, 3, 3, B), per foot
+            eye = torch.eye(NUM_LEGS, dtype=dtype, device=ctx.p_b.device)
+            delassus = _mm(_mm(rows, base_inv), _tr(rows)) + (
+                local[:, :, None] * eye[:, None, :, None, None]).reshape(18, 18, batch)
+            algebra = PassAlgebra(x_b, x_q + q_held, contact_map, base_inv, leg_inv, free_m_bq, free_jc_leg)
+        free_vel = (_mv(ctx.jc_base, x_b[None]) + _mv(ctx.jc_leg, algebra.joint_vel)).reshape(18, batch)
+        return algebra, self.contact_problem(delassus, free_vel, ctx, impulse)
+
+    @staticmethod
+    def contact_problem(delassus, free_vel, ctx: PassContext, impulse) -> ContactProblem:
+        """``vel = free_vel + W impulse`` for ``sweep``, from the Delassus operator ``W``
+        (18, 18, B) and the contact velocities without impulses (18, B); feet off the floor
+        get no impulse (warm start dropped, inverse diagonal 0)."""
+        batch = free_vel.shape[-1]
+        delassus_t = delassus.transpose(0, 1).contiguous()
+        on = ctx.active.repeat_interleave(3, 0).to(free_vel.dtype)
+        impulse = impulse * on
+        vel = free_vel + (delassus_t * impulse[:, None]).sum(0)
+        inv_diag = on / (torch.diagonal(delassus, dim1=0, dim2=1).t() * (1 + 1e-5))
+        zero = torch.zeros_like(ctx.target_n)
+        goal = torch.stack([zero, zero, ctx.target_n], 1).reshape(18, batch)
+        return ContactProblem(delassus_t, vel, impulse, goal, inv_diag)
+
+    def pass_finish(self, ctx: PassContext, held, fixed, algebra: PassAlgebra, impulse, last: bool,
+                    first: bool = False):
+        """End of an active-set pass, from the contact impulses ``impulse`` (18, B). Returns the
+        base (6, B) and joint (6, 3, B) velocities, the next ``held``/``fixed`` and which
+        controllers changed their active set (B,). ``last``: no next pass, released joints
+        are projected on their rows instead."""
+        batch = ctx.p_b.shape[-1]
+        free = ~held
+        leg_impulse = impulse.reshape(NUM_LEGS, 3, batch)
+        # Velocity change from the contact impulses.
+        d_b = _mv(algebra.base_inv, _mv(_tr(algebra.contact_map), leg_impulse).sum(0))
+        if first:
+            d_q = torch.zeros_like(algebra.joint_vel)
+        else:
+            d_q = _mv(algebra.leg_inv, _mv(_tr(algebra.free_jc_leg), leg_impulse)
+                      - _mv(_tr(algebra.free_m_bq), d_b[None]))
+        v_b, v_q = algebra.base_vel + d_b, algebra.joint_vel + d_q
+        if last:
+            v_q = project_released(v_q, free, fixed, ctx.target, ctx.hi, ctx.lo)
+            return v_b, v_q, held, fixed, torch.zeros(batch, dtype=torch.bool, device=v_b.device)
+        # Impulses the held joints needed: their rows of M v+ - p - J^T impulse.
+        joint_impulse = (_mv(_tr(ctx.m_bq), v_b[None]) + _mv(ctx.m_qq, v_q) - ctx.p_q
+                         - _mv(_tr(ctx.jc_leg), leg_impulse))
+        held, fixed, changed = update_active_set(held, free, fixed, joint_impulse, v_q,
+                                                 ctx.target, ctx.hi, ctx.lo)
+        return v_b, v_q, held, fixed, changed.any(0).any(0)
+
+    def sweep(self, delassus_t, vel, impulse, goal, inv_diag):
+        """One projected Gauss-Seidel sweep over the 18 contact rows (a ``ContactProblem``'s
+        tensors): normal impulse >= 0 with velocity >= goal (complementary), friction within
+        +-mu normal per axis. Returns the new ``vel`` and ``impulse`` (18, B). Written without
+        in-place updates (impulses as a list of (B,) rows) so that it compiles into one loop."""
+        mu = self.sim.friction
+        rows = list(impulse.unbind(0))
+        for foot in range(NUM_LEGS):
+            normal = 3 * foot + 2
+            new = torch.clamp(rows[normal] - (vel[normal] - goal[normal]) * inv_diag[normal], min=0.0)
+            vel = torch.addcmul(vel, delassus_t[normal], new - rows[normal])
+            rows[normal] = new
+            bound = mu * new
+            for row in (normal - 2, normal - 1):
+                new = torch.minimum(torch.maximum(rows[row] - vel[row] * inv_diag[row], -bound), bound)
+                vel = torch.addcmul(vel, delassus_t[row], new - rows[row])
+                rows[row] = new
+        return vel, torch.stack(rows)
+
+    @staticmethod
+    def gather(ctx: PassContext, held, fixed, impulse, rows):
+        """The controllers ``rows`` (batch-last) of a pass's context and state."""
+        return PassContext(*(x[..., rows] for x in ctx)), held[..., rows], fixed[..., rows], impulse[:, rows]
+
+    def integrate(self, rot, pos, q, v_b, v_q):
+        """``r += v dt``, ``R <- exp(w dt) R``, ``q += qd dt``; returns (rot, pos, q, v (24, B))."""
+        dt = self.sim.dt
+        v = torch.cat([v_b, v_q.reshape(18, v_b.shape[-1])], 0)
+        pos = pos + v[3:6] * dt
+        rot = _mm(_rodrigues(v[:3] * dt), rot)
+        q = q + dt * v[6:]
+        return rot, pos, q, v
 
 
 class TorchHexapodSimulator:
@@ -124,9 +525,9 @@ class TorchHexapodSimulator:
     ``DartSimulator.run``), on the device of ``params`` and in its floating dtype.
 
     ``compute_dtype``: dtype used inside (default: the input's; float32 and float64 final
-    poses agree to ~3e-5 m). ``iterations``:
-    Gauss-Seidel sweeps over the contacts per active-set pass; ``passes``: active-set
-    passes over the joint rows; ``chunk``: largest batch simulated at once.
+    poses agree to ~3e-5 m). ``iterations``: Gauss-Seidel sweeps over the contacts per
+    active-set pass; ``passes``: active-set passes over the joint rows; ``chunk``: largest
+    batch simulated at once; ``compile``: run the step's functions through torch.compile.
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
@@ -144,15 +545,15 @@ class TorchHexapodSimulator:
         self.compute_dtype = compute_dtype
         self.velocity_limit_rows = bool(velocity_limit_rows)
         self.schedule = control_schedule(self.dt, self.duration)
-        m = self.model
-        links = [m.leg_links(leg) for leg in range(NUM_LEGS)]
-        self._masses = torch.tensor([[l.mass for l in ls] for ls in links], dtype=torch.float64)
-        self._coms = torch.tensor([[l.com for l in ls] for ls in links], dtype=torch.float64)
-        self._inertias = torch.tensor(np.array([[inertia_matrix(l) for l in ls] for ls in links]),
+        model = self.model
+        links = [model.leg_links(leg) for leg in range(NUM_LEGS)]
+        self._masses = torch.tensor([[link.mass for link in leg] for leg in links], dtype=torch.float64)
+        self._coms = torch.tensor([[link.com for link in leg] for leg in links], dtype=torch.float64)
+        self._inertias = torch.tensor(np.array([[inertia_matrix(link) for link in leg] for leg in links]),
                                       dtype=torch.float64)
-        self._trunk_inertia = torch.tensor(inertia_matrix(m.trunk), dtype=torch.float64)
-        self._hip_xy = torch.tensor(m.hip_xy, dtype=torch.float64)
-        self._hip_yaw = torch.tensor(m.hip_yaw, dtype=torch.float64)
+        self._trunk_inertia = torch.tensor(inertia_matrix(model.trunk), dtype=torch.float64)
+        self._hip_xy = torch.tensor(model.hip_xy, dtype=torch.float64)
+        self._hip_yaw = torch.tensor(model.hip_yaw, dtype=torch.float64)
         self._cache = {}
         self.compile = bool(compile)
         self._kernel_set = None
@@ -170,15 +571,19 @@ class TorchHexapodSimulator:
 
     @property
     def _kernels(self):
+        """The step's functions: ``HexapodStep`` itself, or the same functions compiled."""
         if self._kernel_set is None:
+            step = HexapodStep(self)
             if self.compile:
-                from tasks.hexapod.torch_compiled import CompiledKernels
-                self._kernel_set = CompiledKernels(self)
-            else:
-                self._kernel_set = _EagerKernels(self)
+                from tasks.hexapod.torch_compiled import CompiledStep
+                step = CompiledStep(step)
+            self._kernel_set = step
         return self._kernel_set
 
     def _consts(self, dtype, dev):
+        """The model's arrays in ``dtype`` on ``dev`` (cached): per leg and link ``masses``
+        (6, 3), ``coms`` (6, 3, 3), ``inertias`` (6, 3, 3, 3); ``trunk_inertia`` (3, 3),
+        ``hip_xy`` (6, 2), ``hip_yaw`` (6,), and the legs' total ``leg_mass`` (a float)."""
         key = (dtype, dev)
         if key not in self._cache:
             self._cache[key] = {name: getattr(self, "_" + name).to(dev, dtype) for name in
@@ -186,112 +591,12 @@ class TorchHexapodSimulator:
             self._cache[key]["leg_mass"] = float(self._cache[key]["masses"].sum())
         return self._cache[key]
 
-    # ---- dynamics ------------------------------------------------------------------------
+    def dynamics(self, rot, pos, q, v) -> Dynamics:
+        """``Dynamics`` (batch-last blocks) at the batch-first state of ``simulate``: base pose
+        (rot (B, 3, 3), pos (B, 3)), joints q (B, 18) and velocities v (B, 24), world frame."""
+        return HexapodStep(self).dynamics(*(_batch_last(x) for x in (rot, pos, q, v)))
 
-    def dynamics(self, rot, pos, q, v):
-        """``Dynamics`` of the tree at base pose (R (B, 3, 3), r (B, 3)), joints q (B, 18) and
-        velocities v (B, 24), in the world frame."""
-        c = self._consts(q.dtype, q.device)
-        m = self.model
-        batch, dtype, dev = q.shape[0], q.dtype, q.device
-        cross = torch.linalg.cross
-        eye = torch.eye(3, dtype=dtype, device=dev)
-        ql = q.reshape(batch, NUM_LEGS, 3)
-        qd = v[:, 6:].reshape(batch, NUM_LEGS, 3)
-        w0, v0 = v[:, :3], v[:, 3:6]     # DART's FreeJoint: world-frame base velocities
-        # Leg frames in the base frame, then in the world.
-        yaw = ql[..., 0] + c["hip_yaw"]
-        cy, sy = torch.cos(yaw), torch.sin(yaw)
-        zeros, ones = torch.zeros_like(cy), torch.ones_like(cy)
-
-        def leg_rot(cp, sp):  # Rz(yaw) Ry(p)
-            return torch.stack([torch.stack([cy * cp, -sy, cy * sp], -1),
-                                torch.stack([sy * cp, cy, sy * sp], -1),
-                                torch.stack([-sp, zeros, cp], -1)], -2)
-
-        p2, p3 = ql[..., 1], ql[..., 1] - ql[..., 2]
-        rl = torch.stack([leg_rot(ones, zeros), leg_rot(torch.cos(p2), torch.sin(p2)),
-                          leg_rot(torch.cos(p3), torch.sin(p3))], 2)     # (B, 6, 3, 3, 3) base
-        rl = rot[:, None, None] @ rl                                      # world
-        hip = torch.cat([c["hip_xy"].expand(batch, NUM_LEGS, 2), zeros[..., None]], -1)
-        o1 = pos[:, None] + _mv(rot[:, None], hip)
-        o2 = o1 + m.hip_length * rl[:, :, 0, :, 0]
-        o3 = o2 + m.femur_length * rl[:, :, 1, :, 0]
-        origins = torch.stack([o1, o2, o3], 2)                            # (B, 6, 3, 3)
-        zaxis = rot[:, None, :, 2].expand(batch, NUM_LEGS, 3)
-        axes = torch.stack([zaxis, rl[:, :, 0, :, 1], -rl[:, :, 0, :, 1]], 2)   # (B, 6, 3 joints, 3)
-        coms = origins + _mv(rl, c["coms"][None])                         # (B, 6, 3 links, 3)
-        fx, _, fz = m.foot_offset
-        feet = o3 + fx * rl[:, :, 2, :, 0] + fz * rl[:, :, 2, :, 2]
-        bottom = feet.clone()
-        bottom[..., 2] -= m.foot_radius
-        inert = rl @ c["inertias"][None] @ _tr(rl)                       # world, about CoMs
-        masses = c["masses"]
-        # Velocities and velocity-product accelerations down each leg.
-        wj = axes * qd[..., None]                                          # (B, 6, 3, 3)
-        w_prev, alpha_prev = w0[:, None].expand(batch, NUM_LEGS, 3), torch.zeros_like(o1)
-        vo = v0[:, None] + cross(w_prev, o1 - pos[:, None])
-        ao = cross(w_prev, vo - v0[:, None])
-        link_w, link_alpha, link_v, link_a = [], [], [], []
-        for n in range(3):
-            w_n = w_prev + wj[:, :, n]
-            alpha_n = alpha_prev + cross(w_prev, wj[:, :, n])
-            d = coms[:, :, n] - origins[:, :, n]
-            v_c = vo + cross(w_n, d)
-            a_c = ao + cross(alpha_n, d) + cross(w_n, v_c - vo)
-            link_w.append(w_n); link_alpha.append(alpha_n); link_v.append(v_c); link_a.append(a_c)
-            if n < 2:   # next joint origin, a point of this link
-                d = origins[:, :, n + 1] - origins[:, :, n]
-                vo_next = vo + cross(w_n, d)
-                ao = ao + cross(alpha_n, d) + cross(w_n, vo_next - vo)
-                vo = vo_next
-            w_prev, alpha_prev = w_n, alpha_n
-        link_w, link_alpha, link_a = (torch.stack(x, 2) for x in (link_w, link_alpha, link_a))
-        # Mass-matrix blocks from the link motions each joint causes (no 24-column Jacobians):
-        # joint j moves link i >= j with angular velocity a_j and CoM velocity a_j x (p_i - o_j).
-        lower = torch.tensor([[1.0, 0, 0], [1, 1, 0], [1, 1, 1]], dtype=dtype, device=dev)  # (i, j): j <= i
-        lever = coms[:, :, :, None] - origins[:, :, None]                    # (B, 6, i, j, 3)
-        ax = axes[:, :, None].expand_as(lever)
-        wv = ax * lower[..., None]                                           # angular, per (i, j)
-        vv = cross(ax, lever) * lower[..., None]                             # linear, per (i, j)
-        iw = _tr(inert @ _tr(wv))                                            # I_i a_j, (B, 6, i, j, 3)
-        mi = masses[None, :, :, None, None]
-        m_qq = (wv @ _tr(iw) + mi * (vv @ _tr(vv))).sum(2)                   # (B, 6, 3, 3)
-        dc = coms - pos[:, None, None]                                       # (B, 6, i, 3)
-        mom_lin = (mi * vv).sum(2)                                           # (B, 6, j, 3)
-        mom_ang = (iw + mi * cross(dc[:, :, :, None].expand_as(vv), vv)).sum(2)
-        m_bq = torch.cat([mom_ang, mom_lin], -1).transpose(-1, -2)           # (B, 6 legs, 6, 3)
-        # Composite inertia of the legs about the base origin.
-        mass_l = masses[None, ..., None]
-        d2 = (dc * dc).sum(-1)[..., None, None]
-        rot_in = (inert + mass_l[..., None] * (d2 * eye - dc[..., :, None] * dc[..., None, :])).sum((1, 2))
-        first = (mass_l * dc).sum((1, 2))                                    # sum m_i d_i
-        leg_mass = c["leg_mass"]
-        m_bb = torch.zeros(batch, 6, 6, dtype=dtype, device=dev)
-        m_bb[:, :3, :3] = rot_in
-        m_bb[:, :3, 3:] = _skew(first)
-        m_bb[:, 3:, :3] = -_skew(first)
-        m_bb[:, 3:, 3:] = leg_mass * eye
-        # g - C v: per link, torque -(I alpha + w x I w) and force m (g - a).
-        force_w = -(_mv(inert, link_alpha) + cross(link_w, _mv(inert, link_w)))
-        gvec = torch.tensor([0.0, 0.0, -GRAVITY], dtype=dtype, device=dev)
-        force_v = masses[None, ..., None] * (gvec - link_a)
-        g_q = ((wv * force_w[:, :, :, None]).sum(-1) + (vv * force_v[:, :, :, None]).sum(-1)).sum(2)
-        g_b = torch.cat([(force_w + cross(dc, force_v)).sum((1, 2)), force_v.sum((1, 2))], -1)
-        # Trunk (CoM at the base origin).
-        i_t = rot @ c["trunk_inertia"][None] @ _tr(rot)
-        mt = m.trunk.mass
-        m_bb[:, :3, :3] += i_t
-        m_bb[:, 3:6, 3:6] += mt * eye
-        g_b[:, :3] -= cross(w0, _mv(i_t, w0))
-        g_b[:, 3:6] += mt * gvec
-        # Contact Jacobians at the sphere bottoms (attached to the tibia): base and leg parts.
-        db = bottom - pos[:, None]
-        jc_base = torch.cat([-_skew(db), eye.expand(batch, NUM_LEGS, 3, 3)], -1)  # (B,6,3,6)
-        jc_leg = cross(axes, bottom[:, :, None] - origins).transpose(-1, -2)   # (B,6,3,3)
-        return Dynamics(m_bb, m_bq, m_qq, g_b, g_q, jc_base, jc_leg, feet[..., 2])
-
-    # ---- simulation ---------------------------------------------------------------------
+    # ---- simulation -----------------------------------------------------------------------
 
     def run(self, params: torch.Tensor) -> torch.Tensor:
         """``(B, 36)`` -> ``(B, 7)`` final poses. Runs under ``torch.inference_mode`` whatever
@@ -320,257 +625,68 @@ class TorchHexapodSimulator:
 
     def simulate(self, table: torch.Tensor, state: tuple | None = None, start: int = 0,
                  steps: int | None = None) -> tuple[torch.Tensor, tuple]:
-        """``(B, 100, 18)`` joint target table -> ``(B, 7)`` final pose and the final state;
-        ``state``/``start``/``steps`` run part of the schedule from a given state."""
+        """``(B, 100, 18)`` joint target table -> ``(B, 7)`` final pose and the final state
+        (as ``initial_state``, batch-first); ``state``/``start``/``steps`` run part of the
+        schedule from a given state."""
         batch, dtype, dev = table.shape[0], table.dtype, table.device
-        rot, pos, q, v = state if state is not None else self.initial_state(batch, dtype, dev)
-        padded = self._kernels.padded(batch)
-        if padded != batch:   # compiled kernels: batch padded (repeating the last controller)
+        state = state if state is not None else self.initial_state(batch, dtype, dev)
+        kernels = self._kernels
+        padded = kernels.padded(batch)
+        if padded != batch:   # compiled: batch padded (repeating the last controller)
             pad = lambda x: torch.cat([x, x[-1:].expand(padded - batch, *x.shape[1:])])  # noqa: E731
-            table, rot, pos, q, v = (pad(x) for x in (table, rot, pos, q, v))
-        lam = torch.zeros(18, padded, dtype=dtype, device=dev)
+            table, state = pad(table), tuple(pad(x) for x in state)
+        self._consts(dtype, dev)   # filled outside the compiled functions
+        targets = table.permute(1, 2, 0).contiguous()                       # (samples, 18, B)
+        rot, pos, q, v = (_batch_last(x) for x in state)                    # (3, 3, B), (3, B), (18, B), (24, B)
+        impulse = torch.zeros(18, padded, dtype=dtype, device=dev)
         end = len(self.schedule) if steps is None else start + steps
-        self._consts(dtype, dev)
-        if self._kernels.batch_last:
-            # (samples, 18, B) targets; state (3, 3, B), (3, B), (18, B), (24, B)
-            targets = table.permute(1, 2, 0).contiguous()
-            rot, pos, q, v = rot.permute(1, 2, 0).contiguous(), pos.t().contiguous(), q.t().contiguous(), v.t().contiguous()
-        else:
-            targets = table.transpose(0, 1).contiguous()        # (samples, B, 18)
         for k in range(start, end):
-            rot, pos, q, v, lam = self._step(rot, pos, q, v, lam, targets[self.schedule[k]])
-        if self._kernels.batch_last:
-            rot, pos, q, v = rot.permute(2, 0, 1), pos.t(), q.t(), v.t()
-        rot, pos, q, v = rot[:batch], pos[:batch], q[:batch], v[:batch]
+            rot, pos, q, v, impulse = self._step(kernels, rot, pos, q, v, impulse, targets[self.schedule[k]])
+        rot, pos, q, v = (_batch_first(x)[:batch].contiguous() for x in (rot, pos, q, v))
         yaw = torch.atan2(-rot[:, 0, 1], rot[:, 0, 0])
         roll = torch.atan2(-rot[:, 1, 2], rot[:, 2, 2])
         pitch = torch.asin(torch.clamp(rot[:, 0, 2], -1.0, 1.0))
         pose = torch.stack([pos[:, 0], pos[:, 1], pos[:, 2], yaw, roll, pitch, torch.zeros_like(yaw)], 1)
         return pose, (rot, pos, q, v)
 
-    def _step(self, rot, pos, q, v, lam, targets):
-        """One DART step for the batch: state (R, r, q, v), contact impulses ``lam``
-        (18, B) of the previous step (warm start) and joint targets ``(B, 18)``.
-
-        The step is a short sequence of kernels (``front``, Gauss-Seidel ``sweep`` x
-        iterations, ``finish``; later active-set passes ``setup``/``sweep``/``finish`` on the
-        controllers that need them; ``integrate``), plain methods here or their compiled
-        versions with ``compile=True``. The first pass (all joints held) runs on the whole
-        batch; the later ones only on the controllers whose active set changed."""
-        k = self._kernels
-        bdim = -1 if k.batch_last else 0
-        ctx, held, fixed, lin, gs = k.front(rot, pos, q, v, lam, targets)
-        lam = self._sweeps(gs)
-        v_b, v_q, held, fixed, changed = k.finish(ctx, held, fixed, lin, lam, self.passes == 1, True)
-        # Later passes only on the controllers whose active set changed in the previous pass:
-        # a controller's set-up (and so its trajectory) does not depend on the others in the
-        # batch.
-        rows = torch.nonzero(changed)[:, 0] if self.passes > 1 else changed[:0]
-        s_ctx, s_held, s_fixed, s_lam = ctx, held, fixed, lam
-        local = rows
+    def _step(self, kernels, rot, pos, q, v, impulse, targets):
+        """One DART step for the batch (batch-last state, contact impulses (18, B) of the
+        previous step as warm start, joint targets (18, B)) with ``kernels`` (``HexapodStep``
+        or its compiled form). The first active-set pass (all joints held) runs on the whole
+        batch; the later ones only on the controllers whose active set changed in the pass
+        before: a controller's set-up (and so its trajectory) does not depend on the others."""
+        ctx, held, fixed, algebra, problem = kernels.front(rot, pos, q, v, impulse, targets)
+        impulse = self._sweeps(kernels, problem)
+        v_b, v_q, held, fixed, changed = kernels.pass_finish(ctx, held, fixed, algebra, impulse,
+                                                             self.passes == 1, True)
+        rows = torch.nonzero(changed)[:, 0] if self.passes > 1 else changed[:0]   # in the batch
+        local = rows                                                              # in the last pass's subset
+        sub_ctx, sub_held, sub_fixed, sub_impulse = ctx, held, fixed, impulse
         for attempt in range(1, self.passes):
-            n = rows.numel()
-            if n == 0:
+            count = rows.numel()
+            if count == 0:
                 break
             last = attempt == self.passes - 1
-            s_ctx, s_held, s_fixed, s_lam = k.gather(s_ctx, s_held, s_fixed, s_lam, k.pad_rows(local))
-            lin, gs = k.setup(s_ctx, s_held, s_fixed, s_lam)
-            s_lam = self._sweeps(gs)
-            s_vb, s_vq, s_held, s_fixed, again = k.finish(s_ctx, s_held, s_fixed, lin, s_lam, last, False)
-            v_b = v_b.index_copy(bdim, rows, s_vb.narrow(bdim, 0, n))
-            v_q = v_q.index_copy(bdim, rows, s_vq.narrow(bdim, 0, n))
-            lam = lam.index_copy(1, rows, s_lam[:, :n])
+            sub_ctx, sub_held, sub_fixed, sub_impulse = kernels.gather(
+                sub_ctx, sub_held, sub_fixed, sub_impulse, kernels.pad_rows(local))
+            algebra, problem = kernels.pass_setup(sub_ctx, sub_held, sub_fixed, sub_impulse)
+            sub_impulse = self._sweeps(kernels, problem)
+            sub_vb, sub_vq, sub_held, sub_fixed, again = kernels.pass_finish(
+                sub_ctx, sub_held, sub_fixed, algebra, sub_impulse, last, False)
+            v_b = v_b.index_copy(-1, rows, sub_vb[..., :count])
+            v_q = v_q.index_copy(-1, rows, sub_vq[..., :count])
+            impulse = impulse.index_copy(1, rows, sub_impulse[:, :count])
             if not last:
-                local = torch.nonzero(again[:n])[:, 0]
+                local = torch.nonzero(again[:count])[:, 0]
                 rows = rows[local]
-        rot, pos, q, v = k.integrate(rot, pos, q, v_b, v_q)
-        return rot, pos, q, v, lam
+        return (*kernels.integrate(rot, pos, q, v_b, v_q), impulse)
 
-    def _sweeps(self, gs):
-        wt, v, lam, goal, inv_diag = gs
+    def _sweeps(self, kernels, problem: ContactProblem) -> torch.Tensor:
+        """``iterations`` Gauss-Seidel sweeps; the final contact impulses (18, B)."""
+        vel, impulse = problem.vel, problem.impulse
         for _ in range(self.iterations):
-            v, lam = self._kernels.sweep(wt, v, lam, goal, inv_diag)
-        return lam
-
-    def _front(self, rot, pos, q, v, lam, targets):
-        """Dynamics, unconstrained step, constraint rows and the first active-set pass's set-up.
-        Returns the pass context ``ctx`` (the ``Dynamics`` fields, the momentum ``p_b``,
-        ``p_q`` of the unconstrained velocity, joint row targets/bounds, contact flags and
-        targets), the first pass's held/fixed joints, and its set-up (``_pass_setup``)."""
-        m, dt = self.model, self.dt
-        vmax, effort = m.velocity_limit, m.effort_limit
-        batch = q.shape[0]
-        cmd = servo_velocity(targets, q, dt, vmax)
-        dyn = self.dynamics(rot, pos, q, v)
-        # Unconstrained step v' = v + dt M^-1 (g - C v).
-        all_free = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=q.device)
-        acc_b, acc_q = self._solve_factored(self._factor(dyn, all_free), dyn.g_b, dyn.g_q)
-        v_free = v + dt * torch.cat([acc_b, acc_q.reshape(batch, 18)], 1)
-        qd_free = v_free[:, 6:]
-        target, lo, hi = joint_rows(qd_free, cmd, vmax, effort * dt, self.velocity_limit_rows)
-        depth = m.foot_radius - dyn.height
-        target_n = torch.clamp(self.erp * depth / dt, max=self.max_erv)
-        target = target.reshape(batch, NUM_LEGS, 3)
-        lo, hi = lo.reshape(batch, NUM_LEGS, 3), hi.reshape(batch, NUM_LEGS, 3)
-        # Momentum of the unconstrained velocity, by blocks.
-        vb, vq = v_free[:, :6], v_free[:, 6:].reshape(batch, NUM_LEGS, 3)
-        p_b = _mv(dyn.m_bb, vb) + _mv(dyn.m_bq, vq).sum(1)
-        p_q = _mv(_tr(dyn.m_bq), vb[:, None]) + _mv(dyn.m_qq, vq)
-        ctx = tuple(getattr(dyn, f) for f in Dynamics.__dataclass_fields__) + (
-            p_b, p_q, target, lo, hi, depth > 0, target_n)
-        held = torch.ones(batch, NUM_LEGS, 3, dtype=torch.bool, device=q.device)
-        fixed = torch.zeros(batch, NUM_LEGS, 3, dtype=q.dtype, device=q.device)  # impulses of released joints
-        lin, gs = self._pass_setup(ctx, held, fixed, lam, first=True)
-        return ctx, held, fixed, lin, gs
-
-    @staticmethod
-    def _factor(dyn: Dynamics, free: torch.Tensor):
-        """Schur complement on the base of the mass matrix restricted to the base and the
-        ``free`` joints ``(B, 6, 3)`` (others held): per-leg 3 x 3 inverses ``a`` and the
-        6 x 6 inverse ``s_inv``, instead of a 24 x 24 system. Returns (a, masked m_bq, s_inv)."""
-        fm = free.to(dyn.m_bb.dtype)
-        m_bq = dyn.m_bq * fm[:, :, None, :]
-        a = torch.linalg.inv(dyn.m_qq * (fm[..., :, None] * fm[..., None, :]) + torch.diag_embed(1 - fm))
-        s_inv = torch.linalg.inv(dyn.m_bb - ((m_bq @ a) @ _tr(m_bq)).sum(1))
-        return a * (fm[..., :, None] * fm[..., None, :]), m_bq, s_inv
-
-    @staticmethod
-    def _solve_factored(factors, y_b: torch.Tensor, y_q: torch.Tensor):
-        """``M_ff x = y`` with ``_factor``'s output: ``x_b`` (B, 6), ``x_q`` (B, 6, 3)."""
-        a, m_bq, s_inv = factors
-        x_b = _mv(s_inv, y_b - _mv(m_bq @ a, y_q).sum(1))
-        x_q = _mv(a, y_q - _mv(m_bq.transpose(-1, -2), x_b[:, None]))
-        return x_b, x_q
-
-    def _pass_setup(self, ctx, held, fixed, lam, first=False):
-        """Set-up of one active-set pass: joints in ``held`` at their target velocity,
-        released ones pushed by their ``fixed`` impulse. Returns the linear algebra the pass
-        finishes with (velocities without contact impulses, ``K``, factors) and the contact
-        problem for Gauss-Seidel (``_gs_prepare``)."""
-        dyn = Dynamics(*ctx[:8])
-        p_b, p_q, target, lo, hi, active, target_n = ctx[8:]
-        batch, dtype, dev = p_b.shape[0], p_b.dtype, p_b.device
-        g, h = dyn.jc_base, dyn.jc_leg
-        free = ~held
-        q_held = target * held.to(dtype)
-        # Right-hand side with held joints moved over: y = p + fixed - M_{f,h} target_h.
-        y_b = p_b - _mv(dyn.m_bq, q_held).sum(1)
-        y_q = p_q + fixed - _mv(dyn.m_qq, q_held)
-        if first:
-            # All joints held: the robot moves as one rigid body (6 x 6 composite inertia).
-            s_inv = torch.linalg.inv(dyn.m_bb)
-            x_b, x_q = _mv(s_inv, y_b), torch.zeros_like(y_q)
-            kmat = g
-            w = (kmat.reshape(batch, 18, 6) @ s_inv) @ _tr(kmat.reshape(batch, 18, 6))
-            lin = (x_b, x_q + q_held, kmat, s_inv)
-        else:
-            factors = self._factor(dyn, free)
-            a, m_bq, s_inv = factors
-            x_b, x_q = self._solve_factored(factors, y_b, y_q)
-            # Delassus operator of the contacts with the held joints: W = K S^-1 K^T + local.
-            h_f = h * free.to(dtype)[:, :, None, :]
-            kmat = g - (h_f @ a) @ _tr(m_bq)                            # (B, 6, 3, 6)
-            k18 = kmat.reshape(batch, 18, 6)
-            local = (h_f @ a) @ _tr(h_f)                                 # (B, 6, 3, 3)
-            eye = torch.eye(NUM_LEGS, dtype=dtype, device=dev)
-            w = (k18 @ s_inv) @ _tr(k18) + (local[:, :, :, None, :] * eye[None, :, None, :, None]).reshape(
-                batch, 18, 18)
-            lin = (x_b, x_q + q_held, kmat, s_inv, a, m_bq, h_f)
-        vel_q = lin[1]
-        u = (_mv(g, x_b[:, None]) + _mv(h, vel_q)).reshape(batch, 18)
-        return lin, self._gs_prepare(w, u, target_n, active, lam)
-
-    def _pass_finish(self, ctx, held, fixed, lin, lam, last, first=False):
-        """End of an active-set pass, from the contact impulses ``lam`` (18, B). Returns the
-        base and joint velocities, the next ``held``/``fixed`` and which controllers changed
-        their active set ``(B,)``."""
-        dyn = Dynamics(*ctx[:8])
-        p_b, p_q, target, lo, hi, active, target_n = ctx[8:]
-        batch, dtype, dev = p_b.shape[0], p_b.dtype, p_b.device
-        h = dyn.jc_leg
-        free = ~held
-        x_b, vel_q, kmat, s_inv = lin[:4]
-        lam_f = lam.t().reshape(batch, NUM_LEGS, 3)
-        # Velocity change from the contact impulses.
-        d_b = _mv(s_inv, _mv(_tr(kmat), lam_f).sum(1))
-        if first:
-            d_q = torch.zeros_like(vel_q)
-        else:
-            a, m_bq, h_f = lin[4:]
-            d_q = _mv(a, _mv(_tr(h_f), lam_f) - _mv(_tr(m_bq), d_b[:, None]))
-        v_b, v_q = x_b + d_b, vel_q + d_q
-        if last:
-            v_q = project_released(v_q, free, fixed, target, hi, lo)
-            return v_b, v_q, held, fixed, torch.zeros(batch, dtype=torch.bool, device=dev)
-        # Impulses the held joints needed: their rows of M v+ - p - J^T lam.
-        lam_joint = _mv(_tr(dyn.m_bq), v_b[:, None]) + _mv(dyn.m_qq, v_q) - p_q - _mv(_tr(h), lam_f)
-        held, fixed, changed = update_active_set(held, free, fixed, lam_joint, v_q, target, hi, lo)
-        return v_b, v_q, held, fixed, changed.any(2).any(1)
-
-    def _integrate(self, rot, pos, q, v_b, v_q):
-        """``r += v dt``, ``R <- exp(w dt) R``, ``q += qd dt``; returns (R, r, q, v (B, 24))."""
-        dt = self.dt
-        v = torch.cat([v_b, v_q.reshape(v_b.shape[0], 18)], 1)
-        pos = pos + v[:, 3:6] * dt
-        rot = _rodrigues(v[:, :3] * dt) @ rot
-        q = q + dt * v[:, 6:]
-        return rot, pos, q, v
-
-    def _gs_prepare(self, w, u, target_n, active, lam):
-        """The contact problem ``v = u + W lam`` for ``_gs_sweep``, batch-last: ``W`` as
-        (column, row, B), velocities, warm-start impulses (feet off the floor get none),
-        normal targets and inverse diagonal, each (18, B)."""
-        wt = w.permute(2, 1, 0).contiguous()                           # (col r, row, B)
-        v = u.t().contiguous()                                          # (18, B)
-        on = active.t().repeat_interleave(3, 0).to(u.dtype)            # (18, B)
-        lam = lam * on
-        v = v + torch.einsum("rib,rb->ib", wt, lam)
-        inv_diag = on / (torch.diagonal(w, dim1=1, dim2=2).t() * (1 + 1e-5))
-        goal = torch.zeros_like(v)
-        goal[2::3] = target_n.t()
-        return wt, v, lam, goal, inv_diag
-
-    def _gs_sweep(self, wt, v, lam, goal, inv_diag):
-        """One projected Gauss-Seidel sweep on ``v = u + W lam`` over the 18 contact rows
-        (foot, x/y/normal): normal impulse >= 0 with velocity >= target (complementary),
-        friction within +-mu normal per axis; rows of feet off the floor get no impulse
-        (``inv_diag`` 0). Updates ``v`` and ``lam`` (18, B) in place (batch-last: every row
-        update works on contiguous memory) and returns them."""
-        mu = self.friction
-        for foot in range(NUM_LEGS):
-            n = 3 * foot + 2
-            new = torch.clamp(lam[n] - (v[n] - goal[n]) * inv_diag[n], min=0.0)
-            v.addcmul_(wt[n], (new - lam[n])[None])
-            lam[n] = new
-            bound = mu * new
-            for r in (n - 2, n - 1):
-                new = torch.minimum(torch.maximum(lam[r] - v[r] * inv_diag[r], -bound), bound)
-                v.addcmul_(wt[r], (new - lam[r])[None])
-                lam[r] = new
-        return v, lam
-
-
-class _EagerKernels:
-    """The step's kernels as plain methods (the default), batch-first."""
-
-    batch_last = False
-
-    def __init__(self, sim: TorchHexapodSimulator):
-        self.front, self.sweep, self.finish = sim._front, sim._gs_sweep, sim._pass_finish
-        self.setup, self.integrate = sim._pass_setup, sim._integrate
-
-    @staticmethod
-    def gather(ctx, held, fixed, lam, rows):
-        """The controllers ``rows`` of a pass's context and state."""
-        return tuple(x[rows] for x in ctx), held[rows], fixed[rows], lam[:, rows]
-
-    @staticmethod
-    def padded(batch: int) -> int:
-        return batch
-
-    @staticmethod
-    def pad_rows(rows: torch.Tensor) -> torch.Tensor:
-        return rows
+            vel, impulse = kernels.sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag)
+        return impulse
 
 
 class NumpyTorchSimulator:

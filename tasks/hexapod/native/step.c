@@ -13,7 +13,7 @@
  *
  * What differs from the torch code changes the result by rounding only: the small inverses
  * are closed forms (3 x 3 adjugate) and Gauss-Jordan with partial pivoting (6 x 6) instead of
- * LAPACK; the contact problem is built and swept on the rows of the feet on the floor only
+ * the torch step's cofactor and block inverses; the contact problem is built and swept on the rows of the feet on the floor only
  * (the torch code carries the other rows with zero impulse and a zero inverse diagonal, which
  * leaves them at zero and adds nothing to the others); terms that are exactly zero (links a
  * joint does not move, legs whose joints are all held in a later pass) are skipped instead of
@@ -30,7 +30,6 @@
 #include <stdint.h>
 #include <string.h>
 
-#define HEXAPOD_NATIVE_VERSION 1
 #define LEGS 6
 #define NJ 18                 /* joints */
 #define NV 24                 /* DoF: base angular, base linear, joints */
@@ -422,7 +421,7 @@ static void dynamics(const double *c, const double rot[3][3], const double pos[3
     }
 }
 
-/* ---- the mass matrix restricted to the free joints (TorchHexapodSimulator._factor) ---- */
+/* ---- the mass matrix restricted to the free joints (HexapodStep.factor) ---- */
 
 typedef struct {
     double a[LEGS][3][3];       /* inverse of each leg's free block (zero on held rows/columns) */
@@ -467,7 +466,7 @@ static void factor(const Dynamics *d, const double *fm, Factors *f)
     inv6(s, f->s_inv);
 }
 
-/* M_ff x = y with the factors (TorchHexapodSimulator._solve_factored). */
+/* M_ff x = y with the factors (HexapodStep.solve_factored). */
 static void solve_factored(const Factors *f, const double y_b[6], const double y_q[NJ], double x_b[6],
                            double x_q[NJ])
 {
@@ -508,7 +507,7 @@ typedef struct {                /* the step's context (TorchHexapodSimulator ctx
     int feet[LEGS], nfeet;      /* the feet on the floor (depth > 0), in order */
 } Context;
 
-/* Pass set-up (_pass_setup) and Gauss-Seidel (_gs_prepare, _gs_sweep x iterations) on the
+/* Pass set-up (HexapodStep.pass_setup, contact_problem) and Gauss-Seidel (sweep x iterations) on the
  * contact rows of the feet on the floor. lam (18) in: the warm start; out: the impulses. */
 static void pass_solve(const Context *cx, const Options *o, const int *held, const double *fixed,
                        double *lam, Pass *ps, int first)
@@ -652,7 +651,7 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
             lam[3 * cx->feet[k] + r] = lm[3 * k + r];
 }
 
-/* End of a pass (_pass_finish, update_active_set, project_released): velocities v_b, v_q
+/* End of a pass (HexapodStep.pass_finish, update_active_set, project_released): velocities v_b, v_q
  * from the impulses; returns whether the active set changed (0 on the last pass). */
 static int pass_finish(const Context *cx, const double *c, const Pass *ps, const double *lam, int last,
                        int *held, double *fixed, double v_b[6], double v_q[NJ])
@@ -836,7 +835,6 @@ static void step(const double *c, const Options *o, const double *targets, doubl
 
 /* ---- entry points ----------------------------------------------------------------------- */
 
-int64_t hexapod_native_version(void) { return HEXAPOD_NATIVE_VERSION; }
 int64_t hexapod_consts_size(void) { return C_SIZE; }
 int64_t hexapod_options_size(void) { return O_SIZE; }
 int64_t hexapod_state_size(void) { return STATE; }
