@@ -3,17 +3,19 @@
 The pieces, each usable on its own on any torch device:
 
 - grids: ``CartesianGrid``, ``PolarGrid``
-- containers: ``DeepGrid``, ``MapElitesGrid``
+- containers: ``DeepGrid``, ``MapElitesGrid``, ``AdaptiveGrid``; their storage ``CellStore``
 - selection: ``RouletteSelector``, ``EliteSelector``, ``UniformSelector``
 - variation: ``polynomial_mutation``, ``gaussian_mutation`` (and callables)
 - noise: ``NoisyEvaluator``; tasks return an ``Evaluation``
-- the loop: ``MapElitesLoop``; variants by name: ``build_loop``
+- evaluation protocols: ``SingleEvaluation``, ``ExplicitAveraging``, ``AdaptiveSampling``
+- the loop: ``MapElitesLoop``; variants by name: ``build_loop``; experiments: ``Settings``
 - metrics: ``raw_metrics``, ``estimate_cells``, ``corrected_metrics``, ``all_metrics``
 - extension points, as typed protocols (``dgtorch.interfaces``): ``Task``, ``Grid``,
   ``Container``, ``Selector``, ``Evaluator``, ``Mutation``, ``EvaluationProtocol``
 """
 
-from dgtorch.containers import AddResult, CellContainer, DeepGrid, MapElitesGrid
+from dgtorch.adaptive import AdaptiveSampling
+from dgtorch.containers import AdaptiveGrid, AddResult, CellContainer, CellStore, DeepGrid, MapElitesGrid
 from dgtorch.grids import CartesianGrid, PolarGrid
 from dgtorch.interfaces import (Container, EvaluationProtocol, Evaluator, Grid, KeyedEvaluator, Mutation,
                                 Selector, Task)
@@ -22,6 +24,7 @@ from dgtorch.metrics import all_metrics, corrected_container, corrected_metrics,
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.protocols import ExplicitAveraging, SingleEvaluation
 from dgtorch.selection import EliteSelector, RouletteSelector, Selection, UniformSelector
+from dgtorch.settings import Settings
 from dgtorch.task import Evaluation
 from dgtorch.variants import VARIANTS, build_loop, variant_spec
 from dgtorch.variation import GaussianMutation, PolynomialMutation, gaussian_mutation, polynomial_mutation
@@ -29,6 +32,7 @@ from dgtorch.variation import GaussianMutation, PolynomialMutation, gaussian_mut
 __version__ = "0.1.0"
 
 __all__ = [
+    "AdaptiveGrid", "AdaptiveSampling", "CellStore", "Settings",
     "AddResult", "CartesianGrid", "CellContainer", "Container", "DeepGrid", "EliteSelector", "Evaluation",
     "EvaluationProtocol", "Evaluator", "ExplicitAveraging", "GaussianMutation", "Grid", "KeyedEvaluator",
     "MapElitesGrid", "MapElitesLoop", "Mutation", "NoisyEvaluator", "PolarGrid", "PolynomialMutation",

@@ -18,3 +18,21 @@ def test_ci_runs_the_readme_test_command():
     commands = re.search(r"```bash\n(.*?)```", README, re.S).group(1).strip().splitlines()
     assert len(commands) == 2 and commands[0].endswith("python train.py")
     assert commands[1] in (ROOT / ".ci" / "run").read_text()
+
+
+def _layout_names() -> list[str]:
+    table = README.split("## Layout\n", 1)[1].split("\n## ", 1)[0]
+    return [name for row in table.splitlines() if row.startswith("| `")
+            for name in re.findall(r"`([\w./]+)`", row.split("|")[1])]
+
+
+def test_layout_table_matches_the_tree():
+    names = _layout_names()
+    for name in names:  # every path the table names exists (bare names are dgtorch modules)
+        path = ROOT / name if "/" in name or (ROOT / name).is_file() else ROOT / "dgtorch" / name
+        assert path.exists(), f"README layout names {name}, which does not exist"
+    listed = {name if "/" in name or (ROOT / name).is_file() else f"dgtorch/{name}" for name in names}
+    modules = [f"dgtorch/{p.name}" for p in (ROOT / "dgtorch").glob("*.py") if p.name != "__init__.py"]
+    packages = [f"dgtorch/{p.name}/" for p in (ROOT / "dgtorch").iterdir() if (p / "__init__.py").exists()]
+    missing = sorted(set(modules + packages) - listed)
+    assert not missing, f"README layout table does not list {missing}"
