@@ -409,6 +409,16 @@ def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False, grid
     return containers, evaluator, AdaptiveSampling(max_burst=8)
 
 
+def _insert_through_both(protocol, containers, genotypes, replication, evaluator, generators) -> None:
+    """Insert one batch with the native forms on (into ``containers[0]``, drawing from
+    ``generators[0]``) and off (the others); both must spend, store and draw the same."""
+    spent = [through(use, lambda c=c, gen=gen: protocol(c, genotypes, replication, evaluator, gen))
+             for use, c, gen in zip((True, False), containers, generators)]
+    assert torch.equal(spent[0], spent[1])
+    assert_same_state(*containers)
+    assert torch.equal(generators[0].get_state(), generators[1].get_state())
+
+
 @pytest.mark.parametrize("drift,depth,replications,dtype,kind", [
     (False, 1, None, torch.float32, "plain"), (False, 3, 2, torch.float32, "flaky"),
     (False, 2, None, torch.float64, "flaky"), (False, 4, None, torch.float32, "tied"),
@@ -425,11 +435,7 @@ def test_adaptive_sampling_is_bit_identical(drift, depth, replications, dtype, k
     for step in range(10):
         genotypes = torch.rand(40 * r, 3, generator=data, dtype=dtype) * torch.tensor([0.6, 0.6, 1.0], dtype=dtype)
         rep = None if replications is None else torch.arange(r).repeat_interleave(40)
-        spent = [through(use, lambda c=c, gen=gen: protocol(c, genotypes, rep, evaluator, gen))
-                 for use, c, gen in zip((True, False), containers, g)]
-        assert torch.equal(spent[0], spent[1])
-        assert_same_state(*containers)
-        assert torch.equal(g[0].get_state(), g[1].get_state())
+        _insert_through_both(protocol, containers, genotypes, rep, evaluator, g)
     assert int(containers[0].store.samples.max()) > (5 if kind == "nonfinite" else 10)
     assert (int(containers[0].num_rejected.sum()) > 0) == (kind in ("flaky", "nonfinite"))
 
@@ -456,11 +462,7 @@ def test_adaptive_sampling_is_bit_identical_on_other_grids(drift, depth, replica
     for step in range(10):
         genotypes = torch.rand(40 * r, 3, generator=data, dtype=dtype) * 1.1 - 0.05
         rep = None if replications is None else torch.arange(r).repeat_interleave(40)
-        spent = [through(use, lambda c=c, gen=gen: protocol(c, genotypes, rep, evaluator, gen))
-                 for use, c, gen in zip((True, False), containers, g)]
-        assert torch.equal(spent[0], spent[1])
-        assert_same_state(*containers)
-        assert torch.equal(g[0].get_state(), g[1].get_state())
+        _insert_through_both(protocol, containers, genotypes, rep, evaluator, g)
         store = containers[0].store
         occupied = store.uids[:-1] >= 0
         cells = torch.arange(store.uids.numel() - 1) // depth % grid.num_cells
@@ -506,11 +508,7 @@ def test_optimistic_passes_change_nothing_but_speed(setting):
     for step in range(10):
         genotypes = torch.rand(80, 3, generator=data) * torch.tensor([0.6, 0.6, 1.0])
         rep = torch.arange(2).repeat_interleave(40)
-        spent = [through(use, lambda c=c, gen=gen: protocol(c, genotypes, rep, evaluator, gen))
-                 for use, c, gen in zip((True, False), containers, g)]
-        assert torch.equal(spent[0], spent[1])
-        assert_same_state(*containers)
-        assert torch.equal(g[0].get_state(), g[1].get_state())
+        _insert_through_both(protocol, containers, genotypes, rep, evaluator, g)
         passes = protocol.last_passes
         for p in passes:
             seen["cut short"] += p["cut_short"]
