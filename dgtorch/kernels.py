@@ -48,7 +48,6 @@ def native_form(name: str, reads: Callable[..., tuple[torch.Tensor, ...]]):
                 return fast(*args, **kwargs)
             return rule(*args, **kwargs)
 
-        dispatch.torch_rule = rule  # the reference itself, for tests that compare the two
         return dispatch  # type: ignore[return-value]
     return mark
 
@@ -69,7 +68,6 @@ def without(*names: str):
 
 
 native_switched = native.switched  # ``with native_switched(False): ...``: every form off
-set_native_enabled = native.set_enabled
 
 
 def native_available() -> bool:

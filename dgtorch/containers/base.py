@@ -51,6 +51,16 @@ class CellStore:
     depth: int
     num_cells: int  # C, cells of one replication
 
+    @property
+    def scratch_slot(self) -> int:
+        """The slot that discarded rows are written to."""
+        return self.fitness.shape[0] - 1
+
+    @property
+    def scratch_cell(self) -> int:
+        """The cell that invalid rows are aimed at (its count stays 0)."""
+        return self.counts.shape[0] - 1
+
 
 @dataclass(frozen=True)
 class AddResult:
@@ -120,10 +130,6 @@ class CellContainer:
         """The flat storage (see ``CellStore``)."""
         return CellStore(self._genotypes, self._fitness, self._descriptors, self._counts, self.num_rejected,
                          self.depth, self.num_cells)
-
-    @property
-    def scratch_slot(self) -> int:
-        return self._fitness.shape[0] - 1
 
     @property
     def scratch_cell(self) -> int:

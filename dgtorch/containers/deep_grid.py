@@ -72,9 +72,9 @@ def deep_grid_insert(store: CellStore, writer: torch.Tensor, cells: torch.Tensor
         filled, in ascending flat id order.
     """
     depth, n = store.depth, cells.shape[0]
-    scratch_slot, scratch_cell = store.fitness.shape[0] - 1, store.counts.shape[0] - 1
+    scratch_slot = store.scratch_slot
     valid = valid_rows_of(store, cells, replication, genotypes, fitness)
-    cells = cells.masked_fill(~valid, scratch_cell)
+    cells = cells.masked_fill(~valid, store.scratch_cell)
     position = torch.arange(n, device=cells.device)
     before = store.counts.index_select(0, cells)
 

@@ -79,7 +79,7 @@ def map_elites_insert(store: CellStore, scratch: EliteScratch, cells: torch.Tens
     filled for the first time.
     """
     valid = valid_rows_of(store, cells, replication, genotypes, fitness)
-    cells = cells.masked_fill(~valid, store.counts.shape[0] - 1)
+    cells = cells.masked_fill(~valid, store.scratch_cell)
     n = fitness.shape[0]
     key = torch.where(valid, fitness.to(store.fitness.dtype), float("-inf"))
     scratch.best.scatter_reduce_(0, cells, key, reduce="amax")
@@ -92,6 +92,6 @@ def map_elites_insert(store: CellStore, scratch: EliteScratch, cells: torch.Tens
 
     empty = store.counts.index_select(0, cells) == 0
     wins = first_best & (empty | (key > store.fitness.index_select(0, cells)))  # depth 1: slot == cell
-    write_rows(store, torch.where(wins, cells, store.fitness.shape[0] - 1), genotypes, fitness, descriptors)
+    write_rows(store, torch.where(wins, cells, store.scratch_slot), genotypes, fitness, descriptors)
     store.counts.scatter_reduce_(0, cells, wins.long(), reduce="amax")  # scratch stays 0
     return valid, wins, cells, wins & empty

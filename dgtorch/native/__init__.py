@@ -16,11 +16,11 @@ run's results, only its speed.
   (no compiler, read-only disk) a warning says why once and the torch rules are used.
 """
 
-from dgtorch.native.adaptive import SampleTable, adaptive_advance, adaptive_drift_run, cell_workspace, reused_table
+from dgtorch.native.adaptive import adaptive_advance, adaptive_drift_run
 from dgtorch.native.containers import cartesian_index, deep_grid_insert, map_elites_insert, roulette
-from dgtorch.native.loader import enabled, library, set_enabled, switched, usable
+from dgtorch.native.loader import library, set_enabled, switched, usable
 from dgtorch.native.noise import keyed_box_muller_inputs
 
-__all__ = ["SampleTable", "adaptive_advance", "adaptive_drift_run", "cartesian_index", "cell_workspace",
-           "deep_grid_insert", "enabled", "keyed_box_muller_inputs", "library", "map_elites_insert",
-           "reused_table", "roulette", "set_enabled", "switched", "usable"]
+__all__ = ["adaptive_advance", "adaptive_drift_run", "cartesian_index", "deep_grid_insert",
+           "keyed_box_muller_inputs", "library", "map_elites_insert", "roulette", "set_enabled", "switched",
+           "usable"]

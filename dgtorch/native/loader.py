@@ -58,11 +58,6 @@ def switched(enabled: bool):
         set_enabled(before)
 
 
-def enabled() -> bool:
-    """True when the switch is on (it says nothing of whether the build works)."""
-    return _enabled
-
-
 def _cache_dir() -> Path:
     root = os.environ.get("DGTORCH_CACHE")
     if root:
