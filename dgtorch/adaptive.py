@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import torch
 
 from dgtorch.checks import finite, finite_rows
-from dgtorch.containers.grouping import first_of_runs, rank_in_runs
+from dgtorch.grouping import first_of_runs, rank_in_runs
 from dgtorch.kernels import native_form
 from dgtorch.noise import key_of
 from dgtorch.protocols import evaluations_per_replication

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from dgtorch.checks import finite, finite_rows
-from dgtorch.containers.grouping import first_of_runs
+from dgtorch.grouping import first_of_runs
 from dgtorch.grids import grid_from_config
 from dgtorch.interfaces import Grid, Selector
 from dgtorch.selection import default_selector

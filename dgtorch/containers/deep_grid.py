@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from dgtorch.containers.base import AddResult, CellContainer, CellStore, valid_rows_of, write_rows
-from dgtorch.containers.grouping import first_of_runs, rank_in_runs
+from dgtorch.grouping import first_of_runs, rank_in_runs
 from dgtorch.kernels import native_form
 
 

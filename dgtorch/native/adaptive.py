@@ -19,6 +19,7 @@ import threading
 
 import torch
 
+from dgtorch.grouping import first_of_runs
 from dgtorch.keys import SAMPLE_BITS, key_of
 from dgtorch.native.loader import FETCH, SUFFIX, TABLE_BLOCK, library, ptr
 
@@ -190,10 +191,7 @@ def _lanes(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor
     ``order (n,)`` and each group's ``start``/``end`` positions in it."""
     n = keys.shape[0]
     order = torch.argsort(keys * n + torch.arange(n))
-    sorted_keys = keys[order]
-    first = torch.ones(n, dtype=torch.bool)
-    first[1:] = sorted_keys[1:] != sorted_keys[:-1]
-    start = torch.nonzero(first).squeeze(1)
+    start = torch.nonzero(first_of_runs(keys[order])).squeeze(1)
     end = torch.cat([start[1:], torch.tensor([n])])
     return start, end, order
 
@@ -288,12 +286,10 @@ def adaptive_drift_run(protocol, container, offspring, replication, evaluator, s
     n = replication.shape[0]
     start, end, queue = _lanes(replication)  # by replication, then arrival
     lanes = (start, end, queue, replication[queue][start].contiguous())
-    o = {"geno": offspring.genotypes.contiguous(), "uid": offspring.uids.contiguous(),
-         "n": offspring.samples.contiguous(), "sumf": offspring.sum_fitness.contiguous(),
-         "sumbd": offspring.sum_descriptors.contiguous(), "dead": offspring.dead.contiguous(),
-         "cell": offspring.first_cell.contiguous(),
-         "evals": torch.zeros(container.num_replications, dtype=torch.long),
-         "rejected": torch.zeros(container.num_replications, dtype=torch.long)}
+    # The offspring arrays the kernel reads and edits in place, in its argument order.
+    arrays = [getattr(offspring, name).contiguous()
+              for name in ("genotypes", "uids", "samples", "sum_fitness", "sum_descriptors", "dead", "first_cell")]
+    totals = tuple(torch.zeros(container.num_replications, dtype=torch.long) for _ in range(2))  # evals, rejected
     table = reused_table(d, capacity=8 * n)
     request_capacity = (protocol.lookahead + 1) * (protocol.max_burst + 2 * depth)
     if protocol.optimistic_passes:
@@ -338,8 +334,7 @@ def adaptive_drift_run(protocol, container, offspring, replication, evaluator, s
             start.shape[0], depth, g, d, container.num_cells, protocol.max_burst, protocol.first_burst,
             protocol.lookahead, 1, int(protocol.speculate_challenges),
             ptr(start), ptr(end), ptr(queue), ptr(lane_rep),
-            ptr(o["geno"]), ptr(o["uid"]), ptr(o["n"]), ptr(o["sumf"]), ptr(o["sumbd"]), ptr(o["dead"]),
-            ptr(o["cell"]), ptr(evals), ptr(rejected), *_store_pointers(store),
+            *(ptr(a) for a in arrays), ptr(evals), ptr(rejected), *_store_pointers(store),
             ptr(table_state), request_capacity, ptr(req_uid), ptr(req_k), ptr(req_geno), ptr(req_pred),
             ptr(req_base), ptr(seen), seen.numel() - 1, ptr(seen_slot), ptr(seen_row), callback,
             *(ptr(w) for w in work), int(optimistic), ptr(undo), ptr(stats))
@@ -353,29 +348,31 @@ def adaptive_drift_run(protocol, container, offspring, replication, evaluator, s
         return failed
 
     try:
-        protocol.last_passes = _drift_passes(run, on_fetch, errors, container, lanes, o, n,
+        protocol.last_passes = _drift_passes(run, on_fetch, errors, container, lanes, totals, n,
                                              protocol.optimistic_passes, protocol.backup_cells)
     except BaseException:
         _forget_scratch()
         raise
-    store.rejected.add_(o["rejected"])
+    store.rejected.add_(totals[1])
     protocol.last_rounds = fetches[0]
-    return o["evals"]
+    return totals[0]
 
 
-def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_passes, backup_cells) -> list[dict]:
+def _drift_passes(run, on_fetch, errors, container, lanes, totals, n, optimistic_passes,
+                  backup_cells) -> list[dict]:
     """The optimistic passes, then (unless one was exact) the exact run; see
     ``adaptive_drift_run``. ``run(lanes, evals, rejected, optimistic, undo, stats)`` calls
-    the kernel."""
+    the kernel; ``totals``: the evaluations and rejections ``(R,)`` counted so far."""
+    total_evals, total_rejected = totals
     passes = []
     if optimistic_passes:
-        kept_evals, kept_rejected = torch.zeros_like(o["evals"]), torch.zeros_like(o["rejected"])
+        kept_evals, kept_rejected = torch.zeros_like(total_evals), torch.zeros_like(total_rejected)
         undo, _buffers = undo_buffers(container, 2 * n + 64 if backup_cells is None else backup_cells,
                                   kept_evals, kept_rejected)
         stats = torch.zeros(5, dtype=torch.long)
         for attempt in range(optimistic_passes):
             # The pass counts into scratch; the kernel copies the counts of the part it keeps.
-            evals, rejected = torch.zeros_like(o["evals"]), torch.zeros_like(o["rejected"])
+            evals, rejected = torch.zeros_like(total_evals), torch.zeros_like(total_rejected)
             kept_evals.zero_()
             kept_rejected.zero_()
             # Misses after the first pass are mostly paths a wrong guess hid: the individual
@@ -386,8 +383,8 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
             passes.append({"misses": misses, "requests": requests, "touched": touched, "cut_short": full,
                            "kept_until": (lane, position)})
             # What the pass did before its first miss is exact and stays; the rest is undone.
-            o["evals"] += kept_evals
-            o["rejected"] += kept_rejected
+            total_evals += kept_evals
+            total_rejected += kept_rejected
             if not full and misses == 0:  # met no missing sample: it was the exact run
                 return passes
             start, end, queue, lane_rep = lanes
@@ -398,7 +395,7 @@ def _drift_passes(run, on_fetch, errors, container, lanes, o, n, optimistic_pass
                 raise errors[0]
             if full or requests == 0 or misses <= max(4, n // 16):
                 break
-    run(lanes, o["evals"], o["rejected"], False, None, None)
+    run(lanes, total_evals, total_rejected, False, None, None)
     return passes
 
 
