@@ -4,12 +4,16 @@ A grid maps a batch of descriptors ``(B, d)`` in ``[0, 1]^d`` to cell ids ``(B,)
 (``torch.long``), with ``-1`` for a descriptor that belongs to no cell (NaN, outside
 ``[0, 1]^d``, outside the polar disk). Grids hold no tensors: they work on whatever
 device and dtype the descriptors come in.
+
+A grid's ``config()`` names its type (``{"type": "cartesian", ...}``); ``grid_from_config``
+rebuilds any grid whose class is registered under that type with ``register_grid`` (the
+shipped ones are).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Callable, Sequence, TypeVar
 
 import torch
 
@@ -17,6 +21,47 @@ from dgtorch.interfaces import Grid
 from dgtorch.kernels import native_form
 
 INVALID_CELL = -1
+
+GridClass = TypeVar("GridClass", bound=type)
+_GRID_TYPES: dict[str, type] = {}
+
+
+def register_grid(type_name: str, grid_class: GridClass | None = None, *, replace: bool = False):
+    """Register a grid class under ``type_name``, the ``"type"`` of its ``config()``, so that
+    ``grid_from_config`` (and so checkpoints and ``load_container``) can rebuild it.
+
+    As a decorator: ``@register_grid("hex")`` above the class; or called:
+    ``register_grid("hex", HexGrid)``. ``grid_from_config`` calls the class's
+    ``from_config(config)`` when it has one, else the class with the config's other keys
+    as keyword arguments.
+
+    Args:
+        type_name: the ``"type"`` its ``config()`` returns.
+        grid_class: the class; omitted, a decorator is returned.
+        replace: allow replacing another class registered under ``type_name``.
+
+    Returns:
+        ``grid_class`` (or the decorator).
+
+    Raises:
+        ValueError: ``type_name`` is taken by another class (and ``replace`` is False).
+    """
+    def register(cls: GridClass) -> GridClass:
+        if not isinstance(type_name, str) or not type_name:
+            raise TypeError(f"a grid type name must be a non-empty str, got {type_name!r}")
+        known = _GRID_TYPES.get(type_name)
+        if known is not None and known is not cls and not replace:
+            raise ValueError(f"grid type {type_name!r} is already registered for {known.__qualname__}; "
+                             f"pick another name for {cls.__qualname__} or pass replace=True")
+        _GRID_TYPES[type_name] = cls
+        return cls
+
+    return register if grid_class is None else register(grid_class)
+
+
+def registered_grids() -> dict[str, type]:
+    """The registered grid types -> their classes (a copy)."""
+    return dict(_GRID_TYPES)
 
 
 def _check_descriptors(descriptors: torch.Tensor, dim: int) -> None:
@@ -49,6 +94,7 @@ def cartesian_index(descriptors: torch.Tensor, scale: torch.Tensor, last: torch.
     return cells.masked_fill_(~inside, INVALID_CELL)
 
 
+@register_grid("cartesian")
 class CartesianGrid:
     """A regular grid over ``[0, 1]^d``; cells are numbered in row-major (C) order.
 
@@ -105,6 +151,7 @@ class CartesianGrid:
         return torch.stack([m.reshape(-1) for m in mesh], dim=1).to(device=device, dtype=dtype)
 
 
+@register_grid("polar")
 class PolarGrid:
     """The reference's polar grid on the disk of radius 0.5 centred at (0.5, 0.5).
 
@@ -183,10 +230,27 @@ class PolarGrid:
 
 
 def grid_from_config(config: dict) -> Grid:
-    """Rebuild a grid from its ``config()`` dict (used by checkpoints)."""
+    """Rebuild a grid from its ``config()`` dict (used by checkpoints): the class registered
+    under ``config["type"]`` (``register_grid``), from its ``from_config(config)`` when it
+    has one, else called with the config's other keys as keyword arguments.
+
+    Raises:
+        ValueError: the type is not registered, or the class does not accept the config.
+    """
+    if not isinstance(config, dict):
+        raise ValueError(f"a grid config is a dict with a 'type', got {config!r}")
     kind = config.get("type")
-    if kind == "cartesian":
-        return CartesianGrid(config["shape"], config.get("binning", "round"))
-    if kind == "polar":
-        return PolarGrid(config.get("rings", 57), config.get("outer_sectors", 350))
-    raise ValueError(f"unknown grid type {kind!r}")
+    grid_class = _GRID_TYPES.get(kind)
+    if grid_class is None:
+        raise ValueError(f"unknown grid type {kind!r} (registered: {', '.join(sorted(_GRID_TYPES))}): register "
+                         f"its class with @dgtorch.grids.register_grid({kind!r}) before rebuilding it")
+    build: Callable = getattr(grid_class, "from_config", None)
+    if build is not None:
+        return build(config)
+    arguments = {k: v for k, v in config.items() if k != "type"}
+    try:
+        return grid_class(**arguments)
+    except TypeError as error:
+        raise ValueError(f"cannot rebuild a {kind!r} grid ({grid_class.__qualname__}) from its config {config}: "
+                         f"{error}; give the class a from_config(config) classmethod, or make config()'s keys "
+                         "its constructor's arguments") from error

@@ -4,5 +4,8 @@ from dgtorch.containers.adaptive import AdaptiveGrid, SampledStore
 from dgtorch.containers.base import AddResult, CellContainer, CellStore
 from dgtorch.containers.deep_grid import DeepGrid
 from dgtorch.containers.map_elites import MapElitesGrid
+from dgtorch.containers.members import Member, SampledMember
+from dgtorch.containers.restore import container_class, load_container
 
-__all__ = ["AdaptiveGrid", "AddResult", "CellContainer", "CellStore", "DeepGrid", "MapElitesGrid", "SampledStore"]
+__all__ = ["AdaptiveGrid", "AddResult", "CellContainer", "CellStore", "DeepGrid", "MapElitesGrid", "Member",
+           "SampledMember", "SampledStore", "container_class", "load_container"]

@@ -15,6 +15,7 @@ import torch
 from dataclasses import dataclass
 
 from dgtorch.containers.base import CellContainer, CellStore
+from dgtorch.containers.members import SampledMember
 from dgtorch.interfaces import Grid
 from dgtorch.selection import uniform_filled_cells
 
@@ -42,6 +43,7 @@ class AdaptiveGrid(CellContainer):
 
     kind = "adaptive"
     uses_filled_list = False
+    member_type = SampledMember
 
     def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
                  device=None, dtype: torch.dtype = torch.float32, drift: bool = False):
@@ -57,6 +59,9 @@ class AdaptiveGrid(CellContainer):
         self._sum_descriptors = torch.zeros(slots, self.descriptor_dim, dtype=torch.float64, device=device)
         self.next_uid = torch.zeros((), dtype=torch.long, device=device)
 
+    def _extra_bytes(self, slots: int, cells: int) -> int:
+        return slots * 8 * (3 + self.descriptor_dim) + 8  # samples, uids, sums; next_uid
+
     @property
     def store(self) -> SampledStore:
         return SampledStore(self._genotypes, self._fitness, self._descriptors, self._counts, self.num_rejected,
@@ -67,6 +72,13 @@ class AdaptiveGrid(CellContainer):
     def samples(self) -> torch.Tensor:
         """``(C, D)`` (or ``(R, C, D)``) samples per member (0 in empty slots)."""
         return self._view(self._samples)
+
+    def _extra_member_columns(self, slots: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``samples (N,)`` and ``uid (N,)`` (long), ``sum_fitness (N,)`` and
+        ``sum_descriptors (N, d)`` (float64) of the members at flat ``slots (N,)``."""
+        return {"samples": self._samples.index_select(0, slots), "uid": self._uids.index_select(0, slots),
+                "sum_fitness": self._sum_fitness.index_select(0, slots),
+                "sum_descriptors": self._sum_descriptors.index_select(0, slots)}
 
     def add(self, *args, **kwargs):
         raise TypeError("an AdaptiveGrid fills through re-evaluations: insert offspring with "
@@ -96,14 +108,3 @@ class AdaptiveGrid(CellContainer):
         occupied = self.occupied().reshape(-1)
         if not bool((self._samples[:-1][occupied] >= 1).all()):
             raise ValueError("container state: every member needs at least one sample")
-
-    @classmethod
-    def from_state_dict(cls, state: dict, device=None):
-        from dgtorch.grids import grid_from_config
-
-        config = state["config"]
-        container = cls(grid_from_config(config["grid"]), depth=config["depth"],
-                        genotype_dim=config["genotype_dim"], replications=config["replications"],
-                        device=device, dtype=getattr(torch, config["dtype"]), drift=config["drift"])
-        container.load_state_dict(state)
-        return container

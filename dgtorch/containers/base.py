@@ -16,15 +16,22 @@ same whatever the batch holds, and need no round trip to a GPU to size their out
 
 from __future__ import annotations
 
+import operator
+import os
 from dataclasses import dataclass
+from typing import Iterator
 
 import torch
 
 from dgtorch.checks import finite, finite_rows
+from dgtorch.containers.members import Member, elite_slots, member_columns, member_slots, records, to_dataframe
+from dgtorch.containers.restore import container_class, register_container_kind, state_config
 from dgtorch.grouping import first_of_runs
 from dgtorch.grids import grid_from_config
 from dgtorch.interfaces import Grid, Selector
 from dgtorch.selection import default_selector
+
+GIB = 1 << 30
 
 
 @dataclass(frozen=True)
@@ -78,33 +85,47 @@ class AddResult:
 
 
 class CellContainer:
-    """Base of the grid containers: storage, validation, views and (de)serialisation."""
+    """Base of the grid containers: storage, validation, views, member tables and
+    (de)serialisation.
+
+    A subclass that sets its own ``kind`` is registered under it when defined, so that
+    ``load_container`` / ``CellContainer.from_state_dict`` can rebuild it from a state.
+    """
 
     kind = "cells"
     uses_filled_list = True  # False where cells can empty again (counts are then the truth)
+    member_type: type = Member  # what iterating over the container yields (fields: data()'s keys)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "kind" in cls.__dict__:
+            register_container_kind(cls)
 
     def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
                  device=None, dtype: torch.dtype = torch.float32):
+        depth = _whole_number("depth", depth)
+        genotype_dim = _whole_number("genotype_dim", genotype_dim)
+        replications = None if replications is None else _whole_number("replications", replications)
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
         if genotype_dim < 1:
             raise ValueError(f"genotype_dim must be >= 1, got {genotype_dim}")
         if replications is not None and replications < 1:
             raise ValueError(f"replications must be >= 1 or None, got {replications}")
-        if not dtype.is_floating_point:
-            raise TypeError(f"dtype must be a floating point dtype, got {dtype}")
+        _check_float_dtype(dtype)
         self.grid = grid
-        self.depth = int(depth)
-        self.genotype_dim = int(genotype_dim)
+        self.depth = depth
+        self.genotype_dim = genotype_dim
         self.descriptor_dim = grid.descriptor_dim
         self.replications = replications
-        self.num_replications = 1 if replications is None else int(replications)
+        self.num_replications = 1 if replications is None else replications
         self.num_cells = grid.num_cells
         self.dtype = dtype
         self._allocate(torch.device(device) if device is not None else torch.device("cpu"))
 
     # ----------------------------------------------------------------- storage
     def _allocate(self, device: torch.device) -> None:
+        self._check_fits(device)
         slots = self.num_replications * self.num_cells * self.depth + 1  # + scratch row
         cells = self.num_replications * self.num_cells + 1
         self._genotypes = torch.zeros(slots, self.genotype_dim, device=device, dtype=self.dtype)
@@ -119,7 +140,38 @@ class CellContainer:
         self._extra_allocate(device)
 
     def _extra_allocate(self, device: torch.device) -> None:
-        """Hook for per-individual state of subclasses."""
+        """Hook for per-individual state of subclasses (its size: ``_extra_bytes``).
+
+        Tensors that are state belong in ``_state_tensors``; any other is scratch, at its
+        neutral value between calls (``to`` allocates it afresh)."""
+
+    def _extra_bytes(self, slots: int, cells: int) -> int:
+        """Bytes ``_extra_allocate`` allocates, for ``slots`` slot rows and ``cells`` cell
+        rows (scratch rows included)."""
+        return 0
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the container's storage (every tensor it allocates, scratch included),
+        computed from its shape: what a new container is checked against the device's memory."""
+        r, c = self.num_replications, self.num_cells
+        slots, cells = r * c * self.depth + 1, r * c + 1
+        item = self.dtype.itemsize
+        per_slot = item * (self.genotype_dim + 1 + self.descriptor_dim)  # genotypes, fitness, descriptors
+        per_cell = 8 * 2  # counts, filled list
+        return slots * per_slot + cells * per_cell + 8 * 2 * r + self._extra_bytes(slots, cells)
+
+    def _check_fits(self, device: torch.device) -> None:
+        """Refuse, before allocating, a container larger than the memory of ``device``."""
+        needed, limit = self.nbytes, device_memory_bytes(device)
+        if limit is None or needed <= limit:
+            return
+        raise MemoryError(
+            f"{type(self).__name__} of {self.num_cells} cells x depth {self.depth} x {self.num_replications} "
+            f"replication(s), genotypes of {self.genotype_dim} genes, descriptors of {self.descriptor_dim} "
+            f"dimensions ({str(self.dtype).removeprefix('torch.')}), needs {needed / GIB:.2f} GiB, more than the "
+            f"{limit / GIB:.2f} GiB of memory of {device}: use a coarser grid, a smaller depth or fewer "
+            "replications")
 
     @property
     def device(self) -> torch.device:
@@ -184,8 +236,21 @@ class CellContainer:
 
     # -------------------------------------------------------------- sampling
     def sample(self, n: int, generator: torch.Generator | None = None, selector: Selector | None = None):
-        """Draw ``n`` parents per replication -> ``Selection``, with ``selector`` (default:
-        the paper's for this container, ``dgtorch.selection.default_selector``)."""
+        """Draw ``n`` parents per replication -> ``Selection`` of ``R*n`` rows, with
+        ``selector`` (default: the paper's for this container,
+        ``dgtorch.selection.default_selector``).
+
+        Raises:
+            ValueError: a replication holds no member (a selector called directly returns
+                rows with ``valid`` False for it instead).
+        """
+        empty = torch.nonzero(self.flat_counts.view(self.num_replications, self.num_cells).sum(dim=1) == 0)
+        if empty.numel():
+            where = ("it holds no member" if self.replications is None else
+                     f"replications {empty.squeeze(1).tolist()} of {self.num_replications} hold no member")
+            raise ValueError(f"cannot sample from this {type(self).__name__}: {where} (a selector called "
+                             "directly, e.g. RouletteSelector()(container, n), returns rows with valid=False "
+                             "for an empty replication instead)")
         return (selector or default_selector(self))(self, n, generator)
 
     def random_filled_cells(self, n: int, generator: torch.Generator | None = None):
@@ -261,6 +326,44 @@ class CellContainer:
         """Number of individuals stored, ``()`` (or ``(R,)``)."""
         return self.counts.sum(dim=-1)
 
+    # --------------------------------------------------------- member tables
+    def __len__(self) -> int:
+        """Members stored, over all replications."""
+        return int(self.flat_counts.sum())
+
+    def data(self) -> dict[str, torch.Tensor]:
+        """Every stored member, ``N`` rows ordered by (replication, cell, slot):
+        ``genotypes (N, G)``, ``fitness (N,)``, ``descriptors (N, d)``, ``cell (N,)`` (in its
+        replication), ``slot (N,)``, ``replication (N,)`` (zeros without replications),
+        plus the kind's per-member extras (``dgtorch.containers.members``)."""
+        return self._member_table(member_slots(self.flat_counts, self.depth))
+
+    def elites(self) -> dict[str, torch.Tensor]:
+        """The best member of each filled cell (ties: the lowest slot, as ``best_members``),
+        in the layout of ``data()``: ``F`` rows, one per filled cell, by (replication, cell)."""
+        return self._member_table(elite_slots(self.flat_fitness, self.flat_counts))
+
+    def __iter__(self) -> Iterator[Member]:
+        """One ``member_type`` record per member, in the order of ``data()``."""
+        return iter(records(self.data(), self.member_type))
+
+    def to_pandas(self):
+        """``data()`` as a pandas DataFrame: columns replication, cell, slot, fitness,
+        genotype_0 .. genotype_{G-1}, descriptor_0 .., then the kind's extras.
+
+        Raises:
+            ImportError: pandas is not installed (it is not a dependency of dgtorch).
+        """
+        return to_dataframe(self.data(), f"{type(self).__name__}.to_pandas()")
+
+    def _member_table(self, slots: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The table of the members at flat ``slots (N,)``."""
+        return {**member_columns(self, slots), **self._extra_member_columns(slots)}
+
+    def _extra_member_columns(self, slots: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Hook: a kind's per-member columns at flat ``slots (N,)`` (fields of its ``member_type``)."""
+        return {}
+
     # -------------------------------------------------------------- checking
     def _check_batch(self, genotypes, fitness, descriptors, replication):
         """Validate shapes, dtypes and devices of an ``add`` batch; returns ``replication``."""
@@ -271,13 +374,16 @@ class CellContainer:
                 raise TypeError(f"{name} must be floating point, got {value.dtype}")
             if value.device != self.device:
                 raise ValueError(f"{name} is on {value.device} but the container is on {self.device}")
-        b = fitness.shape[0] if fitness.ndim == 1 else None
-        if b is None:
-            raise ValueError(f"fitness must have shape (B,), got {tuple(fitness.shape)}")
-        if genotypes.shape != (b, self.genotype_dim):
-            raise ValueError(f"genotypes must have shape ({b}, {self.genotype_dim}), got {tuple(genotypes.shape)}")
+        if genotypes.ndim != 2 or genotypes.shape[1] != self.genotype_dim:
+            rows = genotypes.shape[0] if genotypes.ndim == 2 else "B"
+            raise ValueError(f"genotypes must have shape ({rows}, {self.genotype_dim}) (one row of "
+                             f"genotype_dim={self.genotype_dim} genes per individual), got {tuple(genotypes.shape)}")
+        b = genotypes.shape[0]  # the batch size: the other tensors must agree with genotypes
+        matching = f"to match genotypes {tuple(genotypes.shape)}"
+        if fitness.shape != (b,):
+            raise ValueError(f"fitness must have shape ({b},) {matching}, got {tuple(fitness.shape)}")
         if descriptors.shape != (b, self.descriptor_dim):
-            raise ValueError(f"descriptors must have shape ({b}, {self.descriptor_dim}), "
+            raise ValueError(f"descriptors must have shape ({b}, {self.descriptor_dim}) {matching}, "
                              f"got {tuple(descriptors.shape)}")
         if replication is None:
             if self.replications is not None:
@@ -286,7 +392,9 @@ class CellContainer:
         if self.replications is None:
             raise ValueError("this container has no replications: call add without replication")
         if not isinstance(replication, torch.Tensor) or replication.dtype != torch.long or replication.shape != (b,):
-            raise ValueError(f"replication must be a long tensor of shape ({b},)")
+            given = (f"{str(replication.dtype).removeprefix('torch.')} {tuple(replication.shape)}"
+                     if isinstance(replication, torch.Tensor) else type(replication).__name__)
+            raise ValueError(f"replication must be a long tensor of shape ({b},) {matching}, got {given}")
         if replication.device != self.device:
             raise ValueError(f"replication is on {replication.device} but the container is on {self.device}")
         if bool(((replication < 0) | (replication >= self.num_replications)).any()):
@@ -321,9 +429,7 @@ class CellContainer:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore from ``state_dict()``; refuses a state of another shape or kind."""
-        if not isinstance(state, dict) or "config" not in state or "tensors" not in state:
-            raise ValueError("not a container state_dict (expected keys 'config' and 'tensors')")
-        if state["config"] != self.config():
+        if state_config(state) != self.config():
             raise ValueError(f"container state does not match this container:\n"
                              f"  state:     {state['config']}\n  container: {self.config()}")
         own = self._state_tensors()
@@ -341,21 +447,64 @@ class CellContainer:
             target.copy_(tensors[name])
 
     @classmethod
-    def from_state_dict(cls, state: dict, device=None):
-        """Build a container of the right shape from ``state_dict()`` and load it."""
-        config = state["config"]
-        container = cls(grid_from_config(config["grid"]), depth=config["depth"],
-                        genotype_dim=config["genotype_dim"], replications=config["replications"],
-                        device=device, dtype=getattr(torch, config["dtype"]))
+    def from_config(cls, config: dict, device=None) -> "CellContainer":
+        """An empty container built from ``config()``: the grid from ``config["grid"]``
+        (``grid_from_config``), the dtype from its name, every other key but ``kind`` as a
+        keyword argument of the constructor (a subclass whose config adds keys takes them
+        so, as ``AdaptiveGrid``'s ``drift``, or overrides this)."""
+        if config.get("kind") != cls.kind:
+            raise ValueError(f"the config is of a {config.get('kind')!r} container, {cls.__name__} is {cls.kind!r}")
+        dtype = getattr(torch, str(config.get("dtype")), None)
+        if not isinstance(dtype, torch.dtype):
+            raise ValueError(f"container config has an unknown dtype {config.get('dtype')!r}")
+        arguments = {k: v for k, v in config.items() if k not in ("kind", "grid", "dtype")}
+        return cls(grid_from_config(config["grid"]), **arguments, device=device, dtype=dtype)
+
+    @classmethod
+    def from_state_dict(cls, state: dict, device=None) -> "CellContainer":
+        """Build a container from ``state_dict()`` and load it (``load_container`` does the
+        same for any kind).
+
+        ``CellContainer.from_state_dict`` builds the kind the state names; a subclass builds
+        itself when it has that kind, else the class registered for the kind if that class
+        is one of its subclasses.
+
+        Raises:
+            ValueError: the state holds another kind of container, or is not a valid state.
+        """
+        kind = state_config(state).get("kind")
+        target = cls if cls.kind == kind else container_class(kind)
+        if not issubclass(target, cls):
+            raise ValueError(f"the state holds a {kind!r} container ({target.__name__}), not a {cls.__name__}: "
+                             "restore it with dgtorch.containers.load_container(state)")
+        container = target.from_config(state["config"], device=device)
         container.load_state_dict(state)
         return container
 
-    def to(self, device) -> "CellContainer":
-        """Move every tensor to ``device`` (in place); returns ``self``."""
-        device = torch.device(device)
-        for name, value in vars(self).items():
-            if isinstance(value, torch.Tensor):
-                setattr(self, name, value.to(device))
+    def to(self, device=None, dtype: torch.dtype | None = None) -> "CellContainer":
+        """Move the storage to ``device`` and/or convert its floating storage (genotypes,
+        fitness, descriptors) to ``dtype``, in place; returns ``self``.
+
+        The state (``_state_tensors``) is copied into storage allocated afresh (checked
+        against the target's memory), so scratch tensors keep their neutral values and
+        tensors of a fixed dtype (``AdaptiveGrid``'s float64 sums) keep it. Values are
+        rounded to a narrower ``dtype``. Without a change, nothing is copied.
+        """
+        device = self.device if device is None else torch.device(device)
+        dtype = self.dtype if dtype is None else dtype
+        _check_float_dtype(dtype)
+        if device == self.device and dtype == self.dtype:
+            return self
+        state, before = self._state_tensors(), dict(vars(self))
+        try:
+            self.dtype = dtype
+            self._allocate(device)
+            for name, target in self._state_tensors().items():
+                target.copy_(state[name])
+        except BaseException:
+            vars(self).clear()
+            vars(self).update(before)
+            raise
         return self
 
     def __repr__(self) -> str:
@@ -413,3 +562,34 @@ def _check_cell_state(counts, filled_list, num_filled, fitness, depth, replicati
 
 def _as(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return values if values.dtype == dtype else values.to(dtype)
+
+
+def device_memory_bytes(device: torch.device) -> int | None:
+    """Total memory of ``device`` in bytes: the physical RAM for the CPU, the GPU's total
+    memory for CUDA; None where it is not known (other devices, no CUDA)."""
+    if device.type == "cpu":
+        try:
+            return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (AttributeError, OSError, ValueError):  # not a POSIX system
+            return None
+    if device.type == "cuda":
+        try:
+            return torch.cuda.mem_get_info(device)[1]
+        except (AssertionError, RuntimeError):  # no CUDA: the allocation raises its own error
+            return None
+    return None
+
+
+def _whole_number(name: str, value) -> int:
+    """``value`` as an int; TypeError for a float, a bool or anything not integral."""
+    if isinstance(value, bool):
+        raise TypeError(f"{name} must be an int, got the bool {value}")
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise TypeError(f"{name} must be an int, got {value!r} ({type(value).__name__})") from None
+
+
+def _check_float_dtype(dtype) -> None:
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise TypeError(f"dtype must be a floating point dtype, got {dtype}")

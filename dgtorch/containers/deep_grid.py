@@ -28,6 +28,9 @@ class DeepGrid(CellContainer):
         # "Latest writer per slot" table, at -1 between calls (each add resets what it set).
         self._writer = torch.full((self._fitness.shape[0],), -1, dtype=torch.int32, device=device)
 
+    def _extra_bytes(self, slots: int, cells: int) -> int:
+        return slots * 4  # the int32 writer table
+
     def add(self, genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
             replication: torch.Tensor | None = None,
             generator: torch.Generator | None = None) -> AddResult:

@@ -46,11 +46,8 @@ class MapElitesGrid(CellContainer):
             first=torch.full((cells,), torch.iinfo(torch.long).max, dtype=torch.long, device=device),
             writer=torch.full((cells,), -1, dtype=torch.int32, device=device))
 
-    def to(self, device) -> "MapElitesGrid":
-        super().to(device)
-        self._scratch = EliteScratch(*(t.to(device) for t in (self._scratch.best, self._scratch.first,
-                                                              self._scratch.writer)))
-        return self
+    def _extra_bytes(self, slots: int, cells: int) -> int:
+        return cells * (self.dtype.itemsize + 8 + 4)  # best, first, writer
 
     def add(self, genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
             replication: torch.Tensor | None = None,

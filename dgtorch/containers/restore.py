@@ -1,0 +1,82 @@
+"""Container kinds by name, and rebuilding any container from its ``state_dict()``.
+
+Every ``CellContainer`` subclass that names its own ``kind`` is registered here when its
+class is defined (``CellContainer.__init_subclass__``), so a state can be restored
+without knowing its class: ``load_container(state)`` reads ``state["config"]["kind"]``,
+builds an empty container of that class with ``from_config`` and loads the tensors.
+
+This module imports no container module at run time (the containers import it).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dgtorch.containers.base import CellContainer
+
+_KINDS: dict[str, type] = {}
+
+
+def register_container_kind(container_class: type) -> type:
+    """Register ``container_class`` under its ``kind`` (called for every subclass of
+    ``CellContainer`` that sets ``kind``); returns the class.
+
+    Raises:
+        ValueError: another class already holds that kind.
+    """
+    kind = container_class.kind
+    known = _KINDS.get(kind)
+    if known is not None and known is not container_class and _qualified(known) != _qualified(container_class):
+        raise ValueError(f"container kind {kind!r} is already used by {_qualified(known)}; "
+                         f"give {_qualified(container_class)} another kind")
+    _KINDS[kind] = container_class
+    return container_class
+
+
+def container_class(kind: str) -> type:
+    """The container class registered under ``kind``.
+
+    Raises:
+        ValueError: no class is registered under ``kind`` (the message lists the known ones).
+    """
+    try:
+        return _KINDS[kind]
+    except KeyError:
+        raise ValueError(f"unknown container kind {kind!r} (known: {', '.join(sorted(_KINDS))}); a custom "
+                         "container is known once its CellContainer subclass, with its own `kind`, "
+                         "is defined (imported)") from None
+
+
+def load_container(state: dict, device=None) -> CellContainer:
+    """Rebuild a container of any registered kind from its ``state_dict()``.
+
+    Args:
+        state: ``{"config": ..., "tensors": ...}`` as written by ``state_dict()``.
+        device: where the new container lives (default: the CPU).
+
+    Returns:
+        A new container of the class named by ``state["config"]["kind"]``, holding exactly
+        the state's members, counts and filled lists.
+
+    Raises:
+        ValueError: ``state`` is not a container state, names an unknown kind or grid type,
+            or its tensors disagree with its config (see ``CellContainer.load_state_dict``).
+        MemoryError: the container would not fit in the device's memory.
+    """
+    config = state_config(state)
+    container = container_class(config.get("kind")).from_config(config, device=device)
+    container.load_state_dict(state)
+    return container
+
+
+def state_config(state) -> dict:
+    """The config of a container ``state``, checked to be one (a dict with ``config``
+    and ``tensors``)."""
+    if not isinstance(state, dict) or not isinstance(state.get("config"), dict) or "tensors" not in state:
+        raise ValueError("not a container state_dict (expected keys 'config' and 'tensors')")
+    return state["config"]
+
+
+def _qualified(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
