@@ -45,7 +45,7 @@ from dgtorch.grouping import first_of_runs, rank_in_runs
 from dgtorch.kernels import native_form
 from dgtorch.noise import key_of
 from dgtorch.protocols import evaluations_per_replication
-from dgtorch.task import Evaluation
+from dgtorch.task import Evaluation, check_evaluator_output
 
 START, LOOP, CHALLENGE, AFTER = range(4)  # protocol phases of a frame
 
@@ -116,7 +116,7 @@ class AdaptiveSampling:
             replication = torch.zeros(n, dtype=torch.long, device=device)
         seed = int(torch.randint(-(2 ** 62), 2 ** 62, (1,), generator=generator, device=device).item())
         uids = container.allocate_uids(n)
-        first = _evaluate(evaluator, genotypes, key_of(seed, uids, 0))
+        first = _evaluate(evaluator, genotypes, key_of(seed, uids, 0), container.descriptor_dim)
         evals = evaluations_per_replication(replication, 1, container.num_replications)
         mean_bd = first.descriptors.to(torch.float64)
         local = container.grid.index(mean_bd)
@@ -192,9 +192,11 @@ def _insert_with_drift(protocol, container, offspring, replication, evaluator, s
     return _batched_rounds(protocol, container, offspring, replication, evaluator, seed)
 
 
-def _evaluate(evaluator, genotypes, keys) -> Evaluation:
-    """Keyed evaluation; non-finite values make a sample invalid."""
-    evaluation = evaluator(genotypes, keys=keys)
+def _evaluate(evaluator, genotypes, keys, descriptor_dim: int) -> Evaluation:
+    """Keyed evaluation of ``genotypes (n, G)`` with ``keys (n,)``, its output checked
+    (``check_evaluator_output``); non-finite values make a sample invalid."""
+    evaluation = check_evaluator_output(evaluator(genotypes, keys=keys), evaluator, genotypes.shape[0],
+                                        descriptor_dim)
     valid = evaluation.valid & finite(evaluation.fitness) & finite_rows(evaluation.descriptors)
     return Evaluation(evaluation.fitness, evaluation.descriptors, valid)
 
@@ -489,7 +491,8 @@ class _Round:
             keys.append(key_of(self.seed, rows[:, col.uid].long(), rows[:, col.n].long()))
         if not genotypes:
             return None, None
-        evaluation = _evaluate(self.evaluator, torch.cat(genotypes).to(self.c.dtype), torch.cat(keys))
+        evaluation = _evaluate(self.evaluator, torch.cat(genotypes).to(self.c.dtype), torch.cat(keys),
+                               self.c.descriptor_dim)
         split = genotypes[0].shape[0] if b_ids.numel() else 0
         total = evaluation.fitness.shape[0]
         return (_slice(evaluation, 0, split) if b_ids.numel() else None,

@@ -39,8 +39,10 @@ class Grid(Protocol):
     ``index``: descriptors ``(B, d)`` (floating point) -> cell ids ``(B,)`` long in
     ``[0, num_cells)``, ``-1`` for a descriptor in no cell (NaN, outside ``[0, 1]^d``,
     outside a polar disk). A grid holds no tensors of its own state: it works on whatever
-    device and dtype the descriptors come in. ``config()`` is a JSON-able dict from which
-    ``dgtorch.grids.grid_from_config`` rebuilds it (checkpoints store it).
+    device and dtype the descriptors come in. ``config()`` is a JSON-able dict naming its
+    ``type``, from which ``dgtorch.grids.grid_from_config`` rebuilds it (checkpoints store
+    it); a grid of your own is rebuilt once its class is registered with
+    ``@dgtorch.grids.register_grid("type")``.
     Implementations: ``CartesianGrid``, ``PolarGrid``.
     """
 
@@ -73,10 +75,18 @@ class Task(Protocol):
     - ``phenotype``: genotypes ``(B, G)`` in ``[0, 1]`` -> phenotypes ``(B, P)``;
     - ``evaluate``: phenotypes ``(B, P)`` -> ``Evaluation`` of raw fitness ``(B,)``,
       descriptors ``(B, d)`` in ``[0, 1]`` and validity ``(B,)`` bool. A row may be
-      invalid (``valid`` False) or non-finite: it is then rejected and counted, not an
-      error; a wrong type or shape is (``dgtorch.task.check_evaluation``).
+      invalid (``valid`` False), non-finite or have descriptors outside ``[0, 1]``: it is
+      then rejected and counted, not an error (``NoisyEvaluator(out_of_range="clip")``
+      clamps such descriptors instead); a wrong type or shape is
+      (``dgtorch.task.check_task_output``).
 
-    A task's evaluation is noise-free; the noise is the evaluator's (``NoisyEvaluator``).
+    The paper's noise is the evaluator's (``NoisyEvaluator``). A task with noise of its own
+    takes it from the call by declaring keyword arguments, ``evaluate(phenotypes, *,
+    generator=None)`` (the loop's generator: a run stays reproducible from its seed) and/or
+    ``evaluate(phenotypes, *, keys=None)`` (the int64 keys ``(B,)`` of a keyed call, as
+    adaptive sampling makes: draw with ``dgtorch.noise.keyed_normal`` from keys mixed with
+    a constant of the task's). ``NoisyEvaluator`` reads the signature once; a task taking
+    neither is called as ``evaluate(phenotypes)`` (``dgtorch.task``, "Intrinsic noise").
     """
 
     name: str
@@ -211,9 +221,12 @@ class Evaluator(Protocol):
 
     ``evaluator(genotypes (B, G), generator)`` -> ``Evaluation`` of normalised (possibly
     noisy) fitness ``(B,)``, descriptors ``(B, d)`` in ``[0, 1]`` and validity ``(B,)``;
-    rows the task marks invalid or returns non-finite values for have ``valid`` False.
+    rows the task marks invalid or returns non-finite values for have ``valid`` False
+    (``NoisyEvaluator`` also those whose descriptors leave ``[0, 1]``, by default).
     Every call counts ``B`` evaluations against the budget. Noise comes from
-    ``generator`` only.
+    ``generator`` only. The library checks what an evaluator returns where it calls one
+    (``dgtorch.task.check_evaluator_output``): anything but a ``dgtorch.Evaluation`` of
+    these shapes and dtypes (float, float, bool) is a ``TypeError`` or ``ValueError``.
     """
 
     def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> Evaluation:

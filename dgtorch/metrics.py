@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from dgtorch.interfaces import Container, Evaluator, Selector
+from dgtorch.task import check_evaluator_output
 
 CORRECTED_METRICS = ("correct_bd", "corrected_size", "corrected_quality")
 RAW_METRICS = ("coverage", "qd_score", "max_fitness", "size")
@@ -70,7 +71,9 @@ def estimate_cells(container: Container, selector: Selector, evaluator: Evaluato
         block = cells[start:start + per_chunk]
         slots = selector.in_cell_draws(container.flat_fitness[block], counts[block], n_repeat, generator)
         repeated = block.repeat_interleave(n_repeat)
-        evaluation = evaluator(container.flat_genotypes(repeated, slots.reshape(-1)), generator)
+        genotypes = container.flat_genotypes(repeated, slots.reshape(-1))
+        evaluation = check_evaluator_output(evaluator(genotypes, generator), evaluator, genotypes.shape[0],
+                                            container.descriptor_dim)
         f = evaluation.fitness.view(-1, n_repeat)
         bd = evaluation.descriptors.view(-1, n_repeat, container.descriptor_dim)
         ok = evaluation.valid.view(-1, n_repeat)

@@ -10,15 +10,18 @@ offspring at once and still equal the one-at-a-time protocol exactly.
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 
+from dgtorch.checks import finite, finite_rows
 from dgtorch.kernels import native_form
 from dgtorch.keys import SAMPLE_BITS, key_of, shift_right, splitmix64
 from dgtorch.interfaces import Task
-from dgtorch.task import Evaluation, check_evaluation
+from dgtorch.task import Evaluation, check_task_output, task_noise_arguments
 
-__all__ = ["NoisyEvaluator", "SAMPLE_BITS", "key_of", "keyed_normal", "splitmix64"]
+__all__ = ["EvaluatorCounters", "NoisyEvaluator", "OUT_OF_RANGE_POLICIES", "SAMPLE_BITS", "key_of",
+           "keyed_normal", "splitmix64"]
 
 
 def keyed_normal(keys: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
@@ -41,6 +44,55 @@ def box_muller_inputs(keys: torch.Tensor, pairs: int) -> tuple[torch.Tensor, tor
     return 1.0 - uniform[:, 0::2], (2 * math.pi) * uniform[:, 1::2]
 
 
+OUT_OF_RANGE_POLICIES = ("reject", "clip")  # what NoisyEvaluator does with descriptors outside [0, 1]
+FITNESS_CHECKS_IN_FULL = 64  # the fitness-range check runs on every call up to this one...
+FITNESS_CHECK_EVERY = 32  # ... then on every 32nd (each check: ~6 kernels and one host sync)
+
+
+def in_unit_box(descriptors: torch.Tensor) -> torch.Tensor:
+    """``(B, d)`` -> ``(B,)`` bool: every component lies in ``[0, 1]``; False for NaN and
+    +-inf, so it also says the row is finite. (Clamping changes exactly the components
+    outside ``[0, 1]`` and NaN never equals itself: two kernels and a row reduction, fewer
+    than ``>= 0`` and ``<= 1``.)"""
+    return (torch.clamp(descriptors, 0.0, 1.0) == descriptors).all(dim=1)
+
+
+class EvaluatorCounters:
+    """Cheap diagnostics of a ``NoisyEvaluator`` (shared with its ``with_task`` twins).
+
+    - ``rows``: rows evaluated (an int);
+    - ``in_range_rows``: 0-dim long tensor on the device of the latest call, updated in
+      place (two small kernels a call, no host sync): rows whose raw descriptors all lay
+      in ``[0, 1]``;
+    - ``out_of_range_rows``: ``rows - in_range_rows`` (a 0-dim tensor; read it with
+      ``int(...)``): rows whose raw task descriptors were not all in ``[0, 1]`` (a NaN or
+      infinite component counts too), whether or not the task marked them valid. Under
+      ``"reject"`` each of them is invalid, under ``"clip"`` the finite ones were clamped;
+    - ``calls``: evaluator calls so far;
+    - ``fitness_warned``: the fitness-range warning has been given.
+    """
+
+    def __init__(self):
+        with torch.inference_mode(False):  # a normal tensor: updated in place in and out of inference mode
+            self.in_range_rows = torch.zeros((), dtype=torch.long)
+        self.rows = 0
+        self.calls = 0
+        self.fitness_warned = False
+
+    @property
+    def out_of_range_rows(self) -> torch.Tensor:
+        return self.rows - self.in_range_rows
+
+    def count_rows(self, in_range: torch.Tensor) -> None:
+        """Count a call's rows, ``in_range (B,)`` bool those in ``[0, 1]`` (tensor ops only)."""
+        self.rows += in_range.shape[0]
+        count = torch.count_nonzero(in_range)
+        if count.device != self.in_range_rows.device:  # the first call on another device
+            with torch.inference_mode(False):
+                self.in_range_rows = self.in_range_rows.to(count.device)
+        self.in_range_rows.add_(count)
+
+
 class NoisyEvaluator:
     """Evaluates genotypes on a task with normalised fitness and the paper's noise.
 
@@ -49,45 +101,101 @@ class NoisyEvaluator:
     (both figures are standard deviations). With both noises at 0 it is the noise-free
     evaluator. The random draws come from the ``generator`` passed to each call, so a
     run is reproducible from its seed.
+
+    **Descriptors outside [0, 1]** (the task's raw descriptors, before the noise; one policy
+    for every path, with or without noise, by generator or by keys, search or metrics):
+
+    - ``out_of_range="reject"`` (default): the row is invalid, so the containers reject
+      and count it (as the grid would without noise);
+    - ``out_of_range="clip"``: its descriptors are clamped into ``[0, 1]`` before the noise.
+
+    NaN or infinite values make a row invalid under both. ``counters.out_of_range_rows``
+    counts such rows (``EvaluatorCounters``).
+
+    **Fitness range.** A valid row whose raw fitness falls outside the task's
+    ``fitness_range`` gives one ``RuntimeWarning`` per evaluator (its normalised fitness
+    leaves ``[0, 1]``). The check costs a host sync, so it runs on every call up to the
+    ``FITNESS_CHECKS_IN_FULL``-th, then on every ``FITNESS_CHECK_EVERY``-th.
+
+    **Task noise.** A task whose ``evaluate`` takes ``generator=`` or ``keys=`` gets the
+    call's (see ``dgtorch.task``, "Intrinsic noise"); other tasks are called as
+    ``task.evaluate(phenotypes)``.
+
+    Args:
+        task: the task (``interfaces.Task``).
+        fitness_noise: standard deviation of the noise on normalised fitness, >= 0.
+        descriptor_noise: standard deviation of the noise on descriptors, >= 0.
+        out_of_range: ``"reject"`` or ``"clip"`` (above).
     """
 
-    def __init__(self, task: Task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01):
+    def __init__(self, task: Task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
+                 out_of_range: str = "reject"):
         if fitness_noise < 0 or descriptor_noise < 0:
             raise ValueError("noise standard deviations must be >= 0")
+        if out_of_range not in OUT_OF_RANGE_POLICIES:
+            raise ValueError(f"out_of_range must be one of {OUT_OF_RANGE_POLICIES}, got {out_of_range!r}")
         lo, hi = task.fitness_range
         if not hi > lo:
             raise ValueError(f"task fitness_range must be (min, max) with max > min, got {task.fitness_range}")
         self.task = task
         self.fitness_noise = float(fitness_noise)
         self.descriptor_noise = float(descriptor_noise)
+        self.out_of_range = out_of_range
         self.fitness_min, self.fitness_scale = float(lo), float(hi - lo)
+        self.fitness_max = float(hi)
+        self.task_takes_generator, self.task_takes_keys = task_noise_arguments(task)
+        self._plain_task = not (self.task_takes_generator or self.task_takes_keys)
+        self.counters = EvaluatorCounters()
 
     @property
     def noisy(self) -> bool:
         return self.fitness_noise > 0 or self.descriptor_noise > 0
 
+    @property
+    def out_of_range_rows(self) -> torch.Tensor:
+        """0-dim long tensor: rows whose raw descriptors were not all in ``[0, 1]``
+        (``EvaluatorCounters``)."""
+        return self.counters.out_of_range_rows
+
     def config(self) -> dict:
         return {"fitness_noise": self.fitness_noise, "descriptor_noise": self.descriptor_noise}
+
+    def with_task(self, task: Task) -> "NoisyEvaluator":
+        """This evaluator (noise, policy and counters shared) around another object with
+        the task's attributes, e.g. a task answered from outside (``dgtorch.ask_tell``)."""
+        twin = NoisyEvaluator(task, self.fitness_noise, self.descriptor_noise, self.out_of_range)
+        twin.counters = self.counters
+        return twin
 
     def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None,
                  keys: torch.Tensor | None = None) -> Evaluation:
         """``(B, G)`` genotypes -> ``Evaluation`` with normalised, noisy fitness ``(B,)`` and
-        noisy descriptors ``(B, d)``. Rows the task marks invalid or returns non-finite
-        values for have ``valid`` False.
+        noisy descriptors ``(B, d)``. Rows the task marks invalid, returns non-finite
+        values for or (under ``"reject"``) descriptors outside ``[0, 1]`` for have ``valid``
+        False.
 
         With ``keys (B,)`` (int64) the noise of each row is ``keyed_normal(keys)`` and the
         generator is not used."""
         if genotypes.ndim != 2 or genotypes.shape[1] != self.task.genotype_dim:
             raise ValueError(f"genotypes must have shape (B, {self.task.genotype_dim}), "
                              f"got {tuple(genotypes.shape)}")
-        raw = self.task.evaluate(self.task.phenotype(genotypes))
-        raw = check_evaluation(raw, genotypes.shape[0], self.task.descriptor_dim, source=self.task.name)
+        phenotypes = self.task.phenotype(genotypes)
+        if self._plain_task:
+            raw = self.task.evaluate(phenotypes)
+        else:
+            raw = self._task_evaluation(phenotypes, generator, keys)
+        check_task_output(raw, genotypes.shape[0], self.task.descriptor_dim, source=self.task.name)
+        descriptors, valid, ok = self._descriptor_policy(raw)
+        counters = self.counters
+        counters.calls += 1
+        if not counters.fitness_warned and (counters.calls <= FITNESS_CHECKS_IN_FULL
+                                            or counters.calls % FITNESS_CHECK_EVERY == 0):
+            self._check_fitness_range(raw.fitness, ok)
         fitness = (raw.fitness - self.fitness_min) / self.fitness_scale
-        descriptors = raw.descriptors
         if keys is not None and self.noisy:
             noise = keyed_normal(keys, descriptors.shape[1] + 1, descriptors.dtype)
             descriptors = torch.clamp(descriptors + self.descriptor_noise * noise[:, 1:], 0.0, 1.0)
-            return Evaluation(fitness + self.fitness_noise * noise[:, 0], descriptors, raw.valid)
+            return Evaluation(fitness + self.fitness_noise * noise[:, 0], descriptors, valid)
         if self.descriptor_noise > 0:
             noise = torch.randn(descriptors.shape, generator=generator, device=descriptors.device,
                                 dtype=descriptors.dtype)
@@ -96,4 +204,55 @@ class NoisyEvaluator:
             noise = torch.randn(fitness.shape, generator=generator, device=fitness.device,
                                 dtype=fitness.dtype)
             fitness = fitness + self.fitness_noise * noise
-        return Evaluation(fitness, descriptors, raw.valid)
+        return Evaluation(fitness, descriptors, valid)
+
+    def _task_evaluation(self, phenotypes: torch.Tensor, generator, keys) -> Evaluation:
+        """``task.evaluate`` with the noise source it declares (``dgtorch.task``)."""
+        if keys is not None:
+            if self.task_takes_keys:
+                return self.task.evaluate(phenotypes, keys=keys)
+            if self.task_takes_generator:
+                raise TypeError(f"task {self.task.name!r} draws its noise from a generator (its evaluate takes "
+                                f"generator= but not keys=), but this call evaluates by keys (adaptive "
+                                f"sampling), whose samples must come out the same when drawn again: "
+                                f"let evaluate take keys= and draw with dgtorch.noise.keyed_normal")
+            return self.task.evaluate(phenotypes)
+        if self.task_takes_generator:
+            return self.task.evaluate(phenotypes, generator=generator)
+        if self.task_takes_keys:  # a keyed task on a generator call: keys from the generator
+            drawn = torch.randint(-(2 ** 62), 2 ** 62, (phenotypes.shape[0],), generator=generator,
+                                  device=phenotypes.device)
+            return self.task.evaluate(phenotypes, keys=drawn)
+        return self.task.evaluate(phenotypes)
+
+    def _descriptor_policy(self, raw: Evaluation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The out-of-range policy on the task's raw rows.
+
+        Returns:
+            descriptors ``(B, d)`` (clamped under ``"clip"``), valid ``(B,)`` (the task's
+            validity, finite values, and under ``"reject"`` descriptors in ``[0, 1]``) and
+            ``ok (B,)``: the task's validity with finite fitness.
+        """
+        ok = raw.valid & finite(raw.fitness)
+        descriptors = raw.descriptors
+        if self.out_of_range == "reject":
+            in_range = in_unit_box(descriptors)  # in [0, 1] implies finite
+            self.counters.count_rows(in_range)
+            return descriptors, ok & in_range, ok
+        clamped = torch.clamp(descriptors, 0.0, 1.0)
+        self.counters.count_rows((clamped == descriptors).all(dim=1))
+        return clamped, ok & finite_rows(descriptors), ok
+
+    def _check_fitness_range(self, fitness: torch.Tensor, ok: torch.Tensor) -> None:
+        """Warn (once per evaluator) if a row of ``ok (B,)`` has raw ``fitness (B,)``
+        outside the task's ``fitness_range``. One host sync: ``__call__`` samples the calls
+        it runs on (the class docstring)."""
+        outside = ok & ((fitness < self.fitness_min) | (fitness > self.fitness_max))
+        if not bool(outside.any()):
+            return
+        self.counters.fitness_warned = True
+        example, count = float(fitness[outside][0]), int(outside.sum())
+        warnings.warn(f"task {self.task.name!r} returned raw fitness outside its fitness_range "
+                      f"({self.fitness_min:g}, {self.fitness_max:g}): {count} of {fitness.shape[0]} rows of "
+                      f"one call, e.g. {example:g}; their normalised fitness leaves [0, 1] (widen the task's "
+                      f"fitness_range; this evaluator warns once)", RuntimeWarning, stacklevel=3)

@@ -3,6 +3,8 @@
 A protocol is a callable ``protocol(container, genotypes, replication, evaluator, generator)``
 returning the number of evaluations it spent per replication, ``(R,)`` long. Every call of
 the evaluator on a genotype counts: that is the budget the paper's comparison is run on.
+What the evaluator returns is checked (``dgtorch.task.check_evaluator_output``): an
+``Evaluation`` of the right shapes and dtypes, else a ``TypeError``/``ValueError`` that says so.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from dgtorch.interfaces import Container, Evaluator
-from dgtorch.task import Evaluation
+from dgtorch.task import Evaluation, check_evaluator_output
 
 
 def evaluations_per_replication(replication: torch.Tensor, per_row: int | torch.Tensor,
@@ -37,7 +39,8 @@ class SingleEvaluation:
 
     def __call__(self, container: Container, genotypes: torch.Tensor, replication: torch.Tensor,
                  evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
-        evaluation = evaluator(genotypes, generator)
+        evaluation = check_evaluator_output(evaluator(genotypes, generator), evaluator, genotypes.shape[0],
+                                            container.descriptor_dim)
         _insert(container, genotypes, evaluation, replication, generator)
         return evaluations_per_replication(replication, 1, container.num_replications)
 
@@ -61,7 +64,8 @@ class ExplicitAveraging:
                  evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
         n = genotypes.shape[0]
         repeated = genotypes.repeat(self.samples, 1)  # (samples * B, G), sample-major
-        evaluation = evaluator(repeated, generator)
+        evaluation = check_evaluator_output(evaluator(repeated, generator), evaluator, repeated.shape[0],
+                                            container.descriptor_dim)
         fitness = evaluation.fitness.view(self.samples, n).mean(dim=0)
         descriptors = evaluation.descriptors.view(self.samples, n, -1).mean(dim=0)
         valid = evaluation.valid.view(self.samples, n).all(dim=0)

@@ -172,6 +172,9 @@ class Settings:
                                    check=noise_std, help="std of the noise on normalised fitness")
     descriptor_noise: float = setting(_SEARCH.descriptor_noise, section="algorithm", trajectory=True, loop=True,
                                       parse=non_negative, check=noise_std, help="std of the noise on descriptors")
+    out_of_range: str = setting(_SEARCH.out_of_range, section="algorithm", trajectory=True, loop=True,
+                                choices=("reject", "clip"),
+                                help="task descriptors outside [0, 1]: reject the row (counted) or clip it")
     # -- metrics and output
     metrics_every: int | None = setting(
         None, section="output", parse=count, check=evaluation_count,

@@ -96,10 +96,11 @@ def build_container(spec: VariantSpec, task, replications=None, device=None, dty
     raise ValueError(f"unknown container {spec.container!r}")
 
 
-def build_evaluator(spec: VariantSpec, task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01):
+def build_evaluator(spec: VariantSpec, task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
+                    out_of_range: str = "reject"):
     if not spec.noisy:
-        return NoisyEvaluator(task, 0.0, 0.0)
-    return NoisyEvaluator(task, fitness_noise, descriptor_noise)
+        return NoisyEvaluator(task, 0.0, 0.0, out_of_range=out_of_range)
+    return NoisyEvaluator(task, fitness_noise, descriptor_noise, out_of_range=out_of_range)
 
 
 def build_protocol(spec: VariantSpec):
@@ -118,6 +119,7 @@ class SearchOptions:
     init_size: int = 200  # initial uniform random genotypes
     fitness_noise: float = 0.05  # std of the noise on normalised fitness
     descriptor_noise: float = 0.01  # std of the noise on descriptors
+    out_of_range: str = "reject"  # raw task descriptors outside [0, 1]: "reject" the row or "clip" it
     mutation: str = "polynomial"
     eta: float = 10.0  # polynomial mutation
     sigma: float = 0.05  # gaussian mutation
@@ -137,7 +139,8 @@ def build_loop(name: str, task, replications: int | None = None, device=None, dt
         task: the task (``dgtorch.task``): grid, genotype size, evaluation.
         replications: ``R`` replications in one program (``None``: one, without the
             replication axis).
-        device, dtype: the container's (default: CPU, float32).
+        device: the container's device (default: CPU).
+        dtype: the container's dtype (default: float32).
         options: the search settings of ``dgtorch.settings.Settings`` that reach the loop
             (the fields of ``SearchOptions``, with its defaults), and overrides of
             the variant's ``VariantSpec`` fields (``depth``, ``mutation_rate``,
@@ -152,7 +155,7 @@ def build_loop(name: str, task, replications: int | None = None, device=None, dt
     container = build_container(spec, task, replications, device, dtype)
     return MapElitesLoop(
         container=container,
-        evaluator=build_evaluator(spec, task, search.fitness_noise, search.descriptor_noise),
+        evaluator=build_evaluator(spec, task, search.fitness_noise, search.descriptor_noise, search.out_of_range),
         mutation=make_mutation(search.mutation, spec.mutation_rate, eta=search.eta, sigma=search.sigma),
         selector=build_selector(spec, container),
         protocol=build_protocol(spec),

@@ -9,6 +9,28 @@ import torch
 from dgtorch.interfaces import Mutation
 
 
+def check_rate(rate: float, where: str = "mutation") -> float:
+    """``rate`` as a float, or a ``ValueError`` naming it: a probability in ``[0, 1]``."""
+    if not 0.0 <= rate <= 1.0:  # also False for NaN
+        raise ValueError(f"{where}: rate must lie in [0, 1] (a per-gene probability), got {rate!r}")
+    return float(rate)
+
+
+def check_eta(eta: float, where: str = "polynomial mutation") -> float:
+    """``eta`` as a float, or a ``ValueError`` naming it: the distribution index, finite and
+    >= 0 (the reference's range; 0 draws the perturbation uniformly, larger is narrower)."""
+    if not (0.0 <= eta < math.inf):
+        raise ValueError(f"{where}: eta must be a finite number >= 0, got {eta!r}")
+    return float(eta)
+
+
+def check_sigma(sigma: float, where: str = "gaussian mutation") -> float:
+    """``sigma`` as a float, or a ``ValueError`` naming it: a finite standard deviation >= 0."""
+    if not (0.0 <= sigma < math.inf):
+        raise ValueError(f"{where}: sigma must be a finite number >= 0, got {sigma!r}")
+    return float(sigma)
+
+
 def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
                         generator: torch.Generator | None = None) -> torch.Tensor:
     """The reference's polynomial mutation, gene by gene with probability ``rate``.
@@ -22,7 +44,18 @@ def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
     draw the mutated positions as geometric gaps between successive mutated genes, then one
     ``u`` per mutated gene (row-major): the same distribution, ~10x fewer random numbers
     (torch's CPU generator costs ~3.5 ns per number, most of a large batch's mutation).
+
+    Args:
+        genotypes: ``(B, G)`` in ``[0, 1]``.
+        rate: per-gene mutation probability in ``[0, 1]``.
+        eta: distribution index, finite and >= 0.
+        generator: the source of every draw.
+
+    Raises:
+        ValueError: ``rate`` or ``eta`` out of range (named with its value).
     """
+    check_rate(rate, "polynomial_mutation")
+    check_eta(eta, "polynomial_mutation")
     numel = genotypes.numel()
     if numel >= _SPARSE_FROM and 0.0 < rate <= _SPARSE_MAX_RATE and genotypes.device.type == "cpu":
         flat = bernoulli_positions(numel, rate, generator, genotypes.device)
@@ -81,7 +114,12 @@ def gaussian_mutation(genotypes: torch.Tensor, sigma: float, rate: float = 1.0,
     """Add ``N(0, sigma^2)`` to each gene with probability ``rate``, then clip to [0, 1].
 
     ``(B, G) -> (B, G)``. Draws: the ``(B, G)`` mask uniforms, then the ``(B, G)`` normals.
+
+    Raises:
+        ValueError: ``sigma`` (finite, >= 0) or ``rate`` (in ``[0, 1]``) out of range.
     """
+    check_sigma(sigma, "gaussian_mutation")
+    check_rate(rate, "gaussian_mutation")
     mask = torch.rand(genotypes.shape, generator=generator, device=genotypes.device,
                       dtype=genotypes.dtype) < rate
     noise = torch.randn(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
@@ -94,11 +132,7 @@ class PolynomialMutation:
     name = "polynomial"
 
     def __init__(self, rate: float, eta: float = 10.0):
-        if not 0.0 <= rate <= 1.0:
-            raise ValueError(f"mutation rate must lie in [0, 1], got {rate}")
-        if eta < 0:
-            raise ValueError(f"eta must be >= 0, got {eta}")
-        self.rate, self.eta = float(rate), float(eta)
+        self.rate, self.eta = check_rate(rate, "PolynomialMutation"), check_eta(eta, "PolynomialMutation")
 
     def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return polynomial_mutation(genotypes, self.rate, self.eta, generator)
@@ -113,11 +147,7 @@ class GaussianMutation:
     name = "gaussian"
 
     def __init__(self, sigma: float, rate: float = 1.0):
-        if sigma < 0:
-            raise ValueError(f"sigma must be >= 0, got {sigma}")
-        if not 0.0 <= rate <= 1.0:
-            raise ValueError(f"mutation rate must lie in [0, 1], got {rate}")
-        self.sigma, self.rate = float(sigma), float(rate)
+        self.sigma, self.rate = check_sigma(sigma, "GaussianMutation"), check_rate(rate, "GaussianMutation")
 
     def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return gaussian_mutation(genotypes, self.sigma, self.rate, generator)
@@ -127,7 +157,14 @@ class GaussianMutation:
 
 
 def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05) -> Mutation:
-    """The mutation called ``name`` (``polynomial`` or ``gaussian``) with its settings."""
+    """The mutation called ``name`` (``polynomial`` or ``gaussian``) with its settings.
+
+    Every setting is checked, the one the other mutation uses too (``rate`` in ``[0, 1]``,
+    ``eta`` and ``sigma`` finite and >= 0): a ``ValueError`` names the first one out of range.
+    """
+    check_rate(rate, "make_mutation")
+    check_eta(eta, "make_mutation")
+    check_sigma(sigma, "make_mutation")
     if name == "polynomial":
         return PolynomialMutation(rate, eta)
     if name == "gaussian":

@@ -231,15 +231,17 @@ LEGACY_DEFAULTS = {
     "device": "cpu", "batch_size": 100, "init_size": 200, "metrics_every": None, "checkpoint_every": None,
     "n_repeat": 50, "fitness_noise": 0.05, "descriptor_noise": 0.01, "mutation": "polynomial", "eta": 10.0,
     "sigma": 0.05, "depth": None, "mutation_rate": None, "selector": None, "images": True,
+    "out_of_range": "reject",  # added after the first checkpoints: those resume at this default
 }
 LEGACY_TRAJECTORY_KEYS = {"task", "algo", "seed", "replications", "device", "batch_size", "init_size", "n_repeat",
                           "fitness_noise", "descriptor_noise", "mutation", "eta", "sigma", "depth",
-                          "mutation_rate", "selector"}
+                          "mutation_rate", "selector", "out_of_range"}
 # A valid value other than the default, for every setting.
 CHANGED = {"task": {"name": "arm"}, "algo": "adaptive-drift", "evals": 5000, "seed": 1, "replications": 2,
            "device": "cpu:0", "batch_size": 51, "init_size": 101, "metrics_every": 700, "checkpoint_every": 900,
            "n_repeat": 5, "fitness_noise": 0.1, "descriptor_noise": 0.02, "mutation": "gaussian", "eta": 5.0,
-           "sigma": 0.1, "depth": 10, "mutation_rate": 0.2, "selector": "uniform", "images": False}
+           "sigma": 0.1, "depth": 10, "mutation_rate": 0.2, "selector": "uniform", "images": False,
+           "out_of_range": "clip"}
 
 
 def test_settings_defaults_and_trajectory_keys_are_the_legacy_ones():
@@ -254,6 +256,19 @@ def test_settings_defaults_and_trajectory_keys_are_the_legacy_ones():
     from dgtorch.settings import LOOP_KEYS
 
     assert set(LOOP_KEYS) <= set(TRAJECTORY_KEYS)
+
+
+def test_a_checkpoint_older_than_a_setting_resumes_at_its_default(tmp_path):
+    experiment = Experiment(make_config(**{**SMALL, "evals": 200}), RastriginTask(), tmp_path / "old")
+    experiment.loop.run(100)
+    path = experiment.save()
+    payload = torch.load(path, weights_only=True)
+    del payload["state"]["config"]["out_of_range"]  # as written before the setting existed
+    torch.save(payload, path)
+    resumed = Experiment.resume(path, lambda task: RastriginTask(), overrides={"out_of_range": "reject"})
+    assert resumed.config["out_of_range"] == "reject" and resumed.loop.evaluations.tolist() == [100]
+    with pytest.raises(CheckpointError, match="out_of_range"):
+        Experiment.resume(path, lambda task: RastriginTask(), overrides={"out_of_range": "clip"})
 
 
 def test_every_setting_is_a_flag_of_train_with_its_default_in_the_help():

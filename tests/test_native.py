@@ -18,7 +18,11 @@ from dgtorch.task import Evaluation
 from dgtorch.variants import build_loop
 from tasks.rastrigin import RastriginTask
 
-pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler: native kernels not built")
+pytestmark = [
+    pytest.mark.skipif(native.library() is None, reason="no C compiler: native kernels not built"),
+    # hostile batches give the read-out task fitness past its declared range on purpose
+    pytest.mark.filterwarnings("ignore:task 'read-out' returned raw fitness outside"),
+]
 
 
 def through(use_native: bool, action):

@@ -22,6 +22,7 @@ import torch
 from dgtorch.grouping import first_of_runs
 from dgtorch.keys import SAMPLE_BITS, key_of
 from dgtorch.native.loader import FETCH, SUFFIX, TABLE_BLOCK, library, ptr
+from dgtorch.task import check_evaluator_output
 
 DEAD = -2  # a slot's code for an invalid sample (adaptive.h: A_DEAD); else its cell, or -1
 
@@ -67,9 +68,9 @@ class SampleTable:
         row's sums after its sample are formed in that order, in float64, as the kernels
         add, and ``grid.index`` gives the cell of each mean ``sums / (sample + 1)``
         (ids in ``[0, num_cells)``, or -1)."""
-        samples = evaluator(genotypes, keys=key_of(seed, uid, sample))
-        fitness, descriptors = _floats(samples.fitness, samples.descriptors)
         n = uid.shape[0]
+        samples = check_evaluator_output(evaluator(genotypes, keys=key_of(seed, uid, sample)), evaluator, n, self.d)
+        fitness, descriptors = _floats(samples.fitness, samples.descriptors)
         _check_rows(n, self.d, sample, fitness, descriptors, samples.valid)
         pred, base = pred.contiguous(), base.contiguous()
         sums = torch.empty(n, self.d, dtype=torch.float64)
@@ -130,11 +131,18 @@ def _floats(fitness, descriptors):
 
 
 def _check_rows(n, d, sample, fitness, descriptors, valid) -> None:
-    if not (sample.shape == fitness.shape == valid.shape == (n,) and descriptors.shape == (n, d)
+    """Raise a ``ValueError`` naming the first of a batch's arrays of the wrong shape or
+    dtype, with the expected and the given shape (as ``dgtorch.task.check_evaluator_output``
+    does for an evaluator's output)."""
+    if (sample.shape == fitness.shape == valid.shape == (n,) and descriptors.shape == (n, d)
             and fitness.is_floating_point() and descriptors.is_floating_point()):
-        raise ValueError(f"sample table: need uid, sample, fitness, valid of shape ({n},) and float "
-                         f"descriptors ({n}, {d}); got {tuple(sample.shape)}, {tuple(fitness.shape)}, "
-                         f"{tuple(valid.shape)}, {tuple(descriptors.shape)}")
+        return
+    for name, array, shape, floating in (("sample", sample, (n,), False), ("fitness", fitness, (n,), True),
+                                         ("valid", valid, (n,), False), ("descriptors", descriptors, (n, d), True)):
+        if array.shape != shape or (floating and not array.is_floating_point()):
+            kind = "a float tensor" if floating else "a tensor"
+            raise ValueError(f"sample table: {name} must be {kind} of shape {shape}, got {array.dtype} "
+                             f"tensor of shape {tuple(array.shape)}")
 
 
 HEDGE = 2  # samples asked per miss after the first pass
