@@ -3,20 +3,25 @@
 The pieces, each usable on its own on any torch device:
 
 - grids: ``CartesianGrid``, ``PolarGrid``
-- containers: ``DeepGrid``, ``MapElitesGrid``, ``AdaptiveGrid``; their storage ``CellStore``
+- containers: ``DeepGrid``, ``MapElitesGrid``, ``AdaptiveGrid``; their storage ``CellStore``;
+  members as tables (``data()``, ``elites()``, ``to_pandas()``) or ``Member`` records;
+  ``load_container(state)`` restores any of them; ``register_grid`` for your own grids
 - selection: ``RouletteSelector``, ``EliteSelector``, ``UniformSelector``
 - variation: ``polynomial_mutation``, ``gaussian_mutation`` (and callables)
 - noise: ``NoisyEvaluator``; tasks return an ``Evaluation``
 - evaluation protocols: ``SingleEvaluation``, ``ExplicitAveraging``, ``AdaptiveSampling``
-- the loop: ``MapElitesLoop``; variants by name: ``build_loop``; experiments: ``Settings``
+- the loop: ``MapElitesLoop``; driven from outside: ``AskTell``; variants by name:
+  ``build_loop``; experiments: ``Settings``
 - metrics: ``raw_metrics``, ``estimate_cells``, ``corrected_metrics``, ``all_metrics``
 - extension points, as typed protocols (``dgtorch.interfaces``): ``Task``, ``Grid``,
   ``Container``, ``Selector``, ``Evaluator``, ``Mutation``, ``EvaluationProtocol``
 """
 
 from dgtorch.adaptive import AdaptiveSampling
-from dgtorch.containers import AdaptiveGrid, AddResult, CellContainer, CellStore, DeepGrid, MapElitesGrid
-from dgtorch.grids import CartesianGrid, PolarGrid
+from dgtorch.ask_tell import AskTell, Request
+from dgtorch.containers import (AdaptiveGrid, AddResult, CellContainer, CellStore, DeepGrid, MapElitesGrid, Member,
+                                SampledMember, load_container)
+from dgtorch.grids import CartesianGrid, PolarGrid, grid_from_config, register_grid
 from dgtorch.interfaces import (Container, EvaluationProtocol, Evaluator, Grid, KeyedEvaluator, Mutation,
                                 Selector, Task)
 from dgtorch.loop import MapElitesLoop
@@ -32,7 +37,8 @@ from dgtorch.variation import GaussianMutation, PolynomialMutation, gaussian_mut
 __version__ = "0.1.0"
 
 __all__ = [
-    "AdaptiveGrid", "AdaptiveSampling", "CellStore", "Settings",
+    "AdaptiveGrid", "AdaptiveSampling", "AskTell", "CellStore", "Member", "Request", "SampledMember", "Settings",
+    "grid_from_config", "load_container", "register_grid",
     "AddResult", "CartesianGrid", "CellContainer", "Container", "DeepGrid", "EliteSelector", "Evaluation",
     "EvaluationProtocol", "Evaluator", "ExplicitAveraging", "GaussianMutation", "Grid", "KeyedEvaluator",
     "MapElitesGrid", "MapElitesLoop", "Mutation", "NoisyEvaluator", "PolarGrid", "PolynomialMutation",

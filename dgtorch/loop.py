@@ -49,6 +49,7 @@ class MapElitesLoop:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if init_size < 1:
             raise ValueError(f"init_size must be >= 1, got {init_size}")
+        _check_parts(container, evaluator, mutation)
         self.container = container
         self.evaluator = evaluator
         self.mutation = mutation
@@ -163,6 +164,23 @@ class MapElitesLoop:
         self.metrics_generator.set_state(state["metrics_generator"])
         self.evaluations.copy_(evaluations)
         self.generation = int(state["generation"])
+
+
+def _check_parts(container, evaluator, mutation) -> None:
+    """Catch the common mix-ups of the loop's parts with an error that says what to do."""
+    for name in ("num_replications", "genotype_dim", "device", "add"):
+        if not hasattr(container, name):
+            raise TypeError(f"container must be a grid container (DeepGrid, MapElitesGrid, ...), got "
+                            f"{type(container).__name__} without {name!r}")
+    if not callable(evaluator):
+        kind = type(evaluator).__name__
+        if hasattr(evaluator, "evaluate") and hasattr(evaluator, "grid"):
+            raise TypeError(f"evaluator must be callable; {kind} looks like a task: wrap it as "
+                            f"NoisyEvaluator(task) (or build the loop with build_loop(name, task))")
+        raise TypeError(f"evaluator must be a callable (genotypes, generator) -> Evaluation, got {kind}")
+    if not callable(mutation):
+        raise TypeError(f"mutation must be a callable (genotypes, generator) -> genotypes, got "
+                        f"{type(mutation).__name__} (e.g. PolynomialMutation(rate=0.1))")
 
 
 __all__ = ["MapElitesLoop", "make_generator", "evaluations_per_replication"]

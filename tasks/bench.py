@@ -4,7 +4,8 @@
     python -m tasks.bench --suite all --threads 1
     python -m tasks.bench --suite paper --full  # time a whole paper-configuration replication
 
-Suites: ``kernels`` (each native form's gain in the whole loop), ``core`` (deep-grid and map-elites on noisy 6-D Rastrigin at batch 100 and 4096,
+Suites: ``kernels`` (each native form's gain in the whole loop), ``ask-tell`` (ask/tell
+against ``step()``), ``core`` (deep-grid and map-elites on noisy 6-D Rastrigin at batch 100 and 4096,
 against a bare vectorised torch MAP-Elites loop and, when installed, pyribs), ``replications``
 (R runs in one batched program against R lone runs), ``metrics`` (one corrected-metrics
 point), ``paper`` (projected cost of the paper's Rastrigin protocol), ``variants`` (every
@@ -329,7 +330,34 @@ def suite_kernels(args) -> None:
         gains = "  ".join(f"{rates['all on'] / rates[n]:>15.2f}x" for n in names)
         print(f"  {f'{task_name} {algo}, batch {batch}':<32} {format_count(rates['all on']):>9}  {gains}")
 
-SUITES = {"kernels": suite_kernels, "core": suite_core, "replications": suite_replications, "metrics": suite_metrics,
+def suite_ask_tell(args) -> None:
+    """The cost of driving a loop by ask/tell (the task answered by the caller, through
+    the worker-thread hand-off) against ``step()`` with the built-in evaluator."""
+    from dgtorch import AskTell
+
+    print("ask-tell: ask/tell loop with the task's raw outputs told / step() (ratio: same loop, same run)")
+    task = _rastrigin()
+    for algo in ("deep-grid", "adaptive"):
+        for batch in (100, 4096):
+            loop = build_loop(algo, task, seed=0, batch_size=batch)
+            while int(loop.evaluations.min()) < 200_000:
+                loop.step()
+            driver = AskTell(loop)
+
+            def ask_tell_generation():
+                generation = loop.generation
+                while loop.generation == generation:
+                    genotypes = driver.ask()
+                    raw = task.evaluate(task.phenotype(genotypes))
+                    driver.tell(raw.fitness, raw.descriptors, raw.valid)
+
+            spent = lambda: int(loop.evaluations.sum())  # noqa: E731
+            step = best_rate(loop.step, None, args.seconds, args.repeats, spent=spent)
+            asked = best_rate(ask_tell_generation, None, args.seconds, args.repeats, spent=spent)
+            print(_row(f"{algo} ask/tell, batch {batch}", asked, step, f"step() {format_count(step)}"))
+
+
+SUITES = {"kernels": suite_kernels, "ask-tell": suite_ask_tell, "core": suite_core, "replications": suite_replications, "metrics": suite_metrics,
           "paper": suite_paper, "variants": suite_variants, "arm": suite_arm, "hexapod": suite_hexapod}
 
 

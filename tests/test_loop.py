@@ -228,3 +228,15 @@ def test_loop_argument_errors():
     with pytest.raises(RuntimeError, match="already initialised"):
         loop.initialise()
     assert set(VARIANTS) >= {"deep-grid", "map-elites", "noise-free"}
+
+
+def test_mixed_up_loop_parts_get_errors_that_say_what_to_do():
+    container = DeepGrid(TASK.grid, 3, 6)
+    with pytest.raises(TypeError, match=r"RastriginTask looks like a task: wrap it as NoisyEvaluator\(task\)"):
+        MapElitesLoop(container, TASK, PolynomialMutation(0.1))
+    with pytest.raises(TypeError, match="evaluator must be a callable .* got int"):
+        MapElitesLoop(container, 3, PolynomialMutation(0.1))
+    with pytest.raises(TypeError, match="mutation must be a callable"):
+        MapElitesLoop(container, NoisyEvaluator(TASK), 0.1)
+    with pytest.raises(TypeError, match="container must be a grid container"):
+        MapElitesLoop(TASK.grid, NoisyEvaluator(TASK), PolynomialMutation(0.1))
