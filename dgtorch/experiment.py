@@ -92,7 +92,8 @@ class Experiment:
         for key, value in (overrides or {}).items():
             if value is None:
                 continue
-            if key in TRAJECTORY_KEYS and value != saved.get(key):
+            # a setting newer than the checkpoint was at its default when it was made
+            if key in TRAJECTORY_KEYS and value != saved.get(key, DEFAULTS.get(key)):
                 raise CheckpointError(f"checkpoint {path} was made with {key}={saved.get(key)!r}; "
                                       f"cannot resume it with {key}={value!r}")
             config[key] = value
@@ -231,6 +232,7 @@ class Experiment:
         loop, budget, r = self.loop, self.config["evals"], self.config["replications"]
         label = f"{self.task.name}/{self.config['algo']}" + (f" x{r}" if r > 1 else "")
         bar = Progress(budget * r, label, start=int(loop.evaluations.sum()), enabled=progress)
+        bar.set_clock(self.search_seconds, self.metric_seconds, int(loop.evaluations.sum()))  # the search clock's start
         limit = budget if stop_after_evals is None else min(budget, int(stop_after_evals))
         with _stop_requests() as stop:
             callback = _RunCallback(self, log, bar, stop)
@@ -349,7 +351,9 @@ class _RunCallback:
         if done >= self.next_checkpoint:
             experiment.save()
             self.next_checkpoint = (done // self.every + 1) * self.every
-        self.bar.update(int(loop.evaluations.sum()))
+        count = int(loop.evaluations.sum())
+        self.bar.set_clock(experiment.search_seconds, experiment.metric_seconds, count)
+        self.bar.update(count)
         self.interrupted = self.stop["signal"] is not None
         self.tick = time.perf_counter()
         return self.interrupted

@@ -20,7 +20,14 @@ class TensorBoardLog:
     """
 
     def __init__(self, logdir, purge_step: int | None = None):
-        from torch.utils.tensorboard import SummaryWriter
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ModuleNotFoundError as error:
+            if error.name != "tensorboard":
+                raise
+            raise ImportError('TensorBoard output needs tensorboard, which is not installed: pip install '
+                              '"dgtorch[harness]"  (in a checkout: pip install -e ".[harness]") or pip '
+                              'install tensorboard') from error
 
         self.logdir = str(logdir)
         self.writer = SummaryWriter(self.logdir, purge_step=purge_step)
@@ -89,6 +96,9 @@ def format_duration(seconds: float) -> str:
 class Progress:
     """A one-line progress bar on stderr: evaluations, rate, ETA and a status note.
 
+    With ``set_clock`` the rate is the search's alone and the metrics' time is shown
+    apart (an experiment's metric re-evaluations would otherwise hide the search's speed).
+
     Redraws in place on a terminal (at most every ``interval`` s); elsewhere (logs, CI)
     prints a new line every ``log_interval`` s.
     """
@@ -104,6 +114,24 @@ class Progress:
         self.start_time = time.perf_counter()
         self.last_draw = -math.inf
         self.note = ""
+        self.clock: tuple[float, float] | None = None  # (search, metric) seconds, see set_clock
+        self._clock_start: tuple[int, float] | None = None
+
+    def set_clock(self, search_seconds: float, metric_seconds: float, count: int) -> None:
+        """Split the time: the rate shown becomes the search's (``count`` evaluations after
+        ``search_seconds`` of search, from the first call on) and the metrics' time is
+        shown apart; the ETA stays the wall clock's."""
+        if self._clock_start is None:
+            self._clock_start = (int(count), float(search_seconds))
+        self.clock = (float(search_seconds), float(metric_seconds))
+
+    def search_rate(self, count: int) -> float | None:
+        """Search evaluations per second since the first ``set_clock``, None without one."""
+        if self.clock is None:
+            return None
+        start_count, start_seconds = self._clock_start
+        seconds = self.clock[0] - start_seconds
+        return (count - start_count) / seconds if seconds > 0 else None
 
     def rate(self, count: int) -> float:
         elapsed = time.perf_counter() - self.start_time
@@ -122,8 +150,11 @@ class Progress:
         rate = self.rate(count)
         eta = max(self.total - count, 0) / rate if rate > 0 else math.inf  # the last generation may overshoot
         bar = "#" * int(fraction * self.width)
+        search = self.search_rate(count)
+        speed = (f"{format_count(rate)} evals/s" if search is None else
+                 f"search {format_count(search)} evals/s | metrics {format_duration(self.clock[1])}")
         line = (f"{self.label} [{bar:<{self.width}}] {format_count(count)}/{format_count(self.total)} evals "
-                f"{fraction:6.1%} | {format_count(rate)} evals/s | ETA {format_duration(eta)}")
+                f"{fraction:6.1%} | {speed} | ETA {format_duration(eta)}")
         if self.note:
             line += f" | {self.note}"
         if self.tty:
