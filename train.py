@@ -12,6 +12,7 @@ config.json, checkpoint.pt and summary.json. Watch it with `tensorboard --logdir
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 import time
 from pathlib import Path
@@ -22,6 +23,9 @@ from dgtorch.settings import add_setting_arguments, count, settings_from_args
 from tasks import TASK_NAMES, make_task
 
 PAPER_VARIANTS = ("noise-free", "map-elites", "naive-50", "adaptive", "adaptive-drift", "deep-grid")
+# what a run needs beyond the library (the harness extra); checked before the search starts
+HARNESS_NEEDS = {"tensorboard": "TensorBoard output", "matplotlib": "the container figure"}
+COMPARE_NEEDS = {"scipy": "the comparison's rank-sum tests"}
 
 
 def parser() -> argparse.ArgumentParser:
@@ -110,8 +114,21 @@ def build_task(config: dict):
     return make_task(config["name"], **options)
 
 
+def missing_extra(needs: dict[str, str]) -> str | None:
+    """An error message naming the harness extra if a package of ``needs`` is missing."""
+    missing = [f"{name} ({purpose})" for name, purpose in needs.items() if importlib.util.find_spec(name) is None]
+    if not missing:
+        return None
+    return (f"train.py needs {', '.join(missing)}, not installed: pip install -e \".[harness]\" "
+            f"(or pip install \"dgtorch[harness]\")")
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    error = missing_extra({**HARNESS_NEEDS, **(COMPARE_NEEDS if args.algo == "all" else {})})
+    if error is not None:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     import torch
 
     torch.set_num_threads(args.threads)
@@ -128,7 +145,7 @@ def main(argv=None) -> int:
                   file=sys.stderr)
         else:
             experiment = new_experiment(settings, args.logdir)
-    except (ValueError, TypeError, CheckpointError) as error:
+    except (ValueError, TypeError, CheckpointError, ImportError) as error:  # ImportError: a task's extra
         print(f"error: {error}", file=sys.stderr)
         return 2
     return run_experiment(experiment, args.quiet)
@@ -179,7 +196,7 @@ def compare_all(args, settings: dict) -> int:
         base = args.logdir or Path("runs") / f"compare_{(task or {'name': 'rastrigin'})['name']}_" \
                                               f"{time.strftime('%Y%m%d-%H%M%S')}"
         experiments = [new_experiment({**settings, "algo": algo}, base / algo) for algo in PAPER_VARIANTS]
-    except (ValueError, TypeError, CheckpointError) as error:
+    except (ValueError, TypeError, CheckpointError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for experiment in experiments:

@@ -6,10 +6,28 @@ with the same code, and the picture is exactly the binning the container uses.
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import torch
 
 from dgtorch.interfaces import Grid
+
+HARNESS_EXTRA = 'pip install "dgtorch[harness]"  (in a checkout: pip install -e ".[harness]")'
+
+
+def require(module: str, purpose: str):
+    """Import ``module`` (an optional dependency, e.g. ``matplotlib.pyplot``); if its package
+    is missing, raise an ``ImportError`` saying that ``purpose`` needs it and which extra
+    installs it. The library itself needs only torch and numpy."""
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as error:
+        top = module.partition(".")[0]
+        if error.name is None or error.name.partition(".")[0] != top:
+            raise  # the package is there but broken: keep the original error
+        raise ImportError(f"{purpose} needs {top}, which is not installed: {HARNESS_EXTRA} "
+                          f"or pip install {top}") from error
 
 
 def rasterise(grid: Grid, values: torch.Tensor, resolution: int = 256) -> np.ndarray:
@@ -30,7 +48,7 @@ def rasterise(grid: Grid, values: torch.Tensor, resolution: int = 256) -> np.nda
 
 def colourise(image: np.ndarray, vmin: float = 0.0, vmax: float = 1.0, cmap: str = "viridis") -> np.ndarray:
     """Float image -> ``(3, H, W)`` uint8 RGB (TensorBoard's CHW), NaN drawn white."""
-    import matplotlib
+    matplotlib = require("matplotlib", "colouring container images")
 
     rgba = matplotlib.colormaps[cmap]((np.clip(image, vmin, vmax) - vmin) / max(vmax - vmin, 1e-12))
     rgba[np.isnan(image)] = 1.0
@@ -41,10 +59,9 @@ def plot_containers(grid: Grid, panels: dict[str, torch.Tensor], path=None, vmin
                     resolution: int = 400, title: str | None = None):
     """Side-by-side container plots (one per entry of ``panels``, each ``(C,)``) with a
     shared colour bar; saved to ``path`` when given. Returns the matplotlib figure."""
-    import matplotlib
-
+    matplotlib = require("matplotlib", "plotting containers")
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = require("matplotlib.pyplot", "plotting containers")
 
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels) + 0.8, 3.4), squeeze=False)
     image = None

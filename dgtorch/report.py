@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dgtorch.plots import require
+
 PAPER_METRICS = ("correct_bd", "corrected_size", "corrected_quality")
 LABELS = {"correct_bd": "number of correct BD", "corrected_size": "corrected collection size",
           "corrected_quality": "total corrected quality"}
@@ -48,7 +50,7 @@ def _number(value: float) -> str:
 def summary_table(runs: list[dict], reference: str | None = "deep-grid") -> str:
     """Median [first quartile, third quartile] of the final metrics, and the rank-sum p-value
     of each variant against ``reference`` (scipy.stats.ranksums)."""
-    from scipy.stats import ranksums
+    ranksums = require("scipy.stats", "the summary table (rank-sum tests)").ranksums
 
     ref = next((r for r in runs if r["algo"] == reference), None)
     header = f"{'variant':<16}{'evaluations':>12}{'reps':>5}" + "".join(f"{LABELS[m]:>34}" for m in PAPER_METRICS)
@@ -72,10 +74,9 @@ def summary_table(runs: list[dict], reference: str | None = "deep-grid") -> str:
 
 def plot_curves(runs: list[dict], path, title: str | None = None):
     """The paper's figure: each metric against evaluations, median line and quartile band."""
-    import matplotlib
-
+    matplotlib = require("matplotlib", "plotting curves")
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = require("matplotlib.pyplot", "plotting curves")
 
     fig, axes = plt.subplots(1, len(PAPER_METRICS), figsize=(4.2 * len(PAPER_METRICS), 3.4))
     for ax, metric in zip(axes, PAPER_METRICS):

@@ -1,10 +1,21 @@
 """Benchmark tasks of the paper: Rastrigin, the redundant arm and the hexapod.
 
 ``make_task(name, **options)`` builds one by name; each follows the interface described in
-``dgtorch.task``.
+``dgtorch.task``. Each task's module is imported only when it is built, so Rastrigin needs
+nothing beyond the library; the arm needs pytorch-kinematics (the ``harness`` extra) and the
+hexapod's DART backend dartpy (the ``dart`` extra).
 """
 
 from __future__ import annotations
+
+import importlib.util
+
+TASK_NAMES = ("rastrigin", "arm", "hexapod")
+
+
+def _missing(package: str, task: str, extra: str) -> ImportError:
+    return ImportError(f"{task} needs {package}, which is not installed: pip install \"dgtorch[{extra}]\" "
+                       f"(in a checkout: pip install -e \".[{extra}]\")")
 
 
 def make_task(name: str, **options):
@@ -13,12 +24,16 @@ def make_task(name: str, **options):
         from tasks.rastrigin import RastriginTask
         return RastriginTask(**options)
     if name == "arm":
-        from tasks.arm import ArmTask
+        try:
+            from tasks.arm import ArmTask
+        except ModuleNotFoundError as error:
+            if error.name is None or error.name.partition(".")[0] != "pytorch_kinematics":
+                raise
+            raise _missing("pytorch-kinematics", "the arm task", "harness") from error
         return ArmTask(**options)
     if name == "hexapod":
+        if options.get("backend") == "dart" and importlib.util.find_spec("dartpy") is None:
+            raise _missing("dartpy", "the hexapod's DART backend", "dart")
         from tasks.hexapod import HexapodTask
         return HexapodTask(**options)
     raise ValueError(f"unknown task {name!r}; choose from {TASK_NAMES}")
-
-
-TASK_NAMES = ("rastrigin", "arm", "hexapod")
