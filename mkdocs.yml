@@ -65,3 +65,5 @@ nav:
       - Variants: variants.md
       - The arm: arm.md
       - The hexapod: hexapod.md
+      - "Reproduction: results": reproduction/results.md
+      - "Reproduction: adaptive sampling vs the reference code": reproduction/adaptive_vs_reference.md

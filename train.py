@@ -20,9 +20,12 @@ from pathlib import Path
 from dgtorch.checkpoint import CheckpointError
 from dgtorch.experiment import Experiment, describe_summary, make_config
 from dgtorch.settings import add_setting_arguments, count, settings_from_args
-from tasks import TASK_NAMES, make_task
+from dgtorch.variants import PAPER_VARIANTS
+from tasks import TASK_NAMES, task_from_config
+from tasks.reproduce import PROTOCOLS, describe_protocols, reproduce
 
-PAPER_VARIANTS = ("noise-free", "map-elites", "naive-50", "adaptive", "adaptive-drift", "deep-grid")
+REPRODUCIBLE = tuple(PROTOCOLS)
+
 # what a run needs beyond the library (the harness extra); checked before the search starts
 HARNESS_NEEDS = {"tensorboard": "TensorBoard output", "matplotlib": "the container figure"}
 COMPARE_NEEDS = {"scipy": "the comparison's rank-sum tests"}
@@ -46,6 +49,14 @@ def parser() -> argparse.ArgumentParser:
                      help="torch intra-op CPU threads (default: 1, fastest for the paper's batches of "
                           "100; more can pay for large batches)")
     run.add_argument("--logdir", type=Path, help="output folder (default: runs/TASK_ALGO_TIME)")
+    run.add_argument("--reproduce", choices=(*REPRODUCIBLE, "all"), metavar="TASK",
+                     help="the paper's comparison on TASK (rastrigin, arm, hexapod or all): every variant at "
+                          "the paper's protocol into runs/reproduction/ (finished runs are skipped, interrupted "
+                          "ones resumed), then figures, table and claims in docs/reproduction/; --evals, "
+                          "--replications, --metrics-every, --n-repeat override the protocol. Protocols and "
+                          f"their cost on this 2-core CPU: {describe_protocols()}")
+    run.add_argument("--report-only", action="store_true",
+                     help="with --reproduce: only redraw the report from the results collected so far")
     run.add_argument("--resume", type=Path, metavar="PATH",
                      help="continue the run saved in PATH (a run folder or its checkpoint.pt); "
                           "--evals may raise its budget, settings that shape the search must match")
@@ -110,8 +121,7 @@ def task_config(args) -> dict | None:
 
 
 def build_task(config: dict):
-    options = {k: v for k, v in config.items() if k != "name"}
-    return make_task(config["name"], **options)
+    return task_from_config(config)
 
 
 def missing_extra(needs: dict[str, str]) -> str | None:
@@ -125,13 +135,22 @@ def missing_extra(needs: dict[str, str]) -> str | None:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    error = missing_extra({**HARNESS_NEEDS, **(COMPARE_NEEDS if args.algo == "all" else {})})
+    comparing = args.algo == "all" or args.reproduce is not None
+    error = missing_extra({**HARNESS_NEEDS, **(COMPARE_NEEDS if comparing else {})})
     if error is not None:
         print(f"error: {error}", file=sys.stderr)
         return 2
     import torch
 
     torch.set_num_threads(args.threads)
+    if args.reproduce is not None:
+        tasks = list(PROTOCOLS) if args.reproduce == "all" else [args.reproduce]
+        overrides = {"evals": args.evals, "replications": args.replications, "metrics_every": args.metrics_every,
+                     "n_repeat": args.n_repeat}
+        return reproduce(tasks, overrides, report_only=args.report_only, quiet=args.quiet)
+    if args.report_only:
+        print("error: --report-only goes with --reproduce", file=sys.stderr)
+        return 2
     settings = settings_from_args(args)  # only the flags given: a resumed run keeps the rest
     if args.algo == "all":
         return compare_all(args, settings)

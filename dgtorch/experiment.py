@@ -141,7 +141,8 @@ class Experiment:
         points = {str(step): self.history[step]["values"] for step in sorted(self.history)
                   if step <= self.logged_through}
         record = {"task": self.config["task"]["name"], "algo": self.config["algo"],
-                  "replications": self.config["replications"], "evals": self.config["evals"], "points": points}
+                  "replications": self.config["replications"], "evals": self.config["evals"],
+                  "num_cells": self.task.grid.num_cells, "points": points}
         _write_json(self.logdir / "metrics.json", record)
 
     # ---------------------------------------------------------- metrics
@@ -176,6 +177,9 @@ class Experiment:
             import matplotlib.pyplot as plt
 
             plt.close(figure)
+            # the panels as data (C,) each, to redraw or combine the figure without the run
+            np.savez_compressed(self.logdir / "containers.npz", grid=json.dumps(self.task.grid.config()),
+                                **{name: v.detach().to("cpu", torch.float32).numpy() for name, v in panels.items()})
         for r in due:
             evals = values["evaluations"][r]
             while self.next_metric[r] < len(self.steps) and evals >= self.steps[self.next_metric[r]]:

@@ -58,6 +58,7 @@ VARIANTS = {
 }
 NAIVE = re.compile(r"naive-(\d+)$")
 VARIANT_NAMES = ("deep-grid", "map-elites", "noise-free", "naive-N", "adaptive", "adaptive-drift")
+PAPER_VARIANTS = ("noise-free", "map-elites", "naive-50", "adaptive", "adaptive-drift", "deep-grid")  # its Fig. 3
 
 
 def variant_spec(name: str, **overrides) -> VariantSpec:

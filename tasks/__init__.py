@@ -37,3 +37,9 @@ def make_task(name: str, **options):
         from tasks.hexapod import HexapodTask
         return HexapodTask(**options)
     raise ValueError(f"unknown task {name!r}; choose from {TASK_NAMES}")
+
+
+def task_from_config(config: dict):
+    """Build a task from its config (``{"name": ..., **options}``, as a run's config holds it)."""
+    options = {k: v for k, v in config.items() if k != "name"}
+    return make_task(config["name"], **options)

@@ -1,0 +1,74 @@
+"""The reproduce command end to end at a tiny budget: runs, skipping, resuming, figures,
+table and the claims report."""
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from dgtorch.experiment import Experiment
+from dgtorch.variants import PAPER_VARIANTS
+from tasks import task_from_config
+from tasks.reproduce import PROTOCOLS, reproduce
+from tasks.reproduction_report import claim_checks, reach
+
+TINY = {"evals": 1200, "replications": 2, "metrics_every": 600, "n_repeat": 3}
+
+
+def test_reproduce_runs_skips_resumes_and_reports(tmp_path, capsys):
+    root, results = tmp_path / "runs", tmp_path / "results"
+    # an interrupted run of one variant: the command must resume it, not start over
+    config = replace(PROTOCOLS["rastrigin"], **TINY).config("map-elites")
+    partial = Experiment(config, task_from_config(config["task"]), root / "rastrigin" / "map-elites")
+    assert partial.run(progress=False, stop_after_evals=600)["status"] == "stopped"
+
+    assert reproduce(["rastrigin"], TINY, quiet=True, root=root, results=results) == 0
+    for variant in PAPER_VARIANTS:
+        summary = json.loads((root / "rastrigin" / variant / "summary.json").read_text())
+        assert summary["status"] == "finished" and min(summary["evaluations"]) >= 1200, variant
+        for name in ("metrics.json", "config.json", "summary.json", "containers.npz"):
+            assert (results / "rastrigin" / variant / name).exists(), (variant, name)
+    resumed = json.loads((root / "rastrigin" / "map-elites" / "metrics.json").read_text())
+    assert sorted(map(int, resumed["points"])) == [600, 1200]  # the point before the stop was kept
+    for figure in ("figure3.png", "containers_rastrigin.png"):
+        assert (results / figure).stat().st_size > 10_000, figure
+    report = (results / "results.md").read_text()
+    assert "## Final values" in report and "## The paper's claims, checked" in report
+    assert report.count("| rastrigin |") == 7  # the seven claims, one row each
+    assert "p=" in report and "deep-grid" in report
+    capsys.readouterr()
+
+    # a second call skips every finished run, and --report-only redraws from the results alone
+    assert reproduce(["rastrigin"], TINY, quiet=True, root=root, results=results) == 0
+    assert capsys.readouterr().err.count("finished earlier, skipped") == len(PAPER_VARIANTS)
+    (results / "results.md").unlink()
+    assert reproduce(["rastrigin"], TINY, report_only=True, root=tmp_path / "none", results=results) == 0
+    assert (results / "results.md").read_text() == report
+
+
+def test_reach_and_claims_on_hand_made_runs():
+    def run(curve, finals=None, coverage=0.5):
+        points = {step: {"correct_bd": [v, v], "corrected_size": [v, v], "corrected_quality": [v, v],
+                         "coverage": [coverage, coverage]} for step, v in curve.items()}
+        return {"points": points, "num_cells": 100, "folder": "."}
+
+    fast, slow = run({1: 10, 2: 95, 3: 100}), run({1: 10, 2: 50, 3: 98})
+    assert reach(fast, "correct_bd", 90) == 2 and reach(slow, "correct_bd", 90) == 3
+    assert reach(slow, "correct_bd", 1000) == float("inf")
+    checks = {claim: holds for claim, _, holds in claim_checks("toy", {"adaptive-drift": fast, "naive-50": slow})}
+    similar = next(k for k in checks if k.startswith("Adaptive-drift and naive-50"))
+    faster = next(k for k in checks if k.startswith("Adaptive-drift reaches"))
+    assert checks[similar] is True and checks[faster] is True
+    checks = {claim: holds for claim, _, holds in claim_checks("toy", {"adaptive-drift": slow, "naive-50": fast})}
+    assert checks[faster] is False
+    # MAP-Elites with 10 of its 50 filled cells correct: 20 %, not fewer
+    me = run({1: 10}, coverage=0.5)
+    checks = {claim: holds for claim, _, holds in claim_checks("toy", {"map-elites": me})}
+    assert checks["MAP-Elites: fewer than 20 % of its elites are correctly placed"] is False
+
+
+@pytest.mark.parametrize("task", sorted(PROTOCOLS))
+def test_each_protocol_builds_a_valid_config(task):
+    for variant in PAPER_VARIANTS:
+        config = PROTOCOLS[task].config(variant)
+        assert config["algo"] == variant and config["n_repeat"] == 50 and config["seed"] == 0
