@@ -107,8 +107,8 @@ def container_figure(task: str, runs: dict[str, dict], path: Path) -> Path | Non
         return None
     plt = _pyplot()
     grid = grid_from_config(json.loads(str(next(iter(panels.values()))["grid"])))
-    if grid.descriptor_dim != 2:
-        return None  # only 2-D grids are drawn
+    if grid.descriptor_dim != 2 and not hasattr(grid, "shape"):
+        return None  # a grid of more dimensions is drawn only if it is Cartesian (nested)
     variants = list(panels)
     extra = 1 if "deep-grid" in panels else 0  # a last column: Deep-Grid's best members
     fig, axes = plt.subplots(2, len(variants) + extra, figsize=(2.5 * (len(variants) + extra), 5.4), squeeze=False)
@@ -118,8 +118,8 @@ def container_figure(task: str, runs: dict[str, dict], path: Path) -> Path | Non
         cells.append((axes[0][-1], "deep-grid", "best"))
         axes[1][-1].axis("off")
     for ax, variant, name in cells:
-        image = rasterise(grid, torch.from_numpy(panels[variant][name]), resolution=300)
-        shown = ax.imshow(image, vmin=0, vmax=1, cmap="viridis", extent=(0, 1, 0, 1))
+        shown = ax.imshow(_image(grid, panels[variant][name]), vmin=0, vmax=1, cmap="viridis",
+                          extent=(0, 1, 0, 1), interpolation="nearest")
         ax.set_title(f"{variant}\n{name}", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
@@ -129,6 +129,18 @@ def container_figure(task: str, runs: dict[str, dict], path: Path) -> Path | Non
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _image(grid, values: np.ndarray) -> np.ndarray:
+    """A container's ``(C,)`` values as an image: a 2-D grid rasterised, a Cartesian grid
+    of ``d > 2`` dimensions nested (the first half of its axes down, the rest across, the
+    first axis of each half the coarsest, as the hexapod's 6-D grid in the paper's Fig. 4)."""
+    if grid.descriptor_dim == 2:
+        return rasterise(grid, torch.from_numpy(values), resolution=300)
+    shape = tuple(grid.shape)  # cell ids are row-major over the axes
+    down, across = shape[: len(shape) // 2], shape[len(shape) // 2:]
+    image = values.reshape(int(np.prod(down)), int(np.prod(across)))
+    return image[::-1]  # the first row of cells at the bottom, as the 2-D pictures
 
 
 # ----------------------------------------------------------------------------- table

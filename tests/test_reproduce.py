@@ -72,3 +72,23 @@ def test_each_protocol_builds_a_valid_config(task):
     for variant in PAPER_VARIANTS:
         config = PROTOCOLS[task].config(variant)
         assert config["algo"] == variant and config["n_repeat"] == 50 and config["seed"] == 0
+
+
+def test_container_figure_nests_a_grid_of_more_dimensions(tmp_path):
+    import numpy as np
+
+    from dgtorch.grids import CartesianGrid
+    from tasks.reproduction_report import _image, container_figure
+
+    grid = CartesianGrid((3, 4, 2, 5))
+    values = np.arange(grid.num_cells, dtype=np.float32) / grid.num_cells
+    image = _image(grid, values)
+    assert image.shape == (12, 10)
+    # cell (a, b, c, e): row a*4 + b from the bottom, column c*5 + e
+    assert image[-1 - (2 * 4 + 1), 1 * 5 + 3] == values[((2 * 4 + 1) * 2 + 1) * 5 + 3]
+    folder = tmp_path / "deep-grid"
+    folder.mkdir()
+    np.savez_compressed(folder / "containers.npz", grid=json.dumps(grid.config()),
+                        reevaluated=values, corrected=values, best=values)
+    path = container_figure("toy", {"deep-grid": {"folder": str(folder)}}, tmp_path / "c.png")
+    assert path is not None and path.stat().st_size > 5_000
