@@ -65,5 +65,6 @@ nav:
       - Variants: variants.md
       - The arm: arm.md
       - The hexapod: hexapod.md
+      - Evaluation on Ray: ray.md
       - "Reproduction: results": reproduction/results.md
       - "Reproduction: adaptive sampling vs the reference code": reproduction/adaptive_vs_reference.md

@@ -12,6 +12,7 @@ The pieces, each usable on its own on any torch device:
 - evaluation protocols: ``SingleEvaluation``, ``ExplicitAveraging``, ``AdaptiveSampling``
 - the loop: ``MapElitesLoop``; driven from outside: ``AskTell``; variants by name:
   ``build_loop``; experiments: ``Settings``
+- evaluation on Ray actors: ``RayTask`` (``pip install "dgtorch[ray]"``)
 - metrics: ``raw_metrics``, ``estimate_cells``, ``corrected_metrics``, ``all_metrics``
 - extension points, as typed protocols (``dgtorch.interfaces``): ``Task``, ``Grid``,
   ``Container``, ``Selector``, ``Evaluator``, ``Mutation``, ``EvaluationProtocol``
@@ -19,6 +20,7 @@ The pieces, each usable on its own on any torch device:
 
 from dgtorch.adaptive import AdaptiveSampling
 from dgtorch.ask_tell import AskTell, Request
+from dgtorch.distributed import RayEvaluationError, RayTask  # ray is imported only when a RayTask is built
 from dgtorch.containers import (AdaptiveGrid, AddResult, CellContainer, CellStore, DeepGrid, MapElitesGrid, Member,
                                 SampledMember, load_container)
 from dgtorch.grids import CartesianGrid, PolarGrid, grid_from_config, register_grid
@@ -38,7 +40,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "AdaptiveGrid", "AdaptiveSampling", "AskTell", "CellStore", "Member", "Request", "SampledMember", "Settings",
-    "grid_from_config", "load_container", "register_grid",
+    "grid_from_config", "load_container", "register_grid", "RayEvaluationError", "RayTask",
     "AddResult", "CartesianGrid", "CellContainer", "Container", "DeepGrid", "EliteSelector", "Evaluation",
     "EvaluationProtocol", "Evaluator", "ExplicitAveraging", "GaussianMutation", "Grid", "KeyedEvaluator",
     "MapElitesGrid", "MapElitesLoop", "Mutation", "NoisyEvaluator", "PolarGrid", "PolynomialMutation",
