@@ -12,12 +12,14 @@ config.json, checkpoint.pt and summary.json. Watch it with `tensorboard --logdir
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import sys
 import time
 from pathlib import Path
 
 from dgtorch.checkpoint import CheckpointError
+from dgtorch.distributed import RayEvaluationError
 from dgtorch.experiment import Experiment, describe_summary, make_config
 from dgtorch.settings import add_setting_arguments, count, settings_from_args
 from dgtorch.variants import PAPER_VARIANTS
@@ -64,6 +66,17 @@ def parser() -> argparse.ArgumentParser:
     out = p.add_argument_group("metrics and output")
     add_setting_arguments(out, "output")
     out.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    ray = p.add_argument_group('evaluation on Ray (pip install -e ".[ray]"; docs/ray.md)')
+    ray.add_argument("--evaluator", choices=("local", "ray"), default="local",
+                     help="evaluate in this process, or split each batch over Ray actors (the same run, bit for "
+                          "bit; default: local)")
+    ray.add_argument("--ray-address", metavar="ADDRESS",
+                     help="--evaluator ray: the cluster to join, host:port (default: a local instance on "
+                          "127.0.0.1; Ray has no authentication worth the name: keep a cluster's ports on a "
+                          "trusted network)")
+    ray.add_argument("--ray-actors", type=int, metavar="N",
+                     help="--evaluator ray: actors (default: the cluster's CPUs)")
 
     tasks = p.add_argument_group("task options")
     tasks.add_argument("--compile-fk", action="store_true",
@@ -124,6 +137,25 @@ def build_task(config: dict):
     return task_from_config(config)
 
 
+def task_builder(args):
+    """``build_task``, or with ``--evaluator ray`` one that wraps the task in a ``RayTask``
+    (each actor builds the task from its config; the run's config is unchanged)."""
+    if args.evaluator != "ray":
+        if args.ray_address is not None or args.ray_actors is not None:
+            raise ValueError("--ray-address and --ray-actors go with --evaluator ray")
+        return build_task
+
+    def build_ray_task(config: dict):
+        from dgtorch.distributed import RayTask
+
+        actor_config = dict(config)
+        if config["name"] == "hexapod" and "workers" not in config:  # one core per actor
+            actor_config["workers"] = 1 if config.get("backend") == "native" else 0
+        return RayTask(functools.partial(task_from_config, actor_config), args.ray_actors, address=args.ray_address)
+
+    return build_ray_task
+
+
 def missing_extra(needs: dict[str, str]) -> str | None:
     """An error message naming the harness extra if a package of ``needs`` is missing."""
     missing = [f"{name} ({purpose})" for name, purpose in needs.items() if importlib.util.find_spec(name) is None]
@@ -143,6 +175,10 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    if args.evaluator == "ray" and (args.algo == "all" or args.reproduce is not None):
+        print("error: --evaluator ray runs one experiment at a time for now: run each variant with --algo NAME",
+              file=sys.stderr)
+        return 2
     if args.reproduce is not None:
         tasks = list(PROTOCOLS) if args.reproduce == "all" else [args.reproduce]
         overrides = {"evals": args.evals, "replications": args.replications, "metrics_every": args.metrics_every,
@@ -155,27 +191,28 @@ def main(argv=None) -> int:
     if args.algo == "all":
         return compare_all(args, settings)
     try:
+        builder = task_builder(args)
         task = task_config(args)
         if task is not None:
             settings["task"] = task
         if args.resume is not None:
-            experiment = Experiment.resume(args.resume, build_task, overrides=settings, logdir=args.logdir)
+            experiment = Experiment.resume(args.resume, builder, overrides=settings, logdir=args.logdir)
             print(f"resuming {args.resume} at {experiment.loop.evaluations.min().item():,} evaluations",
                   file=sys.stderr)
         else:
-            experiment = new_experiment(settings, args.logdir)
-    except (ValueError, TypeError, CheckpointError, ImportError) as error:  # ImportError: a task's extra
+            experiment = new_experiment(settings, args.logdir, build=builder)
+    except (ValueError, TypeError, CheckpointError, ImportError, ConnectionError, RayEvaluationError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     return run_experiment(experiment, args.quiet)
 
 
-def new_experiment(settings: dict, logdir: Path | None) -> Experiment:
+def new_experiment(settings: dict, logdir: Path | None, build=build_task) -> Experiment:
     config = make_config(**settings)
     logdir = logdir or Path("runs") / f"{config['task']['name']}_{config['algo']}_{time.strftime('%Y%m%d-%H%M%S')}"
     if (Path(logdir) / "checkpoint.pt").exists():
         raise ValueError(f"{logdir} already holds a run; use --resume {logdir} or another --logdir")
-    return Experiment(config, build_task(config["task"]), logdir)
+    return Experiment(config, build(config["task"]), logdir)
 
 
 def run_experiment(experiment: Experiment, quiet: bool) -> int:
