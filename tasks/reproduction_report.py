@@ -40,7 +40,11 @@ def write_report(results: dict[str, dict], out: Path) -> str:
             path = out / f"containers_{task}.png"
             if container_figure(task, runs, path):
                 lines += [f"![{task} containers](containers_{task}.png)", ""]
-        lines += table(present) + [""] + claims(present)
+        lines += table(present) + [""] + claims(present) + [
+            "", "Where a claim does not hold, see [adaptive_vs_reference.md](adaptive_vs_reference.md): the "
+            "adaptive protocols match the authors' code, and the paper's \"adaptive-drift reaches it faster\" "
+            "comes from how the reference stops and measures adaptive runs (each variant's own last point, "
+            "~2.5e7 evaluations for adaptive-drift against 2e7, coarse logging)."]
     text = "\n".join(lines) + "\n"
     (out / "results.md").write_text(text)
     return text

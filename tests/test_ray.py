@@ -154,6 +154,22 @@ def test_rastrigin_runs_bit_for_bit_as_in_process(local_ray):
     assert ray.is_initialized()
 
 
+def test_train_evaluator_ray_runs_as_the_local_evaluator(local_ray, tmp_path):
+    # before the module's fixture pool (bowl) exists: its actors would hold both CPUs
+    import train
+
+    common = ["--evals", "1500", "--batch-size", "50", "--metrics-every", "1500", "--n-repeat", "3", "--quiet",
+              "--no-images", "--seed", "4"]
+    assert train.main([*common, "--logdir", str(tmp_path / "local")]) == 0
+    assert train.main([*common, "--evaluator", "ray", "--ray-actors", "2", "--logdir", str(tmp_path / "ray")]) == 0
+    local, remote = (torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["state"]["loop"]
+                     for name in ("local", "ray"))
+    for key, value in local["container"]["tensors"].items():
+        torch.testing.assert_close(remote["container"]["tensors"][key], value, rtol=0, atol=0, equal_nan=True,
+                                   msg=key)
+    assert torch.equal(local["evaluations"], remote["evaluations"])
+
+
 def test_user_task_with_keyed_noise_runs_bit_for_bit(bowl):
     assert task_noise_arguments(bowl) == (False, True)
     for algo in ("deep-grid", "adaptive-drift"):
@@ -260,17 +276,3 @@ def test_unreachable_address_is_named(local_ray):
     with pytest.raises(ValueError, match="not 'host:port'"):
         distributed.parse_address("my-cluster")
 
-
-def test_train_evaluator_ray_runs_as_the_local_evaluator(local_ray, tmp_path):
-    import train
-
-    common = ["--evals", "1500", "--batch-size", "50", "--metrics-every", "1500", "--n-repeat", "3", "--quiet",
-              "--no-images", "--seed", "4"]
-    assert train.main([*common, "--logdir", str(tmp_path / "local")]) == 0
-    assert train.main([*common, "--evaluator", "ray", "--ray-actors", "2", "--logdir", str(tmp_path / "ray")]) == 0
-    local, remote = (torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["state"]["loop"]
-                     for name in ("local", "ray"))
-    for key, value in local["container"]["tensors"].items():
-        torch.testing.assert_close(remote["container"]["tensors"][key], value, rtol=0, atol=0, equal_nan=True,
-                                   msg=key)
-    assert torch.equal(local["evaluations"], remote["evaluations"])
