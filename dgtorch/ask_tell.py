@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from dgtorch.loop import MapElitesLoop
-from dgtorch.task import Evaluation
+from dgtorch.task import Evaluation, check_task_output
 
 __all__ = ["AskTell", "Request"]
 
@@ -272,18 +272,15 @@ class AskTell:
 
     # ---------------------------------------------------------- internals
     def _answer(self, request: Request, fitness, descriptors, valid) -> Evaluation:
+        """The told values as an ``Evaluation``, checked as a task's output would be."""
         genotypes = request.genotypes
-        rows, dim = genotypes.shape[0], self.loop.container.descriptor_dim
-        fitness = _as_tensor("fitness", fitness, genotypes.device, (rows,), rows)
-        descriptors = _as_tensor("descriptors", descriptors, genotypes.device, (rows, dim), rows)
+        rows, device = genotypes.shape[0], genotypes.device
         if valid is None:
-            valid = torch.ones(rows, dtype=torch.bool, device=genotypes.device)
-        else:
-            valid = torch.as_tensor(valid, device=genotypes.device)
-            if valid.dtype != torch.bool or tuple(valid.shape) != (rows,):
-                raise ValueError(f"valid must be a bool tensor of shape ({rows},) for the {rows} genotypes "
-                                 f"asked, got {valid.dtype} of shape {tuple(valid.shape)}")
-        return Evaluation(fitness, descriptors, valid)
+            valid = torch.ones(rows, dtype=torch.bool, device=device)
+        valid = torch.as_tensor(valid, device=device)
+        answer = Evaluation(torch.as_tensor(fitness, device=device), torch.as_tensor(descriptors, device=device), valid)
+        check_task_output(answer, rows, self.loop.container.descriptor_dim, source="tell()")
+        return answer
 
     def _start_generation(self) -> None:
         loop = self.loop
@@ -315,11 +312,3 @@ class AskTell:
         if error is not None and not self._worker.running:
             self._worker.error = None
             raise error
-
-
-def _as_tensor(name: str, value, device: torch.device, shape: tuple, rows: int) -> torch.Tensor:
-    tensor = torch.as_tensor(value, device=device)
-    if not tensor.is_floating_point() or tuple(tensor.shape) != shape:
-        raise ValueError(f"{name} must be a float tensor of shape {shape} for the {rows} genotypes asked, "
-                         f"got {tensor.dtype} of shape {tuple(tensor.shape)}")
-    return tensor

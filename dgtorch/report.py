@@ -43,6 +43,14 @@ def final_values(run: dict, metric: str) -> np.ndarray:
     return np.array([v for v in run["points"][last][metric] if v is not None], dtype=float)
 
 
+def quartile_curves(run: dict, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """Metric points ``(P,)`` and the first quartile, median and third quartile over
+    replications at each ``(P, 3)`` (NaN where no replication has a value)."""
+    steps = sorted(run["points"])
+    values = [[v for v in run["points"][s][metric] if v is not None] for s in steps]
+    return np.array(steps), np.array([np.percentile(v, [25, 50, 75]) if v else [math.nan] * 3 for v in values])
+
+
 def _number(value: float) -> str:
     return f"{value:.0f}" if abs(value) >= 1000 else f"{value:.4g}"
 
@@ -81,9 +89,7 @@ def plot_curves(runs: list[dict], path, title: str | None = None):
     fig, axes = plt.subplots(1, len(PAPER_METRICS), figsize=(4.2 * len(PAPER_METRICS), 3.4))
     for ax, metric in zip(axes, PAPER_METRICS):
         for run in runs:
-            steps = sorted(run["points"])
-            values = [[v for v in run["points"][s][metric] if v is not None] for s in steps]
-            q = np.array([np.percentile(v, [25, 50, 75]) if v else [math.nan] * 3 for v in values])
+            steps, q = quartile_curves(run, metric)
             (line,) = ax.plot(steps, q[:, 1], label=run["algo"], lw=1.5)
             ax.fill_between(steps, q[:, 0], q[:, 2], color=line.get_color(), alpha=0.2, lw=0)
         ax.set_title(LABELS[metric], fontsize=10)

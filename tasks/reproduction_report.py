@@ -16,7 +16,7 @@ import torch
 
 from dgtorch.grids import grid_from_config
 from dgtorch.plots import rasterise, require
-from dgtorch.report import LABELS, PAPER_METRICS, final_values
+from dgtorch.report import LABELS, PAPER_METRICS, final_values, quartile_curves
 from dgtorch.variants import PAPER_VARIANTS
 
 TASK_ORDER = ("rastrigin", "arm", "hexapod")
@@ -56,13 +56,6 @@ def _pyplot():
     return require("matplotlib.pyplot", "the reproduction's figures")
 
 
-def _quartiles(run: dict, metric: str):
-    steps = sorted(run["points"])
-    values = [[v for v in run["points"][s][metric] if v is not None] for s in steps]
-    q = np.array([np.percentile(v, [25, 50, 75]) if v else [math.nan] * 3 for v in values])
-    return np.array(steps), q
-
-
 def figure3(results: dict[str, dict], path: Path) -> Path:
     """Rows: the paper's three metrics; columns: the tasks; median line and quartile band
     over replications against evaluations, one colour per variant (the same in every panel)."""
@@ -79,7 +72,7 @@ def figure3(results: dict[str, dict], path: Path) -> Path:
                 ax.set_title(task if row == 0 else "", fontsize=10)
                 continue
             for variant, run in runs.items():
-                steps, q = _quartiles(run, metric)
+                steps, q = quartile_curves(run, metric)
                 ax.plot(steps, q[:, 1], color=colours[variant], lw=1.4, label=variant)
                 ax.fill_between(steps, q[:, 0], q[:, 2], color=colours[variant], alpha=0.2, lw=0)
             reps = max(len(final_values(r, metric)) for r in runs.values())

@@ -116,7 +116,7 @@ def test_misuse_is_refused_with_clear_errors():
         driver.tell(torch.zeros(199), torch.zeros(200, 2))
     with pytest.raises(ValueError, match=r"descriptors .*\(200, 2\).*got .*\(200, 3\)"):
         driver.tell(torch.zeros(200), torch.zeros(200, 3))
-    with pytest.raises(ValueError, match="valid must be a bool"):
+    with pytest.raises(ValueError, match=r"validity must be a bool tensor of shape \(200,\)"):
         driver.tell(torch.zeros(200), torch.zeros(200, 2), valid=torch.ones(200))
     assert driver.pending is not None and int(driver.container.size()) == 0  # nothing applied
     raw = task.evaluate(task.phenotype(genotypes))
