@@ -26,13 +26,17 @@ class Recording:
     """A noisy read-out evaluator (one sample in ``every`` invalid) that keeps what it was
     asked and answered, so the oracle sees the same samples."""
 
-    def __init__(self, every=9):
+    def __init__(self, every=9, quantum=None):
         task = ReadOutTask()
         task.grid = GRID
         self.inner, self.every, self.calls = NoisyEvaluator(task, 0.1, 0.08), every, []
+        self.quantum = quantum  # fitness rounded to multiples of it: ties in the means
 
     def __call__(self, genotypes, generator=None):
         evaluation = self.inner(genotypes, generator)
+        if self.quantum is not None:
+            fitness = torch.round(evaluation.fitness / self.quantum) * self.quantum
+            evaluation = Evaluation(fitness, evaluation.descriptors, evaluation.valid)
         falls = torch.rand(genotypes.shape[0], generator=generator, device=genotypes.device) < 1 / self.every
         evaluation = Evaluation(evaluation.fitness, evaluation.descriptors, evaluation.valid & ~falls)
         self.calls.append((genotypes.cpu(), Evaluation(evaluation.fitness.cpu(), evaluation.descriptors.cpu(),
@@ -107,11 +111,11 @@ def container_state(container, r):
 
 
 def run_against_the_oracle(protocol, depth, samples_of, kept_of, generations=12, batch=25, r=2, sit_out=None,
-                           extracted_of=None, device="cpu"):
+                           extracted_of=None, device="cpu", quantum=None):
     """Generations of ``protocol`` on a grid on ``device`` (its draws from a generator there),
     each checked against ``oracle_generation`` fed the samples it made."""
     container = ArchiveSamplingGrid(GRID, depth, 3, replications=r, device=device)
-    evaluator = Recording()
+    evaluator = Recording(quantum=quantum)
     g = torch.Generator(device).manual_seed(depth)
     state = {rep: [] for rep in range(r)}
     for generation in range(generations):
@@ -198,6 +202,23 @@ def test_extract_map_elites_resamples_the_extracted_and_rebuilds_what_they_touch
                                               generations=14, sit_out={6}, extracted_of=extracted)
     counts = [m["n"] for members in state.values() for m in members]
     assert min(counts) == 2 and max(counts) > 4  # some members were extracted again and again
+
+
+def test_ties_in_mean_fitness_go_to_the_staying_member_then_the_earlier_arrival():
+    # Fitness in steps of 0.25 (exact in binary): many means tie, in full and in open cells.
+    ties = []
+    protocol = ExtractMapElites(samples=2, extract_share=0.25)
+    extracted = lambda rep, offspring_evaluations: int(offspring_evaluations / 3 + 1e-9)  # noqa: E731
+    container, state = run_against_the_oracle(protocol, 3, lambda rep, members: 2, lambda rep, members: None,
+                                              generations=10, extracted_of=extracted, quantum=0.25)
+    for members in state.values():
+        by_cell = {}
+        for m in members:
+            by_cell.setdefault(m["cell"], []).append(m["sum_f"] / m["n"])
+        ties += [len(means) - len(set(means)) for means in by_cell.values()]
+    assert sum(ties) > 5  # the case under test happened
+    run_against_the_oracle(ArchiveSampling(samples=1), 2, lambda rep, members: 1, lambda rep, members: None,
+                           generations=8, quantum=0.25)
 
 
 def test_extraction_draws_without_replacement_in_proportion_to_exp_minus_rank():

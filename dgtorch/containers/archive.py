@@ -17,7 +17,7 @@ import torch
 
 from dgtorch.containers.adaptive import AdaptiveGrid
 from dgtorch.containers.members import member_slots
-from dgtorch.grouping import first_of_runs, rank_in_runs
+from dgtorch.grouping import rank_in_runs
 
 
 class ArchiveSamplingGrid(AdaptiveGrid):
@@ -64,11 +64,11 @@ class ArchiveSamplingGrid(AdaptiveGrid):
     def reinsert(self, candidates: dict[str, torch.Tensor], leaving: torch.Tensor) -> torch.Tensor:
         """Take the members at flat slots ``leaving`` out, then insert ``candidates`` (the
         columns of ``members()``, in arrival order): each goes to the cell of its mean
-        descriptor, and every cell a member left or a candidate aims at is rebuilt from the
-        members that stayed in it (first, in slot order) and the candidates aiming at it:
-        its ``depth`` best by mean fitness, best first, ties to the earlier. A candidate
-        with no cell or a non-finite mean is dropped. Cells nothing touches are left as
-        they are (so taking out every member rebuilds the whole archive).
+        descriptor, and every cell a member left or a candidate aims at keeps the ``depth``
+        best, by mean fitness, of the members that stayed in it (first, in slot order) and
+        the candidates aiming at it (in arrival order), best first, ties to the earlier. A
+        candidate with no cell or a non-finite mean is dropped. Cells nothing touches are
+        left as they are (so taking out every member rebuilds the whole archive).
 
         Returns:
             ``(M,)`` bool: the candidate is a member afterwards.
@@ -86,55 +86,91 @@ class ArchiveSamplingGrid(AdaptiveGrid):
         worst = aim * depth + depth - 1
         hopeless = (~left.index_select(0, aim) & (self._counts.index_select(0, aim) == depth)
                     & (mean_fitness <= self._sum_fitness.index_select(0, worst) / self._samples.index_select(0, worst)))
-        entering = usable & ~hopeless
+        entering = torch.nonzero(usable & ~hopeless).squeeze(1)
         touched = left.clone()
-        touched[cells[entering]] = True
-        touched_cells = torch.nonzero(touched).squeeze(1)
-        staying = (touched_cells[:, None] * depth + torch.arange(depth, device=self.device)).reshape(-1)
-        occupied = torch.arange(depth, device=self.device) < self._counts.index_select(0, touched_cells)[:, None]
-        gone = torch.zeros(self._fitness.shape[0], dtype=torch.bool, device=self.device)
-        gone[leaving] = True
-        staying = staying[occupied.reshape(-1) & ~gone.index_select(0, staying)]  # ascending
-        everyone = {name: torch.cat([column, candidates[name][entering]])
-                    for name, column in self.members(staying).items()}
-        self._clear_cells(touched_cells)
-        kept = self._write_best(everyone)
+        touched[cells.index_select(0, entering)] = True
+        touched_cells = torch.nonzero(touched).squeeze(1)  # (T,) ascending
+        stay = self._staying(touched_cells, leaving)
+        # The entering candidates by cell, then fitness (ties: arrival), and their row in stay.
+        fitness = mean_fitness.index_select(0, entering)
+        by_fitness = torch.sort(fitness, descending=True, stable=True).indices
+        order = by_fitness[torch.sort(cells.index_select(0, entering.index_select(0, by_fitness)), stable=True).indices]
+        entering, fitness = entering.index_select(0, order), fitness.index_select(0, order)
+        row_of_cell = torch.full_like(self._counts, -1)
+        row_of_cell[touched_cells] = torch.arange(touched_cells.shape[0], device=self.device)
+        rows = row_of_cell.index_select(0, cells.index_select(0, entering))  # ascending
+        # Merge each cell's two sorted lists: a candidate follows the staying members at least
+        # as fit (they win ties) and the earlier candidates of its cell; staying member i
+        # follows i staying members and every candidate that fewer than i + 1 of them precede.
+        ahead = (stay["fitness"].index_select(0, rows) >= fitness[:, None]).sum(dim=1)  # (N,)
+        candidate_rank = ahead + rank_in_runs(rows)
+        behind = torch.zeros(touched_cells.shape[0], depth + 1, dtype=torch.long, device=self.device)
+        behind = behind.index_put_((rows, ahead), torch.ones_like(ahead), accumulate=True).cumsum(dim=1)
+        staying_rank = stay["place"] + behind[stay["row"], stay["place"]]
+        moved = (staying_rank < depth) & (staying_rank != stay["column"])  # the others keep their slot
+        entered = candidate_rank < depth
+        members = torch.bincount(rows, minlength=touched_cells.shape[0]) + stay["count"]
+        self._rewrite(touched_cells, members.clamp(max=depth),
+                      sources=stay["slot"][moved],
+                      targets=torch.cat([touched_cells.index_select(0, stay["row"][moved]) * depth + staying_rank[moved],
+                                         touched_cells.index_select(0, rows[entered]) * depth + candidate_rank[entered]]),
+                      newcomers={name: column.index_select(0, entering[entered]) for name, column in candidates.items()})
         result = torch.zeros_like(usable)
-        result[torch.nonzero(entering).squeeze(1)] = kept[staying.shape[0]:]
+        result[entering] = entered
         return result
 
-    def _write_best(self, everyone: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Write the ``depth`` best of ``everyone`` (rows whose cells were cleared, all
-        usable) into each cell, best first, ties to the earlier row; returns ``(M,)`` kept."""
-        mean_fitness, mean_descriptors = _means(everyone)
-        cells = self.flat_cells(mean_descriptors.to(self.dtype), everyone["replication"])
-        rows = torch.arange(cells.shape[0], device=cells.device)
-        by_fitness = rows[torch.sort(mean_fitness, descending=True, stable=True).indices]
-        order = by_fitness[torch.sort(cells[by_fitness], stable=True).indices]  # by cell, then fitness
-        sorted_cells = cells[order]
-        rank = rank_in_runs(sorted_cells, first_of_runs(sorted_cells))
-        stays = rank < self.depth
-        order, slots = order[stays], sorted_cells[stays] * self.depth + rank[stays]
-        self._genotypes.index_copy_(0, slots, everyone["genotypes"].index_select(0, order).to(self.dtype))
-        self._fitness.index_copy_(0, slots, mean_fitness.index_select(0, order).to(self.dtype))
-        self._descriptors.index_copy_(0, slots, mean_descriptors.index_select(0, order).to(self.dtype))
-        for mine, name in ((self._samples, "samples"), (self._uids, "uids"), (self._sum_fitness, "sum_fitness"),
-                           (self._sum_descriptors, "sum_descriptors")):
-            mine.index_copy_(0, slots, everyone[name].index_select(0, order))
-        self._counts.index_add_(0, sorted_cells[stays], torch.ones_like(slots))
-        kept = torch.zeros(cells.shape[0], dtype=torch.bool, device=cells.device)
-        kept[order] = True
-        return kept
+    def _staying(self, cells: torch.Tensor, leaving: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The members of flat ``cells (T,)`` not ``leaving``, in slot order (best first: the
+        cells are kept sorted): their ``row`` in ``cells``, ``column`` (their slot in the
+        cell), ``place`` (their rank among those staying) and flat ``slot``, all ``(K,)``;
+        ``count (T,)`` per cell; ``fitness (T, D)`` the means by place (``-inf`` after)."""
+        depth = self.depth
+        gone = torch.zeros(self._fitness.shape[0], dtype=torch.bool, device=self.device)
+        gone[leaving] = True
+        slot_table = cells[:, None] * depth + torch.arange(depth, device=self.device)  # (T, D)
+        staying = (torch.arange(depth, device=self.device) < self._counts.index_select(0, cells)[:, None]) \
+            & ~gone.index_select(0, slot_table.reshape(-1)).view(slot_table.shape)
+        place_table = staying.cumsum(dim=1) - 1
+        at = torch.nonzero(staying.reshape(-1)).squeeze(1)  # row * depth + column
+        row = torch.div(at, depth, rounding_mode="floor")
+        place, slot = place_table.reshape(-1).index_select(0, at), slot_table.reshape(-1).index_select(0, at)
+        fitness = torch.full((cells.shape[0] * depth,), float("-inf"), dtype=torch.float64, device=self.device)
+        fitness.index_copy_(0, row * depth + place,
+                            self._sum_fitness.index_select(0, slot) / self._samples.index_select(0, slot))
+        return {"row": row, "column": at - row * depth, "place": place, "slot": slot, "count": staying.sum(dim=1),
+                "fitness": fitness.view(-1, depth)}
 
-    def _clear_cells(self, cells: torch.Tensor) -> None:
-        """Empty the flat ``cells``: storage back to its neutral values."""
-        slots = (cells[:, None] * self.depth + torch.arange(self.depth, device=cells.device)).reshape(-1)
-        self._fitness[slots] = float("nan")
-        self._counts[cells] = 0
-        self._samples[slots] = 0
-        self._uids[slots] = -1
-        self._sum_fitness[slots] = 0.0
-        self._sum_descriptors[slots] = 0.0
+    def _rewrite(self, cells: torch.Tensor, counts: torch.Tensor, sources: torch.Tensor, targets: torch.Tensor,
+                 newcomers: dict[str, torch.Tensor]) -> None:
+        """Give flat ``cells (T,)`` their new member ``counts (T,)``: the members at
+        ``sources (K,)`` move to the first K ``targets``, the ``newcomers`` (columns of
+        ``members()``) take the rest, and slots past a cell's count are emptied."""
+        mean_fitness, mean_descriptors = _means(newcomers)
+        new_columns = ((self._genotypes, newcomers["genotypes"].to(self.dtype)),
+                       (self._fitness, mean_fitness.to(self.dtype)),
+                       (self._descriptors, mean_descriptors.to(self.dtype)),
+                       (self._samples, newcomers["samples"]), (self._uids, newcomers["uids"]),
+                       (self._sum_fitness, newcomers["sum_fitness"]),
+                       (self._sum_descriptors, newcomers["sum_descriptors"]))
+        moving = [column.index_select(0, sources) for column, _ in new_columns]  # before anything is written
+        # Slots filled before and past the new count (the others past it are empty already).
+        slots = cells[:, None] * self.depth + torch.arange(self.depth, device=self.device)
+        emptied = torch.arange(self.depth, device=self.device) >= counts[:, None]
+        emptied &= torch.arange(self.depth, device=self.device) < self._counts.index_select(0, cells)[:, None]
+        self._clear_slots(slots[emptied])
+        moved, entered = targets[:sources.shape[0]], targets[sources.shape[0]:]
+        for (column, new), values in zip(new_columns, moving):
+            column.index_copy_(0, moved, values)
+            column.index_copy_(0, entered, new)
+        self._counts[cells] = counts
+
+    def _clear_slots(self, slots: torch.Tensor) -> None:
+        """Empty the flat ``slots``: storage back to its neutral values."""
+        self._fitness.index_fill_(0, slots, float("nan"))
+        self._samples.index_fill_(0, slots, 0)
+        self._uids.index_fill_(0, slots, -1)
+        self._sum_fitness.index_fill_(0, slots, 0.0)
+        self._sum_descriptors.index_fill_(0, slots, 0.0)
 
 
 def _means(columns: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
