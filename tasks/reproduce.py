@@ -70,9 +70,9 @@ PROTOCOLS = {
                           cost="about 1.5 h for the six variants, adaptive-drift 38 min of it"),
     "arm": Protocol("arm", 20_000_000, 10, 400_000, paper="50 replications",
                     cost="32-68 min per variant on one core, 4.4 h in all"),
-    "hexapod": Protocol("hexapod", 1_000_000, 5, 250_000, task_options={"backend": "native"},
-                        paper="5e6 evaluations x 10 replications, projected at 18-30 h on this CPU, docs/ray.md",
-                        cost="projected 4-5 h (native backend, ~2500 evals/s)"),
+    "hexapod": Protocol("hexapod", 500_000, 6, 250_000, task_options={"backend": "native"}, replication_batch=3,
+                        paper="5e6 evaluations x 10 replications, projected at ~70 core-h on this CPU, docs/reproduction",
+                        cost="projected 4.5 core-h, ~2.3 h on two cores (native backend, ~1200 evaluations/s a core)"),
 }
 
 

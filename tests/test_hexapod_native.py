@@ -124,8 +124,26 @@ def test_result_does_not_depend_on_batch_or_threads(params, native_poses):
     many = native(threads=3).run(params).numpy()
     np.testing.assert_array_equal(many, native_poses)
     # Chunks of at most 32 controllers: a batch of 70 is cut differently.
-    big = native(threads=2).run(torch.cat([params, params[:20]])).numpy()
-    np.testing.assert_array_equal(big[50:], native_poses[:20])
+    others = torch.round(torch.rand(20, 36, generator=torch.Generator().manual_seed(3), dtype=torch.float64), decimals=3)
+    big = native(threads=2).run(torch.cat([params, others])).numpy()
+    np.testing.assert_array_equal(big[:50], native_poses)
+    np.testing.assert_array_equal(big[50:], native(threads=1).run(others).numpy())
+
+
+def test_identical_controllers_are_simulated_once(params, native_poses, monkeypatch):
+    sim = native(threads=1)
+    simulated = []
+    inner = sim._simulate_genes
+    monkeypatch.setattr(sim, "_simulate_genes", lambda genes: simulated.append(genes.shape[0]) or inner(genes))
+    rows = torch.tensor([4, 4, 0, 9, 4, 0, 17, 9])
+    poses = sim.run(params[rows]).numpy()
+    np.testing.assert_array_equal(poses, native_poses[rows.numpy()])
+    assert simulated == [4]
+    with_nan = params[rows].clone()
+    with_nan[1, 5] = float("nan")  # non-finite genes: no de-duplication, a NaN pose for that row
+    poses = sim.run(with_nan).numpy()
+    assert simulated[-1] == 8 and np.isnan(poses[1, :6]).all()
+    np.testing.assert_array_equal(np.delete(poses, 1, 0), np.delete(native_poses[rows.numpy()], 1, 0))
 
 
 @pytest.mark.parametrize("options", [{"friction": 1.0}, {"passes": 2}, {"passes": 1}, {"iterations": 3},

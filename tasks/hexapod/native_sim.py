@@ -140,13 +140,25 @@ class NativeHexapodSimulator:
     # ---- simulation ------------------------------------------------------------------------
 
     def run(self, params: torch.Tensor) -> torch.Tensor:
-        """``(B, 36)`` -> ``(B, 7)`` final poses (NaN genes give NaN poses)."""
+        """``(B, 36)`` -> ``(B, 7)`` final poses (NaN genes give NaN poses). Identical
+        controllers are simulated once: a controller's simulation does not depend on the
+        others in the batch, and a noisy task re-evaluates the same controller many times
+        (a metric point asks for each elite 50 times, naive sampling for each offspring)."""
         check_params(params)
         out_dtype = params.dtype if params.is_floating_point() else torch.float32
-        batch = params.shape[0]
-        if batch == 0:
+        if params.shape[0] == 0:
             return torch.zeros(0, 7, dtype=out_dtype, device=params.device)
         genes = params.detach().to("cpu")
+        if bool(torch.isfinite(genes).all()):
+            distinct, copies = torch.unique(genes, dim=0, return_inverse=True)
+            if distinct.shape[0] < genes.shape[0]:
+                return self._simulate_genes(distinct).index_select(0, copies).to(device=params.device,
+                                                                                 dtype=out_dtype)
+        return self._simulate_genes(genes).to(device=params.device, dtype=out_dtype)
+
+    def _simulate_genes(self, genes: torch.Tensor) -> torch.Tensor:
+        """``(B, 36)`` CPU genes -> ``(B, 7)`` float64 final poses."""
+        batch = genes.shape[0]
         poses = np.zeros((batch, 7), dtype=np.float64)
         end = len(self.schedule)
         # The joint targets are made here (torch, in this thread) for up to TABLE_CHUNK
@@ -166,7 +178,7 @@ class NativeHexapodSimulator:
         finally:
             for future in futures:
                 future.result()
-        return torch.from_numpy(poses).to(device=params.device, dtype=out_dtype)
+        return torch.from_numpy(poses)
 
     def initial_state(self, batch: int) -> tuple:
         """(R (B, 3, 3), r (B, 3), q (B, 18), v (B, 24)) float64: at rest at ``start_height``."""
