@@ -148,7 +148,7 @@ def test_identical_controllers_are_simulated_once(params, native_poses, monkeypa
 
 @pytest.mark.parametrize("options", [{"friction": 1.0}, {"passes": 2}, {"passes": 1}, {"iterations": 3},
                                      {"velocity_limit_rows": False}, {"erp": 0.05, "max_erv": 0.01},
-                                     {"dt": 0.015},
+                                     {"dt": 0.015}, {"friction_rule": "dart"}, {"friction_rule": "dart", "friction": 1.0},
                                      {"model": HexapodModel(hip_length=0.06, effort_limit=3.0, foot_radius=0.027)}])
 def test_options_act_as_in_torch(mid_state, options):
     table, state = mid_state

@@ -17,6 +17,11 @@ base started 1e-9, 1e-6 and 1e-4 m higher, and with DART's own and FCL's collisi
 detectors instead of Bullet (``hexapod_dart_ceiling.json``). It measures how much of the
 agreement any re-implementation can reach: how fast nearby trajectories of this robot part,
 and how far two sound contact implementations of the same simulator are apart.
+
+    python -m tasks.hexapod.crosscheck --ensemble --n 300 --elites 300 --workers 2 --out docs
+
+scores the native backend and DART variants against a 9-height DART ensemble, on random
+controllers and on elites found in each simulator (``tasks.hexapod.ensemble``).
 """
 
 from __future__ import annotations
@@ -46,22 +51,21 @@ def controllers(n: int, seed: int = 0) -> tuple[np.ndarray, list[str]]:
     return params, names + ["random"] * len(random)
 
 
-def neighbour_cells(grid: PolarGrid, descriptors: torch.Tensor) -> torch.Tensor:
-    """``(B, 2)`` -> ``(B, 9)`` cells of the descriptor and of points one ring width / one
-    sector arc away (radially, tangentially and diagonally): its cell and its neighbours."""
-    offset = descriptors.double() - 0.5
+def cells_within(grid: PolarGrid, descriptors: torch.Tensor, steps: int = 1) -> torch.Tensor:
+    """``(B, 2)`` -> ``(B, (2 steps + 1)^2)`` cells of the descriptor and of the points up to
+    ``steps`` ring widths and sector arcs away (radially, tangentially and diagonally; -1
+    off the grid): with ``steps=1`` its cell and its neighbours."""
+    offset = torch.as_tensor(descriptors, dtype=torch.float64) - 0.5
     r = torch.linalg.vector_norm(offset, dim=1)
     t = torch.atan2(offset[:, 1], offset[:, 0])
     ring = torch.clamp(torch.floor(r / grid.ring_width + 0.5), max=grid.rings - 1).long()
-    sectors = torch.tensor(grid.sectors_per_ring, dtype=torch.float64)[ring]
-    d_t = 2 * math.pi / sectors
+    arc = 2 * math.pi / torch.tensor(grid.sectors_per_ring, dtype=torch.float64)[ring]
     cells = []
-    for dr in (-1, 0, 1):
-        for dt in (-1, 0, 1):
+    for dr in range(-steps, steps + 1):
+        for dt in range(-steps, steps + 1):
             rr = torch.clamp(r + dr * grid.ring_width, min=0.0)
-            tt = t + dt * d_t
-            point = torch.stack([0.5 + rr * torch.cos(tt), 0.5 + rr * torch.sin(tt)], 1)
-            cells.append(grid.index(point))
+            tt = t + dt * arc
+            cells.append(grid.index(torch.stack([0.5 + rr * torch.cos(tt), 0.5 + rr * torch.sin(tt)], 1)))
     return torch.stack(cells, 1)
 
 
@@ -71,7 +75,7 @@ def compare(dart_pose: np.ndarray, torch_pose: np.ndarray) -> dict:
     a, b = torch.as_tensor(dart_pose, dtype=torch.float64), torch.as_tensor(torch_pose, dtype=torch.float64)
     ea, eb = outcome(a), outcome(b)
     cell_a, cell_b = grid.index(ea.descriptors), grid.index(eb.descriptors)
-    near = (neighbour_cells(grid, ea.descriptors) == cell_b[:, None]).any(1) | (cell_a == cell_b)
+    near = (cells_within(grid, ea.descriptors) == cell_b[:, None]).any(1) | (cell_a == cell_b)
     err = torch.linalg.vector_norm(a[:, :2] - b[:, :2], dim=1).numpy()
     yaw_err = torch.abs(wrap_angle(a[:, 3] - b[:, 3])).numpy()
 
@@ -198,7 +202,8 @@ def scatter(dart_pose, torch_pose, labels, path, stats) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n", type=int, default=1000)
+    parser.add_argument("--n", type=int, default=None,
+                        help="random controllers (default 1000; with --ensemble 300, beside the hand-made gaits)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--batch", type=int, default=1024)
@@ -208,7 +213,21 @@ def main() -> None:
                         help="also cross-check the compiled torch backend (TorchHexapodSimulator(compile=True))")
     parser.add_argument("--ceiling", action="store_true",
                         help="compare DART with itself (perturbed start, other collision detectors) instead")
+    parser.add_argument("--ensemble", action="store_true",
+                        help="score simulators against a 9-height DART ensemble (tasks.hexapod.ensemble)")
+    parser.add_argument("--elites", type=int, default=300, help="--ensemble: elites per row")
+    parser.add_argument("--evals", type=int, default=10_000,
+                        help="--ensemble: evaluations of the MAP-Elites run that finds each row's elites")
+    parser.add_argument("--rows", nargs="+", default=None,
+                        help="--ensemble: simulators to score (default: all of tasks.hexapod.ensemble.ROWS)")
     args = parser.parse_args()
+    if args.ensemble:
+        from tasks.hexapod.ensemble import ROWS, run_ensemble, table
+        report = run_ensemble(300 if args.n is None else args.n, args.elites, args.evals, args.workers, args.seed,
+                              tuple(args.rows or ROWS), args.out)
+        print(table(report))
+        return
+    args.n = 1000 if args.n is None else args.n
     if args.ceiling:
         report = dart_ceiling(args.n, args.workers, args.seed, args.out)
         for name, figures in report["variants"].items():

@@ -52,6 +52,7 @@ from tasks.hexapod.pool import SimulatorPool
 GRAVITY = 9.81
 NDOF = 24
 EFFECTIVE_FRICTION = 0.6
+FRICTION_RULES = ("coulomb", "dart")
 COMPILED_CHUNK = 1024
 
 
@@ -485,11 +486,13 @@ class HexapodStep:
                                                  ctx.target, ctx.hi, ctx.lo)
         return v_b, v_q, held, fixed, changed.any(0).any(0)
 
-    def sweep(self, delassus_t, vel, impulse, goal, inv_diag):
+    def sweep(self, delassus_t, vel, impulse, goal, inv_diag, bounds=None, normals_only: bool = False):
         """One projected Gauss-Seidel sweep over the 18 contact rows (a ``ContactProblem``'s
         tensors): normal impulse >= 0 with velocity >= goal (complementary), friction within
-        +-mu normal per axis. Returns the new ``vel`` and ``impulse`` (18, B). Written without
-        in-place updates (impulses as a list of (B,) rows) so that it compiles into one loop."""
+        +-mu normal per axis, or within ``+-bounds[foot]`` (a list of six (B,) rows) when
+        given; ``normals_only``: the friction rows are left as they are. Returns the new
+        ``vel`` and ``impulse`` (18, B). Written without in-place updates (impulses as a list
+        of (B,) rows) so that it compiles into one loop."""
         mu = self.sim.friction
         rows = list(impulse.unbind(0))
         for foot in range(NUM_LEGS):
@@ -497,12 +500,29 @@ class HexapodStep:
             new = torch.clamp(rows[normal] - (vel[normal] - goal[normal]) * inv_diag[normal], min=0.0)
             vel = torch.addcmul(vel, delassus_t[normal], new - rows[normal])
             rows[normal] = new
-            bound = mu * new
+            if normals_only:
+                continue
+            bound = mu * new if bounds is None else bounds[foot]
             for row in (normal - 2, normal - 1):
                 new = torch.minimum(torch.maximum(rows[row] - vel[row] * inv_diag[row], -bound), bound)
                 vel = torch.addcmul(vel, delassus_t[row], new - rows[row])
                 rows[row] = new
         return vel, torch.stack(rows)
+
+    def frictionless_bounds(self, problem: "ContactProblem", iterations: int, sweep=None) -> list[torch.Tensor]:
+        """DART's friction bounds: ``mu`` times each foot's normal impulse when the problem is
+        solved without friction (``iterations`` sweeps over the normal rows, warm-started
+        from the normal impulses, friction impulses zero; ``sweep``: this step's ``sweep``
+        or its compiled form); six (B,) rows."""
+        sweep = sweep or self.sweep
+        friction_rows = torch.ones(18, 1, dtype=problem.impulse.dtype, device=problem.impulse.device)
+        friction_rows[2::3] = 0.0
+        dropped = problem.impulse * friction_rows
+        vel = problem.vel - (problem.delassus_t * dropped[:, None]).sum(0)
+        impulse = problem.impulse - dropped
+        for _ in range(iterations):  # positional arguments: a compiled sweep takes no keywords
+            vel, impulse = sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag, None, True)
+        return [self.sim.friction * impulse[3 * foot + 2] for foot in range(NUM_LEGS)]
 
     @staticmethod
     def gather(ctx: PassContext, held, fixed, impulse, rows):
@@ -528,13 +548,21 @@ class TorchHexapodSimulator:
     poses agree to ~3e-5 m). ``iterations``: Gauss-Seidel sweeps over the contacts per
     active-set pass; ``passes``: active-set passes over the joint rows; ``chunk``: largest
     batch simulated at once; ``compile``: run the step's functions through torch.compile.
+    ``friction_rule``: ``"coulomb"`` bounds each foot's friction by ``friction`` times its
+    normal impulse in the solution; ``"dart"`` by ``friction`` times its normal impulse in
+    the same step solved without friction, as DART's Dantzig solver does (it sets the bounds
+    of the friction rows when it reaches them, after the normal rows: docs/hexapod.md,
+    "One step against DART").
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
                  start_height: float = 0.15, friction: float = EFFECTIVE_FRICTION,
                  iterations: int = 6, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
                  chunk: int | None = None, compute_dtype: torch.dtype | None = None,
-                 velocity_limit_rows: bool = True, compile: bool = False):
+                 velocity_limit_rows: bool = True, compile: bool = False, friction_rule: str = "coulomb"):
+        if friction_rule not in FRICTION_RULES:
+            raise ValueError(f"friction_rule must be one of {FRICTION_RULES}, got {friction_rule!r}")
+        self.friction_rule = friction_rule
         self.model = model or HexapodModel()
         self.dt, self.duration, self.start_height = float(dt), float(duration), float(start_height)
         self.friction, self.iterations, self.passes = float(friction), int(iterations), int(passes)
@@ -562,7 +590,7 @@ class TorchHexapodSimulator:
         return {"friction": self.friction, "iterations": self.iterations, "passes": self.passes,
                 "erp": self.erp, "max_erv": self.max_erv, "velocity_limit_rows": self.velocity_limit_rows,
                 "compute_dtype": str(self.compute_dtype).replace("torch.", "") if self.compute_dtype else None,
-                "compile": self.compile}
+                "compile": self.compile, "friction_rule": self.friction_rule}
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -649,6 +677,30 @@ class TorchHexapodSimulator:
         pose = torch.stack([pos[:, 0], pos[:, 1], pos[:, 2], yaw, roll, pitch, torch.zeros_like(yaw)], 1)
         return pose, (rot, pos, q, v)
 
+    def step(self, state: tuple, targets: torch.Tensor, impulse: torch.Tensor | None = None) -> tuple[tuple, torch.Tensor]:
+        """One time step of every controller from ``state`` (as ``initial_state``,
+        batch-first) towards joint ``targets (B, 18)``, warm-started from the previous step's
+        contact impulses ``impulse (B, 6, 3)`` (per foot, world x, y, z in N s; None: zero,
+        as at the start of ``simulate``). Returns the next state and this step's contact
+        impulses ``(B, 6, 3)``: the step-level view that ``tasks.hexapod.step_check`` compares
+        with DART's."""
+        batch, dtype, dev = targets.shape[0], targets.dtype, targets.device
+        if targets.shape != (batch, 18) or len(state) != 4 or any(x.shape[0] != batch for x in state):
+            raise ValueError(f"targets must be (B, 18) and state four tensors of batch B, got "
+                             f"{tuple(targets.shape)} and {[tuple(x.shape) for x in state]}")
+        impulse = torch.zeros(batch, 6, 3, dtype=dtype, device=dev) if impulse is None else impulse
+        kernels = self._kernels
+        padded = kernels.padded(batch)
+        pad = lambda x: torch.cat([x, x[-1:].expand(padded - batch, *x.shape[1:])])  # noqa: E731
+        if padded != batch:
+            targets, impulse, state = pad(targets), pad(impulse), tuple(pad(x) for x in state)
+        self._consts(dtype, dev)
+        rot, pos, q, v = (_batch_last(x.to(dtype)) for x in state)
+        *after, impulse = self._step(kernels, rot, pos, q, v, impulse.reshape(padded, 18).t().contiguous(),
+                                     targets.t().contiguous())
+        next_state = tuple(_batch_first(x)[:batch].contiguous() for x in after)
+        return next_state, impulse.t()[:batch].reshape(batch, 6, 3).contiguous()
+
     def _step(self, kernels, rot, pos, q, v, impulse, targets):
         """One DART step for the batch (batch-last state, contact impulses (18, B) of the
         previous step as warm start, joint targets (18, B)) with ``kernels`` (``HexapodStep``
@@ -682,10 +734,12 @@ class TorchHexapodSimulator:
         return (*kernels.integrate(rot, pos, q, v_b, v_q), impulse)
 
     def _sweeps(self, kernels, problem: ContactProblem) -> torch.Tensor:
-        """``iterations`` Gauss-Seidel sweeps; the final contact impulses (18, B)."""
+        """``iterations`` Gauss-Seidel sweeps (after as many without friction that set the
+        friction bounds, under ``friction_rule="dart"``); the final contact impulses (18, B)."""
         vel, impulse = problem.vel, problem.impulse
+        bounds = kernels.frictionless_bounds(problem, self.iterations) if self.friction_rule == "dart" else None
         for _ in range(self.iterations):
-            vel, impulse = kernels.sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag)
+            vel, impulse = kernels.sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag, bounds)
         return impulse
 
 

@@ -62,11 +62,12 @@
 #define O_MAX_ERV 3
 #define O_START_HEIGHT 4
 #define O_SERVO_BOUND 5       /* servo rows' impulse bound: effort limit x dt */
-#define O_SIZE 6
+#define O_FRICTION_RULE 6     /* 0: Coulomb (mu x the solution's normal), 1: DART's (mu x the frictionless normal) */
+#define O_SIZE 7
 
 typedef struct {
     double dt, friction, erp, max_erv, servo_bound;
-    int64_t iterations, passes, velocity_limit_rows;
+    int64_t iterations, passes, velocity_limit_rows, dart_friction;
 } Options;
 
 typedef struct {
@@ -625,9 +626,34 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
         vel[a] = u[a] + s;
         inv_diag[a] = 1.0 / (wt[a][a] * (1 + 1e-5));
     }
+    /* DART's friction rule (HexapodStep.frictionless_bounds): the bounds are mu times the
+     * normal impulses of the problem solved without friction, by as many sweeps over the
+     * normal rows, warm-started from the normal impulses with the friction impulses zero. */
+    double mu = o->friction, bounds[LEGS];
+    if (o->dart_friction) {
+        double vel0[NJ], lm0[NJ];
+        for (int a = 0; a < n; a++)
+            lm0[a] = (a % 3 == 2) ? lm[a] : 0.0;
+        for (int a = 0; a < n; a++) {
+            double s = 0.0;
+            for (int b = 0; b < n; b++)
+                s += wt[b][a] * (lm[b] - lm0[b]);
+            vel0[a] = vel[a] - s;
+        }
+        for (int it = 0; it < o->iterations; it++)
+            for (int k = 0; k < cx->nfeet; k++) {
+                int nr = 3 * k + 2;
+                double nw = max_nan(lm0[nr] - (vel0[nr] - goal[nr]) * inv_diag[nr], 0.0);
+                double delta = nw - lm0[nr];
+                for (int a = 0; a < n; a++)
+                    vel0[a] = vel0[a] + wt[nr][a] * delta;
+                lm0[nr] = nw;
+            }
+        for (int k = 0; k < cx->nfeet; k++)
+            bounds[k] = mu * lm0[3 * k + 2];
+    }
     /* Projected Gauss-Seidel sweeps: per foot the normal row (impulse >= 0, velocity >=
-     * target), then friction x and y within +-mu normal. */
-    double mu = o->friction;
+     * target), then friction x and y within +-mu normal (or the bounds above). */
     for (int it = 0; it < o->iterations; it++) {
         for (int k = 0; k < cx->nfeet; k++) {
             int nr = 3 * k + 2;
@@ -636,7 +662,7 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
             for (int a = 0; a < n; a++)
                 vel[a] = vel[a] + wt[nr][a] * delta;
             lm[nr] = nw;
-            double bound = mu * nw;
+            double bound = o->dart_friction ? bounds[k] : mu * nw;
             for (int r = nr - 2; r < nr; r++) {
                 double fr = clamp_nan(lm[r] - vel[r] * inv_diag[r], -bound, bound);
                 delta = fr - lm[r];
@@ -855,7 +881,7 @@ int64_t hexapod_simulate(int64_t count, const double *consts, const double *opti
         if (schedule[k] < 0 || schedule[k] >= samples)
             return -1;
     Options o = {options[O_DT], options[O_FRICTION], options[O_ERP], options[O_MAX_ERV], options[O_SERVO_BOUND],
-                 iterations, passes, velocity_limit_rows};
+                 iterations, passes, velocity_limit_rows, options[O_FRICTION_RULE] != 0.0};
     for (int64_t b = 0; b < count; b++) {
         double rot[3][3], pos[3], q[NJ], v[NV], lam[NJ];
         if (state) {

@@ -1,0 +1,53 @@
+"""One torch step against one DART step from DART's own states (tasks.hexapod.step_check):
+the step API, and DART's friction rule reproducing DART's steps where Coulomb's does not."""
+
+import numpy as np
+import pytest
+import torch
+
+from tasks.hexapod.controller import joint_target_table
+from tasks.hexapod.gaits import hand_made
+from tasks.hexapod.torch_sim import TorchHexapodSimulator
+
+
+def test_the_step_api_is_the_simulation_step_by_step():
+    sim = TorchHexapodSimulator(friction_rule="dart")
+    table = joint_target_table(torch.tensor(np.stack([hand_made()["tripod_forward"], hand_made()["tripod_left"]])))
+    _, expected = sim.simulate(table, steps=30)
+    state, impulse = sim.initial_state(2, torch.float64, "cpu"), None
+    for k in range(30):
+        state, impulse = sim.step(state, table[:, sim.schedule[k]], impulse)
+    for a, b in zip(expected, state):
+        assert torch.equal(a, b)
+    assert impulse.shape == (2, 6, 3) and float(impulse[..., 2].sum()) > 0  # feet push on the floor
+    with pytest.raises(ValueError, match="targets must be"):
+        sim.step(state, table[:, 0, :17], impulse)
+    with pytest.raises(ValueError, match="friction_rule"):
+        TorchHexapodSimulator(friction_rule="pyramid")
+
+
+@pytest.fixture(scope="module")
+def states():
+    pytest.importorskip("dartpy")
+    from tasks.hexapod.step_check import dart_states, labels
+    params = np.concatenate([np.stack([hand_made()["standing"], hand_made()["tripod_forward"]]),
+                             np.round(np.random.default_rng(7).random((2, 36)), 3)])
+    found = dart_states(params, every=7)
+    return found, labels(found, standing=0)
+
+
+def test_dart_friction_rule_reproduces_dart_steps(states):
+    from tasks.hexapod.step_check import differences, torch_step
+    found, kinds = states
+    assert {"standing", "sliding"} <= set(kinds.tolist()) and found["other"].sum() == 0
+    moving = kinds != "standing"
+    dart_rule = differences(found, *torch_step(found, friction=1.0, friction_rule="dart", iterations=200))
+    coulomb = differences(found, *torch_step(found, friction=1.0, iterations=200))
+    # Converged, DART's rule gives DART's next velocities on most states (to 1 mm/s) and
+    # its friction impulses; Coulomb's rule with the same mu does not on sliding feet.
+    assert np.median(dart_rule["base_linear"][moving]) < 1e-3
+    assert np.median(dart_rule["tangential"][moving]) < 5e-3
+    sliding = kinds == "sliding"
+    assert np.median(coulomb["base_linear"][sliding]) > 5 * max(np.median(dart_rule["base_linear"][sliding]), 1e-4)
+    standing = differences(found, *torch_step(found))  # the default model, standing still: DART's step
+    assert np.abs(standing["base_linear"][kinds == "standing"]).max() < 1e-4
