@@ -66,6 +66,8 @@ nav:
       - Variants: variants.md
       - The arm: arm.md
       - The hexapod: hexapod.md
+      - "The hexapod: one step against DART": hexapod_step_check.md
+      - "The hexapod against a DART ensemble": hexapod_ensemble.md
       - "Ray: evaluation and sweeps": ray.md
       - "Reproduction: results": reproduction/results.md
       - "Reproduction: adaptive sampling vs the reference code": reproduction/adaptive_vs_reference.md

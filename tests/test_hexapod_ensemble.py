@@ -64,8 +64,13 @@ def test_transfer_counts_cells_and_fitness():
 
 def test_the_protocol_end_to_end_at_a_tiny_size(tmp_path):
     pytest.importorskip("dartpy")
-    report = run_ensemble(n=2, elites=3, evals=120, workers=0, rows=("native", "DART, start +5e-5 m"),
-                          out=str(tmp_path), log=lambda line: None)
+    poses = str(tmp_path / "poses")
+    report = run_ensemble(n=2, elites=3, evals=120, workers=0, rows=("DART, start +5e-5 m",),
+                          out=str(tmp_path), log=lambda line: None, poses_dir=poses)
+    assert list(report["rows"]) == ["DART, start +5e-5 m"]
+    # A second run of another row, same settings: the report holds both, in ROWS order.
+    report = run_ensemble(n=2, elites=3, evals=120, workers=0, rows=("native",), out=str(tmp_path),
+                          log=lambda line: None, poses_dir=poses)
     assert set(report["rows"]) == {"native", "DART, start +5e-5 m"}
     for figures in report["rows"].values():
         assert 0.0 <= figures["inside_envelope"] <= 1.0 and figures["transfer"]["n"] == 3

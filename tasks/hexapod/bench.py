@@ -4,6 +4,7 @@
     python -m tasks.hexapod.bench --backend torch --compile both --batch-sizes 100 1024 4096
     python -m tasks.hexapod.bench --backend torch --compile yes --batch-sizes 2048 --threads 1 --torch-workers 2
     python -m tasks.hexapod.bench --backend torch native --compile both --batch-sizes 100 1024 4096
+    python -m tasks.hexapod.bench --models default dart dart-15 --batch-sizes 100 1024   # contact models
 
 Each figure is a full evaluation (controller signals, 150 steps of 0.02 s, final pose) of
 uniform random controllers. The torch backend is timed per batch size (after a small
@@ -96,6 +97,51 @@ def benchmark(batch_sizes=BATCH_SIZES, backend=BACKENDS, dart_n: int = 64,
     return rows
 
 
+MODELS = {  # contact-model settings timed against each other by --models (the first is the baseline)
+    "default": {},
+    "dart": {"friction": 1.0, "friction_rule": "dart"},
+    "dart-15": {"friction": 1.0, "friction_rule": "dart", "iterations": 15},
+}
+
+
+def model_rows(models, batch_sizes, seed: int = 0, rounds: int = 3, verbose: bool = True) -> list[dict]:
+    """Evaluations/s of the native backend (one thread) and the eager torch backend for each
+    of ``models`` (names of ``MODELS``) on the same controllers, in interleaved rounds (best
+    of ``rounds``), with the ratio to the first model's figure of the same backend and batch."""
+    from tasks.hexapod.native_sim import NativeHexapodSimulator
+    from tasks.hexapod.torch_sim import TorchHexapodSimulator
+
+    unknown = [m for m in models if m not in MODELS]
+    if unknown:
+        raise ValueError(f"unknown models {unknown}; choose from {list(MODELS)}")
+    rng = np.random.default_rng(seed)
+    sims = {(m, "native"): NativeHexapodSimulator(threads=1, **MODELS[m]) for m in models}
+    sims.update({(m, "torch"): TorchHexapodSimulator(chunk=1 << 30, **MODELS[m]) for m in models})
+    rows = []
+    for batch in batch_sizes:
+        params = torch.tensor(rng.random((batch, 36)), dtype=torch.float32)
+        best = {key: math.inf for key in sims}
+        for key, sim in sims.items():
+            sim.run(params[:2])  # warm-up: library, threads, caches
+        for _ in range(rounds):
+            for key, sim in sims.items():
+                start = time.perf_counter()
+                sim.run(params)
+                best[key] = min(best[key], time.perf_counter() - start)
+        for (model, backend), seconds in best.items():
+            base = best[(models[0], backend)]
+            row = {"backend": backend, "model": model, "batch": batch, "evals_per_s": batch / seconds,
+                   "ratio_to_first": base / seconds}
+            rows.append(row)
+            if verbose:
+                print(f"{backend:6s} {model:8s} batch={batch:5d}: {batch / seconds:8.1f} evals/s, "
+                      f"{base / seconds:.2f}x {models[0]}", flush=True)
+    for (_, backend), sim in sims.items():
+        if backend == "native":
+            sim.close()
+    return rows
+
+
 def _pool_row(pools: dict, workers: int, compiled: bool, params: np.ndarray, in_process: float,
               verbose: bool) -> dict:
     from tasks.hexapod.torch_sim import TorchPool
@@ -165,7 +211,13 @@ def main(argv=None) -> None:
                         help="also time the torch backend in this many single-threaded processes (TorchPool)")
     parser.add_argument("--native-threads", type=int, default=None,
                         help="threads of the native backend (default: all CPU cores)")
+    parser.add_argument("--models", nargs="+", default=None, choices=list(MODELS),
+                        help="time these contact-model settings against each other instead (native, 1 thread, "
+                             "and eager torch; the first is the baseline)")
     args = parser.parse_args(argv)
+    if args.models:
+        model_rows(args.models, args.batch_sizes, seed=0)
+        return
     benchmark(args.batch_sizes, args.backend, args.dart_n, args.workers, args.device, args.threads,
               compile=args.compile, torch_workers=args.torch_workers, native_threads=args.native_threads)
 

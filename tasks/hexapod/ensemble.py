@@ -42,6 +42,7 @@ from dgtorch.grids import PolarGrid
 
 HEIGHTS = 0.15 + 1e-4 * np.arange(-4, 5)  # the DART ensemble's start heights
 MIN_SPREAD = 1e-3  # m: ensembles tighter than this count as this wide
+POSES = "runs/hexapod_ensemble"  # each row's poses (not committed): the plot of a merged report
 ROWS = {  # name -> (backend, options); the DART rows use the reference set-up otherwise
     "native": ("native", {}),
     "native, DART's friction rule": ("native", {"friction": 1.0, "friction_rule": "dart"}),
@@ -200,8 +201,11 @@ def score_row(dart: np.ndarray, row: np.ndarray, threshold: float) -> dict:
 
 # ---------------------------------------------------------------- the protocol
 def run_ensemble(n: int = 300, elites: int = 300, evals: int = 10_000, workers: int = 2, seed: int = 0,
-                 rows: tuple[str, ...] = tuple(ROWS), out: str | None = "docs", log=print) -> dict:
-    """The protocol of the module docstring; returns (and writes to ``out``) the report."""
+                 rows: tuple[str, ...] = tuple(ROWS), out: str | None = "docs", log=print,
+                 poses_dir: str = POSES) -> dict:
+    """The protocol of the module docstring; returns the report of ``rows``. With ``out``,
+    writes the report there, merged with the rows of an earlier report of the same
+    settings; each row's poses go to ``poses_dir`` (for the plot of a merged report)."""
     from tasks.hexapod.crosscheck import controllers
     from tasks.hexapod.task import outcome
 
@@ -230,16 +234,22 @@ def run_ensemble(n: int = 300, elites: int = 300, evals: int = 10_000, workers: 
                                             dart_elites[len(HEIGHTS) // 2]),
                        "seconds": time.perf_counter() - start}
             report["rows"][name] = figures
-            report.setdefault("_poses", {})[name] = (dart, row)
+            os.makedirs(poses_dir, exist_ok=True)
+            np.savez(_poses_file(poses_dir, name), dart=dart, row=row, settings=json.dumps(_settings(report)))
             log(f"{name}: inside envelope {100 * figures['inside_envelope']:.0f} %, energy score "
                 f"{100 * figures['median_energy_score_m']:.2f} cm, transfer same-or-neighbour "
                 f"{100 * figures['transfer']['same_or_neighbour_cell']:.0f} % ({figures['seconds']:.0f} s)")
     finally:
         sims.close()
-    poses = report.pop("_poses", {})
-    if out:
-        write_report(report, poses, out)
-    return report
+    return write_report(report, out, poses_dir) if out else report
+
+
+def _settings(report: dict) -> dict:
+    return {key: report[key] for key in ("n_random", "elites", "map_elites_evals", "seed", "heights", "min_spread_m")}
+
+
+def _poses_file(folder: str, name: str) -> str:
+    return os.path.join(folder, "".join(c if c.isalnum() else "_" for c in name) + ".npz")
 
 
 def table(report: dict) -> str:
@@ -262,9 +272,27 @@ def table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def write_report(report: dict, poses: dict, out: str) -> None:
+def write_report(report: dict, out: str, poses_dir: str = POSES) -> dict:
+    """``hexapod_ensemble.json``/``.md``/``.png`` in ``out``: ``report``'s rows and those of
+    the report already there if its settings are the same (rows in ``ROWS`` order); the
+    plot shows the rows whose poses ``poses_dir`` holds for these settings. Returns the
+    merged report."""
     os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "hexapod_ensemble.json"), "w") as f:
+    path = os.path.join(out, "hexapod_ensemble.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            earlier = json.load(f)
+        if _settings(earlier) == _settings(report):
+            merged = {**earlier["rows"], **report["rows"]}
+            report = {**report, "rows": {name: merged[name] for name in sorted(merged, key=_row_order)}}
+    poses = {}
+    for name in report["rows"]:
+        file = _poses_file(poses_dir, name)
+        if os.path.exists(file):
+            stored = np.load(file)
+            if json.loads(str(stored["settings"])) == _settings(report):
+                poses[name] = (stored["dart"], stored["row"])
+    with open(path, "w") as f:
         json.dump(report, f, indent=2)
     text = (f"# Hexapod simulators against a DART ensemble\n\n`python -m tasks.hexapod.crosscheck --ensemble "
             f"--n {report['n_random']} --elites {report['elites']} --evals {report['map_elites_evals']} "
@@ -274,6 +302,11 @@ def write_report(report: dict, poses: dict, out: str) -> None:
         f.write(text)
     if poses:
         plot(poses, report, os.path.join(out, "hexapod_ensemble.png"))
+    return report
+
+
+def _row_order(name: str) -> int:
+    return list(ROWS).index(name) if name in ROWS else len(ROWS)
 
 
 def plot(poses: dict, report: dict, path: str) -> None:
@@ -294,6 +327,8 @@ def plot(poses: dict, report: dict, path: str) -> None:
         radius = [np.linalg.norm(p[:, :2], axis=1) for p in (dart[len(dart) // 2], row[len(row) // 2])]
         right.scatter(radius[0], radius[1], s=4, alpha=0.5, label=name)
     left.set_xscale("log")
+    left.set_xlim(1e-2, 1e2)  # identical members (a robot standing still) give z ~ 0
+    left.axvline(report["rows"][next(iter(poses))]["null_threshold"], color="k", lw=0.6, ls=":")
     left.set_xlabel("z: distance to the leave-one-out DART mean, in DART spreads")
     left.set_ylabel("share of (controller, member)")
     left.legend(fontsize=8)
