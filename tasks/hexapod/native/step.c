@@ -508,6 +508,19 @@ typedef struct {                /* the step's context (TorchHexapodSimulator ctx
     int feet[LEGS], nfeet;      /* the feet on the floor (depth > 0), in order */
 } Context;
 
+/* One Gauss-Seidel update of the normal row nr (impulse >= 0, velocity >= goal) on the n
+ * contact rows: updates vel and lam, returns the new normal impulse. */
+static double normal_row(int nr, int n, double wt[][NJ], double *vel, double *lam, const double *goal,
+                         const double *inv_diag)
+{
+    double nw = max_nan(lam[nr] - (vel[nr] - goal[nr]) * inv_diag[nr], 0.0);
+    double delta = nw - lam[nr];
+    for (int a = 0; a < n; a++)
+        vel[a] = vel[a] + wt[nr][a] * delta;
+    lam[nr] = nw;
+    return nw;
+}
+
 /* Pass set-up (HexapodStep.pass_setup, contact_problem) and Gauss-Seidel (sweep x iterations) on the
  * contact rows of the feet on the floor. lam (18) in: the warm start; out: the impulses. */
 static void pass_solve(const Context *cx, const Options *o, const int *held, const double *fixed,
@@ -641,14 +654,8 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
             vel0[a] = vel[a] - s;
         }
         for (int it = 0; it < o->iterations; it++)
-            for (int k = 0; k < cx->nfeet; k++) {
-                int nr = 3 * k + 2;
-                double nw = max_nan(lm0[nr] - (vel0[nr] - goal[nr]) * inv_diag[nr], 0.0);
-                double delta = nw - lm0[nr];
-                for (int a = 0; a < n; a++)
-                    vel0[a] = vel0[a] + wt[nr][a] * delta;
-                lm0[nr] = nw;
-            }
+            for (int k = 0; k < cx->nfeet; k++)
+                normal_row(3 * k + 2, n, wt, vel0, lm0, goal, inv_diag);
         for (int k = 0; k < cx->nfeet; k++)
             bounds[k] = mu * lm0[3 * k + 2];
     }
@@ -657,15 +664,11 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
     for (int it = 0; it < o->iterations; it++) {
         for (int k = 0; k < cx->nfeet; k++) {
             int nr = 3 * k + 2;
-            double nw = max_nan(lm[nr] - (vel[nr] - goal[nr]) * inv_diag[nr], 0.0);
-            double delta = nw - lm[nr];
-            for (int a = 0; a < n; a++)
-                vel[a] = vel[a] + wt[nr][a] * delta;
-            lm[nr] = nw;
+            double nw = normal_row(nr, n, wt, vel, lm, goal, inv_diag);
             double bound = o->dart_friction ? bounds[k] : mu * nw;
             for (int r = nr - 2; r < nr; r++) {
                 double fr = clamp_nan(lm[r] - vel[r] * inv_diag[r], -bound, bound);
-                delta = fr - lm[r];
+                double delta = fr - lm[r];
                 for (int a = 0; a < n; a++)
                     vel[a] = vel[a] + wt[r][a] * delta;
                 lm[r] = fr;
