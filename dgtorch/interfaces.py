@@ -87,6 +87,12 @@ class Task(Protocol):
     adaptive sampling makes: draw with ``dgtorch.noise.keyed_normal`` from keys mixed with
     a constant of the task's). ``NoisyEvaluator`` reads the signature once; a task taking
     neither is called as ``evaluate(phenotypes)`` (``dgtorch.task``, "Intrinsic noise").
+
+    Optional ``deterministic = True`` promises that row i of ``evaluate`` depends on
+    phenotype i alone, the same on every call and in any batch: ``NoisyEvaluator`` then
+    asks for each distinct phenotype of a call once (a metric point asks for every elite
+    50 times, naive sampling for every offspring N times). Worth declaring for a costly
+    task, a simulator; it costs a sort of each batch.
     """
 
     name: str

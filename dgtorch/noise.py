@@ -145,6 +145,8 @@ class NoisyEvaluator:
         self.fitness_max = float(hi)
         self.task_takes_generator, self.task_takes_keys = task_noise_arguments(task)
         self._plain_task = not (self.task_takes_generator or self.task_takes_keys)
+        # A deterministic task is asked for each distinct phenotype of a call once.
+        self.distinct_once = self._plain_task and bool(getattr(task, "deterministic", False))
         self.counters = EvaluatorCounters()
 
     @property
@@ -180,7 +182,9 @@ class NoisyEvaluator:
             raise ValueError(f"genotypes must have shape (B, {self.task.genotype_dim}), "
                              f"got {tuple(genotypes.shape)}")
         phenotypes = self.task.phenotype(genotypes)
-        if self._plain_task:
+        if self.distinct_once:
+            raw = self._distinct_evaluation(phenotypes)
+        elif self._plain_task:
             raw = self.task.evaluate(phenotypes)
         else:
             raw = self._task_evaluation(phenotypes, generator, keys)
@@ -205,6 +209,20 @@ class NoisyEvaluator:
                                 dtype=fitness.dtype)
             fitness = fitness + self.fitness_noise * noise
         return Evaluation(fitness, descriptors, valid)
+
+    def _distinct_evaluation(self, phenotypes: torch.Tensor) -> Evaluation:
+        """``task.evaluate`` on the distinct phenotypes ``(B, P)`` only, its rows copied to
+        their duplicates (a ``deterministic`` task; batches with non-finite values are
+        evaluated as they are)."""
+        if phenotypes.shape[0] < 2 or not bool(torch.isfinite(phenotypes).all()):
+            return self.task.evaluate(phenotypes)
+        distinct, copies = torch.unique(phenotypes, dim=0, return_inverse=True)
+        if distinct.shape[0] == phenotypes.shape[0]:
+            return self.task.evaluate(phenotypes)
+        raw = self.task.evaluate(distinct)
+        check_task_output(raw, distinct.shape[0], self.task.descriptor_dim, source=self.task.name)
+        return Evaluation(raw.fitness.index_select(0, copies), raw.descriptors.index_select(0, copies),
+                          raw.valid.index_select(0, copies))
 
     def _task_evaluation(self, phenotypes: torch.Tensor, generator, keys) -> Evaluation:
         """``task.evaluate`` with the noise source it declares (``dgtorch.task``)."""

@@ -283,6 +283,7 @@ class ArmTask:
     """
 
     name = "arm"
+    deterministic = True  # a configuration's outcome depends on it alone (eager; see __init__)
 
     def __init__(self, dof: int | None = None, device=None, dtype: torch.dtype = torch.float32, *,
                  link_lengths=None, urdf: str | None = None, end_link: str | None = None,
@@ -325,6 +326,8 @@ class ArmTask:
         self._user_reach = reach is not None
         self._shoulder = shoulder
         self.compile_fk = bool(compile_fk)
+        # Compiled kernels may round a row differently in another batch size: no promise then.
+        self.deterministic = not self.compile_fk
         self.chunk_size = int(chunk_size)
 
         self.genotype_dim = len(self.joint_names)

@@ -130,20 +130,22 @@ def test_result_does_not_depend_on_batch_or_threads(params, native_poses):
     np.testing.assert_array_equal(big[50:], native(threads=1).run(others).numpy())
 
 
-def test_identical_controllers_are_simulated_once(params, native_poses, monkeypatch):
-    sim = native(threads=1)
+def test_the_native_task_simulates_identical_controllers_once(params, native_poses, monkeypatch):
+    from dgtorch.noise import NoisyEvaluator
+    task = HexapodTask(backend="native", workers=1)
+    assert task.deterministic and not HexapodTask(backend="torch").deterministic
     simulated = []
-    inner = sim._simulate_genes
-    monkeypatch.setattr(sim, "_simulate_genes", lambda genes: simulated.append(genes.shape[0]) or inner(genes))
+    inner = task.simulator.run
+    monkeypatch.setattr(task.simulator, "run", lambda genes: simulated.append(genes.shape[0]) or inner(genes))
     rows = torch.tensor([4, 4, 0, 9, 4, 0, 17, 9])
-    poses = sim.run(params[rows]).numpy()
-    np.testing.assert_array_equal(poses, native_poses[rows.numpy()])
+    evaluator = NoisyEvaluator(task, 0.0, 0.0)
+    got = evaluator(params[rows].float(), torch.Generator().manual_seed(0))
     assert simulated == [4]
-    with_nan = params[rows].clone()
-    with_nan[1, 5] = float("nan")  # non-finite genes: no de-duplication, a NaN pose for that row
-    poses = sim.run(with_nan).numpy()
-    assert simulated[-1] == 8 and np.isnan(poses[1, :6]).all()
-    np.testing.assert_array_equal(np.delete(poses, 1, 0), np.delete(native_poses[rows.numpy()], 1, 0))
+    evaluator.distinct_once = False
+    expected = evaluator(params[rows].float(), torch.Generator().manual_seed(0))
+    assert simulated == [4, 8]
+    for name in ("fitness", "descriptors", "valid"):
+        assert torch.equal(getattr(got, name), getattr(expected, name))
 
 
 @pytest.mark.parametrize("options", [{"friction": 1.0}, {"passes": 2}, {"passes": 1}, {"iterations": 3},

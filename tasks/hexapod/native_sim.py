@@ -142,21 +142,12 @@ class NativeHexapodSimulator:
     # ---- simulation ------------------------------------------------------------------------
 
     def run(self, params: torch.Tensor) -> torch.Tensor:
-        """``(B, 36)`` -> ``(B, 7)`` final poses (NaN genes give NaN poses). Identical
-        controllers are simulated once: a controller's simulation does not depend on the
-        others in the batch, and a noisy task re-evaluates the same controller many times
-        (a metric point asks for each elite 50 times, naive sampling for each offspring)."""
+        """``(B, 36)`` -> ``(B, 7)`` final poses (NaN genes give NaN poses)."""
         check_params(params)
         out_dtype = params.dtype if params.is_floating_point() else torch.float32
         if params.shape[0] == 0:
             return torch.zeros(0, 7, dtype=out_dtype, device=params.device)
-        genes = params.detach().to("cpu")
-        if bool(torch.isfinite(genes).all()):
-            distinct, copies = torch.unique(genes, dim=0, return_inverse=True)
-            if distinct.shape[0] < genes.shape[0]:
-                return self._simulate_genes(distinct).index_select(0, copies).to(device=params.device,
-                                                                                 dtype=out_dtype)
-        return self._simulate_genes(genes).to(device=params.device, dtype=out_dtype)
+        return self._simulate_genes(params.detach().to("cpu")).to(device=params.device, dtype=out_dtype)
 
     def _simulate_genes(self, genes: torch.Tensor) -> torch.Tensor:
         """``(B, 36)`` CPU genes -> ``(B, 7)`` float64 final poses."""

@@ -86,6 +86,11 @@ class HexapodTask:
     def __init__(self, backend: str = "torch", device=None, workers: int | None = None, **model_options):
         self.grid = PolarGrid()
         self.backend = backend
+        # Native C simulates controller by controller in float64: a controller's pose does
+        # not depend on its batch, so each distinct one is simulated once per call
+        # (dgtorch.interfaces.Task, "deterministic"). The batched torch step makes no such
+        # promise (its rounding may differ with the batch), nor DART (its contact cache).
+        self.deterministic = backend == "native"
         self.device = torch.device(device) if device is not None else None
         self.model_options = dict(model_options)
         if backend == "torch":  # a negative count of workers is refused by the pool
