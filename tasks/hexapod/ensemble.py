@@ -234,8 +234,9 @@ def run_ensemble(n: int = 300, elites: int = 300, evals: int = 10_000, workers: 
                                             dart_elites[len(HEIGHTS) // 2]),
                        "seconds": time.perf_counter() - start}
             report["rows"][name] = figures
-            os.makedirs(poses_dir, exist_ok=True)
-            np.savez(_poses_file(poses_dir, name), dart=dart, row=row, settings=json.dumps(_settings(report)))
+            file = _poses_file(poses_dir, name, _settings(report))
+            os.makedirs(os.path.dirname(file), exist_ok=True)
+            np.savez(file, dart=dart, row=row, settings=json.dumps(_settings(report)))
             log(f"{name}: inside envelope {100 * figures['inside_envelope']:.0f} %, energy score "
                 f"{100 * figures['median_energy_score_m']:.2f} cm, transfer same-or-neighbour "
                 f"{100 * figures['transfer']['same_or_neighbour_cell']:.0f} % ({figures['seconds']:.0f} s)")
@@ -248,8 +249,10 @@ def _settings(report: dict) -> dict:
     return {key: report[key] for key in ("n_random", "elites", "map_elites_evals", "seed", "heights", "min_spread_m")}
 
 
-def _poses_file(folder: str, name: str) -> str:
-    return os.path.join(folder, "".join(c if c.isalnum() else "_" for c in name) + ".npz")
+def _poses_file(folder: str, name: str, settings: dict) -> str:
+    """The poses of row ``name`` under ``settings`` (one file per row, seed and size)."""
+    tag = f"seed{settings['seed']}-n{settings['n_random']}-e{settings['elites']}-m{settings['map_elites_evals']}"
+    return os.path.join(folder, tag, "".join(c if c.isalnum() else "_" for c in name) + ".npz")
 
 
 def table(report: dict) -> str:
@@ -287,7 +290,7 @@ def write_report(report: dict, out: str, poses_dir: str = POSES) -> dict:
             report = {**report, "rows": {name: merged[name] for name in sorted(merged, key=_row_order)}}
     poses = {}
     for name in report["rows"]:
-        file = _poses_file(poses_dir, name)
+        file = _poses_file(poses_dir, name, _settings(report))
         if os.path.exists(file):
             stored = np.load(file)
             if json.loads(str(stored["settings"])) == _settings(report):
