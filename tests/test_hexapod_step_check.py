@@ -43,10 +43,12 @@ def test_dart_friction_rule_reproduces_dart_steps(states):
     moving = kinds != "standing"
     dart_rule = differences(found, *torch_step(found, friction=1.0, friction_rule="dart", iterations=200))
     coulomb = differences(found, *torch_step(found, friction=1.0, iterations=200))
-    # Converged, DART's rule gives DART's next velocities on most states (to 1 mm/s) and
-    # its friction impulses; Coulomb's rule with the same mu does not on sliding feet.
-    assert np.median(dart_rule["base_linear"][moving]) < 1e-3
-    assert np.median(dart_rule["tangential"][moving]) < 5e-3
+    # Converged, DART's rule gives DART's next velocities (to 1 mm/s on 90 % of the states,
+    # the joints' too) and its friction impulses; Coulomb's rule with the same mu does not
+    # on sliding feet.
+    assert np.quantile(dart_rule["base_linear"][moving], 0.9) < 1e-3
+    assert np.quantile(dart_rule["joints_rms"][moving], 0.9) < 1e-3
+    assert np.median(dart_rule["tangential"][moving]) < 1e-3
     sliding = kinds == "sliding"
     assert np.median(coulomb["base_linear"][sliding]) > 5 * max(np.median(dart_rule["base_linear"][sliding]), 1e-4)
     standing = differences(found, *torch_step(found))  # the default model, standing still: DART's step

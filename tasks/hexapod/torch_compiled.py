@@ -26,17 +26,12 @@ class CompiledStep:
     they accept."""
 
     def __init__(self, step):
-        self._step = step
         self.front, self.pass_setup = _compiled(step.front), _compiled(step.pass_setup)
         self.pass_finish, self.sweep = _compiled(step.pass_finish), _compiled(step.sweep)
         self.integrate = _compiled(step.integrate)
         # ``gather`` has two batch sizes, which dynamo would tie together if a call were
         # traced where they happen to be equal: always marked.
         self.gather = _compiled(step.gather, always_mark=True)
-
-    def frictionless_bounds(self, problem, iterations: int):
-        """``HexapodStep.frictionless_bounds`` with the compiled sweep."""
-        return self._step.frictionless_bounds(problem, iterations, self.sweep)
 
     @staticmethod
     def padded(batch: int) -> int:

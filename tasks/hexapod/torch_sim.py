@@ -486,13 +486,12 @@ class HexapodStep:
                                                  ctx.target, ctx.hi, ctx.lo)
         return v_b, v_q, held, fixed, changed.any(0).any(0)
 
-    def sweep(self, delassus_t, vel, impulse, goal, inv_diag, bounds=None, normals_only: bool = False):
+    def sweep(self, delassus_t, vel, impulse, goal, inv_diag, bounds=None):
         """One projected Gauss-Seidel sweep over the 18 contact rows (a ``ContactProblem``'s
         tensors): normal impulse >= 0 with velocity >= goal (complementary), friction within
         +-mu normal per axis, or within ``+-bounds[foot]`` (a list of six (B,) rows) when
-        given; ``normals_only``: the friction rows are left as they are. Returns the new
-        ``vel`` and ``impulse`` (18, B). Written without in-place updates (impulses as a list
-        of (B,) rows) so that it compiles into one loop."""
+        given. Returns the new ``vel`` and ``impulse`` (18, B). Written without in-place
+        updates (impulses as a list of (B,) rows) so that it compiles into one loop."""
         mu = self.sim.friction
         rows = list(impulse.unbind(0))
         for foot in range(NUM_LEGS):
@@ -500,29 +499,12 @@ class HexapodStep:
             new = torch.clamp(rows[normal] - (vel[normal] - goal[normal]) * inv_diag[normal], min=0.0)
             vel = torch.addcmul(vel, delassus_t[normal], new - rows[normal])
             rows[normal] = new
-            if normals_only:
-                continue
             bound = mu * new if bounds is None else bounds[foot]
             for row in (normal - 2, normal - 1):
                 new = torch.minimum(torch.maximum(rows[row] - vel[row] * inv_diag[row], -bound), bound)
                 vel = torch.addcmul(vel, delassus_t[row], new - rows[row])
                 rows[row] = new
         return vel, torch.stack(rows)
-
-    def frictionless_bounds(self, problem: "ContactProblem", iterations: int, sweep=None) -> list[torch.Tensor]:
-        """DART's friction bounds: ``mu`` times each foot's normal impulse when the problem is
-        solved without friction (``iterations`` sweeps over the normal rows, warm-started
-        from the normal impulses, friction impulses zero; ``sweep``: this step's ``sweep``
-        or its compiled form); six (B,) rows."""
-        sweep = sweep or self.sweep
-        friction_rows = torch.ones(18, 1, dtype=problem.impulse.dtype, device=problem.impulse.device)
-        friction_rows[2::3] = 0.0
-        dropped = problem.impulse * friction_rows
-        vel = problem.vel - (problem.delassus_t * dropped[:, None]).sum(0)
-        impulse = problem.impulse - dropped
-        for _ in range(iterations):  # positional arguments: a compiled sweep takes no keywords
-            vel, impulse = sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag, None, True)
-        return [self.sim.friction * impulse[3 * foot + 2] for foot in range(NUM_LEGS)]
 
     @staticmethod
     def gather(ctx: PassContext, held, fixed, impulse, rows):
@@ -550,9 +532,9 @@ class TorchHexapodSimulator:
     batch simulated at once; ``compile``: run the step's functions through torch.compile.
     ``friction_rule``: ``"coulomb"`` bounds each foot's friction by ``friction`` times its
     normal impulse in the solution; ``"dart"`` by ``friction`` times its normal impulse in
-    the same step solved without friction, as DART's Dantzig solver does (it sets the bounds
-    of the friction rows when it reaches them, after the normal rows: docs/hexapod.md,
-    "One step against DART").
+    the same step solved without friction (joints included), as DART's Dantzig solver does
+    (it sets the bounds of the friction rows when it reaches them, after every other row:
+    docs/hexapod.md, "One step against DART"). It solves each step twice.
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
@@ -704,25 +686,42 @@ class TorchHexapodSimulator:
     def _step(self, kernels, rot, pos, q, v, impulse, targets):
         """One DART step for the batch (batch-last state, contact impulses (18, B) of the
         previous step as warm start, joint targets (18, B)) with ``kernels`` (``HexapodStep``
-        or its compiled form). The first active-set pass (all joints held) runs on the whole
-        batch; the later ones only on the controllers whose active set changed in the pass
-        before: a controller's set-up (and so its trajectory) does not depend on the others."""
+        or its compiled form). Under ``friction_rule="dart"`` the step is first solved
+        without friction (joints and normal impulses, as DART's Dantzig solver does before it
+        reaches the friction rows), and each foot's friction is then bounded by ``friction``
+        times that normal impulse."""
         ctx, held, fixed, algebra, problem = kernels.front(rot, pos, q, v, impulse, targets)
-        impulse = self._sweeps(kernels, problem)
+        normals = None
+        if self.friction_rule == "dart":
+            zero = torch.zeros(NUM_LEGS, impulse.shape[1], dtype=impulse.dtype, device=impulse.device)
+            normals = self._passes(kernels, ctx, held, fixed, algebra, problem, zero)[2][2::3]
+        v_b, v_q, impulse = self._passes(kernels, ctx, held, fixed, algebra, problem, normals)
+        return (*kernels.integrate(rot, pos, q, v_b, v_q), impulse)
+
+    def _passes(self, kernels, ctx, held, fixed, algebra, problem, normals):
+        """The active-set passes from the first pass's set-up (``front``): base (6, B) and
+        joint (6, 3, B) velocities and contact impulses (18, B). Friction is bounded by
+        ``friction`` times each foot's normal impulse in the solution (``normals`` None) or
+        in ``normals`` (6, B). The first pass (all joints held) runs on the whole batch; the
+        later ones only on the controllers whose active set changed in the pass before: a
+        controller's set-up (and so its trajectory) does not depend on the others."""
+        impulse = self._sweeps(kernels, problem, normals)
         v_b, v_q, held, fixed, changed = kernels.pass_finish(ctx, held, fixed, algebra, impulse,
                                                              self.passes == 1, True)
         rows = torch.nonzero(changed)[:, 0] if self.passes > 1 else changed[:0]   # in the batch
         local = rows                                                              # in the last pass's subset
-        sub_ctx, sub_held, sub_fixed, sub_impulse = ctx, held, fixed, impulse
+        sub_ctx, sub_held, sub_fixed, sub_impulse, sub_normals = ctx, held, fixed, impulse, normals
         for attempt in range(1, self.passes):
             count = rows.numel()
             if count == 0:
                 break
             last = attempt == self.passes - 1
-            sub_ctx, sub_held, sub_fixed, sub_impulse = kernels.gather(
-                sub_ctx, sub_held, sub_fixed, sub_impulse, kernels.pad_rows(local))
+            picked = kernels.pad_rows(local)
+            sub_ctx, sub_held, sub_fixed, sub_impulse = kernels.gather(sub_ctx, sub_held, sub_fixed, sub_impulse,
+                                                                       picked)
+            sub_normals = None if normals is None else sub_normals[:, picked]
             algebra, problem = kernels.pass_setup(sub_ctx, sub_held, sub_fixed, sub_impulse)
-            sub_impulse = self._sweeps(kernels, problem)
+            sub_impulse = self._sweeps(kernels, problem, sub_normals)
             sub_vb, sub_vq, sub_held, sub_fixed, again = kernels.pass_finish(
                 sub_ctx, sub_held, sub_fixed, algebra, sub_impulse, last, False)
             v_b = v_b.index_copy(-1, rows, sub_vb[..., :count])
@@ -731,13 +730,13 @@ class TorchHexapodSimulator:
             if not last:
                 local = torch.nonzero(again[:count])[:, 0]
                 rows = rows[local]
-        return (*kernels.integrate(rot, pos, q, v_b, v_q), impulse)
+        return v_b, v_q, impulse
 
-    def _sweeps(self, kernels, problem: ContactProblem) -> torch.Tensor:
-        """``iterations`` Gauss-Seidel sweeps (after as many without friction that set the
-        friction bounds, under ``friction_rule="dart"``); the final contact impulses (18, B)."""
+    def _sweeps(self, kernels, problem: ContactProblem, normals=None) -> torch.Tensor:
+        """``iterations`` Gauss-Seidel sweeps, friction within ``friction`` times the normal
+        impulses ``normals`` (6, B) if given; the final contact impulses (18, B)."""
         vel, impulse = problem.vel, problem.impulse
-        bounds = kernels.frictionless_bounds(problem, self.iterations) if self.friction_rule == "dart" else None
+        bounds = None if normals is None else [self.friction * normals[foot] for foot in range(NUM_LEGS)]
         for _ in range(self.iterations):
             vel, impulse = kernels.sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag, bounds)
         return impulse

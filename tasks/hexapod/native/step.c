@@ -524,7 +524,7 @@ static double normal_row(int nr, int n, double wt[][NJ], double *vel, double *la
 /* Pass set-up (HexapodStep.pass_setup, contact_problem) and Gauss-Seidel (sweep x iterations) on the
  * contact rows of the feet on the floor. lam (18) in: the warm start; out: the impulses. */
 static void pass_solve(const Context *cx, const Options *o, const int *held, const double *fixed,
-                       double *lam, Pass *ps, int first)
+                       const double *normals, double *lam, Pass *ps, int first)
 {
     const Dynamics *d = &cx->dyn;
     double q_held[NJ], y_b[6], y_q[NJ], x_q[NJ];
@@ -639,33 +639,14 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
         vel[a] = u[a] + s;
         inv_diag[a] = 1.0 / (wt[a][a] * (1 + 1e-5));
     }
-    /* DART's friction rule (HexapodStep.frictionless_bounds): the bounds are mu times the
-     * normal impulses of the problem solved without friction, by as many sweeps over the
-     * normal rows, warm-started from the normal impulses with the friction impulses zero. */
-    double mu = o->friction, bounds[LEGS];
-    if (o->dart_friction) {
-        double vel0[NJ], lm0[NJ];
-        for (int a = 0; a < n; a++)
-            lm0[a] = (a % 3 == 2) ? lm[a] : 0.0;
-        for (int a = 0; a < n; a++) {
-            double s = 0.0;
-            for (int b = 0; b < n; b++)
-                s += wt[b][a] * (lm[b] - lm0[b]);
-            vel0[a] = vel[a] - s;
-        }
-        for (int it = 0; it < o->iterations; it++)
-            for (int k = 0; k < cx->nfeet; k++)
-                normal_row(3 * k + 2, n, wt, vel0, lm0, goal, inv_diag);
-        for (int k = 0; k < cx->nfeet; k++)
-            bounds[k] = mu * lm0[3 * k + 2];
-    }
+    double mu = o->friction;
     /* Projected Gauss-Seidel sweeps: per foot the normal row (impulse >= 0, velocity >=
-     * target), then friction x and y within +-mu normal (or the bounds above). */
+     * target), then friction x and y within +-mu normal, or +-mu normals[leg] if given. */
     for (int it = 0; it < o->iterations; it++) {
         for (int k = 0; k < cx->nfeet; k++) {
             int nr = 3 * k + 2;
             double nw = normal_row(nr, n, wt, vel, lm, goal, inv_diag);
-            double bound = o->dart_friction ? bounds[k] : mu * nw;
+            double bound = normals ? mu * normals[cx->feet[k]] : mu * nw;
             for (int r = nr - 2; r < nr; r++) {
                 double fr = clamp_nan(lm[r] - vel[r] * inv_diag[r], -bound, bound);
                 double delta = fr - lm[r];
@@ -760,6 +741,28 @@ static int pass_finish(const Context *cx, const double *c, const Pass *ps, const
     return changed;
 }
 
+/* Active-set passes (TorchHexapodSimulator._passes): the first with every joint held, then
+ * while the set changes; friction bounded by mu x the solution's normals, or mu x normals[leg]
+ * (non-NULL). lam (18): warm start in, impulses out. */
+static void solve_passes(const Context *cx, const double *c, const Options *o, const double *normals, double *lam,
+                         double v_b[6], double v_q[NJ])
+{
+    int held[NJ];
+    double fixed[NJ];
+    Pass ps;
+    for (int j = 0; j < NJ; j++) {
+        held[j] = 1;
+        fixed[j] = 0.0;
+    }
+    pass_solve(cx, o, held, fixed, normals, lam, &ps, 1);
+    int changed = pass_finish(cx, c, &ps, lam, o->passes <= 1, held, fixed, v_b, v_q);
+    for (int64_t attempt = 1; attempt < o->passes && changed; attempt++) {
+        int last = attempt == o->passes - 1;
+        pass_solve(cx, o, held, fixed, normals, lam, &ps, 0);
+        changed = pass_finish(cx, c, &ps, lam, last, held, fixed, v_b, v_q);
+    }
+}
+
 static void step(const double *c, const Options *o, const double *targets, double rot[3][3], double pos[3],
                  double *q, double *v, double *lam)
 {
@@ -821,20 +824,18 @@ static void step(const double *c, const Options *o, const double *targets, doubl
                 t += d->m_qq[l][j][k] * v_free[6 + 3 * l + k];
             cx.p_q[3 * l + j] = s + t;
         }
-    /* Active-set passes: the first with every joint held, then while the set changes. */
-    int held[NJ];
-    double fixed[NJ], v_b[6], v_q[NJ];
-    Pass ps;
-    for (int j = 0; j < NJ; j++) {
-        held[j] = 1;
-        fixed[j] = 0.0;
-    }
-    pass_solve(&cx, o, held, fixed, lam, &ps, 1);
-    int changed = pass_finish(&cx, c, &ps, lam, o->passes <= 1, held, fixed, v_b, v_q);
-    for (int64_t attempt = 1; attempt < o->passes && changed; attempt++) {
-        int last = attempt == o->passes - 1;
-        pass_solve(&cx, o, held, fixed, lam, &ps, 0);
-        changed = pass_finish(&cx, c, &ps, lam, last, held, fixed, v_b, v_q);
+    /* DART's friction rule (TorchHexapodSimulator._step): the step solved without friction
+     * first; its normal impulses bound the friction of the step itself. */
+    double v_b[6], v_q[NJ];
+    if (o->dart_friction) {
+        double frictionless[NJ], zero[LEGS] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, normals[LEGS];
+        memcpy(frictionless, lam, sizeof frictionless);
+        solve_passes(&cx, c, o, zero, frictionless, v_b, v_q);
+        for (int l = 0; l < LEGS; l++)
+            normals[l] = frictionless[3 * l + 2];
+        solve_passes(&cx, c, o, normals, lam, v_b, v_q);
+    } else {
+        solve_passes(&cx, c, o, NULL, lam, v_b, v_q);
     }
     /* Integration: r += v dt, R <- exp(w dt) R, q += qd dt. */
     for (int i = 0; i < 6; i++)
