@@ -51,15 +51,29 @@ def quartile_curves(run: dict, metric: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(steps), np.array([np.percentile(v, [25, 50, 75]) if v else [math.nan] * 3 for v in values])
 
 
+EXACT_UP_TO = 50  # replications a side for which the rank-sum p-value is exact
+
+
+def rank_sum_p(a: np.ndarray, b: np.ndarray) -> float:
+    """Two-sided Wilcoxon rank-sum (Mann-Whitney U) p-value of samples ``a`` and ``b``: from
+    the exact distribution of U when both have at most ``EXACT_UP_TO`` values and there are
+    no ties (as R's ``wilcox.test``; with 6 replications a side the normal approximation
+    could never go below 0.0039), from the normal approximation with continuity
+    correction otherwise (scipy.stats.mannwhitneyu)."""
+    mannwhitneyu = require("scipy.stats", "the rank-sum tests").mannwhitneyu
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    pooled = np.concatenate([a, b])
+    exact = max(len(a), len(b)) <= EXACT_UP_TO and len(np.unique(pooled)) == len(pooled)
+    return float(mannwhitneyu(a, b, alternative="two-sided", method="exact" if exact else "asymptotic").pvalue)
+
+
 def _number(value: float) -> str:
     return f"{value:.0f}" if abs(value) >= 1000 else f"{value:.4g}"
 
 
 def summary_table(runs: list[dict], reference: str | None = "deep-grid") -> str:
     """Median [first quartile, third quartile] of the final metrics, and the rank-sum p-value
-    of each variant against ``reference`` (scipy.stats.ranksums)."""
-    ranksums = require("scipy.stats", "the summary table (rank-sum tests)").ranksums
-
+    of each variant against ``reference`` (``rank_sum_p``)."""
     ref = next((r for r in runs if r["algo"] == reference), None)
     header = f"{'variant':<16}{'evaluations':>12}{'reps':>5}" + "".join(f"{LABELS[m]:>34}" for m in PAPER_METRICS)
     lines = [header, "-" * len(header)]
@@ -70,7 +84,7 @@ def summary_table(runs: list[dict], reference: str | None = "deep-grid") -> str:
             q1, med, q3 = (_number(v) for v in np.percentile(values, [25, 50, 75]))
             text = f"{med} [{q1}, {q3}]"
             if ref is not None and run is not ref and len(values) > 1:
-                p = ranksums(values, final_values(ref, metric)).pvalue
+                p = rank_sum_p(values, final_values(ref, metric))
                 text += f" p={p:.2g}"
             cells.append(f"{text:>34}")
         lines.append(f"{run['algo']:<16}{max(run['points']):>12,}{len(final_values(run, PAPER_METRICS[0])):>5}"

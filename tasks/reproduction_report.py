@@ -17,6 +17,7 @@ import torch
 from dgtorch.grids import grid_from_config
 from dgtorch.plots import rasterise, require
 from dgtorch.report import LABELS, PAPER_METRICS, final_values, quartile_curves
+from dgtorch.report import rank_sum_p as report_rank_sum_p
 from dgtorch.variants import PAPER_VARIANTS
 
 TASK_ORDER = ("rastrigin", "arm", "hexapod")
@@ -151,12 +152,12 @@ def format_minutes(summary: dict) -> str:
 
 
 def rank_sum_p(run: dict, reference: dict, metric: str) -> float | None:
-    """Wilcoxon rank-sum p-value of ``run``'s final values against ``reference``'s."""
-    ranksums = require("scipy.stats", "the rank-sum tests").ranksums
+    """Wilcoxon rank-sum p-value (``dgtorch.report.rank_sum_p``) of ``run``'s final values
+    against ``reference``'s."""
     a, b = final_values(run, metric), final_values(reference, metric)
     if len(a) < 2 or len(b) < 2:
         return None
-    return float(ranksums(a, b).pvalue)
+    return report_rank_sum_p(a, b)
 
 
 def final_cell(run: dict, reference: dict | None, metric: str) -> str:
@@ -172,7 +173,8 @@ def table(results: dict[str, dict]) -> list[str]:
     Deep-Grid, and the run's wall time (search + metrics)."""
     lines = ["## Final values", "",
              "Median [first quartile, third quartile] over replications at the last metric point; p: "
-             "Wilcoxon rank-sum test against deep-grid (scipy); time: the run's search and metrics, minutes "
+             "Wilcoxon rank-sum test against deep-grid (two-sided; exact up to 50 replications a side without "
+             "ties, as R's wilcox.test); time: the run's search and metrics, minutes "
              "of one core of this 2-core CPU (summed over the parts of a run split by replications).", ""]
     for task, runs in results.items():
         reference = runs.get("deep-grid")
