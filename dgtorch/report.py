@@ -51,20 +51,28 @@ def quartile_curves(run: dict, metric: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(steps), np.array([np.percentile(v, [25, 50, 75]) if v else [math.nan] * 3 for v in values])
 
 
-EXACT_UP_TO = 50  # replications a side for which the rank-sum p-value is exact
+EXACT_UP_TO = 50  # replications a side for which the rank-sum p-value is exact without ties
+PERMUTATIONS_UP_TO = 200_000  # splits of the pooled values enumerated when there are ties
 
 
 def rank_sum_p(a: np.ndarray, b: np.ndarray) -> float:
-    """Two-sided Wilcoxon rank-sum (Mann-Whitney U) p-value of samples ``a`` and ``b``: from
-    the exact distribution of U when both have at most ``EXACT_UP_TO`` values and there are
-    no ties (as R's ``wilcox.test``; with 6 replications a side the normal approximation
-    could never go below 0.0039), from the normal approximation with continuity
-    correction otherwise (scipy.stats.mannwhitneyu)."""
-    mannwhitneyu = require("scipy.stats", "the rank-sum tests").mannwhitneyu
+    """Two-sided Wilcoxon rank-sum (Mann-Whitney U) p-value of samples ``a`` and ``b``
+    (scipy.stats.mannwhitneyu): from the exact distribution of U when there are no ties
+    and both have at most ``EXACT_UP_TO`` values (as R's ``wilcox.test``); with ties, by
+    enumerating every split of the pooled values when there are at most
+    ``PERMUTATIONS_UP_TO`` of them (6 replications a side: 924); from the normal
+    approximation with continuity correction otherwise. (With 6 replications a side the
+    normal approximation could never go below 0.0039.)"""
+    stats = require("scipy.stats", "the rank-sum tests")
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     pooled = np.concatenate([a, b])
-    exact = max(len(a), len(b)) <= EXACT_UP_TO and len(np.unique(pooled)) == len(pooled)
-    return float(mannwhitneyu(a, b, alternative="two-sided", method="exact" if exact else "asymptotic").pvalue)
+    if len(np.unique(pooled)) == len(pooled) and max(len(a), len(b)) <= EXACT_UP_TO:
+        method = "exact"
+    elif math.comb(len(pooled), len(a)) <= PERMUTATIONS_UP_TO:
+        method = stats.PermutationMethod(n_resamples=np.inf)
+    else:
+        method = "asymptotic"
+    return float(stats.mannwhitneyu(a, b, alternative="two-sided", method=method).pvalue)
 
 
 def _number(value: float) -> str:

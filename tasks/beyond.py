@@ -42,7 +42,7 @@ def write_report(results: dict[str, dict], out: Path) -> str:
     lines = ["# Beyond the paper: every method, both methodologies", "",
              "Made by `python -m tasks.beyond TASK` (module docstring). Median [first quartile, third "
              "quartile] over replications at the last metric point; p: Wilcoxon rank-sum test against "
-             "deep-grid (two-sided; exact up to 50 replications a side without ties, as R's wilcox.test); "
+             "deep-grid (two-sided, exact where the splits can be counted: dgtorch.report.rank_sum_p); "
              "spreads: lower is more reproducible; time: search and metrics, minutes of "
              "one core of this 2-core CPU.", ""]
     present = {task: runs for task, runs in results.items() if runs}

@@ -173,8 +173,8 @@ def table(results: dict[str, dict]) -> list[str]:
     Deep-Grid, and the run's wall time (search + metrics)."""
     lines = ["## Final values", "",
              "Median [first quartile, third quartile] over replications at the last metric point; p: "
-             "Wilcoxon rank-sum test against deep-grid (two-sided; exact up to 50 replications a side without "
-             "ties, as R's wilcox.test); time: the run's search and metrics, minutes "
+             "Wilcoxon rank-sum test against deep-grid (two-sided, exact where the splits can be counted: "
+             "dgtorch.report.rank_sum_p); time: the run's search and metrics, minutes "
              "of one core of this 2-core CPU (summed over the parts of a run split by replications).", ""]
     for task, runs in results.items():
         reference = runs.get("deep-grid")
