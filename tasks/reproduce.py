@@ -71,8 +71,9 @@ PROTOCOLS = {
     "arm": Protocol("arm", 20_000_000, 10, 400_000, paper="50 replications",
                     cost="32-68 min per variant on one core, 4.4 h in all"),
     "hexapod": Protocol("hexapod", 500_000, 6, 250_000, task_options={"backend": "native"}, replication_batch=3,
-                        paper="5e6 evaluations x 10 replications, projected at ~70 core-h on this CPU, docs/reproduction",
-                        cost="projected 4.5 core-h, ~2.3 h on two cores (native backend, ~1200 evaluations/s a core)"),
+                        paper="5e6 evaluations x 10 replications, projected at ~50-85 core-h on this CPU, docs/ray.md",
+                        cost="measured 4.4 core-h with the runs sharing both cores: deep-grid 49 min per run of 3 "
+                             "replications, the others 22-24 min, naive-50 0.6 min; ~2.3 h on both cores"),
 }
 
 
