@@ -120,7 +120,7 @@ def map_elites_elites(backend: str, options: dict, evals: int, count: int, seed:
     options = dict(options)
     offset = options.pop("height_offset", 0.0)
     if offset:
-        options["start_height"] = 0.15 + offset
+        options["start_height"] = float(HEIGHTS[len(HEIGHTS) // 2]) + offset  # the nominal start, moved
     task = HexapodTask(backend=backend, workers=workers if backend == "dart" else 1, **options)
     try:
         loop = build_loop("noise-free", task, seed=seed, batch_size=100)

@@ -122,6 +122,13 @@ def _rodrigues(rotvec):
     return eye + sin_term * skew + cos_term * _mm(skew, skew)
 
 
+def _pad_batch(padded: int, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Batch-first ``tensors`` padded to ``padded`` rows by repeating their last row (the
+    compiled kernels' batch sizes; unchanged when already that long)."""
+    return tuple(x if x.shape[0] == padded else torch.cat([x, x[-1:].expand(padded - x.shape[0], *x.shape[1:])])
+                 for x in tensors)
+
+
 def _batch_last(x: torch.Tensor) -> torch.Tensor:
     """``(B, ...)`` -> contiguous ``(..., B)``."""
     return x.permute(*range(1, x.dim()), 0).contiguous()
@@ -642,9 +649,7 @@ class TorchHexapodSimulator:
         state = state if state is not None else self.initial_state(batch, dtype, dev)
         kernels = self._kernels
         padded = kernels.padded(batch)
-        if padded != batch:   # compiled: batch padded (repeating the last controller)
-            pad = lambda x: torch.cat([x, x[-1:].expand(padded - batch, *x.shape[1:])])  # noqa: E731
-            table, state = pad(table), tuple(pad(x) for x in state)
+        table, *state = _pad_batch(padded, table, *state)
         self._consts(dtype, dev)   # filled outside the compiled functions
         targets = table.permute(1, 2, 0).contiguous()                       # (samples, 18, B)
         rot, pos, q, v = (_batch_last(x) for x in state)                    # (3, 3, B), (3, B), (18, B), (24, B)
@@ -659,7 +664,8 @@ class TorchHexapodSimulator:
         pose = torch.stack([pos[:, 0], pos[:, 1], pos[:, 2], yaw, roll, pitch, torch.zeros_like(yaw)], 1)
         return pose, (rot, pos, q, v)
 
-    def step(self, state: tuple, targets: torch.Tensor, impulse: torch.Tensor | None = None) -> tuple[tuple, torch.Tensor]:
+    def step(self, state: tuple, targets: torch.Tensor,
+             impulse: torch.Tensor | None = None) -> tuple[tuple, torch.Tensor]:
         """One time step of every controller from ``state`` (as ``initial_state``,
         batch-first) towards joint ``targets (B, 18)``, warm-started from the previous step's
         contact impulses ``impulse (B, 6, 3)`` (per foot, world x, y, z in N s; None: zero,
@@ -673,10 +679,8 @@ class TorchHexapodSimulator:
         impulse = torch.zeros(batch, 6, 3, dtype=dtype, device=dev) if impulse is None else impulse
         kernels = self._kernels
         padded = kernels.padded(batch)
-        pad = lambda x: torch.cat([x, x[-1:].expand(padded - batch, *x.shape[1:])])  # noqa: E731
-        if padded != batch:
-            targets, impulse, state = pad(targets), pad(impulse), tuple(pad(x) for x in state)
-        self._consts(dtype, dev)
+        targets, impulse, *state = _pad_batch(padded, targets, impulse, *state)
+        self._consts(dtype, dev)   # filled outside the compiled functions
         rot, pos, q, v = (_batch_last(x.to(dtype)) for x in state)
         *after, impulse = self._step(kernels, rot, pos, q, v, impulse.reshape(padded, 18).t().contiguous(),
                                      targets.t().contiguous())
