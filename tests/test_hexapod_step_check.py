@@ -24,6 +24,26 @@ def test_the_step_api_is_the_simulation_step_by_step():
         sim.step(state, table[:, 0, :17], impulse)
     with pytest.raises(ValueError, match="friction_rule"):
         TorchHexapodSimulator(friction_rule="pyramid")
+    with pytest.raises(ValueError, match="relaxation"):
+        TorchHexapodSimulator(relaxation=2.0)
+
+
+class FullSweeps(TorchHexapodSimulator):
+    """The frictionless solve of DART's rule with every sweep over all 18 rows (bounds 0)."""
+
+    def _sweeps(self, kernels, problem, normals=None, frictionless=False):
+        return super()._sweeps(kernels, problem, normals, False)
+
+
+def test_the_frictionless_solve_sweeps_normal_rows_only_with_the_same_impulses():
+    params = torch.rand(12, 36, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    table = joint_target_table(params)
+    for options in ({"iterations": 6}, {"iterations": 9, "relaxation": 1.3, "passes": 2}):
+        got = TorchHexapodSimulator(friction_rule="dart", friction=1.0, **options).simulate(table, steps=60)
+        expected = FullSweeps(friction_rule="dart", friction=1.0, **options).simulate(table, steps=60)
+        for a, b in zip(expected[1], got[1]):
+            assert torch.equal(a, b)
+        assert float(got[1][1][2].min()) < 0.15                 # landed and walking: contacts were solved
 
 
 @pytest.fixture(scope="module")
@@ -53,3 +73,15 @@ def test_dart_friction_rule_reproduces_dart_steps(states):
     assert np.median(coulomb["base_linear"][sliding]) > 5 * max(np.median(dart_rule["base_linear"][sliding]), 1e-4)
     standing = differences(found, *torch_step(found))  # the default model, standing still: DART's step
     assert np.abs(standing["base_linear"][kinds == "standing"]).max() < 1e-4
+
+
+def test_over_relaxation_reaches_the_same_step_in_fewer_sweeps(states):
+    from tasks.hexapod.step_check import differences, torch_step
+    found, kinds = states
+    moving = kinds != "standing"
+    rule = {"friction": 1.0, "friction_rule": "dart"}
+    converged = differences(found, *torch_step(found, iterations=200, relaxation=1.3, **rule))
+    assert np.quantile(converged["base_linear"][moving], 0.9) < 1e-3      # the same fixed point: DART's step
+    plain = differences(found, *torch_step(found, iterations=15, **rule))
+    relaxed = differences(found, *torch_step(found, iterations=15, relaxation=1.3, **rule))
+    assert np.quantile(relaxed["base_linear"][moving], 0.9) < 0.7 * np.quantile(plain["base_linear"][moving], 0.9)

@@ -101,6 +101,9 @@ MODELS = {  # contact-model settings timed against each other by --models (the f
     "default": {},
     "dart": {"friction": 1.0, "friction_rule": "dart"},
     "dart-15": {"friction": 1.0, "friction_rule": "dart", "iterations": 15},
+    "dart-20-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3},
+    "dart-25-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3},
+    "dart-50": {"friction": 1.0, "friction_rule": "dart", "iterations": 50},
 }
 
 

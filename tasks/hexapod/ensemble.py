@@ -48,6 +48,10 @@ ROWS = {  # name -> (backend, options); the DART rows use the reference set-up o
     "native, DART's friction rule": ("native", {"friction": 1.0, "friction_rule": "dart"}),
     "native, DART's friction rule, 15 sweeps": ("native", {"friction": 1.0, "friction_rule": "dart", "iterations": 15}),
     "native, DART's friction rule, 50 sweeps": ("native", {"friction": 1.0, "friction_rule": "dart", "iterations": 50}),
+    "native, DART's friction rule, 20 sweeps, SOR 1.3": (
+        "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3}),
+    "native, DART's friction rule, 25 sweeps, SOR 1.3": (
+        "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3}),
     "DART, FCL detector": ("dart", {"collision": "fcl"}),
     "DART, DART's detector": ("dart", {"collision": "dart"}),
     "DART, start +5e-5 m": ("dart", {"height_offset": 5e-5}),

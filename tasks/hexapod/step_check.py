@@ -1,6 +1,7 @@
 """One step of the torch simulator against one step of DART, from the same states.
 
     python -m tasks.hexapod.step_check --out docs
+    python -m tasks.hexapod.step_check --relaxation-grid     # DART's rule: sweeps x over-relaxation
 
 Whole runs of this robot part fast (docs/hexapod.md, "Cross-check"), so a difference in
 the final positions does not say which modelling choice causes it. Here chaos is taken
@@ -162,7 +163,12 @@ SETTINGS = {  # name -> (torch simulator options, warm start from DART's impulse
     "mu 0.6, cold start": ({}, False),
     "DART's friction rule, mu 1.0": ({"friction": 1.0, "friction_rule": "dart"}, True),
     "DART's friction rule, mu 1.0, 15 sweeps": ({"friction": 1.0, "friction_rule": "dart", "iterations": 15}, True),
+    "DART's friction rule, mu 1.0, 50 sweeps": ({"friction": 1.0, "friction_rule": "dart", "iterations": 50}, True),
     "DART's friction rule, mu 1.0, 200 sweeps": ({"friction": 1.0, "friction_rule": "dart", "iterations": 200}, True),
+    "DART's friction rule, mu 1.0, 20 sweeps, SOR 1.3": (
+        {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3}, True),
+    "DART's friction rule, mu 1.0, 25 sweeps, SOR 1.3": (
+        {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3}, True),
 }
 
 
@@ -193,6 +199,27 @@ def run(n_random: int = 8, every: int = 5, seed: int = 0, out: str | None = "doc
         with open(os.path.join(out, "hexapod_step_check.md"), "w") as f:
             f.write(markdown(report))
     return report
+
+
+def relaxation_grid(n_random: int = 8, every: int = 5, seed: int = 0, sweeps=(12, 15, 18, 20, 25, 30),
+                    factors=(1.0, 1.2, 1.3, 1.4, 1.5)) -> str:
+    """DART's friction rule (mu 1.0) at each number of ``sweeps`` and over-relaxation factor
+    on the states of ``run``: a markdown table of the 90th / 99th percentile of the base's
+    linear-velocity difference (mm/s) over the states that are not standing."""
+    gaits = hand_made()
+    params = np.concatenate([np.stack([gaits[name] for name in GAITS]),
+                             np.round(np.random.default_rng(seed).random((n_random, 36)), 3)])
+    states = dart_states(params, every)
+    moving = labels(states, GAITS.index("standing")) != "standing"
+    lines = ["| sweeps | " + " | ".join(f"relaxation {w}" for w in factors) + " |", "|---|" + "---|" * len(factors)]
+    for count in sweeps:
+        cells = []
+        for factor in factors:
+            diff = differences(states, *torch_step(states, friction=1.0, friction_rule="dart", iterations=count,
+                                                   relaxation=factor))["base_linear"][moving]
+            cells.append(f"{1e3 * np.quantile(diff, 0.9):.2f} / {1e3 * np.quantile(diff, 0.99):.1f}")
+        lines.append(f"| {count} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def summary(diff: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, float]:
@@ -231,7 +258,12 @@ def main(argv=None) -> None:
     parser.add_argument("--every", type=int, default=5, help="keep every N-th step of each DART run")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="docs")
+    parser.add_argument("--relaxation-grid", action="store_true",
+                        help="only print DART's rule's step error per number of sweeps and relaxation factor")
     args = parser.parse_args(argv)
+    if args.relaxation_grid:
+        print(relaxation_grid(args.random, args.every, args.seed))
+        return
     print(markdown(run(args.random, args.every, args.seed, args.out)))
 
 

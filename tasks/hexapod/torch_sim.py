@@ -451,17 +451,17 @@ class HexapodStep:
         free_vel = (_mv(ctx.jc_base, x_b[None]) + _mv(ctx.jc_leg, algebra.joint_vel)).reshape(18, batch)
         return algebra, self.contact_problem(delassus, free_vel, ctx, impulse)
 
-    @staticmethod
-    def contact_problem(delassus, free_vel, ctx: PassContext, impulse) -> ContactProblem:
+    def contact_problem(self, delassus, free_vel, ctx: PassContext, impulse) -> ContactProblem:
         """``vel = free_vel + W impulse`` for ``sweep``, from the Delassus operator ``W``
         (18, 18, B) and the contact velocities without impulses (18, B); feet off the floor
-        get no impulse (warm start dropped, inverse diagonal 0)."""
+        get no impulse (warm start dropped, inverse diagonal 0). The inverse diagonal carries
+        the relaxation factor: ``sweep`` is then successive over-relaxation."""
         batch = free_vel.shape[-1]
         delassus_t = delassus.transpose(0, 1).contiguous()
         on = ctx.active.repeat_interleave(3, 0).to(free_vel.dtype)
         impulse = impulse * on
         vel = free_vel + (delassus_t * impulse[:, None]).sum(0)
-        inv_diag = on / (torch.diagonal(delassus, dim1=0, dim2=1).t() * (1 + 1e-5))
+        inv_diag = (on * self.sim.relaxation) / (torch.diagonal(delassus, dim1=0, dim2=1).t() * (1 + 1e-5))
         zero = torch.zeros_like(ctx.target_n)
         goal = torch.stack([zero, zero, ctx.target_n], 1).reshape(18, batch)
         return ContactProblem(delassus_t, vel, impulse, goal, inv_diag)
@@ -493,12 +493,13 @@ class HexapodStep:
                                                  ctx.target, ctx.hi, ctx.lo)
         return v_b, v_q, held, fixed, changed.any(0).any(0)
 
-    def sweep(self, delassus_t, vel, impulse, goal, inv_diag, bounds=None):
+    def sweep(self, delassus_t, vel, impulse, goal, inv_diag, bounds=None, normal_only: bool = False):
         """One projected Gauss-Seidel sweep over the 18 contact rows (a ``ContactProblem``'s
         tensors): normal impulse >= 0 with velocity >= goal (complementary), friction within
         +-mu normal per axis, or within ``+-bounds[foot]`` (a list of six (B,) rows) when
-        given. Returns the new ``vel`` and ``impulse`` (18, B). Written without in-place
-        updates (impulses as a list of (B,) rows) so that it compiles into one loop."""
+        given. ``normal_only``: the normal rows only (friction impulses left as they are).
+        Returns the new ``vel`` and ``impulse`` (18, B). Written without in-place updates
+        (impulses as a list of (B,) rows) so that it compiles into one loop."""
         mu = self.sim.friction
         rows = list(impulse.unbind(0))
         for foot in range(NUM_LEGS):
@@ -506,6 +507,8 @@ class HexapodStep:
             new = torch.clamp(rows[normal] - (vel[normal] - goal[normal]) * inv_diag[normal], min=0.0)
             vel = torch.addcmul(vel, delassus_t[normal], new - rows[normal])
             rows[normal] = new
+            if normal_only:
+                continue
             bound = mu * new if bounds is None else bounds[foot]
             for row in (normal - 2, normal - 1):
                 new = torch.minimum(torch.maximum(rows[row] - vel[row] * inv_diag[row], -bound), bound)
@@ -541,17 +544,23 @@ class TorchHexapodSimulator:
     normal impulse in the solution; ``"dart"`` by ``friction`` times its normal impulse in
     the same step solved without friction (joints included), as DART's Dantzig solver does
     (it sets the bounds of the friction rows when it reaches them, after every other row:
-    docs/hexapod.md, "One step against DART"). It solves each step twice.
+    docs/hexapod.md, "One step against DART"). It solves each step twice; the frictionless
+    solve sweeps the normal rows only after its first sweep (which drops the warm start's
+    friction). ``relaxation``: successive over-relaxation factor of the sweeps, in (0, 2)
+    (1: plain Gauss-Seidel; docs/hexapod.md, "Faster convergence").
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
                  start_height: float = 0.15, friction: float = EFFECTIVE_FRICTION,
                  iterations: int = 6, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
                  chunk: int | None = None, compute_dtype: torch.dtype | None = None,
-                 velocity_limit_rows: bool = True, compile: bool = False, friction_rule: str = "coulomb"):
+                 velocity_limit_rows: bool = True, compile: bool = False, friction_rule: str = "coulomb",
+                 relaxation: float = 1.0):
         if friction_rule not in FRICTION_RULES:
             raise ValueError(f"friction_rule must be one of {FRICTION_RULES}, got {friction_rule!r}")
-        self.friction_rule = friction_rule
+        if not 0.0 < float(relaxation) < 2.0:
+            raise ValueError(f"relaxation must be in (0, 2) (Gauss-Seidel converges there), got {relaxation}")
+        self.friction_rule, self.relaxation = friction_rule, float(relaxation)
         self.model = model or HexapodModel()
         self.dt, self.duration, self.start_height = float(dt), float(duration), float(start_height)
         self.friction, self.iterations, self.passes = float(friction), int(iterations), int(passes)
@@ -579,7 +588,7 @@ class TorchHexapodSimulator:
         return {"friction": self.friction, "iterations": self.iterations, "passes": self.passes,
                 "erp": self.erp, "max_erv": self.max_erv, "velocity_limit_rows": self.velocity_limit_rows,
                 "compute_dtype": str(self.compute_dtype).replace("torch.", "") if self.compute_dtype else None,
-                "compile": self.compile, "friction_rule": self.friction_rule}
+                "compile": self.compile, "friction_rule": self.friction_rule, "relaxation": self.relaxation}
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -698,18 +707,18 @@ class TorchHexapodSimulator:
         normals = None
         if self.friction_rule == "dart":
             zero = torch.zeros(NUM_LEGS, impulse.shape[1], dtype=impulse.dtype, device=impulse.device)
-            normals = self._passes(kernels, ctx, held, fixed, algebra, problem, zero)[2][2::3]
+            normals = self._passes(kernels, ctx, held, fixed, algebra, problem, zero, frictionless=True)[2][2::3]
         v_b, v_q, impulse = self._passes(kernels, ctx, held, fixed, algebra, problem, normals)
         return (*kernels.integrate(rot, pos, q, v_b, v_q), impulse)
 
-    def _passes(self, kernels, ctx, held, fixed, algebra, problem, normals):
+    def _passes(self, kernels, ctx, held, fixed, algebra, problem, normals, frictionless: bool = False):
         """The active-set passes from the first pass's set-up (``front``): base (6, B) and
         joint (6, 3, B) velocities and contact impulses (18, B). Friction is bounded by
         ``friction`` times each foot's normal impulse in the solution (``normals`` None) or
-        in ``normals`` (6, B). The first pass (all joints held) runs on the whole batch; the
+        in ``normals`` (6, B); ``frictionless``: ``normals`` are zeros. The first pass (all joints held) runs on the whole batch; the
         later ones only on the controllers whose active set changed in the pass before: a
         controller's set-up (and so its trajectory) does not depend on the others."""
-        impulse = self._sweeps(kernels, problem, normals)
+        impulse = self._sweeps(kernels, problem, normals, frictionless)
         v_b, v_q, held, fixed, changed = kernels.pass_finish(ctx, held, fixed, algebra, impulse,
                                                              self.passes == 1, True)
         rows = torch.nonzero(changed)[:, 0] if self.passes > 1 else changed[:0]   # in the batch
@@ -725,7 +734,7 @@ class TorchHexapodSimulator:
                                                                        picked)
             sub_normals = None if normals is None else sub_normals[:, picked]
             algebra, problem = kernels.pass_setup(sub_ctx, sub_held, sub_fixed, sub_impulse)
-            sub_impulse = self._sweeps(kernels, problem, sub_normals)
+            sub_impulse = self._sweeps(kernels, problem, sub_normals, frictionless)
             sub_vb, sub_vq, sub_held, sub_fixed, again = kernels.pass_finish(
                 sub_ctx, sub_held, sub_fixed, algebra, sub_impulse, last, False)
             v_b = v_b.index_copy(-1, rows, sub_vb[..., :count])
@@ -736,13 +745,16 @@ class TorchHexapodSimulator:
                 rows = rows[local]
         return v_b, v_q, impulse
 
-    def _sweeps(self, kernels, problem: ContactProblem, normals=None) -> torch.Tensor:
+    def _sweeps(self, kernels, problem: ContactProblem, normals=None, frictionless: bool = False) -> torch.Tensor:
         """``iterations`` Gauss-Seidel sweeps, friction within ``friction`` times the normal
-        impulses ``normals`` (6, B) if given; the final contact impulses (18, B)."""
+        impulses ``normals`` (6, B) if given; the final contact impulses (18, B).
+        ``frictionless`` (``normals`` zeros): after the first sweep has set every friction
+        impulse to zero, the sweeps of the normal rows alone give the same impulses."""
         vel, impulse = problem.vel, problem.impulse
         bounds = None if normals is None else [self.friction * normals[foot] for foot in range(NUM_LEGS)]
-        for _ in range(self.iterations):
-            vel, impulse = kernels.sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag, bounds)
+        for sweep in range(self.iterations):
+            vel, impulse = kernels.sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag, bounds,
+                                         frictionless and sweep > 0)
         return impulse
 
 

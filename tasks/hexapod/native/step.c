@@ -63,10 +63,11 @@
 #define O_START_HEIGHT 4
 #define O_SERVO_BOUND 5       /* servo rows' impulse bound: effort limit x dt */
 #define O_FRICTION_RULE 6     /* 0: Coulomb (mu x the solution's normal), 1: DART's (mu x the frictionless normal) */
-#define O_SIZE 7
+#define O_RELAXATION 7        /* over-relaxation factor of the Gauss-Seidel sweeps (1: plain) */
+#define O_SIZE 8
 
 typedef struct {
-    double dt, friction, erp, max_erv, servo_bound;
+    double dt, friction, erp, max_erv, servo_bound, relaxation;
     int64_t iterations, passes, velocity_limit_rows, dart_friction;
 } Options;
 
@@ -522,9 +523,11 @@ static double normal_row(int nr, int n, double wt[][NJ], double *vel, double *la
 }
 
 /* Pass set-up (HexapodStep.pass_setup, contact_problem) and Gauss-Seidel (sweep x iterations) on the
- * contact rows of the feet on the floor. lam (18) in: the warm start; out: the impulses. */
+ * contact rows of the feet on the floor. lam (18) in: the warm start; out: the impulses.
+ * frictionless (normals all zero): the sweeps after the first skip the friction rows, which
+ * the first has set to zero (TorchHexapodSimulator._sweeps). */
 static void pass_solve(const Context *cx, const Options *o, const int *held, const double *fixed,
-                       const double *normals, double *lam, Pass *ps, int first)
+                       const double *normals, int frictionless, double *lam, Pass *ps, int first)
 {
     const Dynamics *d = &cx->dyn;
     double q_held[NJ], y_b[6], y_q[NJ], x_q[NJ];
@@ -637,7 +640,7 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
         for (int b = 0; b < n; b++)
             s += wt[b][a] * lm[b];
         vel[a] = u[a] + s;
-        inv_diag[a] = 1.0 / (wt[a][a] * (1 + 1e-5));
+        inv_diag[a] = o->relaxation / (wt[a][a] * (1 + 1e-5));
     }
     double mu = o->friction;
     /* Projected Gauss-Seidel sweeps: per foot the normal row (impulse >= 0, velocity >=
@@ -646,6 +649,8 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
         for (int k = 0; k < cx->nfeet; k++) {
             int nr = 3 * k + 2;
             double nw = normal_row(nr, n, wt, vel, lm, goal, inv_diag);
+            if (frictionless && it > 0)
+                continue;
             double bound = normals ? mu * normals[cx->feet[k]] : mu * nw;
             for (int r = nr - 2; r < nr; r++) {
                 double fr = clamp_nan(lm[r] - vel[r] * inv_diag[r], -bound, bound);
@@ -743,9 +748,9 @@ static int pass_finish(const Context *cx, const double *c, const Pass *ps, const
 
 /* Active-set passes (TorchHexapodSimulator._passes): the first with every joint held, then
  * while the set changes; friction bounded by mu x the solution's normals, or mu x normals[leg]
- * (non-NULL). lam (18): warm start in, impulses out. */
-static void solve_passes(const Context *cx, const double *c, const Options *o, const double *normals, double *lam,
-                         double v_b[6], double v_q[NJ])
+ * (non-NULL; frictionless: all zero). lam (18): warm start in, impulses out. */
+static void solve_passes(const Context *cx, const double *c, const Options *o, const double *normals,
+                         int frictionless, double *lam, double v_b[6], double v_q[NJ])
 {
     int held[NJ];
     double fixed[NJ];
@@ -754,11 +759,11 @@ static void solve_passes(const Context *cx, const double *c, const Options *o, c
         held[j] = 1;
         fixed[j] = 0.0;
     }
-    pass_solve(cx, o, held, fixed, normals, lam, &ps, 1);
+    pass_solve(cx, o, held, fixed, normals, frictionless, lam, &ps, 1);
     int changed = pass_finish(cx, c, &ps, lam, o->passes <= 1, held, fixed, v_b, v_q);
     for (int64_t attempt = 1; attempt < o->passes && changed; attempt++) {
         int last = attempt == o->passes - 1;
-        pass_solve(cx, o, held, fixed, normals, lam, &ps, 0);
+        pass_solve(cx, o, held, fixed, normals, frictionless, lam, &ps, 0);
         changed = pass_finish(cx, c, &ps, lam, last, held, fixed, v_b, v_q);
     }
 }
@@ -830,12 +835,12 @@ static void step(const double *c, const Options *o, const double *targets, doubl
     if (o->dart_friction) {
         double frictionless[NJ], zero[LEGS] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, normals[LEGS];
         memcpy(frictionless, lam, sizeof frictionless);
-        solve_passes(&cx, c, o, zero, frictionless, v_b, v_q);
+        solve_passes(&cx, c, o, zero, 1, frictionless, v_b, v_q);
         for (int l = 0; l < LEGS; l++)
             normals[l] = frictionless[3 * l + 2];
-        solve_passes(&cx, c, o, normals, lam, v_b, v_q);
+        solve_passes(&cx, c, o, normals, 0, lam, v_b, v_q);
     } else {
-        solve_passes(&cx, c, o, NULL, lam, v_b, v_q);
+        solve_passes(&cx, c, o, NULL, 0, lam, v_b, v_q);
     }
     /* Integration: r += v dt, R <- exp(w dt) R, q += qd dt. */
     for (int i = 0; i < 6; i++)
@@ -885,7 +890,7 @@ int64_t hexapod_simulate(int64_t count, const double *consts, const double *opti
         if (schedule[k] < 0 || schedule[k] >= samples)
             return -1;
     Options o = {options[O_DT], options[O_FRICTION], options[O_ERP], options[O_MAX_ERV], options[O_SERVO_BOUND],
-                 iterations, passes, velocity_limit_rows, options[O_FRICTION_RULE] != 0.0};
+                 options[O_RELAXATION], iterations, passes, velocity_limit_rows, options[O_FRICTION_RULE] != 0.0};
     for (int64_t b = 0; b < count; b++) {
         double rot[3][3], pos[3], q[NJ], v[NV], lam[NJ];
         if (state) {
