@@ -5,6 +5,7 @@ paper's), their curves and Wilcoxon rank-sum tests against Deep-Grid.
     python -m tasks.beyond rastrigin                 # runs, then docs/beyond/
     python -m tasks.beyond arm --sweep ray           # the runs as Ray tasks, one core each
     python -m tasks.beyond all --report-only         # redraw from docs/beyond/
+    python -m tasks.beyond arm --methods deep-grid me-ls   # only these methods' runs, then the report
 
 Runs go to ``runs/beyond/TASK/VARIANT`` (finished ones skipped, interrupted ones resumed,
 as ``train.py --reproduce``); their small files to ``docs/beyond/TASK/VARIANT``, from which
@@ -32,7 +33,8 @@ METRICS = {"correct_bd": "correct BD (2020)", "corrected_quality": "corrected qu
 PROTOCOLS = {
     "rastrigin": Protocol("rastrigin", 1_000_000, 10, 250_000, variants=METHODS, uqd_reevals=512,
                           cost="not yet measured"),
-    "arm": Protocol("arm", 1_000_000, 10, 250_000, variants=METHODS, uqd_reevals=512, cost="not yet measured"),
+    "arm": Protocol("arm", 1_000_000, 10, 250_000, variants=METHODS, uqd_reevals=512, replication_batch=5,
+                    cost="not yet measured"),
 }
 
 
@@ -110,6 +112,8 @@ def main(argv=None) -> int:
     parser.add_argument("--metrics-every", type=float, help="evaluations between metric points (default: 2.5e5)")
     parser.add_argument("--n-repeat", type=int, help="re-evaluations per cell, 2020 metrics (default: 50)")
     parser.add_argument("--uqd-reevals", type=int, help="re-evaluations per elite, TEVC metrics (default: 512)")
+    parser.add_argument("--methods", nargs="+", choices=METHODS, help="run only these methods (default: all); "
+                        "the report keeps the others' results already in docs/beyond/")
     parser.add_argument("--report-only", action="store_true", help="only redraw the report from docs/beyond/")
     parser.add_argument("--sweep", choices=("local", "ray"), default="local", help="where the runs run")
     parser.add_argument("--ray-address", help="--sweep ray: the cluster to join (default: a local instance)")
@@ -117,7 +121,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     overrides = {"evals": None if args.evals is None else int(args.evals), "replications": args.replications,
                  "metrics_every": None if args.metrics_every is None else int(args.metrics_every),
-                 "n_repeat": args.n_repeat, "uqd_reevals": args.uqd_reevals}
+                 "n_repeat": args.n_repeat, "uqd_reevals": args.uqd_reevals,
+                 "variants": None if args.methods is None else tuple(m for m in METHODS if m in args.methods)}
     tasks = list(PROTOCOLS) if args.task == "all" else [args.task]
     return compare(tasks, overrides, args.report_only, args.quiet, on=args.sweep, address=args.ray_address)
 
