@@ -107,10 +107,12 @@ MODELS = {  # contact-model settings timed against each other by --models (the f
 }
 
 
-def model_rows(models, batch_sizes, seed: int = 0, rounds: int = 3, verbose: bool = True) -> list[dict]:
-    """Evaluations/s of the native backend (one thread) and the eager torch backend for each
-    of ``models`` (names of ``MODELS``) on the same controllers, in interleaved rounds (best
-    of ``rounds``), with the ratio to the first model's figure of the same backend and batch."""
+def model_rows(models, batch_sizes, seed: int = 0, rounds: int = 3, verbose: bool = True,
+               native_threads: int = 1, backends=("native", "torch")) -> list[dict]:
+    """Evaluations/s of the native backend (``native_threads`` threads) and the eager torch
+    backend (those of ``backends``) for each of ``models`` (names of ``MODELS``) on the same
+    controllers, in interleaved rounds (best of ``rounds``), with the ratio to the first
+    model's figure of the same backend and batch."""
     from tasks.hexapod.native_sim import NativeHexapodSimulator
     from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
@@ -118,8 +120,9 @@ def model_rows(models, batch_sizes, seed: int = 0, rounds: int = 3, verbose: boo
     if unknown:
         raise ValueError(f"unknown models {unknown}; choose from {list(MODELS)}")
     rng = np.random.default_rng(seed)
-    sims = {(m, "native"): NativeHexapodSimulator(threads=1, **MODELS[m]) for m in models}
-    sims.update({(m, "torch"): TorchHexapodSimulator(chunk=1 << 30, **MODELS[m]) for m in models})
+    sims = {(m, "native"): NativeHexapodSimulator(threads=native_threads, **MODELS[m])
+            for m in models if "native" in backends}
+    sims.update({(m, "torch"): TorchHexapodSimulator(chunk=1 << 30, **MODELS[m]) for m in models if "torch" in backends})
     rows = []
     for batch in batch_sizes:
         params = torch.tensor(rng.random((batch, 36)), dtype=torch.float32)
@@ -215,11 +218,13 @@ def main(argv=None) -> None:
     parser.add_argument("--native-threads", type=int, default=None,
                         help="threads of the native backend (default: all CPU cores)")
     parser.add_argument("--models", nargs="+", default=None, choices=list(MODELS),
-                        help="time these contact-model settings against each other instead (native, 1 thread, "
-                             "and eager torch; the first is the baseline)")
+                        help="time these contact-model settings against each other instead (native on "
+                             "--native-threads, default 1, and eager torch, as --backend says; the first is the "
+                             "baseline)")
     args = parser.parse_args(argv)
     if args.models:
-        model_rows(args.models, args.batch_sizes, seed=0)
+        model_rows(args.models, args.batch_sizes, seed=0, native_threads=args.native_threads or 1,
+                   backends=[b for b in args.backend if b != "dart"])
         return
     benchmark(args.batch_sizes, args.backend, args.dart_n, args.workers, args.device, args.threads,
               compile=args.compile, torch_workers=args.torch_workers, native_threads=args.native_threads)
