@@ -5,6 +5,8 @@
     python -m tasks.hexapod.bench --backend torch --compile yes --batch-sizes 2048 --threads 1 --torch-workers 2
     python -m tasks.hexapod.bench --backend torch native --compile both --batch-sizes 100 1024 4096
     python -m tasks.hexapod.bench --models default dart dart-15 --batch-sizes 100 1024   # contact models
+    python -m tasks.hexapod.bench --models default dart-20-sor --backend native --native-threads 2
+    python -m tasks.hexapod.bench --models default dart-20-sor --backend torch --compile yes   # compiled torch
 
 Each figure is a full evaluation (controller signals, 150 steps of 0.02 s, final pose) of
 uniform random controllers. The torch backend is timed per batch size (after a small
@@ -108,9 +110,9 @@ MODELS = {  # contact-model settings timed against each other by --models (the f
 
 
 def model_rows(models, batch_sizes, seed: int = 0, rounds: int = 3, verbose: bool = True,
-               native_threads: int = 1, backends=("native", "torch")) -> list[dict]:
+               native_threads: int = 1, backends=("native", "torch"), compile: bool = False) -> list[dict]:
     """Evaluations/s of the native backend (``native_threads`` threads) and the eager torch
-    backend (those of ``backends``) for each of ``models`` (names of ``MODELS``) on the same
+    backend (compiled if ``compile``; those of ``backends``) for each of ``models`` (names of ``MODELS``) on the same
     controllers, in interleaved rounds (best of ``rounds``), with the ratio to the first
     model's figure of the same backend and batch."""
     from tasks.hexapod.native_sim import NativeHexapodSimulator
@@ -122,7 +124,8 @@ def model_rows(models, batch_sizes, seed: int = 0, rounds: int = 3, verbose: boo
     rng = np.random.default_rng(seed)
     sims = {(m, "native"): NativeHexapodSimulator(threads=native_threads, **MODELS[m])
             for m in models if "native" in backends}
-    sims.update({(m, "torch"): TorchHexapodSimulator(chunk=1 << 30, **MODELS[m]) for m in models if "torch" in backends})
+    sims.update({(m, "torch"): TorchHexapodSimulator(chunk=None if compile else 1 << 30, compile=compile, **MODELS[m])
+                 for m in models if "torch" in backends})
     rows = []
     for batch in batch_sizes:
         params = torch.tensor(rng.random((batch, 36)), dtype=torch.float32)
@@ -224,7 +227,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.models:
         model_rows(args.models, args.batch_sizes, seed=0, native_threads=args.native_threads or 1,
-                   backends=[b for b in args.backend if b != "dart"])
+                   backends=[b for b in args.backend if b != "dart"], compile=args.compile == "yes")
         return
     benchmark(args.batch_sizes, args.backend, args.dart_n, args.workers, args.device, args.threads,
               compile=args.compile, torch_workers=args.torch_workers, native_threads=args.native_threads)
