@@ -85,3 +85,12 @@ def test_over_relaxation_reaches_the_same_step_in_fewer_sweeps(states):
     plain = differences(found, *torch_step(found, iterations=15, **rule))
     relaxed = differences(found, *torch_step(found, iterations=15, relaxation=1.3, **rule))
     assert np.quantile(relaxed["base_linear"][moving], 0.9) < 0.7 * np.quantile(plain["base_linear"][moving], 0.9)
+
+
+def test_relaxation_grid_tabulates_every_setting():
+    pytest.importorskip("dartpy")
+    from tasks.hexapod.step_check import relaxation_grid
+    table = relaxation_grid(n_random=1, every=25, sweeps=(3, 30), factors=(1.0, 1.3)).splitlines()
+    assert table[0] == "| sweeps | relaxation 1.0 | relaxation 1.3 |" and len(table) == 4
+    p90 = [[float(cell.split("/")[0]) for cell in line.strip("|").split("|")[1:]] for line in table[2:]]
+    assert p90[1][0] < p90[0][0] and p90[1][1] < p90[0][1]    # more sweeps: closer to DART's step

@@ -111,10 +111,10 @@ MODELS = {  # contact-model settings timed against each other by --models (the f
 
 def model_rows(models, batch_sizes, seed: int = 0, rounds: int = 3, verbose: bool = True,
                native_threads: int = 1, backends=("native", "torch"), compile: bool = False) -> list[dict]:
-    """Evaluations/s of the native backend (``native_threads`` threads) and the eager torch
-    backend (compiled if ``compile``; those of ``backends``) for each of ``models`` (names of ``MODELS``) on the same
-    controllers, in interleaved rounds (best of ``rounds``), with the ratio to the first
-    model's figure of the same backend and batch."""
+    """Evaluations/s of the native backend (``native_threads`` threads) and the torch backend
+    (eager, or compiled if ``compile``), those of ``backends``, for each of ``models`` (names
+    of ``MODELS``) on the same controllers, in interleaved rounds (best of ``rounds``), with
+    the ratio to the first model's figure of the same backend and batch."""
     from tasks.hexapod.native_sim import NativeHexapodSimulator
     from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
@@ -226,6 +226,8 @@ def main(argv=None) -> None:
                              "baseline)")
     args = parser.parse_args(argv)
     if args.models:
+        if args.compile == "both":
+            parser.error("--models times one torch form: --compile no or yes, not both")
         model_rows(args.models, args.batch_sizes, seed=0, native_threads=args.native_threads or 1,
                    backends=[b for b in args.backend if b != "dart"], compile=args.compile == "yes")
         return

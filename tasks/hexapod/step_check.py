@@ -172,13 +172,17 @@ SETTINGS = {  # name -> (torch simulator options, warm start from DART's impulse
 }
 
 
+def controllers(n_random: int, seed: int) -> np.ndarray:
+    """The hand-made gaits (``GAITS`` order) and ``n_random`` random controllers, (G + n, 36)."""
+    gaits = hand_made()
+    return np.concatenate([np.stack([gaits[name] for name in GAITS]),
+                           np.round(np.random.default_rng(seed).random((n_random, 36)), 3)])
+
+
 def run(n_random: int = 8, every: int = 5, seed: int = 0, out: str | None = "docs") -> dict:
     """DART states of the hand-made gaits and ``n_random`` random controllers, one torch
     step from each under every ``SETTINGS`` entry; the report (also written to ``out``)."""
-    gaits = hand_made()
-    params = np.concatenate([np.stack([gaits[name] for name in GAITS]),
-                             np.round(np.random.default_rng(seed).random((n_random, 36)), 3)])
-    states = dart_states(params, every)
+    states = dart_states(controllers(n_random, seed), every)
     kinds = labels(states, GAITS.index("standing"))
     ratio = friction_ratio(states)
     report = {"controllers": list(GAITS) + [f"random {i}" for i in range(n_random)], "every": every, "seed": seed,
@@ -206,10 +210,7 @@ def relaxation_grid(n_random: int = 8, every: int = 5, seed: int = 0, sweeps=(12
     """DART's friction rule (mu 1.0) at each number of ``sweeps`` and over-relaxation factor
     on the states of ``run``: a markdown table of the 90th / 99th percentile of the base's
     linear-velocity difference (mm/s) over the states that are not standing."""
-    gaits = hand_made()
-    params = np.concatenate([np.stack([gaits[name] for name in GAITS]),
-                             np.round(np.random.default_rng(seed).random((n_random, 36)), 3)])
-    states = dart_states(params, every)
+    states = dart_states(controllers(n_random, seed), every)
     moving = labels(states, GAITS.index("standing")) != "standing"
     lines = ["| sweeps | " + " | ".join(f"relaxation {w}" for w in factors) + " |", "|---|" + "---|" * len(factors)]
     for count in sweeps:

@@ -715,9 +715,10 @@ class TorchHexapodSimulator:
         """The active-set passes from the first pass's set-up (``front``): base (6, B) and
         joint (6, 3, B) velocities and contact impulses (18, B). Friction is bounded by
         ``friction`` times each foot's normal impulse in the solution (``normals`` None) or
-        in ``normals`` (6, B); ``frictionless``: ``normals`` are zeros. The first pass (all joints held) runs on the whole batch; the
-        later ones only on the controllers whose active set changed in the pass before: a
-        controller's set-up (and so its trajectory) does not depend on the others."""
+        in ``normals`` (6, B); ``frictionless``: ``normals`` are zeros. The first pass (all
+        joints held) runs on the whole batch; the later ones only on the controllers whose
+        active set changed in the pass before: a controller's set-up (and so its trajectory)
+        does not depend on the others."""
         impulse = self._sweeps(kernels, problem, normals, frictionless)
         v_b, v_q, held, fixed, changed = kernels.pass_finish(ctx, held, fixed, algebra, impulse,
                                                              self.passes == 1, True)
