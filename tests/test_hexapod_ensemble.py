@@ -10,7 +10,7 @@ import torch
 from dgtorch.grids import PolarGrid
 from tasks.hexapod.crosscheck import cells_within
 from tasks.hexapod.ensemble import (MIN_SPREAD, energy_score, leave_one_out_z, run_ensemble, slope, spread,
-                                    table, transfer)
+                                    table, transfer, wilson_interval)
 
 
 def test_spread_and_energy_score_closed_forms():
@@ -62,6 +62,21 @@ def test_transfer_counts_cells_and_fitness():
     assert result["fitness_within_0.1_rad"] == pytest.approx(2 / 3)
 
 
+def test_wilson_interval_matches_scipy_and_covers_at_its_level():
+    from scipy.stats import binomtest
+    for hits, n in ((177, 300), (0, 40), (300, 300), (5, 11)):
+        expected = binomtest(hits, n).proportion_ci(0.95, method="wilson")
+        low, high = wilson_interval(hits / n, n)
+        assert (low, high) == pytest.approx((expected.low, expected.high), abs=1e-4)
+    # Coverage at a fixed seed: 2000 samples of 300 trials with p = 0.6; the count outside the
+    # interval is Binomial(2000, 0.05) for an exact 95 % interval (within 0.03-0.07 but 1e-4).
+    draws = np.random.default_rng(0).binomial(300, 0.6, size=2000) / 300
+    outside = sum(not (low <= 0.6 <= high) for low, high in (wilson_interval(d, 300) for d in draws))
+    assert 60 <= outside <= 140
+    with pytest.raises(ValueError, match="n must be positive"):
+        wilson_interval(0.5, 0)
+
+
 def test_the_protocol_end_to_end_at_a_tiny_size(tmp_path):
     pytest.importorskip("dartpy")
     poses = str(tmp_path / "poses")
@@ -79,4 +94,5 @@ def test_the_protocol_end_to_end_at_a_tiny_size(tmp_path):
     assert saved["rows"]["native"]["slope_x"] == report["rows"]["native"]["slope_x"]
     assert (tmp_path / "hexapod_ensemble.png").stat().st_size > 0
     assert "inside DART's 90 % envelope" in (tmp_path / "hexapod_ensemble.md").read_text()
-    assert table(report).count("\n") == 8
+    assert table(report).count("\n") == 9                 # header, rule, 8 criteria
+    assert "transfer: within 2 cells (95 % interval)" in table(report)

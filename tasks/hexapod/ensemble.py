@@ -190,6 +190,16 @@ def transfer(own_descriptors: np.ndarray, own_fitness: np.ndarray, dart_pose: np
             "fitness_within_0.1_rad": float((np.abs(dart.fitness.numpy() - own_fitness) <= 0.1).mean())}
 
 
+def wilson_interval(share: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval (95 % at ``z`` 1.96) of a proportion ``share`` of ``n`` trials:
+    how finely a transfer share of a few hundred elites resolves the simulator's true one."""
+    if n <= 0:
+        raise ValueError(f"n must be positive, got {n}")
+    centre = (share + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(share * (1 - share) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
 def score_row(dart: np.ndarray, row: np.ndarray, threshold: float) -> dict:
     """``(H, N, 7)`` DART ensemble and the row's poses at the same heights -> the scores
     (module docstring); the row's own outcome is its run at the middle height."""
@@ -268,16 +278,21 @@ def table(report: dict) -> str:
         "inside DART's 90 % envelope": lambda f: f"{100 * f['inside_envelope']:.0f} %",
         "median energy score": lambda f: f"{100 * f['median_energy_score_m']:.2f} cm",
         "shift of ensemble means (DART spreads)": lambda f: f"{f['median_mean_shift_spreads']:.2f}",
-        "transfer: same or neighbouring cell": lambda f: f"{100 * f['transfer']['same_or_neighbour_cell']:.0f} %",
-        "transfer: within 2 cells / fitness within 0.1 rad":
-            lambda f: f"{100 * f['transfer']['within_2_cells']:.0f} % / "
-                      f"{100 * f['transfer']['fitness_within_0.1_rad']:.0f} %",
+        "transfer: same or neighbouring cell (95 % interval)":
+            lambda f: _share(f["transfer"], "same_or_neighbour_cell"),
+        "transfer: within 2 cells (95 % interval)": lambda f: _share(f["transfer"], "within_2_cells"),
+        "transfer: fitness within 0.1 rad": lambda f: f"{100 * f['transfer']['fitness_within_0.1_rad']:.0f} %",
         "slope of final x / y on DART's": lambda f: f"{f['slope_x']:.2f} / {f['slope_y']:.2f}",
         "90th-percentile radius ratio": lambda f: f"{f['p90_radius_ratio']:.2f}",
     }
     for label, cell in cells.items():
         lines.append(f"| {label} | " + " | ".join(cell(report["rows"][name]) for name in names) + " |")
     return "\n".join(lines)
+
+
+def _share(transfer: dict, key: str) -> str:
+    low, high = wilson_interval(transfer[key], transfer["n"])
+    return f"{100 * transfer[key]:.0f} % ({100 * low:.0f}-{100 * high:.0f})"
 
 
 def write_report(report: dict, out: str, poses_dir: str = POSES) -> dict:

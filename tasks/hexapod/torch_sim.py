@@ -546,7 +546,7 @@ class TorchHexapodSimulator:
     (it sets the bounds of the friction rows when it reaches them, after every other row:
     docs/hexapod.md, "One step against DART"). It solves each step twice; the frictionless
     solve sweeps the normal rows only after its first sweep (which drops the warm start's
-    friction). ``relaxation``: successive over-relaxation factor of the sweeps, in (0, 2)
+    friction), and its normal impulses are the warm start of the step proper. ``relaxation``: successive over-relaxation factor of the sweeps, in (0, 2)
     (1: plain Gauss-Seidel; docs/hexapod.md, "Faster convergence").
     """
 
@@ -702,12 +702,15 @@ class TorchHexapodSimulator:
         or its compiled form). Under ``friction_rule="dart"`` the step is first solved
         without friction (joints and normal impulses, as DART's Dantzig solver does before it
         reaches the friction rows), and each foot's friction is then bounded by ``friction``
-        times that normal impulse."""
+        times that normal impulse; the step proper starts from those normal impulses (DART's
+        solver reaches the friction rows with them) and the previous step's friction."""
         ctx, held, fixed, algebra, problem = kernels.front(rot, pos, q, v, impulse, targets)
         normals = None
         if self.friction_rule == "dart":
             zero = torch.zeros(NUM_LEGS, impulse.shape[1], dtype=impulse.dtype, device=impulse.device)
             normals = self._passes(kernels, ctx, held, fixed, algebra, problem, zero, frictionless=True)[2][2::3]
+            warm = torch.stack([impulse[0::3], impulse[1::3], normals], 1).reshape(impulse.shape)
+            algebra, problem = kernels.pass_setup(ctx, held, fixed, warm, True)
         v_b, v_q, impulse = self._passes(kernels, ctx, held, fixed, algebra, problem, normals)
         return (*kernels.integrate(rot, pos, q, v_b, v_q), impulse)
 

@@ -830,14 +830,14 @@ static void step(const double *c, const Options *o, const double *targets, doubl
             cx.p_q[3 * l + j] = s + t;
         }
     /* DART's friction rule (TorchHexapodSimulator._step): the step solved without friction
-     * first; its normal impulses bound the friction of the step itself. */
+     * first; its normal impulses bound the friction of the step itself and are its warm start. */
     double v_b[6], v_q[NJ];
     if (o->dart_friction) {
         double frictionless[NJ], zero[LEGS] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, normals[LEGS];
         memcpy(frictionless, lam, sizeof frictionless);
         solve_passes(&cx, c, o, zero, 1, frictionless, v_b, v_q);
         for (int l = 0; l < LEGS; l++)
-            normals[l] = frictionless[3 * l + 2];
+            lam[3 * l + 2] = normals[l] = frictionless[3 * l + 2];   /* the step's warm start */
         solve_passes(&cx, c, o, normals, 0, lam, v_b, v_q);
     } else {
         solve_passes(&cx, c, o, NULL, 0, lam, v_b, v_q);
