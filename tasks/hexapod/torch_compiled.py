@@ -5,10 +5,10 @@ The seam between the eager and the compiled step: ``CompiledStep`` wraps the fun
 pads the batch; nothing of the model is written here. Each function is compiled once and
 called many times (``front``: dynamics, unconstrained step, constraint rows and the first
 active-set pass's set-up; ``sweep``: one Gauss-Seidel sweep; ``gather``/``pass_setup``/
-``pass_finish``: a later active-set pass; ``integrate``), with the batch dimension symbolic:
-one compilation serves every batch size. Batches are padded to a multiple of 16, at least
-32, so that the batch never equals one of the model's sizes (at most 24) nor meets dynamo's
-0/1 specialisation. Inductor's on-disk caches (under ``TORCHINDUCTOR_CACHE_DIR``, default
+``pass_finish``: a later active-set pass; ``warm_start``: DART's rule's second solve;
+``integrate``), with the batch dimension symbolic: one compilation serves every batch size.
+Batches are padded to a multiple of 16, at least 32, so that the batch never equals one of
+the model's sizes (at most 24) nor meets dynamo's 0/1 specialisation. Inductor's on-disk caches (under ``TORCHINDUCTOR_CACHE_DIR``, default
 ``/tmp/torchinductor_$USER``) serve later processes.
 """
 
@@ -22,13 +22,13 @@ BATCH_ALIGN = 16   # one AVX-512 float32 vector
 
 class CompiledStep:
     """``HexapodStep``'s kernels (``front``, ``pass_setup``, ``pass_finish``, ``sweep``,
-    ``gather``, ``integrate``) compiled, with ``padded``/``pad_rows`` for the batch sizes
-    they accept."""
+    ``gather``, ``warm_start``, ``integrate``) compiled, with ``padded``/``pad_rows`` for the
+    batch sizes they accept."""
 
     def __init__(self, step):
         self.front, self.pass_setup = _compiled(step.front), _compiled(step.pass_setup)
         self.pass_finish, self.sweep = _compiled(step.pass_finish), _compiled(step.sweep)
-        self.integrate = _compiled(step.integrate)
+        self.integrate, self.warm_start = _compiled(step.integrate), _compiled(step.warm_start)
         # ``gather`` has two batch sizes, which dynamo would tie together if a call were
         # traced where they happen to be equal: always marked.
         self.gather = _compiled(step.gather, always_mark=True)

@@ -221,12 +221,13 @@ class PassAlgebra(NamedTuple):
 
 
 class ContactProblem(NamedTuple):
-    """``vel = u + W impulse`` over the 18 contact rows (foot, x/y/normal), for ``sweep``:
-    ``delassus_t`` (column, row, B) = W transposed, so that a column is contiguous;
-    ``vel``, ``impulse``, normal ``goal`` and ``inv_diag`` (0 for feet off the floor), each
-    (18, B)."""
+    """``vel = free_vel + W impulse`` over the 18 contact rows (foot, x/y/normal), for
+    ``sweep``: ``delassus_t`` (column, row, B) = W transposed, so that a column is contiguous;
+    ``free_vel`` (the velocities without contact impulses), ``vel``, ``impulse``, normal
+    ``goal`` and ``inv_diag`` (0 for feet off the floor), each (18, B)."""
 
     delassus_t: torch.Tensor
+    free_vel: torch.Tensor
     vel: torch.Tensor
     impulse: torch.Tensor
     goal: torch.Tensor
@@ -237,7 +238,8 @@ class HexapodStep:
     """The time step's functions, batch-last, for the model and options of ``sim`` (a
     ``TorchHexapodSimulator``). ``TorchHexapodSimulator._step`` calls ``front``, ``sweep`` x
     iterations and ``pass_finish`` for the first active-set pass, ``gather``,
-    ``pass_setup``, ``sweep`` and ``pass_finish`` for each later pass, then ``integrate``:
+    ``pass_setup``, ``sweep`` and ``pass_finish`` for each later pass (``warm_start`` before
+    the second solve of DART's friction rule), then ``integrate``:
     these methods as they are (eager), or the same methods compiled (``torch_compiled``).
     State: ``rot`` (3, 3, B), ``pos`` (3, B), ``q`` (18, B), ``v`` (24, B); contact impulses
     ``impulse`` (18, B)."""
@@ -459,12 +461,19 @@ class HexapodStep:
         batch = free_vel.shape[-1]
         delassus_t = delassus.transpose(0, 1).contiguous()
         on = ctx.active.repeat_interleave(3, 0).to(free_vel.dtype)
-        impulse = impulse * on
-        vel = free_vel + (delassus_t * impulse[:, None]).sum(0)
         inv_diag = (on * self.sim.relaxation) / (torch.diagonal(delassus, dim1=0, dim2=1).t() * (1 + 1e-5))
         zero = torch.zeros_like(ctx.target_n)
         goal = torch.stack([zero, zero, ctx.target_n], 1).reshape(18, batch)
-        return ContactProblem(delassus_t, vel, impulse, goal, inv_diag)
+        problem = ContactProblem(delassus_t, free_vel, free_vel, impulse, goal, inv_diag)
+        return self.warm_start(ctx, problem, impulse)
+
+    @staticmethod
+    def warm_start(ctx: PassContext, problem: ContactProblem, impulse) -> ContactProblem:
+        """``problem`` started from the contact impulses ``impulse`` (18, B); feet off the
+        floor start from none."""
+        impulse = impulse * ctx.active.repeat_interleave(3, 0).to(impulse.dtype)
+        vel = problem.free_vel + (problem.delassus_t * impulse[:, None]).sum(0)
+        return problem._replace(vel=vel, impulse=impulse)
 
     def pass_finish(self, ctx: PassContext, held, fixed, algebra: PassAlgebra, impulse, last: bool,
                     first: bool = False):
@@ -710,7 +719,7 @@ class TorchHexapodSimulator:
             zero = torch.zeros(NUM_LEGS, impulse.shape[1], dtype=impulse.dtype, device=impulse.device)
             normals = self._passes(kernels, ctx, held, fixed, algebra, problem, zero, frictionless=True)[2][2::3]
             warm = torch.stack([impulse[0::3], impulse[1::3], normals], 1).reshape(impulse.shape)
-            algebra, problem = kernels.pass_setup(ctx, held, fixed, warm, True)
+            problem = kernels.warm_start(ctx, problem, warm)
         v_b, v_q, impulse = self._passes(kernels, ctx, held, fixed, algebra, problem, normals)
         return (*kernels.integrate(rot, pos, q, v_b, v_q), impulse)
 
