@@ -145,6 +145,24 @@ def test_task_evaluates_both_backends_and_invalid_rows():
         task.close()
 
 
+def test_dart_feet_only_contacts_drop_every_other_shape():
+    pytest.importorskip("dartpy")
+    from tasks.hexapod.dart_sim import DartSimulator
+    standing = hand_made()["standing"][None]
+    feet = DartSimulator(contacts="feet", start_height=0.05, duration=0.4)
+    shapes = [feet.robot.getBodyNode(b).getShapeNode(k) for b in range(feet.robot.getNumBodyNodes())
+              for k in range(feet.robot.getBodyNode(b).getNumShapeNodes())]
+    colliding = [s.getShape().getType() for s in shapes if s.hasCollisionAspect()]
+    assert colliding == ["SphereShape"] * 6 and not feet.robot.getSelfCollisionCheck()
+    # Started 5 cm high (feet through the floor), the reference stands on its boxes; with the
+    # feet alone the robot falls through: the other shapes were the ones holding it.
+    assert DartSimulator(start_height=0.05, duration=0.4).run(standing)[0, 2] > 0.04
+    assert feet.run(standing)[0, 2] < -0.5
+    np.testing.assert_array_equal(DartSimulator(contacts="feet").run(standing), DartSimulator().run(standing))
+    with pytest.raises(ValueError, match="contacts must be"):
+        DartSimulator(contacts="boxes")
+
+
 def test_dart_pool_matches_single_process():
     pytest.importorskip("dartpy")
     from tasks.hexapod.dart_sim import DartPool, DartSimulator

@@ -19,6 +19,7 @@ from tasks.hexapod.model import HexapodModel, write_urdf
 from tasks.hexapod.pool import SimulatorPool
 
 FLOOR_SIZE = (10.0, 10.0, 0.1)   # box whose top face is the plane z = 0
+CONTACTS = ("all", "feet")       # every shape of the URDF collides (reference), or the foot spheres only
 
 
 def yaw_xyz(rotation: np.ndarray) -> float:
@@ -33,11 +34,17 @@ class DartSimulator:
     ``(x, y, z, yaw, roll_xyz, pitch_xyz, max_speed_error)`` in the initial base frame, where
     the last column is the largest |joint velocity - command| seen (0 when the servos always
     reached their command within their effort limit).
+
+    ``collision`` and ``contacts`` other than the defaults are diagnostics: another of DART's
+    collision detectors, or (``contacts="feet"``) only the six foot spheres touching the
+    floor, no self-collision, as in the torch and native backends.
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
                  start_height: float = 0.15, velocity_limit_rows: bool = True,
-                 collision: str = "bullet"):
+                 collision: str = "bullet", contacts: str = "all"):
+        if contacts not in CONTACTS:
+            raise ValueError(f"contacts must be one of {CONTACTS}, got {contacts!r}")
         import dartpy as dart
         self.dart = dart
         self.model = model or HexapodModel()
@@ -55,8 +62,16 @@ class DartSimulator:
 
         loader = dart.utils.DartLoader()
         self.robot = loader.parseSkeletonString(write_urdf(self.model), dart.common.Uri())
-        self.robot.setSelfCollisionCheck(True)
+        self.robot.setSelfCollisionCheck(contacts == "all")
         self.robot.setAdjacentBodyCheck(False)
+        if contacts == "feet":
+            # Diagnostic only: the torch/native contact model (the foot spheres on the floor).
+            for body in range(self.robot.getNumBodyNodes()):
+                node = self.robot.getBodyNode(body)
+                for k in range(node.getNumShapeNodes()):
+                    shape = node.getShapeNode(k)
+                    if shape.hasCollisionAspect() and shape.getShape().getType() != "SphereShape":
+                        shape.removeCollisionAspect()
         for k in range(1, self.robot.getNumJoints()):
             joint = self.robot.getJoint(k)
             joint.setActuatorType(dart.dynamics.ActuatorType.SERVO)

@@ -54,6 +54,7 @@ ROWS = {  # name -> (backend, options); the DART rows use the reference set-up o
         "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3}),
     "DART, FCL detector": ("dart", {"collision": "fcl"}),
     "DART, DART's detector": ("dart", {"collision": "dart"}),
+    "DART, feet-only contacts": ("dart", {"contacts": "feet"}),
     "DART, start +5e-5 m": ("dart", {"height_offset": 5e-5}),
 }
 
