@@ -106,6 +106,7 @@ MODELS = {  # contact-model settings timed against each other by --models (the f
     "dart-20-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3},
     "dart-25-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3},
     "dart-50": {"friction": 1.0, "friction_rule": "dart", "iterations": 50},
+    "dart-100-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 100, "relaxation": 1.3},
 }
 
 

@@ -52,6 +52,10 @@ ROWS = {  # name -> (backend, options); the DART rows use the reference set-up o
         "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3}),
     "native, DART's friction rule, 25 sweeps, SOR 1.3": (
         "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3}),
+    "native, DART's friction rule, 50 sweeps, SOR 1.3": (
+        "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 50, "relaxation": 1.3}),
+    "native, DART's friction rule, 100 sweeps, SOR 1.3": (
+        "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 100, "relaxation": 1.3}),
     "DART, FCL detector": ("dart", {"collision": "fcl"}),
     "DART, DART's detector": ("dart", {"collision": "dart"}),
     "DART, feet-only contacts": ("dart", {"contacts": "feet"}),
