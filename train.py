@@ -24,6 +24,7 @@ from dgtorch.experiment import Experiment, describe_summary, make_config
 from dgtorch.settings import add_setting_arguments, count, settings_from_args
 from dgtorch.variants import PAPER_VARIANTS
 from tasks import TASK_NAMES, task_from_config, task_on_cores
+from tasks.hexapod.torch_sim import CONTACT_MODELS
 from tasks.reproduce import PROTOCOLS, describe_protocols, reproduce
 
 REPRODUCIBLE = tuple(PROTOCOLS)
@@ -104,6 +105,11 @@ def parser() -> argparse.ArgumentParser:
                             "all CPU cores; torch default: 0, i.e. in this process with --threads threads; "
                             "on a CPU, --workers 2 beats --threads 2 for batches of 1000 and more); "
                             "native backend: its threads (default: all CPU cores)")
+    tasks.add_argument("--hexapod-contact", choices=tuple(CONTACT_MODELS),
+                       help="hexapod, torch and native backends: the contact model (default coulomb: "
+                            "effective mu 0.6, 6 sweeps; dart: DART's friction rule, 25 over-relaxed sweeps, "
+                            "~0.6x the speed; dart-converged: 100 sweeps, closest to DART, ~0.26x; "
+                            "docs/hexapod.md)")
     tasks.add_argument("--hexapod-compile", action="store_true",
                        help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
                             "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")
@@ -113,7 +119,8 @@ def parser() -> argparse.ArgumentParser:
 def task_config(args) -> dict | None:
     """The task's settings from the command line (None: none given, keep the default)."""
     arm_flags = args.compile_fk or args.urdf is not None or args.end_link is not None
-    hexapod_flags = args.hexapod_backend is not None or args.workers is not None or args.hexapod_compile
+    hexapod_flags = (args.hexapod_backend is not None or args.workers is not None or args.hexapod_compile
+                     or args.hexapod_contact is not None)
     if args.task is None and not (arm_flags or hexapod_flags or args.uqd_noise is not None):
         return None
     name = args.task or "rastrigin"
@@ -122,7 +129,8 @@ def task_config(args) -> dict | None:
     if arm_flags and name != "arm":
         raise ValueError("--compile-fk, --urdf and --end-link apply to --task arm only")
     if hexapod_flags and name != "hexapod":
-        raise ValueError("--hexapod-backend, --workers and --hexapod-compile apply to --task hexapod only")
+        raise ValueError("--hexapod-backend, --workers, --hexapod-contact and --hexapod-compile apply to "
+                         "--task hexapod only")
     config = {"name": name}
     if name == "arm":
         if (args.urdf is None) != (args.end_link is None):
@@ -146,6 +154,11 @@ def task_config(args) -> dict | None:
             if config["backend"] != "torch":
                 raise ValueError("--hexapod-compile applies to the torch backend only")
             config["compile"] = True
+        if args.hexapod_contact is not None:
+            if config["backend"] == "dart":
+                raise ValueError("--hexapod-contact applies to the torch and native backends only")
+            # The options themselves go into the run's config: a resumed run keeps them.
+            config.update(CONTACT_MODELS[args.hexapod_contact])
     return config
 
 

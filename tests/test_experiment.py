@@ -177,6 +177,9 @@ def test_train_cli_runs_and_resumes(tmp_path, capsys):
     (["--hexapod-compile"], "--task hexapod only"),
     (["--task", "hexapod", "--hexapod-backend", "dart", "--hexapod-compile"], "torch backend only"),
     (["--task", "hexapod", "--workers", "-1"], "--workers must be >= 0"),
+    (["--hexapod-contact", "dart"], "--task hexapod only"),
+    (["--task", "hexapod", "--hexapod-backend", "dart", "--hexapod-contact", "dart"], "torch and native backends only"),
+    (["--task", "hexapod", "--hexapod-contact", "pyramid"], "invalid choice"),
     (["--task", "arm", "--urdf", "/nonexistent.urdf"], "go together"),
     (["--task", "arm", "--urdf", "/nonexistent.urdf", "--end-link", "tip"], "cannot read --urdf"),
 ])
@@ -187,6 +190,23 @@ def test_train_cli_rejects_bad_options(argv, message, capsys):
         code = exit.code
     assert code == 2
     assert message in capsys.readouterr().err
+
+
+def test_hexapod_contact_model_goes_into_the_task_config_as_options():
+    from tasks import task_from_config
+    from tasks.hexapod.torch_sim import CONTACT_MODELS
+    args = train.parser().parse_args(["--task", "hexapod", "--hexapod-backend", "native", "--hexapod-contact", "dart"])
+    config = train.task_config(args)
+    assert config == {"name": "hexapod", "backend": "native", "friction": 1.0, "friction_rule": "dart",
+                      "iterations": 25, "relaxation": 1.3}
+    task = task_from_config(config)
+    try:
+        assert task.model_options == CONTACT_MODELS["dart"]
+        assert task.simulator.friction_rule == "dart" and task.simulator.iterations == 25
+    finally:
+        task.close()
+    default = train.task_config(train.parser().parse_args(["--task", "hexapod", "--hexapod-contact", "coulomb"]))
+    assert default == {"name": "hexapod", "backend": "torch"}     # the default model: no options
 
 
 def test_bad_settings():

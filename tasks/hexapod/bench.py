@@ -28,6 +28,8 @@ import time
 import numpy as np
 import torch
 
+from tasks.hexapod.torch_sim import CONTACT_MODELS
+
 
 BATCH_SIZES = (100, 1024)  # the paper's batch, and a large one
 BACKENDS = ("torch", "native", "dart")
@@ -104,9 +106,9 @@ MODELS = {  # contact-model settings timed against each other by --models (the f
     "dart": {"friction": 1.0, "friction_rule": "dart"},
     "dart-15": {"friction": 1.0, "friction_rule": "dart", "iterations": 15},
     "dart-20-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3},
-    "dart-25-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3},
+    "dart-25-sor": CONTACT_MODELS["dart"],
     "dart-50": {"friction": 1.0, "friction_rule": "dart", "iterations": 50},
-    "dart-100-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 100, "relaxation": 1.3},
+    "dart-100-sor": CONTACT_MODELS["dart-converged"],
 }
 
 

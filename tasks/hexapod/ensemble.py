@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from dgtorch.grids import PolarGrid
+from tasks.hexapod.torch_sim import CONTACT_MODELS
 
 HEIGHTS = 0.15 + 1e-4 * np.arange(-4, 5)  # the DART ensemble's start heights
 MIN_SPREAD = 1e-3  # m: ensembles tighter than this count as this wide
@@ -50,12 +51,10 @@ ROWS = {  # name -> (backend, options); the DART rows use the reference set-up o
     "native, DART's friction rule, 50 sweeps": ("native", {"friction": 1.0, "friction_rule": "dart", "iterations": 50}),
     "native, DART's friction rule, 20 sweeps, SOR 1.3": (
         "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3}),
-    "native, DART's friction rule, 25 sweeps, SOR 1.3": (
-        "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3}),
+    "native, DART's friction rule, 25 sweeps, SOR 1.3": ("native", CONTACT_MODELS["dart"]),
     "native, DART's friction rule, 50 sweeps, SOR 1.3": (
         "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 50, "relaxation": 1.3}),
-    "native, DART's friction rule, 100 sweeps, SOR 1.3": (
-        "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 100, "relaxation": 1.3}),
+    "native, DART's friction rule, 100 sweeps, SOR 1.3": ("native", CONTACT_MODELS["dart-converged"]),
     "DART, FCL detector": ("dart", {"collision": "fcl"}),
     "DART, DART's detector": ("dart", {"collision": "dart"}),
     "DART, feet-only contacts": ("dart", {"contacts": "feet"}),

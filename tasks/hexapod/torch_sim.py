@@ -53,6 +53,14 @@ GRAVITY = 9.81
 NDOF = 24
 EFFECTIVE_FRICTION = 0.6
 FRICTION_RULES = ("coulomb", "dart")
+# Named contact models of the torch and native backends (docs/hexapod.md, "Where this leaves
+# the goals"): the default; DART's friction rule with 25 over-relaxed sweeps (the speed goals
+# met); the same converged, 100 sweeps (every accuracy goal met, at ~0.26x the default's speed).
+CONTACT_MODELS = {
+    "coulomb": {},
+    "dart": {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3},
+    "dart-converged": {"friction": 1.0, "friction_rule": "dart", "iterations": 100, "relaxation": 1.3},
+}
 COMPILED_CHUNK = 1024
 
 
