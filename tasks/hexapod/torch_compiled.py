@@ -8,8 +8,9 @@ active-set pass's set-up; ``sweep``: one Gauss-Seidel sweep; ``gather``/``pass_s
 ``pass_finish``: a later active-set pass; ``warm_start``: DART's rule's second solve;
 ``integrate``), with the batch dimension symbolic: one compilation serves every batch size.
 Batches are padded to a multiple of 16, at least 32, so that the batch never equals one of
-the model's sizes (at most 24) nor meets dynamo's 0/1 specialisation. Inductor's on-disk caches (under ``TORCHINDUCTOR_CACHE_DIR``, default
-``/tmp/torchinductor_$USER``) serve later processes.
+the model's sizes (at most 24) nor meets dynamo's 0/1 specialisation. Inductor's on-disk
+caches (under ``TORCHINDUCTOR_CACHE_DIR``, default ``/tmp/torchinductor_$USER``) serve later
+processes.
 """
 
 from __future__ import annotations

@@ -563,8 +563,10 @@ class TorchHexapodSimulator:
     (it sets the bounds of the friction rows when it reaches them, after every other row:
     docs/hexapod.md, "One step against DART"). It solves each step twice; the frictionless
     solve sweeps the normal rows only after its first sweep (which drops the warm start's
-    friction), and its normal impulses are the warm start of the step proper. ``relaxation``: successive over-relaxation factor of the sweeps, in (0, 2)
-    (1: plain Gauss-Seidel; docs/hexapod.md, "Faster convergence").
+    friction), and its normal impulses are the warm start of the step proper. ``CONTACT_MODELS``
+    names the settings measured in docs/hexapod.md. ``relaxation``: successive over-relaxation
+    factor of the sweeps, in (0, 2) (1: plain Gauss-Seidel; docs/hexapod.md, "Faster
+    convergence").
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
