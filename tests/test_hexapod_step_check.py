@@ -46,6 +46,43 @@ def test_the_frictionless_solve_sweeps_normal_rows_only_with_the_same_impulses()
         assert float(got[1][1][2].min()) < 0.15                 # landed and walking: contacts were solved
 
 
+class RecordedPasses(TorchHexapodSimulator):
+    """Records the contact problem and result of each ``_passes`` call of a step."""
+
+    def __init__(self, **options):
+        super().__init__(**options)
+        self.calls = []
+
+    def _passes(self, kernels, ctx, held, fixed, algebra, problem, normals, frictionless=False):
+        out = super()._passes(kernels, ctx, held, fixed, algebra, problem, normals, frictionless)
+        self.calls.append((ctx, problem, out[2]))
+        return out
+
+
+def test_dart_rule_starts_the_step_from_the_frictionless_normals():
+    params = torch.rand(6, 36, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    table = joint_target_table(params)
+    sim = RecordedPasses(friction_rule="dart", friction=1.0, iterations=8)
+    state, impulse = sim.initial_state(6, torch.float64, "cpu"), None
+    for k in range(20):   # landed: feet on the floor
+        state, impulse = sim.step(state, table[:, sim.schedule[k]], impulse)
+    sim.calls.clear()
+    previous = impulse.reshape(6, 18).t()
+    sim.step(state, table[:, sim.schedule[20]], impulse)
+    (ctx, first, frictionless), (_, second, _) = sim.calls
+    on = ctx.active.repeat_interleave(3, 0).double()
+    assert float(on.sum()) > 0
+    # The step proper: normal rows from the frictionless solve, friction rows from the
+    # previous step, feet off the floor at zero, velocities consistent with that start.
+    assert torch.equal(second.impulse[2::3], frictionless[2::3] * on[2::3])
+    for axis in (0, 1):
+        assert torch.equal(second.impulse[axis::3], previous[axis::3] * on[axis::3])
+    torch.testing.assert_close(second.vel, second.free_vel + torch.einsum("crb,cb->rb", second.delassus_t,
+                                                                           second.impulse), atol=1e-12, rtol=0)
+    assert torch.equal(first.impulse, previous * on)      # the frictionless solve: the previous step's
+    assert not torch.equal(second.impulse[2::3], first.impulse[2::3])
+
+
 @pytest.fixture(scope="module")
 def states():
     pytest.importorskip("dartpy")
