@@ -108,8 +108,8 @@ def parser() -> argparse.ArgumentParser:
     tasks.add_argument("--hexapod-contact", choices=tuple(CONTACT_MODELS),
                        help="hexapod, torch and native backends: the contact model (default coulomb: "
                             "effective mu 0.6, 6 sweeps; dart: DART's friction rule, 25 over-relaxed sweeps, "
-                            "~0.6x the speed; dart-converged: 100 sweeps, closest to DART, ~0.26x; "
-                            "docs/hexapod.md)")
+                            "~0.6x the speed; dart-converged: 100 sweeps, closest to DART, ~0.26x; dart-pivoting: 10 "
+                            "sweeps then an exact solve, as close as dart-converged, ~0.6x native; docs/hexapod.md)")
     tasks.add_argument("--hexapod-compile", action="store_true",
                        help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
                             "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")

@@ -152,6 +152,7 @@ def test_the_native_task_simulates_identical_controllers_once(params, native_pos
                                      {"velocity_limit_rows": False}, {"erp": 0.05, "max_erv": 0.01},
                                      {"dt": 0.015}, {"friction_rule": "dart"}, {"friction_rule": "dart", "friction": 1.0},
                                      {"relaxation": 1.3}, {"friction_rule": "dart", "friction": 1.0, "relaxation": 1.4},
+                                     {"friction_rule": "dart", "friction": 1.0, "iterations": 4, "pivots": 30},
                                      {"model": HexapodModel(hip_length=0.06, effort_limit=3.0, foot_radius=0.027)}])
 def test_options_act_as_in_torch(mid_state, options):
     table, state = mid_state
@@ -185,7 +186,8 @@ def test_bad_input_and_non_finite_genes(params):
         sim.run(torch.zeros(3, 35))
     with pytest.raises(TypeError):
         sim.run(np.zeros((3, 36)))
-    for bad in ({"passes": 0}, {"iterations": -1}, {"threads": 0}, {"relaxation": 2.0}, {"relaxation": 0.0}):
+    for bad in ({"passes": 0}, {"iterations": -1}, {"threads": 0}, {"relaxation": 2.0}, {"relaxation": 0.0},
+                {"pivots": 3}, {"friction_rule": "dart", "pivots": -1}):
         with pytest.raises(ValueError):
             native(**bad)
     # NaN genes: NaN targets, a NaN pose, the other controllers untouched; no hang.

@@ -124,6 +124,17 @@ def test_over_relaxation_reaches_the_same_step_in_fewer_sweeps(states):
     assert np.quantile(relaxed["base_linear"][moving], 0.9) < 0.7 * np.quantile(plain["base_linear"][moving], 0.9)
 
 
+def test_pivoting_after_ten_sweeps_reaches_dart_steps(states):
+    from tasks.hexapod.step_check import differences, torch_step
+    found, kinds = states
+    moving = kinds != "standing"
+    rule = {"friction": 1.0, "friction_rule": "dart", "iterations": 10, "relaxation": 1.3}
+    sweeps = differences(found, *torch_step(found, **rule))
+    pivoting = differences(found, *torch_step(found, pivots=40, **rule))
+    assert np.quantile(pivoting["base_linear"][moving], 0.9) < 1e-3      # DART's step, as 200 sweeps
+    assert np.quantile(pivoting["base_linear"][moving], 0.9) < 0.5 * np.quantile(sweeps["base_linear"][moving], 0.9)
+
+
 def test_relaxation_grid_tabulates_every_setting():
     pytest.importorskip("dartpy")
     from tasks.hexapod.step_check import relaxation_grid

@@ -109,6 +109,7 @@ MODELS = {  # contact-model settings timed against each other by --models (the f
     "dart-25-sor": CONTACT_MODELS["dart"],
     "dart-50": {"friction": 1.0, "friction_rule": "dart", "iterations": 50},
     "dart-100-sor": CONTACT_MODELS["dart-converged"],
+    "dart-pivoting": CONTACT_MODELS["dart-pivoting"],
 }
 
 

@@ -55,6 +55,7 @@ ROWS = {  # name -> (backend, options); the DART rows use the reference set-up o
     "native, DART's friction rule, 50 sweeps, SOR 1.3": (
         "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 50, "relaxation": 1.3}),
     "native, DART's friction rule, 100 sweeps, SOR 1.3": ("native", CONTACT_MODELS["dart-converged"]),
+    "native, DART's friction rule, 10 sweeps, SOR 1.3, pivoting": ("native", CONTACT_MODELS["dart-pivoting"]),
     "DART, FCL detector": ("dart", {"collision": "fcl"}),
     "DART, DART's detector": ("dart", {"collision": "dart"}),
     "DART, feet-only contacts": ("dart", {"contacts": "feet"}),

@@ -87,7 +87,7 @@ class NativeHexapodSimulator:
                  start_height: float = 0.15, friction: float = EFFECTIVE_FRICTION,
                  iterations: int = 6, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
                  velocity_limit_rows: bool = True, threads: int | None = None, friction_rule: str = "coulomb",
-                 relaxation: float = 1.0):
+                 relaxation: float = 1.0, pivots: int = 0):
         if int(passes) < 1:
             raise ValueError(f"passes must be >= 1, got {passes}")
         if int(iterations) < 0:
@@ -98,7 +98,7 @@ class NativeHexapodSimulator:
         reference = TorchHexapodSimulator(model=model, dt=dt, duration=duration, start_height=start_height,
                                           friction=friction, iterations=iterations, passes=passes, erp=erp,
                                           max_erv=max_erv, velocity_limit_rows=velocity_limit_rows,
-                                          friction_rule=friction_rule, relaxation=relaxation)
+                                          friction_rule=friction_rule, relaxation=relaxation, pivots=pivots)
         self.model = reference.model
         self.dt, self.duration, self.start_height = reference.dt, reference.duration, reference.start_height
         self.friction, self.iterations, self.passes = reference.friction, reference.iterations, reference.passes
@@ -115,16 +115,17 @@ class NativeHexapodSimulator:
              float(reference._masses.sum()), m.velocity_limit, m.effort_limit, GRAVITY, JOINT_SPEED_GUARD],
         ]).astype(np.float64)
         self.friction_rule, self.relaxation = reference.friction_rule, reference.relaxation
+        self.pivots = reference.pivots
         self._options = np.array([self.dt, self.friction, self.erp, self.max_erv, self.start_height,
-                                  m.effort_limit * self.dt, float(self.friction_rule == "dart"), self.relaxation],
-                                 dtype=np.float64)
+                                  m.effort_limit * self.dt, float(self.friction_rule == "dart"), self.relaxation,
+                                  float(self.pivots)], dtype=np.float64)
         self._executor = None
 
     def config(self) -> dict:
         return {"friction": self.friction, "iterations": self.iterations, "passes": self.passes,
                 "erp": self.erp, "max_erv": self.max_erv, "velocity_limit_rows": self.velocity_limit_rows,
                 "compute_dtype": "float64", "threads": self.threads, "friction_rule": self.friction_rule,
-                "relaxation": self.relaxation}
+                "relaxation": self.relaxation, "pivots": self.pivots}
 
     def __getstate__(self):
         state = dict(self.__dict__)

@@ -21,7 +21,8 @@ The boxed LCP of step 3 is solved by an active set on the joint rows (joints fir
 their target velocity; those whose impulse leaves its bounds are released with the bound
 impulse and re-held if their velocity then passes the target) around a projected
 Gauss-Seidel solve of the contacts on the Delassus operator of the robot with the held
-joints. It does not reproduce DART's Dantzig pivoting (nor Bullet's cached multi-point
+joints (under DART's friction rule optionally finished by an exact solve, ``pivoting.py``).
+It does not reproduce DART's Dantzig pivoting (nor Bullet's cached multi-point
 contacts), so individual trajectories drift apart; the friction coefficient is therefore
 an effective one (default 0.6, calibrated against DART on random controllers other than
 the cross-check's, see docs/hexapod.md) rather than DART's 1.0.
@@ -47,6 +48,7 @@ import torch
 from tasks.hexapod.controller import check_params, control_schedule, joint_target_table, servo_velocity
 from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
 from tasks.hexapod.joint_rows import joint_rows, project_released, update_active_set
+from tasks.hexapod.pivoting import solve_box_lcp
 from tasks.hexapod.pool import SimulatorPool
 
 GRAVITY = 9.81
@@ -55,11 +57,13 @@ EFFECTIVE_FRICTION = 0.6
 FRICTION_RULES = ("coulomb", "dart")
 # Named contact models of the torch and native backends (docs/hexapod.md, "Where this leaves
 # the goals"): the default; DART's friction rule with 25 over-relaxed sweeps (the speed goals
-# met); the same converged, 100 sweeps (every accuracy goal met, at ~0.26x the default's speed).
+# met); the same converged, 100 sweeps (every accuracy goal met, at ~0.26x the default's speed);
+# 10 sweeps then solved exactly by principal pivoting (pivoting.py).
 CONTACT_MODELS = {
     "coulomb": {},
     "dart": {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3},
     "dart-converged": {"friction": 1.0, "friction_rule": "dart", "iterations": 100, "relaxation": 1.3},
+    "dart-pivoting": {"friction": 1.0, "friction_rule": "dart", "iterations": 10, "relaxation": 1.3, "pivots": 40},
 }
 COMPILED_CHUNK = 1024
 
@@ -566,7 +570,9 @@ class TorchHexapodSimulator:
     friction), and its normal impulses are the warm start of the step proper. ``CONTACT_MODELS``
     names the settings measured in docs/hexapod.md. ``relaxation``: successive over-relaxation
     factor of the sweeps, in (0, 2) (1: plain Gauss-Seidel; docs/hexapod.md, "Faster
-    convergence").
+    convergence"). ``pivots``: under DART's rule, after the sweeps, solve each contact problem
+    exactly by principal pivoting (``pivoting.py``; at most ``pivots`` linear solves,
+    0: off, the sweeps' impulses as they are).
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
@@ -574,12 +580,15 @@ class TorchHexapodSimulator:
                  iterations: int = 6, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
                  chunk: int | None = None, compute_dtype: torch.dtype | None = None,
                  velocity_limit_rows: bool = True, compile: bool = False, friction_rule: str = "coulomb",
-                 relaxation: float = 1.0):
+                 relaxation: float = 1.0, pivots: int = 0):
         if friction_rule not in FRICTION_RULES:
             raise ValueError(f"friction_rule must be one of {FRICTION_RULES}, got {friction_rule!r}")
         if not 0.0 < float(relaxation) < 2.0:
             raise ValueError(f"relaxation must be in (0, 2) (Gauss-Seidel converges there), got {relaxation}")
-        self.friction_rule, self.relaxation = friction_rule, float(relaxation)
+        if int(pivots) < 0 or (int(pivots) > 0 and friction_rule != "dart"):
+            raise ValueError(f"pivots must be >= 0, and > 0 only with friction_rule='dart' (the rule under "
+                             f"which the contact problem is a box LCP), got {pivots} with {friction_rule!r}")
+        self.friction_rule, self.relaxation, self.pivots = friction_rule, float(relaxation), int(pivots)
         self.model = model or HexapodModel()
         self.dt, self.duration, self.start_height = float(dt), float(duration), float(start_height)
         self.friction, self.iterations, self.passes = float(friction), int(iterations), int(passes)
@@ -607,7 +616,8 @@ class TorchHexapodSimulator:
         return {"friction": self.friction, "iterations": self.iterations, "passes": self.passes,
                 "erp": self.erp, "max_erv": self.max_erv, "velocity_limit_rows": self.velocity_limit_rows,
                 "compute_dtype": str(self.compute_dtype).replace("torch.", "") if self.compute_dtype else None,
-                "compile": self.compile, "friction_rule": self.friction_rule, "relaxation": self.relaxation}
+                "compile": self.compile, "friction_rule": self.friction_rule, "relaxation": self.relaxation,
+                "pivots": self.pivots}
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -778,7 +788,28 @@ class TorchHexapodSimulator:
         for sweep in range(self.iterations):
             vel, impulse = kernels.sweep(problem.delassus_t, vel, impulse, problem.goal, problem.inv_diag, bounds,
                                          frictionless and sweep > 0)
+        if self.pivots and normals is not None:
+            impulse = self._pivot(problem, impulse, normals, frictionless)
         return impulse
+
+    def _pivot(self, problem: ContactProblem, impulse, normals, frictionless: bool) -> torch.Tensor:
+        """The contact problem solved exactly from the sweeps' ``impulse`` (18, B), friction
+        within ``friction`` times ``normals`` (6, B) (``pivoting.solve_box_lcp``);
+        ``frictionless``: on the normal rows alone, the friction rows at zero."""
+        if frictionless:
+            rows = slice(2, None, 3)
+            normal = solve_box_lcp(problem.delassus_t[rows, rows], problem.free_vel[rows], problem.goal[rows],
+                                   torch.zeros_like(normals), torch.full_like(normals, float("inf")),
+                                   problem.inv_diag[rows] <= 0, impulse[rows], self.pivots)[0]
+            zero = torch.zeros_like(normal)
+            return torch.stack([zero, zero, normal], 1).reshape(impulse.shape)
+        bound = (self.friction * normals)[:, None].expand(NUM_LEGS, 2, normals.shape[1])
+        infinite = torch.full_like(normals, float("inf"))[:, None]
+        hi = torch.cat([bound, infinite], 1).reshape(impulse.shape)
+        lo = torch.cat([-bound, torch.zeros_like(infinite)], 1).reshape(impulse.shape)
+        fixed = (problem.inv_diag <= 0) | (lo >= hi)
+        return solve_box_lcp(problem.delassus_t, problem.free_vel, problem.goal, lo, hi, fixed, impulse,
+                             self.pivots)[0]
 
 
 class NumpyTorchSimulator:

@@ -13,7 +13,9 @@
  *
  * What differs from the torch code changes the result by rounding only: the small inverses
  * are closed forms (3 x 3 adjugate) and Gauss-Jordan with partial pivoting (6 x 6) instead of
- * the torch step's cofactor and block inverses; the contact problem is built and swept on the rows of the feet on the floor only
+ * the torch step's cofactor and block inverses; principal pivoting solves its free rows by
+ * Cholesky instead of an LU solve of the whole masked system, and the frictionless problem with
+ * its friction rows fixed at zero instead of without them; the contact problem is built and swept on the rows of the feet on the floor only
  * (the torch code carries the other rows with zero impulse and a zero inverse diagonal, which
  * leaves them at zero and adds nothing to the others); terms that are exactly zero (links a
  * joint does not move, legs whose joints are all held in a later pass) are skipped instead of
@@ -64,11 +66,15 @@
 #define O_SERVO_BOUND 5       /* servo rows' impulse bound: effort limit x dt */
 #define O_FRICTION_RULE 6     /* 0: Coulomb (mu x the solution's normal), 1: DART's (mu x the frictionless normal) */
 #define O_RELAXATION 7        /* over-relaxation factor of the Gauss-Seidel sweeps (1: plain) */
-#define O_SIZE 8
+#define O_PIVOTS 8            /* most linear solves of principal pivoting after the sweeps (0: off) */
+#define O_SIZE 9
+
+#define CFM 1e-5              /* tasks/hexapod/pivoting.py: CFM, TOLERANCE */
+#define TOLERANCE 1e-10
 
 typedef struct {
     double dt, friction, erp, max_erv, servo_bound, relaxation;
-    int64_t iterations, passes, velocity_limit_rows, dart_friction;
+    int64_t iterations, passes, velocity_limit_rows, dart_friction, pivots;
 } Options;
 
 typedef struct {
@@ -522,6 +528,100 @@ static double normal_row(int nr, int n, double wt[][NJ], double *vel, double *la
     return nw;
 }
 
+/* Principal pivoting (tasks/hexapod/pivoting.py, solve_box_lcp) on the n contact rows:
+ * w = c + A x with A = W + CFM diag(W), c = free velocity - goal; x in [lo, hi], rows with
+ * lo = hi at 0. From the sweeps' impulses lm; on success lm holds the solution and 1 is
+ * returned, else lm is left as it is and 0 is returned (at most max_pivots solves, or a
+ * non-finite solve). */
+static int pivot_solve(int n, double wt[][NJ], const double *u, const double *goal, const double *lo,
+                       const double *hi, double *lm, int64_t max_pivots)
+{
+    double a[NJ][NJ], c[NJ], x[NJ], chol[NJ][NJ], y[NJ];
+    int side[NJ], fixed[NJ], free_rows[NJ], best = n + 1;
+    for (int i = 0; i < n; i++) {
+        for (int j = 0; j < n; j++)
+            a[i][j] = wt[j][i];
+        a[i][i] = a[i][i] + a[i][i] * CFM;
+        c[i] = u[i] - goal[i];
+        fixed[i] = lo[i] >= hi[i];
+        side[i] = (fixed[i] || lm[i] <= lo[i]) ? -1 : (lm[i] >= hi[i] ? 1 : 0);
+    }
+    for (int64_t it = 0; it < max_pivots; it++) {
+        int nf = 0, finite = 1;
+        for (int i = 0; i < n; i++) {
+            if (side[i] == 0)
+                free_rows[nf++] = i;
+            x[i] = fixed[i] ? 0.0 : (side[i] < 0 ? lo[i] : hi[i]);
+        }
+        /* A_FF x_F = -c_F - A_FB x_B by Cholesky (A is positive definite). */
+        for (int p = 0; p < nf; p++) {
+            int i = free_rows[p];
+            double s = -c[i];
+            for (int j = 0; j < n; j++)
+                if (side[j] != 0)
+                    s -= a[i][j] * x[j];
+            y[p] = s;
+            for (int q = 0; q <= p; q++) {
+                double t = a[i][free_rows[q]];
+                for (int k = 0; k < q; k++)
+                    t -= chol[p][k] * chol[q][k];
+                if (q < p)
+                    chol[p][q] = t / chol[q][q];
+                else if (t > 0.0)
+                    chol[p][p] = sqrt(t);
+                else
+                    finite = 0, chol[p][p] = NAN;
+            }
+        }
+        for (int p = 0; p < nf; p++) {
+            for (int k = 0; k < p; k++)
+                y[p] -= chol[p][k] * y[k];
+            y[p] /= chol[p][p];
+        }
+        for (int p = nf - 1; p >= 0; p--) {
+            for (int k = p + 1; k < nf; k++)
+                y[p] -= chol[k][p] * y[k];
+            y[p] /= chol[p][p];
+            x[free_rows[p]] = y[p];
+        }
+        /* Broken rows (-1 below lo, +1 above hi, 2 wrong velocity sign) and how far each is
+         * from its condition, in N s. */
+        int count = 0, last = -1, furthest = 0, broken[NJ];
+        double far = 0.0;
+        for (int i = 0; i < n; i++) {
+            double w = c[i];
+            for (int j = 0; j < n; j++)
+                w += a[i][j] * x[j];
+            finite = finite && isfinite(x[i]);
+            int out_low = side[i] == 0 && x[i] < lo[i] - TOLERANCE, out_high = side[i] == 0 && x[i] > hi[i] + TOLERANCE;
+            int wrong_sign = !fixed[i] && ((side[i] < 0 && w < -TOLERANCE) || (side[i] > 0 && w > TOLERANCE));
+            broken[i] = out_low ? -1 : (out_high ? 1 : (wrong_sign ? 2 : 0));
+            double distance = out_low ? lo[i] - x[i] : (out_high ? x[i] - hi[i] : (wrong_sign ? fabs(w) / a[i][i] : 0.0));
+            if (distance > far) {
+                far = distance;
+                furthest = i;
+            }
+            if (broken[i]) {
+                count++;
+                last = i;
+            }
+        }
+        if (!finite)
+            return 0;
+        if (count == 0) {
+            for (int i = 0; i < n; i++)
+                lm[i] = x[i] < lo[i] ? lo[i] : (x[i] > hi[i] ? hi[i] : x[i]);   /* within TOLERANCE */
+            return 1;
+        }
+        /* The furthest row changes side while the count falls below its best, else the last
+         * broken row (Murty's rule). */
+        int move = count < best ? furthest : last;
+        best = count < best ? count : best;
+        side[move] = broken[move] == 2 ? 0 : broken[move];
+    }
+    return 0;
+}
+
 /* Pass set-up (HexapodStep.pass_setup, contact_problem) and Gauss-Seidel (sweep x iterations) on the
  * contact rows of the feet on the floor. lam (18) in: the warm start; out: the impulses.
  * frictionless (normals all zero): the sweeps after the first skip the friction rows, which
@@ -660,6 +760,20 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
                 lm[r] = fr;
             }
         }
+    }
+    if (o->pivots > 0 && normals) {  /* TorchHexapodSimulator._pivot */
+        double lo[NJ], hi[NJ];
+        for (int k = 0; k < cx->nfeet; k++) {
+            double bound = mu * normals[cx->feet[k]];
+            lo[3 * k] = lo[3 * k + 1] = -bound;
+            hi[3 * k] = hi[3 * k + 1] = bound;
+            lo[3 * k + 2] = 0.0;
+            hi[3 * k + 2] = INFINITY;
+        }
+        if (frictionless)
+            for (int k = 0; k < cx->nfeet; k++)
+                lm[3 * k] = lm[3 * k + 1] = 0.0;   /* bound 0 (the sweeps have set them so, if any ran) */
+        pivot_solve(n, wt, u, goal, lo, hi, lm, o->pivots);
     }
     for (int k = 0; k < cx->nfeet; k++)
         for (int r = 0; r < 3; r++)
@@ -890,7 +1004,8 @@ int64_t hexapod_simulate(int64_t count, const double *consts, const double *opti
         if (schedule[k] < 0 || schedule[k] >= samples)
             return -1;
     Options o = {options[O_DT], options[O_FRICTION], options[O_ERP], options[O_MAX_ERV], options[O_SERVO_BOUND],
-                 options[O_RELAXATION], iterations, passes, velocity_limit_rows, options[O_FRICTION_RULE] != 0.0};
+                 options[O_RELAXATION], iterations, passes, velocity_limit_rows, options[O_FRICTION_RULE] != 0.0,
+                 (int64_t)options[O_PIVOTS]};
     for (int64_t b = 0; b < count; b++) {
         double rot[3][3], pos[3], q[NJ], v[NV], lam[NJ];
         if (state) {
