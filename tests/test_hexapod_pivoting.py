@@ -53,8 +53,8 @@ def test_pivoting_finds_the_unique_solution_of_rank_deficient_problems():
     fixed[0, :4] = True                                    # a friction row held at zero
     lo, hi = torch.where(fixed, 0.0, lo), torch.where(fixed, 0.0, hi)
     start = torch.zeros_like(free_vel)
-    got, solved = solve_box_lcp(delassus.transpose(0, 1), free_vel, goal, lo, hi, fixed, start, max_pivots=50)
-    assert solved.all()
+    got, solves = solve_box_lcp(delassus.transpose(0, 1), free_vel, goal, lo, hi, fixed, start, max_pivots=50)
+    assert (solves > 0).all() and (solves > 1).any()
     for b in range(24):
         matrix = delassus[..., b].numpy()
         matrix = matrix + np.diag(np.diag(matrix)) * CFM
@@ -71,19 +71,21 @@ def test_unsolved_problems_keep_their_start_and_float32_comes_back_float32():
     delassus, free_vel, goal, lo, hi = box_lcps(batch=40, rows=9, rank=4, seed=1)
     fixed = torch.zeros_like(lo, dtype=torch.bool)
     zero = torch.zeros_like(free_vel)
-    full, solved_full = solve_box_lcp(delassus.transpose(0, 1), free_vel, goal, lo, hi, fixed, zero, max_pivots=60)
-    assert solved_full.all()
+    full, solves = solve_box_lcp(delassus.transpose(0, 1), free_vel, goal, lo, hi, fixed, zero, max_pivots=60)
+    assert (solves > 0).all()
     # One solve: right from the solution (the first 20), not from zero for most of the rest.
     start = torch.cat([full[:, :20], zero[:, 20:]], 1)
-    one, solved_one = solve_box_lcp(delassus.transpose(0, 1), free_vel, goal, lo, hi, fixed, start, max_pivots=1)
+    one, solves_one = solve_box_lcp(delassus.transpose(0, 1), free_vel, goal, lo, hi, fixed, start, max_pivots=1)
+    solved_one = solves_one > 0
+    assert torch.equal(solves_one[:20], torch.ones(20, dtype=torch.long))
     assert solved_one[:20].all() and not solved_one[20:].all()
     assert torch.equal(one[:, ~solved_one], start[:, ~solved_one])
     torch.testing.assert_close(one[:, solved_one], full[:, solved_one], atol=1e-10, rtol=0)
     f32, _ = solve_box_lcp(delassus.transpose(0, 1).float(), free_vel.float(), goal.float(), lo.float(),
                            hi.float(), fixed, zero.float(), max_pivots=60)
     assert f32.dtype == torch.float32
-    nothing, solved = solve_box_lcp(delassus.transpose(0, 1), free_vel, goal, lo, hi, fixed, zero, max_pivots=0)
-    assert nothing is zero and not solved.any()
+    nothing, solves = solve_box_lcp(delassus.transpose(0, 1), free_vel, goal, lo, hi, fixed, zero, max_pivots=0)
+    assert nothing is zero and not solves.any()
 
 
 def test_pivots_need_dart_rule_and_a_count():
@@ -126,3 +128,7 @@ def test_the_step_solves_its_contact_problems_exactly():
         ok = ((normal * w[:, ~friction_rows]).abs() < 1e-8) | ~on[:, ~friction_rows]
         checked, total = checked + int(ok.all(1).sum()), total + ok.shape[0]
     assert total >= 60 and checked >= 0.9 * total
+    # Every solve is counted: the problems with a foot on the floor, at most those.
+    counts = sim.pivoting_counts
+    assert counts["problems"] == sum(int((problem.inv_diag > 0).any(0).sum()) for problem, _, _ in sim.solves)
+    assert 0 < counts["first_solve"] < counts["problems"] and counts["not_solved"] < 0.05 * counts["problems"]

@@ -43,11 +43,12 @@ def solve_box_lcp(delassus_t: torch.Tensor, free_vel: torch.Tensor, goal: torch.
     velocities ``free_vel``, velocity targets ``goal``, bounds ``lo`` <= ``hi`` and rows
     ``fixed`` at zero (feet off the floor, friction rows of a frictionless solve), all
     (n, B), starting from the impulses ``start`` (n, B). Returns the impulses (n, B), in
-    the dtype of ``start`` (``start``'s own value where not solved), and which problems were
-    solved (B,). A solution is clamped onto its bounds (it may pass them by ``TOLERANCE``)."""
+    the dtype of ``start`` (``start``'s own value where not solved), and the number of
+    linear solves each problem took (B,), 0 where not solved. A solution is clamped onto its
+    bounds (it may pass them by ``TOLERANCE``)."""
     rows, batch = start.shape
     if max_pivots < 1 or batch == 0:
-        return start, torch.zeros(batch, dtype=torch.bool, device=start.device)
+        return start, torch.zeros(batch, dtype=torch.long, device=start.device)
     f64 = torch.float64
     # (B, n, n), a copy (the diagonal is changed in place).
     matrix = delassus_t.permute(2, 1, 0).to(f64, copy=True, memory_format=torch.contiguous_format)
@@ -57,12 +58,12 @@ def solve_box_lcp(delassus_t: torch.Tensor, free_vel: torch.Tensor, goal: torch.
     x0 = start.t().to(f64)
     # -1: at lo, +1: at hi, 0: between (solved for). Fixed rows stay at lo = 0.
     side = torch.where(fixed | (x0 <= lo), -1, torch.where(x0 >= hi, 1, 0))
-    solution, solved = x0.clone(), torch.zeros(batch, dtype=torch.bool, device=start.device)
+    solution, solves = x0.clone(), torch.zeros(batch, dtype=torch.long, device=start.device)
     best = torch.full((batch,), rows + 1, dtype=torch.long, device=start.device)
     eye = torch.eye(rows, dtype=f64, device=start.device)
     index = torch.arange(rows, device=start.device)
     todo = None                                            # the problems not solved yet (None: all)
-    for _ in range(max_pivots):
+    for attempt in range(1, max_pivots + 1):
         pick = (lambda t: t) if todo is None else (lambda t: t[todo])
         a, c, l, h, fx, s, top = (pick(t) for t in (matrix, offset, lo, hi, fixed, side, best))
         between = s == 0
@@ -82,7 +83,7 @@ def solve_box_lcp(delassus_t: torch.Tensor, free_vel: torch.Tensor, goal: torch.
         done = (count == 0) & finite
         ids = torch.arange(batch, device=start.device) if todo is None else todo
         solution[ids[done]] = torch.minimum(torch.maximum(x[done], l[done]), h[done])   # within TOLERANCE
-        solved[ids[done]] = True
+        solves[ids[done]] = attempt
         # The row furthest from its condition changes side while the count of broken rows
         # falls below its best; otherwise the last broken row (Murty's rule: terminates).
         improved = count < top
@@ -95,5 +96,5 @@ def solve_box_lcp(delassus_t: torch.Tensor, free_vel: torch.Tensor, goal: torch.
         todo = ids[~done & finite]
         if todo.numel() == 0:
             break
-    out = torch.where(solved[:, None], solution, x0).t().to(start.dtype)
-    return out.contiguous(), solved
+    out = torch.where(solves[:, None] > 0, solution, x0).t().to(start.dtype)
+    return out.contiguous(), solves

@@ -2,6 +2,7 @@
 
     python -m tasks.hexapod.step_check --out docs
     python -m tasks.hexapod.step_check --relaxation-grid     # DART's rule: sweeps x over-relaxation
+    python -m tasks.hexapod.step_check --relaxation-grid --sweeps 10 --factors 1.3 --pivots 40
 
 Whole runs of this robot part fast (docs/hexapod.md, "Cross-check"), so a difference in
 the final positions does not say which modelling choice causes it. Here chaos is taken
@@ -124,12 +125,14 @@ def labels(states: dict[str, np.ndarray], standing: int | None) -> np.ndarray:
     return out
 
 
-def torch_step(states: dict[str, np.ndarray], warm_start: bool = True, **options) -> tuple[np.ndarray, np.ndarray]:
+def torch_step(states: dict[str, np.ndarray], warm_start: bool = True, sim=None,
+               **options) -> tuple[np.ndarray, np.ndarray]:
     """One torch step (float64) from each DART state: velocities ``(S, 24)`` and contact
-    impulses ``(S, 6, 3)`` after it."""
+    impulses ``(S, 6, 3)`` after it, by ``sim`` (a ``TorchHexapodSimulator``) or one made
+    with ``options``."""
     from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
-    sim = TorchHexapodSimulator(**options)
+    sim = sim if sim is not None else TorchHexapodSimulator(**options)
     t = lambda key: torch.as_tensor(states[key], dtype=torch.float64)  # noqa: E731
     (_, _, _, v), impulse = sim.step((t("rot"), t("pos"), t("q"), t("v")), t("targets"),
                                      t("warm") if warm_start else None)
@@ -206,19 +209,28 @@ def run(n_random: int = 8, every: int = 5, seed: int = 0, out: str | None = "doc
 
 
 def relaxation_grid(n_random: int = 8, every: int = 5, seed: int = 0, sweeps=(12, 15, 18, 20, 25, 30),
-                    factors=(1.0, 1.2, 1.3, 1.4, 1.5)) -> str:
+                    factors=(1.0, 1.2, 1.3, 1.4, 1.5), pivots: int = 0) -> str:
     """DART's friction rule (mu 1.0) at each number of ``sweeps`` and over-relaxation factor
-    on the states of ``run``: a markdown table of the 90th / 99th percentile of the base's
-    linear-velocity difference (mm/s) over the states that are not standing."""
+    (the sweeps finished by at most ``pivots`` pivoting solves, 0: none) on the states of
+    ``run``: a markdown table of the 90th / 99th percentile of the base's linear-velocity
+    difference (mm/s) over the states that are not standing; with ``pivots``, the shares of
+    the contact problems solved at the first solve and not solved."""
+    from tasks.hexapod.torch_sim import TorchHexapodSimulator
+
     states = dart_states(controllers(n_random, seed), every)
     moving = labels(states, GAITS.index("standing")) != "standing"
     lines = ["| sweeps | " + " | ".join(f"relaxation {w}" for w in factors) + " |", "|---|" + "---|" * len(factors)]
     for count in sweeps:
         cells = []
         for factor in factors:
-            diff = differences(states, *torch_step(states, friction=1.0, friction_rule="dart", iterations=count,
-                                                   relaxation=factor))["base_linear"][moving]
+            sim = TorchHexapodSimulator(friction=1.0, friction_rule="dart", iterations=count, relaxation=factor,
+                                        pivots=pivots)
+            diff = differences(states, *torch_step(states, sim=sim))["base_linear"][moving]
             cells.append(f"{1e3 * np.quantile(diff, 0.9):.2f} / {1e3 * np.quantile(diff, 0.99):.1f}")
+            if pivots:
+                counts = sim.pivoting_counts
+                cells[-1] += (f" ({100 * counts['first_solve'] / counts['problems']:.1f} % at the first solve, "
+                              f"{100 * counts['not_solved'] / counts['problems']:.1f} % not solved)")
         lines.append(f"| {count} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -261,9 +273,14 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="docs")
     parser.add_argument("--relaxation-grid", action="store_true",
                         help="only print DART's rule's step error per number of sweeps and relaxation factor")
+    parser.add_argument("--sweeps", type=int, nargs="+", default=[12, 15, 18, 20, 25, 30], help="--relaxation-grid")
+    parser.add_argument("--factors", type=float, nargs="+", default=[1.0, 1.2, 1.3, 1.4, 1.5],
+                        help="--relaxation-grid")
+    parser.add_argument("--pivots", type=int, default=0,
+                        help="--relaxation-grid: finish the sweeps by at most this many pivoting solves")
     args = parser.parse_args(argv)
     if args.relaxation_grid:
-        print(relaxation_grid(args.random, args.every, args.seed))
+        print(relaxation_grid(args.random, args.every, args.seed, args.sweeps, args.factors, args.pivots))
         return
     print(markdown(run(args.random, args.every, args.seed, args.out)))
 

@@ -572,7 +572,9 @@ class TorchHexapodSimulator:
     factor of the sweeps, in (0, 2) (1: plain Gauss-Seidel; docs/hexapod.md, "Faster
     convergence"). ``pivots``: under DART's rule, after the sweeps, solve each contact problem
     exactly by principal pivoting (``pivoting.py``; at most ``pivots`` linear solves,
-    0: off, the sweeps' impulses as they are).
+    0: off, the sweeps' impulses as they are); ``pivoting_counts`` adds up, over this
+    simulator's steps, the contact problems pivoted, those solved at the first solve and
+    those not solved (which keep the sweeps' impulses).
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
@@ -589,6 +591,7 @@ class TorchHexapodSimulator:
             raise ValueError(f"pivots must be >= 0, and > 0 only with friction_rule='dart' (the rule under "
                              f"which the contact problem is a box LCP), got {pivots} with {friction_rule!r}")
         self.friction_rule, self.relaxation, self.pivots = friction_rule, float(relaxation), int(pivots)
+        self.pivoting_counts = {"problems": 0, "first_solve": 0, "not_solved": 0}
         self.model = model or HexapodModel()
         self.dt, self.duration, self.start_height = float(dt), float(duration), float(start_height)
         self.friction, self.iterations, self.passes = float(friction), int(iterations), int(passes)
@@ -798,9 +801,11 @@ class TorchHexapodSimulator:
         ``frictionless``: on the normal rows alone, the friction rows at zero."""
         if frictionless:
             rows = slice(2, None, 3)
-            normal = solve_box_lcp(problem.delassus_t[rows, rows], problem.free_vel[rows], problem.goal[rows],
-                                   torch.zeros_like(normals), torch.full_like(normals, float("inf")),
-                                   problem.inv_diag[rows] <= 0, impulse[rows], self.pivots)[0]
+            off = problem.inv_diag[rows] <= 0
+            normal, solves = solve_box_lcp(problem.delassus_t[rows, rows], problem.free_vel[rows], problem.goal[rows],
+                                           torch.zeros_like(normals), torch.full_like(normals, float("inf")), off,
+                                           impulse[rows], self.pivots)
+            self._count_pivoting(solves, off)
             zero = torch.zeros_like(normal)
             return torch.stack([zero, zero, normal], 1).reshape(impulse.shape)
         bound = (self.friction * normals)[:, None].expand(NUM_LEGS, 2, normals.shape[1])
@@ -808,8 +813,19 @@ class TorchHexapodSimulator:
         hi = torch.cat([bound, infinite], 1).reshape(impulse.shape)
         lo = torch.cat([-bound, torch.zeros_like(infinite)], 1).reshape(impulse.shape)
         fixed = (problem.inv_diag <= 0) | (lo >= hi)
-        return solve_box_lcp(problem.delassus_t, problem.free_vel, problem.goal, lo, hi, fixed, impulse,
-                             self.pivots)[0]
+        impulse, solves = solve_box_lcp(problem.delassus_t, problem.free_vel, problem.goal, lo, hi, fixed, impulse,
+                                        self.pivots)
+        self._count_pivoting(solves, fixed)
+        return impulse
+
+    def _count_pivoting(self, solves, fixed) -> None:
+        """Adds the problems with a row to solve (``fixed`` (n, B) not all set) to
+        ``pivoting_counts``."""
+        live = ~fixed.all(0)
+        counts = self.pivoting_counts
+        counts["problems"] += int(live.sum())
+        counts["first_solve"] += int((live & (solves == 1)).sum())
+        counts["not_solved"] += int((live & (solves == 0)).sum())
 
 
 class NumpyTorchSimulator:
