@@ -622,10 +622,54 @@ static int pivot_solve(int n, double wt[][NJ], const double *u, const double *go
     return 0;
 }
 
-/* Pass set-up (HexapodStep.pass_setup, contact_problem) and Gauss-Seidel (sweep x iterations) on the
- * contact rows of the feet on the floor. lam (18) in: the warm start; out: the impulses.
- * frictionless (normals all zero): the sweeps after the first skip the friction rows, which
- * the first has set to zero (TorchHexapodSimulator._sweeps). */
+/* Projected Gauss-Seidel sweeps (HexapodStep.sweep x iterations) on the n contact rows: per
+ * foot the normal row (impulse >= 0, velocity >= target), then friction x and y within +-mu
+ * normal, or +-mu normals[leg] if given; frictionless: the friction rows in the first sweep only. */
+static void sweep_contacts(const Context *cx, const Options *o, int n, double wt[][NJ], double *vel, double *lm,
+                           const double *goal, const double *inv_diag, const double *normals, int frictionless)
+{
+    double mu = o->friction;
+    for (int it = 0; it < o->iterations; it++) {
+        for (int k = 0; k < cx->nfeet; k++) {
+            int nr = 3 * k + 2;
+            double nw = normal_row(nr, n, wt, vel, lm, goal, inv_diag);
+            if (frictionless && it > 0)
+                continue;
+            double bound = normals ? mu * normals[cx->feet[k]] : mu * nw;
+            for (int r = nr - 2; r < nr; r++) {
+                double fr = clamp_nan(lm[r] - vel[r] * inv_diag[r], -bound, bound);
+                double delta = fr - lm[r];
+                for (int a = 0; a < n; a++)
+                    vel[a] = vel[a] + wt[r][a] * delta;
+                lm[r] = fr;
+            }
+        }
+    }
+}
+
+/* The contact problem solved exactly from the sweeps' impulses lm (TorchHexapodSimulator._pivot):
+ * friction within +-mu normals[leg], normal impulse >= 0; frictionless: friction rows at 0. */
+static void pivot_contacts(const Context *cx, const Options *o, int n, double wt[][NJ], const double *u,
+                           const double *goal, const double *normals, int frictionless, double *lm)
+{
+    double lo[NJ], hi[NJ];
+    for (int k = 0; k < cx->nfeet; k++) {
+        double bound = o->friction * normals[cx->feet[k]];
+        lo[3 * k] = lo[3 * k + 1] = -bound;
+        hi[3 * k] = hi[3 * k + 1] = bound;
+        lo[3 * k + 2] = 0.0;
+        hi[3 * k + 2] = INFINITY;
+        if (frictionless)
+            lm[3 * k] = lm[3 * k + 1] = 0.0;   /* bound 0 (the sweeps have set them so, if any ran) */
+    }
+    pivot_solve(n, wt, u, goal, lo, hi, lm, o->pivots);
+}
+
+/* Pass set-up (HexapodStep.pass_setup, contact_problem), Gauss-Seidel (sweep_contacts) and,
+ * with pivots, the exact solve (pivot_contacts) on the contact rows of the feet on the floor.
+ * lam (18) in: the warm start; out: the impulses. frictionless (normals all zero): the sweeps
+ * after the first skip the friction rows, which the first has set to zero
+ * (TorchHexapodSimulator._sweeps). */
 static void pass_solve(const Context *cx, const Options *o, const int *held, const double *fixed,
                        const double *normals, int frictionless, double *lam, Pass *ps, int first)
 {
@@ -742,39 +786,9 @@ static void pass_solve(const Context *cx, const Options *o, const int *held, con
         vel[a] = u[a] + s;
         inv_diag[a] = o->relaxation / (wt[a][a] * (1 + 1e-5));
     }
-    double mu = o->friction;
-    /* Projected Gauss-Seidel sweeps: per foot the normal row (impulse >= 0, velocity >=
-     * target), then friction x and y within +-mu normal, or +-mu normals[leg] if given. */
-    for (int it = 0; it < o->iterations; it++) {
-        for (int k = 0; k < cx->nfeet; k++) {
-            int nr = 3 * k + 2;
-            double nw = normal_row(nr, n, wt, vel, lm, goal, inv_diag);
-            if (frictionless && it > 0)
-                continue;
-            double bound = normals ? mu * normals[cx->feet[k]] : mu * nw;
-            for (int r = nr - 2; r < nr; r++) {
-                double fr = clamp_nan(lm[r] - vel[r] * inv_diag[r], -bound, bound);
-                double delta = fr - lm[r];
-                for (int a = 0; a < n; a++)
-                    vel[a] = vel[a] + wt[r][a] * delta;
-                lm[r] = fr;
-            }
-        }
-    }
-    if (o->pivots > 0 && normals) {  /* TorchHexapodSimulator._pivot */
-        double lo[NJ], hi[NJ];
-        for (int k = 0; k < cx->nfeet; k++) {
-            double bound = mu * normals[cx->feet[k]];
-            lo[3 * k] = lo[3 * k + 1] = -bound;
-            hi[3 * k] = hi[3 * k + 1] = bound;
-            lo[3 * k + 2] = 0.0;
-            hi[3 * k + 2] = INFINITY;
-        }
-        if (frictionless)
-            for (int k = 0; k < cx->nfeet; k++)
-                lm[3 * k] = lm[3 * k + 1] = 0.0;   /* bound 0 (the sweeps have set them so, if any ran) */
-        pivot_solve(n, wt, u, goal, lo, hi, lm, o->pivots);
-    }
+    sweep_contacts(cx, o, n, wt, vel, lm, goal, inv_diag, normals, frictionless);
+    if (o->pivots > 0 && normals)  /* TorchHexapodSimulator._pivot */
+        pivot_contacts(cx, o, n, wt, u, goal, normals, frictionless, lm);
     for (int k = 0; k < cx->nfeet; k++)
         for (int r = 0; r < 3; r++)
             lam[3 * cx->feet[k] + r] = lm[3 * k + r];
