@@ -10,8 +10,9 @@ It runs, on ``cuda`` (or ``--device``):
    arm against its closed form and the torch hexapod against the CPU;
 2. evaluations per second of deep-grid and map-elites on noisy Rastrigin at batch 4096 and
    65536, with 1 and 50 replications, beside the same loop on this machine's CPU;
-3. the torch hexapod at batch 4096, 16384 and 65536 (float32), beside the native backend
-   on every CPU core;
+3. the torch hexapod at batch 4096, 16384 and 65536 (float32), the contact model
+   ``dart-pivoting`` at 4096 with its ratio to the default, beside the native backend on
+   every CPU core;
 4. ``python -m tasks.bench --suite core --device cuda``.
 
 Every figure names the card and the CPU it was measured on. A phase that would run past
@@ -121,6 +122,9 @@ def hexapod_figures(device: torch.device, deadline: float, sizes: dict) -> list[
         rows.append({"figure": f"torch hexapod (float32), batch {batch}", "device": str(device),
                      "evals_per_s": batch / elapsed, "seconds": elapsed})
         print(describe(rows[-1]), flush=True)
+    if "evals_per_s" in rows[0]:
+        rows.append(contact_model_figure(device, "dart-pivoting", batches[0], rows[0], deadline, sync))
+        print(describe(rows[-1]), flush=True)
     native = NativeHexapodSimulator()
     params = torch.rand(batches[0], 36, generator=g, dtype=torch.float64)
     native.run(params[:16])
@@ -130,6 +134,28 @@ def hexapod_figures(device: torch.device, deadline: float, sizes: dict) -> list[
                  "evals_per_s": batches[0] / (time.perf_counter() - start)})
     print(describe(rows[-1]), flush=True)
     return rows
+
+
+def contact_model_figure(device: torch.device, model: str, batch: int, default: dict, deadline: float,
+                         sync) -> dict:
+    """Evaluations/s of the torch hexapod with ``CONTACT_MODELS[model]`` at ``batch`` and its
+    ratio to the default model's figure ``default`` (same batch, same run)."""
+    from tasks.hexapod.torch_sim import CONTACT_MODELS, TorchHexapodSimulator
+
+    figure = f"torch hexapod {model} (float32), batch {batch}"
+    if time.monotonic() + 3 * default["seconds"] > deadline:   # DART's rule costs more than the default
+        return {"figure": figure, "skipped": "out of time"}
+    g = torch.Generator().manual_seed(1)
+    simulator = TorchHexapodSimulator(chunk=batch, **CONTACT_MODELS[model])
+    simulator.run(torch.rand(min(256, batch), 36, generator=g).to(device))   # warm-up
+    params = torch.rand(batch, 36, generator=g).to(device)
+    sync()
+    start = time.perf_counter()
+    simulator.run(params)
+    sync()
+    elapsed = time.perf_counter() - start
+    return {"figure": figure, "device": str(device), "evals_per_s": batch / elapsed, "seconds": elapsed,
+            "ratio_to_default": batch / elapsed / default["evals_per_s"]}
 
 
 def bench_core(device: torch.device, timeout: float) -> str:
@@ -145,6 +171,8 @@ def describe(row: dict) -> str:
     if "skipped" in row:
         return f"  {row['figure']}: skipped ({row['skipped']})"
     text = f"  {row['figure']} on {row['device']}: {format_count(row['evals_per_s'])} evals/s"
+    if "ratio_to_default" in row:
+        text += f" ({row['ratio_to_default']:.2f}x the default contact model)"
     if "cpu_evals_per_s" in row:
         text += f" (CPU {format_count(row['cpu_evals_per_s'])}/s, {row['evals_per_s'] / row['cpu_evals_per_s']:.1f}x)"
     return text

@@ -208,6 +208,7 @@ def test_the_gpu_check_script_runs_its_phases_at_smoke_sizes(tmp_path, capsys):
     result = json.loads((tmp_path / "gpu_check.json").read_text())
     assert len(result["loops"]) == 8 and all(row["evals_per_s"] > 0 for row in result["loops"])
     assert [row["figure"].split(",")[0] for row in result["hexapod"]] == ["torch hexapod (float32)"] * 2 + \
-        ["native hexapod (C)"]
+        ["torch hexapod dart-pivoting (float32)", "native hexapod (C)"]
+    assert result["hexapod"][2]["ratio_to_default"] > 0
     assert "## Figures" in (tmp_path / "gpu_check.md").read_text()
     capsys.readouterr()
