@@ -132,3 +132,18 @@ def test_the_step_solves_its_contact_problems_exactly():
     counts = sim.pivoting_counts
     assert counts["problems"] == sum(int((problem.inv_diag > 0).any(0).sum()) for problem, _, _ in sim.solves)
     assert 0 < counts["first_solve"] < counts["problems"] and counts["not_solved"] < 0.05 * counts["problems"]
+
+
+def test_non_finite_targets_end_and_leave_the_other_controllers_alone():
+    from tasks.hexapod.native_sim import NativeHexapodSimulator
+    from tasks.hexapod.torch_sim import CONTACT_MODELS
+
+    params = torch.rand(4, 36, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    table = joint_target_table(params).clone()
+    table[0, 5, 3], table[1, :, :] = float("inf"), float("nan")
+    for backend in (TorchHexapodSimulator, NativeHexapodSimulator):
+        sim = backend(**CONTACT_MODELS["dart-pivoting"])
+        pose, _ = sim.simulate(table, steps=60)
+        assert torch.isnan(pose[1, :3]).all()
+        alone, _ = sim.simulate(table[2:], steps=60)
+        torch.testing.assert_close(pose[2:], alone, atol=1e-12, rtol=0)
