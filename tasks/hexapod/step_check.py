@@ -31,6 +31,8 @@ import torch
 from tasks.hexapod.controller import joint_target_table
 from tasks.hexapod.gaits import hand_made
 
+GRID_SWEEPS = (12, 15, 18, 20, 25, 30)     # relaxation_grid's default sweep counts
+GRID_FACTORS = (1.0, 1.2, 1.3, 1.4, 1.5)   # and over-relaxation factors
 GAITS = ("standing", "tripod_forward", "tripod_backward", "tripod_left", "tripod_right")
 FEET = tuple(f"leg_{leg}_3" for leg in range(6))
 
@@ -208,8 +210,8 @@ def run(n_random: int = 8, every: int = 5, seed: int = 0, out: str | None = "doc
     return report
 
 
-def relaxation_grid(n_random: int = 8, every: int = 5, seed: int = 0, sweeps=(12, 15, 18, 20, 25, 30),
-                    factors=(1.0, 1.2, 1.3, 1.4, 1.5), pivots: int = 0) -> str:
+def relaxation_grid(n_random: int = 8, every: int = 5, seed: int = 0, sweeps=GRID_SWEEPS,
+                    factors=GRID_FACTORS, pivots: int = 0) -> str:
     """DART's friction rule (mu 1.0) at each number of ``sweeps`` and over-relaxation factor
     (the sweeps finished by at most ``pivots`` pivoting solves, 0: none) on the states of
     ``run``: a markdown table of the 90th / 99th percentile of the base's linear-velocity
@@ -273,9 +275,8 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="docs")
     parser.add_argument("--relaxation-grid", action="store_true",
                         help="only print DART's rule's step error per number of sweeps and relaxation factor")
-    parser.add_argument("--sweeps", type=int, nargs="+", default=[12, 15, 18, 20, 25, 30], help="--relaxation-grid")
-    parser.add_argument("--factors", type=float, nargs="+", default=[1.0, 1.2, 1.3, 1.4, 1.5],
-                        help="--relaxation-grid")
+    parser.add_argument("--sweeps", type=int, nargs="+", default=list(GRID_SWEEPS), help="--relaxation-grid")
+    parser.add_argument("--factors", type=float, nargs="+", default=list(GRID_FACTORS), help="--relaxation-grid")
     parser.add_argument("--pivots", type=int, default=0,
                         help="--relaxation-grid: finish the sweeps by at most this many pivoting solves")
     args = parser.parse_args(argv)

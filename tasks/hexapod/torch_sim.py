@@ -822,10 +822,9 @@ class TorchHexapodSimulator:
         """Adds the problems with a row to solve (``fixed`` (n, B) not all set) to
         ``pivoting_counts``."""
         live = ~fixed.all(0)
-        counts = self.pivoting_counts
-        counts["problems"] += int(live.sum())
-        counts["first_solve"] += int((live & (solves == 1)).sum())
-        counts["not_solved"] += int((live & (solves == 0)).sum())
+        added = torch.stack([live.sum(), (live & (solves == 1)).sum(), (live & (solves == 0)).sum()]).tolist()
+        for key, count in zip(("problems", "first_solve", "not_solved"), added):   # one device sync
+            self.pivoting_counts[key] += count
 
 
 class NumpyTorchSimulator:

@@ -14,12 +14,12 @@
  * What differs from the torch code changes the result by rounding only: the small inverses
  * are closed forms (3 x 3 adjugate) and Gauss-Jordan with partial pivoting (6 x 6) instead of
  * the torch step's cofactor and block inverses; principal pivoting solves its free rows by
- * Cholesky instead of an LU solve of the whole masked system, and the frictionless problem with
- * its friction rows fixed at zero instead of without them; the contact problem is built and swept on the rows of the feet on the floor only
- * (the torch code carries the other rows with zero impulse and a zero inverse diagonal, which
- * leaves them at zero and adds nothing to the others); terms that are exactly zero (links a
- * joint does not move, legs whose joints are all held in a later pass) are skipped instead of
- * added. The servo rows' impulse bound arrives as an option (O_SERVO_BOUND, effort x dt),
+ * Cholesky instead of an LU solve of the whole masked system, and the frictionless problem
+ * with its friction rows fixed at zero instead of without them; the contact problem is built
+ * and swept on the rows of the feet on the floor only (the torch code carries the other rows
+ * with zero impulse and a zero inverse diagonal, which leaves them at zero and adds nothing to
+ * the others); terms that are exactly zero (links a joint does not move, legs whose joints are
+ * all held in a later pass) are skipped instead of added. The servo rows' impulse bound arrives as an option (O_SERVO_BOUND, effort x dt),
  * computed in Python.
  *
  * Every model figure comes from the constants array `c` (layout C_* below, filled by
