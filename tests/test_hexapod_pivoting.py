@@ -147,3 +147,16 @@ def test_non_finite_targets_end_and_leave_the_other_controllers_alone():
         assert torch.isnan(pose[1, :3]).all()
         alone, _ = sim.simulate(table[2:], steps=60)
         torch.testing.assert_close(pose[2:], alone, atol=1e-12, rtol=0)
+
+
+def test_the_native_step_uses_the_same_pivoting_constants():
+    """step.c repeats CFM and TOLERANCE (C cannot import them): they must agree."""
+    import re
+    from pathlib import Path
+
+    import tasks.hexapod.pivoting as pivoting
+    source = (Path(pivoting.__file__).parent / "native" / "step.c").read_text()
+    for name in ("CFM", "TOLERANCE"):
+        found = re.search(rf"^#define {name} (\S+)", source, re.MULTILINE)
+        assert found is not None, name
+        assert float(found.group(1)) == getattr(pivoting, name), name

@@ -4,7 +4,7 @@
     python -m tasks.hexapod.bench --backend torch --compile both --batch-sizes 100 1024 4096
     python -m tasks.hexapod.bench --backend torch --compile yes --batch-sizes 2048 --threads 1 --torch-workers 2
     python -m tasks.hexapod.bench --backend torch native --compile both --batch-sizes 100 1024 4096
-    python -m tasks.hexapod.bench --models default dart dart-15 --batch-sizes 100 1024   # contact models
+    python -m tasks.hexapod.bench --models default dart-6 dart-15 --batch-sizes 100 1024   # contact models
     python -m tasks.hexapod.bench --models default dart-20-sor --backend native --native-threads 2
     python -m tasks.hexapod.bench --models default dart-20-sor --backend torch --compile yes   # compiled torch
 
@@ -103,7 +103,7 @@ def benchmark(batch_sizes=BATCH_SIZES, backend=BACKENDS, dart_n: int = 64,
 
 MODELS = {  # contact-model settings timed against each other by --models (the first is the baseline)
     "default": {},
-    "dart": {"friction": 1.0, "friction_rule": "dart"},
+    "dart-6": {"friction": 1.0, "friction_rule": "dart"},   # the default 6 sweeps
     "dart-15": {"friction": 1.0, "friction_rule": "dart", "iterations": 15},
     "dart-20-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3},
     "dart-25-sor": CONTACT_MODELS["dart"],
