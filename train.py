@@ -25,7 +25,7 @@ from dgtorch.settings import add_setting_arguments, count, settings_from_args
 from dgtorch.variants import PAPER_VARIANTS
 from tasks import TASK_NAMES, task_from_config, task_on_cores
 from tasks.hexapod.torch_sim import CONTACT_MODELS
-from tasks.reproduce import PROTOCOLS, describe_protocols, reproduce
+from tasks.reproduce import PROTOCOLS, contact_model_setup, describe_protocols, reproduce
 
 REPRODUCIBLE = tuple(PROTOCOLS)
 
@@ -56,7 +56,9 @@ def parser() -> argparse.ArgumentParser:
                      help="the paper's comparison on TASK (rastrigin, arm, hexapod or all): every variant at "
                           "the paper's protocol into runs/reproduction/ (finished runs are skipped, interrupted "
                           "ones resumed), then figures, table and claims in docs/reproduction/; --evals, "
-                          "--replications, --metrics-every, --n-repeat override the protocol. Protocols and "
+                          "--replications, --metrics-every, --n-repeat override the protocol; with --hexapod-contact M, the "
+                          "hexapod's under contact model M into runs/reproduction-M/ and docs/reproduction-M/. "
+                          "Protocols and "
                           f"their cost on this 2-core CPU: {describe_protocols()}")
     run.add_argument("--replication-batch", type=count, metavar="K",
                      help="with --reproduce: split each variant's replications into runs of K (seeds 0, 1, ...), "
@@ -222,8 +224,15 @@ def main(argv=None) -> int:
         tasks = list(PROTOCOLS) if args.reproduce == "all" else [args.reproduce]
         overrides = {"evals": args.evals, "replications": args.replications, "metrics_every": args.metrics_every,
                      "n_repeat": args.n_repeat, "replication_batch": args.replication_batch}
+        folders = {}
+        if args.hexapod_contact is not None:
+            if args.reproduce != "hexapod":
+                print("error: --hexapod-contact goes with --reproduce hexapod", file=sys.stderr)
+                return 2
+            contact_overrides, folders["root"], folders["results"] = contact_model_setup(args.hexapod_contact)
+            overrides.update(contact_overrides)
         return reproduce(tasks, overrides, report_only=args.report_only, quiet=args.quiet, on=args.sweep,
-                         address=args.ray_address)
+                         address=args.ray_address, **folders)
     if args.report_only or args.replication_batch is not None:
         print("error: --report-only and --replication-batch go with --reproduce", file=sys.stderr)
         return 2

@@ -77,6 +77,20 @@ PROTOCOLS = {
 }
 
 
+def contact_model_setup(contact: str) -> tuple[dict, Path, Path]:
+    """The hexapod protocol under the contact model ``contact`` (a key of
+    ``tasks.hexapod.torch_sim.CONTACT_MODELS``), for ``reproduce``: its overrides (the task
+    options) and its own runs and results folders, ``runs/reproduction-CONTACT`` and
+    ``docs/reproduction-CONTACT``, apart from the default model's."""
+    from tasks.hexapod.torch_sim import CONTACT_MODELS
+
+    if contact not in CONTACT_MODELS:
+        raise ValueError(f"unknown contact model {contact!r}; choose from {list(CONTACT_MODELS)}")
+    options = {**PROTOCOLS["hexapod"].task_options, **CONTACT_MODELS[contact]}
+    return ({"task_options": options}, RUNS.with_name(f"{RUNS.name}-{contact}"),
+            RESULTS.with_name(f"{RESULTS.name}-{contact}"))
+
+
 def describe_protocols() -> str:
     """The protocols, for ``--help``."""
     lines = []

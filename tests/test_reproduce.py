@@ -114,3 +114,21 @@ def test_replication_batches_run_as_parts_and_merge_per_variant(tmp_path):
         config = json.loads((results / "rastrigin" / variant / "config.json").read_text())
         assert config["seeds"] == [0, 1] and config["replications"] == 3
     assert "| 3 |" in (results / "results.md").read_text()  # three replications in each row
+
+
+def test_hexapod_reproduction_under_another_contact_model_has_its_own_folders(tmp_path, monkeypatch):
+    from tasks.hexapod.torch_sim import CONTACT_MODELS
+    from tasks.reproduce import contact_model_setup
+    import train
+
+    overrides, root, results = contact_model_setup("dart-pivoting")
+    assert (str(root), str(results)) == ("runs/reproduction-dart-pivoting", "docs/reproduction-dart-pivoting")
+    config = replace(PROTOCOLS["hexapod"], **overrides).config("deep-grid")
+    assert config["task"] == {"name": "hexapod", "backend": "native", **CONTACT_MODELS["dart-pivoting"]}
+    with pytest.raises(ValueError, match="unknown contact model"):
+        contact_model_setup("bullet")
+    monkeypatch.chdir(tmp_path)   # the folders are relative: nothing is written into the repository
+    assert train.main(["--reproduce", "hexapod", "--hexapod-contact", "dart-pivoting", "--report-only"]) == 0
+    assert (tmp_path / "docs" / "reproduction-dart-pivoting" / "results.md").exists()
+    assert not (tmp_path / "docs" / "reproduction").exists()
+    assert train.main(["--reproduce", "arm", "--hexapod-contact", "dart-pivoting", "--report-only"]) == 2
