@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import shutil
 import sys
 from dataclasses import dataclass, field, replace
@@ -195,7 +196,8 @@ def reproduce(tasks: list[str], overrides: dict | None = None, report_only: bool
     code = 0 if report_only else run_protocols(protocols, root, on, address, quiet)
     for task in tasks:  # what finished is collected and reported, even after a failure
         collect(task, root, results)
-    report = write_report({task: load_results(task, results) for task in PROTOCOLS}, results)
+    notes = os.path.relpath(RESULTS / "adaptive_vs_reference.md", results)
+    report = write_report({task: load_results(task, results) for task in PROTOCOLS}, results, notes)
     print(report)
     return code
 

@@ -26,8 +26,9 @@ SIGNIFICANCE = 0.003  # the paper: all p-values < 0.003
 SIMILAR = 0.10  # "similar performance": final medians within 10 % of each other
 
 
-def write_report(results: dict[str, dict], out: Path) -> str:
-    """Draw the figures into ``out`` and write ``out/results.md``; returns its text."""
+def write_report(results: dict[str, dict], out: Path, notes: str = "adaptive_vs_reference.md") -> str:
+    """Draw the figures into ``out`` and write ``out/results.md``; returns its text.
+    ``notes``: the link from ``out`` to docs/reproduction/adaptive_vs_reference.md."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     present = {task: runs for task, runs in results.items() if runs}
@@ -42,7 +43,7 @@ def write_report(results: dict[str, dict], out: Path) -> str:
             if container_figure(task, runs, path):
                 lines += [f"![{task} containers](containers_{task}.png)", ""]
         lines += table(present) + [""] + claims(present) + [
-            "", "Where a claim does not hold, see [adaptive_vs_reference.md](adaptive_vs_reference.md): the "
+            "", f"Where a claim does not hold, see [adaptive_vs_reference.md]({notes}): the "
             "adaptive protocols match the authors' code, and the paper's \"adaptive-drift reaches it faster\" "
             "comes from how the reference stops and measures adaptive runs (each variant's own last point, "
             "~2.5e7 evaluations for adaptive-drift against 2e7, coarse logging)."]
