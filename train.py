@@ -56,10 +56,9 @@ def parser() -> argparse.ArgumentParser:
                      help="the paper's comparison on TASK (rastrigin, arm, hexapod or all): every variant at "
                           "the paper's protocol into runs/reproduction/ (finished runs are skipped, interrupted "
                           "ones resumed), then figures, table and claims in docs/reproduction/; --evals, "
-                          "--replications, --metrics-every, --n-repeat override the protocol; with --hexapod-contact M, the "
-                          "hexapod's under contact model M into runs/reproduction-M/ and docs/reproduction-M/. "
-                          "Protocols and "
-                          f"their cost on this 2-core CPU: {describe_protocols()}")
+                          "--replications, --metrics-every, --n-repeat override the protocol; with "
+                          "--hexapod-contact M, the hexapod's under contact model M into runs/reproduction-M/ and "
+                          f"docs/reproduction-M/. Protocols and their cost on this 2-core CPU: {describe_protocols()}")
     run.add_argument("--replication-batch", type=count, metavar="K",
                      help="with --reproduce: split each variant's replications into runs of K (seeds 0, 1, ...), "
                           "so that --sweep ray spreads them over more cores; results are merged per variant")

@@ -113,11 +113,7 @@ def hexapod_figures(device: torch.device, deadline: float, sizes: dict) -> list[
         if time.monotonic() + projected > deadline:
             rows.append({"figure": f"torch hexapod batch {batch}", "skipped": f"out of time (projected {projected:.0f} s)"})
             continue
-        sync()
-        start = time.perf_counter()
-        simulator.run(params)
-        sync()
-        elapsed = time.perf_counter() - start
+        elapsed = timed_run(simulator, params, sync)
         last = elapsed if last is None else last
         rows.append({"figure": f"torch hexapod (float32), batch {batch}", "device": str(device),
                      "evals_per_s": batch / elapsed, "seconds": elapsed})
@@ -128,10 +124,8 @@ def hexapod_figures(device: torch.device, deadline: float, sizes: dict) -> list[
     native = NativeHexapodSimulator()
     params = torch.rand(batches[0], 36, generator=g, dtype=torch.float64)
     native.run(params[:16])
-    start = time.perf_counter()
-    native.run(params)
     rows.append({"figure": f"native hexapod (C), batch {batches[0]}, {native.threads} CPU threads", "device": "cpu",
-                 "evals_per_s": batches[0] / (time.perf_counter() - start)})
+                 "evals_per_s": batches[0] / timed_run(native, params, lambda: None)})
     print(describe(rows[-1]), flush=True)
     return rows
 
@@ -148,14 +142,18 @@ def contact_model_figure(device: torch.device, model: str, batch: int, default: 
     g = torch.Generator().manual_seed(1)
     simulator = TorchHexapodSimulator(chunk=batch, **CONTACT_MODELS[model])
     simulator.run(torch.rand(min(256, batch), 36, generator=g).to(device))   # warm-up
-    params = torch.rand(batch, 36, generator=g).to(device)
+    elapsed = timed_run(simulator, torch.rand(batch, 36, generator=g).to(device), sync)
+    return {"figure": figure, "device": str(device), "evals_per_s": batch / elapsed, "seconds": elapsed,
+            "ratio_to_default": batch / elapsed / default["evals_per_s"]}
+
+
+def timed_run(simulator, params: torch.Tensor, sync) -> float:
+    """Seconds of one ``simulator.run(params)``, with ``sync()`` (the device's) before and after."""
     sync()
     start = time.perf_counter()
     simulator.run(params)
     sync()
-    elapsed = time.perf_counter() - start
-    return {"figure": figure, "device": str(device), "evals_per_s": batch / elapsed, "seconds": elapsed,
-            "ratio_to_default": batch / elapsed / default["evals_per_s"]}
+    return time.perf_counter() - start
 
 
 def bench_core(device: torch.device, timeout: float) -> str:
