@@ -21,7 +21,7 @@ from pathlib import Path
 from dgtorch.checkpoint import CheckpointError
 from dgtorch.distributed import RayEvaluationError
 from dgtorch.experiment import Experiment, describe_summary, make_config
-from dgtorch.settings import add_setting_arguments, count, settings_from_args
+from dgtorch.settings import add_setting_arguments, count, flag_name, settings_from_args
 from dgtorch.variants import PAPER_VARIANTS
 from tasks import TASK_NAMES, task_from_config, task_on_cores
 from tasks.hexapod.torch_sim import CONTACT_MODELS
@@ -56,7 +56,8 @@ def parser() -> argparse.ArgumentParser:
                      help="the paper's comparison on TASK (rastrigin, arm, hexapod or all): every variant at "
                           "the paper's protocol into runs/reproduction/ (finished runs are skipped, interrupted "
                           "ones resumed), then figures, table and claims in docs/reproduction/; --evals, "
-                          "--replications, --metrics-every, --n-repeat override the protocol; with "
+                          "--replications, --metrics-every, --n-repeat override the protocol (other settings and task "
+                          "flags are refused); with "
                           "--hexapod-contact M, the hexapod's under contact model M into runs/reproduction-M/ and "
                           f"docs/reproduction-M/. Protocols and their cost on this 2-core CPU: {describe_protocols()}")
     run.add_argument("--replication-batch", type=count, metavar="K",
@@ -196,6 +197,25 @@ def check_ray_flags(args, comparing: bool) -> str | None:
     return None
 
 
+# the settings --reproduce takes from the command line (the protocol's own overrides)
+PROTOCOL_OVERRIDES = ("evals", "replications", "metrics_every", "n_repeat")
+TASK_FLAGS = {"hexapod_backend": "--hexapod-backend", "workers": "--workers", "hexapod_compile": "--hexapod-compile",
+              "compile_fk": "--compile-fk", "urdf": "--urdf", "end_link": "--end-link", "uqd_noise": "--uqd-noise"}
+
+
+def reproduce_flag_error(args) -> str | None:
+    """Why flags given with ``--reproduce`` would be ignored (the protocol fixes the task,
+    the variants and their settings), or None."""
+    ignored = [flag_name(name) for name in settings_from_args(args) if name not in PROTOCOL_OVERRIDES]
+    ignored += [flag for name, flag in TASK_FLAGS.items() if getattr(args, name) not in (None, False)]
+    ignored += [flag for flag, value in (("--logdir", args.logdir), ("--resume", args.resume)) if value is not None]
+    if not ignored:
+        return None
+    return (f"--reproduce runs the paper's protocol and would ignore {', '.join(ignored)}; it takes "
+            f"{', '.join(flag_name(name) for name in PROTOCOL_OVERRIDES)}, --replication-batch, --report-only, "
+            "--hexapod-contact and the Ray flags")
+
+
 def missing_extra(needs: dict[str, str]) -> str | None:
     """An error message naming the harness extra if a package of ``needs`` is missing."""
     missing = [f"{name} ({purpose})" for name, purpose in needs.items() if importlib.util.find_spec(name) is None]
@@ -220,6 +240,10 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     if args.reproduce is not None:
+        error = reproduce_flag_error(args)
+        if error is not None:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
         tasks = list(PROTOCOLS) if args.reproduce == "all" else [args.reproduce]
         overrides = {"evals": args.evals, "replications": args.replications, "metrics_every": args.metrics_every,
                      "n_repeat": args.n_repeat, "replication_batch": args.replication_batch}

@@ -175,8 +175,9 @@ def table(results: dict[str, dict]) -> list[str]:
     lines = ["## Final values", "",
              "Median [first quartile, third quartile] over replications at the last metric point; p: "
              "Wilcoxon rank-sum test against deep-grid (two-sided, exact where the splits can be counted: "
-             "dgtorch.report.rank_sum_p); time: the run's search and metrics, minutes "
-             "of one core of this 2-core CPU (summed over the parts of a run split by replications).", ""]
+             "dgtorch.report.rank_sum_p); time: the run's search and metrics, wall minutes (summed over "
+             "the parts of a run split by replications). A run sent to Ray (`--sweep ray`) has one core; "
+             "one run at a time here has the whole machine (the hexapod's native backend uses every core).", ""]
     for task, runs in results.items():
         reference = runs.get("deep-grid")
         header = "| variant | evaluations | reps | " + " | ".join(LABELS[m] for m in PAPER_METRICS) + " | time (min) |"

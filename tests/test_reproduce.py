@@ -132,3 +132,18 @@ def test_hexapod_reproduction_under_another_contact_model_has_its_own_folders(tm
     assert (tmp_path / "docs" / "reproduction-dart-pivoting" / "results.md").exists()
     assert not (tmp_path / "docs" / "reproduction").exists()
     assert train.main(["--reproduce", "arm", "--hexapod-contact", "dart-pivoting", "--report-only"]) == 2
+
+
+def test_reproduce_refuses_the_flags_its_protocol_would_ignore(capsys):
+    import train
+
+    assert train.main(["--reproduce", "hexapod", "--hexapod-backend", "torch", "--batch-size", "10",
+                       "--report-only"]) == 2
+    error = capsys.readouterr().err
+    assert "would ignore --batch-size, --hexapod-backend" in error and "--n-repeat" in error
+    for flags in (["--seed", "3"], ["--workers", "1"], ["--logdir", "elsewhere"], ["--task", "arm"]):
+        assert train.main(["--reproduce", "arm", "--report-only", *flags]) == 2, flags
+        assert flags[0] in capsys.readouterr().err
+    args = train.parser().parse_args(["--reproduce", "hexapod", "--evals", "1e3", "--replications", "2",
+                                      "--metrics-every", "500", "--n-repeat", "3", "--hexapod-contact", "dart"])
+    assert train.reproduce_flag_error(args) is None
