@@ -71,3 +71,4 @@ nav:
       - "Ray: evaluation and sweeps": ray.md
       - "Reproduction: results": reproduction/results.md
       - "Reproduction: adaptive sampling vs the reference code": reproduction/adaptive_vs_reference.md
+      - "Reproduction: the hexapod under dart-pivoting": reproduction-dart-pivoting/results.md
