@@ -118,21 +118,31 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+# the task options' flags (argparse destination: flag), by the task they apply to
+TASK_FLAGS = {
+    "uqd-arm": {"uqd_noise": "--uqd-noise"},
+    "arm": {"compile_fk": "--compile-fk", "urdf": "--urdf", "end_link": "--end-link"},
+    "hexapod": {"hexapod_backend": "--hexapod-backend", "workers": "--workers", "hexapod_contact": "--hexapod-contact",
+                "hexapod_compile": "--hexapod-compile"},
+}
+
+
+def given_task_flags(args, task: str) -> list[str]:
+    """The flags of ``task``'s options given on the command line."""
+    return [flag for name, flag in TASK_FLAGS[task].items() if getattr(args, name) not in (None, False)]
+
+
 def task_config(args) -> dict | None:
     """The task's settings from the command line (None: none given, keep the default)."""
-    arm_flags = args.compile_fk or args.urdf is not None or args.end_link is not None
-    hexapod_flags = (args.hexapod_backend is not None or args.workers is not None or args.hexapod_compile
-                     or args.hexapod_contact is not None)
-    if args.task is None and not (arm_flags or hexapod_flags or args.uqd_noise is not None):
+    given = {task: given_task_flags(args, task) for task in TASK_FLAGS}
+    if args.task is None and not any(given.values()):
         return None
     name = args.task or "rastrigin"
-    if args.uqd_noise is not None and name != "uqd-arm":
-        raise ValueError("--uqd-noise applies to --task uqd-arm only")
-    if arm_flags and name != "arm":
-        raise ValueError("--compile-fk, --urdf and --end-link apply to --task arm only")
-    if hexapod_flags and name != "hexapod":
-        raise ValueError("--hexapod-backend, --workers, --hexapod-contact and --hexapod-compile apply to "
-                         "--task hexapod only")
+    for task, flags in given.items():
+        if flags and name != task:
+            *others, last = TASK_FLAGS[task].values()
+            listed = f"{', '.join(others)} and {last} apply" if others else f"{last} applies"
+            raise ValueError(f"{listed} to --task {task} only")
     config = {"name": name}
     if name == "arm":
         if (args.urdf is None) != (args.end_link is None):
@@ -199,15 +209,13 @@ def check_ray_flags(args, comparing: bool) -> str | None:
 
 # the settings --reproduce takes from the command line (the protocol's own overrides)
 PROTOCOL_OVERRIDES = ("evals", "replications", "metrics_every", "n_repeat")
-TASK_FLAGS = {"hexapod_backend": "--hexapod-backend", "workers": "--workers", "hexapod_compile": "--hexapod-compile",
-              "compile_fk": "--compile-fk", "urdf": "--urdf", "end_link": "--end-link", "uqd_noise": "--uqd-noise"}
 
 
 def reproduce_flag_error(args) -> str | None:
     """Why flags given with ``--reproduce`` would be ignored (the protocol fixes the task,
     the variants and their settings), or None."""
     ignored = [flag_name(name) for name in settings_from_args(args) if name not in PROTOCOL_OVERRIDES]
-    ignored += [flag for name, flag in TASK_FLAGS.items() if getattr(args, name) not in (None, False)]
+    ignored += [flag for task in TASK_FLAGS for flag in given_task_flags(args, task) if flag != "--hexapod-contact"]
     ignored += [flag for flag, value in (("--logdir", args.logdir), ("--resume", args.resume)) if value is not None]
     if not ignored:
         return None
@@ -245,8 +253,7 @@ def main(argv=None) -> int:
             print(f"error: {error}", file=sys.stderr)
             return 2
         tasks = list(PROTOCOLS) if args.reproduce == "all" else [args.reproduce]
-        overrides = {"evals": args.evals, "replications": args.replications, "metrics_every": args.metrics_every,
-                     "n_repeat": args.n_repeat, "replication_batch": args.replication_batch}
+        overrides = {name: getattr(args, name) for name in (*PROTOCOL_OVERRIDES, "replication_batch")}
         folders = {}
         if args.hexapod_contact is not None:
             if args.reproduce != "hexapod":
