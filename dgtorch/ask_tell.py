@@ -31,6 +31,10 @@ from dgtorch.task import Evaluation, check_task_output
 
 __all__ = ["AskTell", "Request"]
 
+# how a driven loop refuses step(), run(), state_dict() and load_state_dict() meanwhile
+_DRIVER = ("driven by an AskTell with a generation in flight (a request is pending): answer it with tell() "
+           "or close() the AskTell")
+
 
 @dataclass(frozen=True)
 class Request:
@@ -183,7 +187,9 @@ class AskTell:
     protocol needs), ``tell(fitness, descriptors, valid=None)`` answers it; a generation
     ends when its protocol asks nothing more, and ``tell`` returns then with the container
     updated. Between generations (``in_generation`` False) the loop is consistent:
-    ``loop.state_dict()`` checkpoints it, ``loop.step()`` may be mixed in.
+    ``loop.state_dict()`` checkpoints it, ``loop.step()`` may be mixed in. While a request
+    is pending, the loop's ``step``, ``run``, ``state_dict`` and ``load_state_dict`` raise a
+    RuntimeError (``loop.in_flight`` says why): ``tell()`` or ``close()`` first.
 
     Args:
         loop: a ``MapElitesLoop`` (e.g. ``build_loop(name, task)``). With a
@@ -301,7 +307,7 @@ class AskTell:
             own = loop.evaluator
             loop.evaluator = proxy
             try:
-                loop.step(active)
+                loop.step(active, driver=_DRIVER)
             finally:
                 loop.evaluator = own
 

@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import torch
 
+from dgtorch.memory import check_fits, evaluation_rows_bytes
 from dgtorch.protocols import SingleEvaluation, evaluations_per_replication
 from dgtorch.selection import default_selector
 
 SEED_MIX = 0x9E3779B97F4A7C15  # decorrelates the metrics stream from the search stream
+_OWN_STEP = ("running a generation of step() (this call comes from inside it: its evaluator, mutation, "
+             "selector or protocol): let step() return")
 
 
 def make_generator(seed: int, device) -> torch.Generator:
@@ -41,7 +44,15 @@ class MapElitesLoop:
 
     ``evaluations`` ``(R,)`` counts every evaluation of the search, re-evaluations made by
     a protocol included (metric re-evaluations are not counted).
+
+    While a generation runs (``in_flight`` is not None), ``step``, ``run``, ``initialise``,
+    ``state_dict`` and ``load_state_dict`` raise a RuntimeError at once: a call made from
+    inside the generation (its evaluator, say) or, for a loop driven by ``AskTell``, from
+    the caller's thread while a request is pending would otherwise re-enter the loop, wait
+    forever or capture a half-applied state.
     """
+
+    _in_flight: str | None = None  # who runs the generation in flight (see ``in_flight``)
 
     def __init__(self, container, evaluator, mutation, selector=None, protocol=None,
                  batch_size: int = 100, init_size: int = 200, seed: int = 0, inference_mode: bool = True):
@@ -50,6 +61,12 @@ class MapElitesLoop:
         if init_size < 1:
             raise ValueError(f"init_size must be >= 1, got {init_size}")
         _check_parts(container, evaluator, mutation)
+        rows = container.num_replications * max(int(batch_size), int(init_size))
+        check_fits(evaluation_rows_bytes(rows, container.genotype_dim, getattr(container, "descriptor_dim", 1),
+                                         getattr(container, "dtype", torch.float32)),
+                   container.device, f"a generation of {max(int(batch_size), int(init_size)):,} genotypes x "
+                   f"{container.num_replications} replication(s)", "use a smaller batch_size / init_size or fewer "
+                   "replications")
         self.container = container
         self.evaluator = evaluator
         self.mutation = mutation
@@ -64,6 +81,17 @@ class MapElitesLoop:
         self.metrics_generator = make_generator(seed ^ SEED_MIX, device)
         self.evaluations = torch.zeros(container.num_replications, dtype=torch.long, device=device)
         self.generation = 0  # 0: not initialised; 1: initial population done
+
+    @property
+    def in_flight(self) -> str | None:
+        """Who runs the generation in flight, as ``step(driver=...)`` named it (None between
+        generations)."""
+        return self._in_flight
+
+    def _refuse_in_flight(self, action: str) -> None:
+        """Raise when a generation is in flight: ``action`` (e.g. ``"state_dict()"``) must wait."""
+        if self._in_flight is not None:
+            raise RuntimeError(f"this loop is {self._in_flight} before calling {action}")
 
     @property
     def num_replications(self) -> int:
@@ -81,9 +109,14 @@ class MapElitesLoop:
                           device=self.device, dtype=self.container.dtype)
 
     def initialise(self) -> None:
-        """Evaluate ``init_size`` uniform genotypes per replication and insert them."""
+        """Evaluate ``init_size`` uniform genotypes per replication and insert them (the
+        first ``step()``)."""
+        self._refuse_in_flight("initialise()")
         if self.generation != 0:
             raise RuntimeError("the loop is already initialised")
+        self.step()
+
+    def _initialise(self) -> None:
         with torch.inference_mode(self.inference_mode):
             genotypes = self._random_genotypes(self.num_replications * self.init_size)
             replication = self._replication_ids(self.init_size)
@@ -91,19 +124,33 @@ class MapElitesLoop:
                                               self.generator)
         self.generation = 1
 
-    def step(self, active: torch.Tensor | None = None) -> None:
-        """One generation: ``batch_size`` offspring per replication.
+    def step(self, active: torch.Tensor | None = None, *, driver: str | None = None) -> None:
+        """One generation: ``batch_size`` offspring per replication (the first one evaluates
+        the initial population).
 
         ``active (R,)`` bool restricts the generation to some replications (the others
         draw nothing and spend nothing); by default all take part. A replication whose
         container is empty draws uniform random genotypes instead of parents.
+
+        ``driver`` names who runs the generation, for ``in_flight`` and the error a call
+        made meanwhile raises (``"this loop is {driver} before calling state_dict()"``): a
+        driver that runs ``step`` on another thread, as ``AskTell`` does, says there how to
+        end the generation. Default: this ``step()`` itself.
+
+        Raises:
+            RuntimeError: a generation is already in flight.
         """
-        if self.generation == 0:
-            self.initialise()
-            return
-        with torch.inference_mode(self.inference_mode):
-            self._generation(active)
-        self.generation += 1
+        self._refuse_in_flight("step()")
+        self._in_flight = _OWN_STEP if driver is None else driver
+        try:
+            if self.generation == 0:
+                self._initialise()
+                return
+            with torch.inference_mode(self.inference_mode):
+                self._generation(active)
+            self.generation += 1
+        finally:
+            self._in_flight = None
 
     def _generation(self, active: torch.Tensor | None) -> None:
         selection = self.selector(self.container, self.batch_size, self.generator)
@@ -133,7 +180,11 @@ class MapElitesLoop:
         Returns:
             True when every replication reached ``budget``, False when ``callback``
             stopped the run first.
+
+        Raises:
+            RuntimeError: a generation is in flight.
         """
+        self._refuse_in_flight("run()")
         while True:
             active = self.evaluations < budget
             if not bool(active.any()):
@@ -144,6 +195,8 @@ class MapElitesLoop:
 
     # --------------------------------------------------------------- state
     def state_dict(self) -> dict:
+        """The loop's state between generations (RuntimeError while one is in flight)."""
+        self._refuse_in_flight("state_dict()")
         return {
             "container": self.container.state_dict(),
             "generator": self.generator.get_state(),
@@ -153,6 +206,8 @@ class MapElitesLoop:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore ``state_dict()`` (RuntimeError while a generation is in flight)."""
+        self._refuse_in_flight("load_state_dict()")
         for key in ("container", "generator", "metrics_generator", "evaluations", "generation"):
             if key not in state:
                 raise ValueError(f"loop state lacks {key!r}")

@@ -246,7 +246,7 @@ def test_to_moves_every_tensor_and_a_refused_move_changes_nothing(monkeypatch):
     container = build("map-elites", replications=2)
     before = load_container(container.state_dict())
     monkeypatch.setattr(containers_base, "device_memory_bytes", lambda device: 100)
-    with pytest.raises(MemoryError, match="more than the 0.00 GiB of memory of cpu"):
+    with pytest.raises(MemoryError, match="more than the 0.00 GiB free on cpu"):
         container.to(dtype=torch.float64)
     assert container.dtype == torch.float32
     state_equal(container, before)
@@ -426,16 +426,16 @@ def test_an_impossible_allocation_fails_fast_and_names_the_sizes():
     message = str(raised.value)
     needed = (10 ** 9 * 50 + 1) * 4 * (6 + 1 + 3 + 1) + (10 ** 9 + 1) * 16 + 16  # floats, writer, counts, lists
     for part in ("DeepGrid of 1000000000 cells", "depth 50", "1 replication(s)", "genotypes of 6 genes",
-                 f"needs {needed / 2 ** 30:.2f} GiB", "GiB of memory of cpu"):
+                 f"needs {needed / 2 ** 30:.2f} GiB", "GiB free on cpu"):
         assert part in message, (part, message)
     with pytest.raises(MemoryError, match=r"x 4 replication\(s\)"):
         AdaptiveGrid(grid, 10, 6, replications=4, drift=True)
 
 
-def test_gpu_memory_is_the_limit_on_cuda(monkeypatch):
+def test_free_gpu_memory_is_the_limit_on_cuda(monkeypatch):
     monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device=None: (1 << 30, 8 << 30))
-    assert containers_base.device_memory_bytes(torch.device("cuda")) == 8 << 30
-    with pytest.raises(MemoryError, match="more than the 8.00 GiB of memory of cuda"):
+    assert containers_base.device_memory_bytes(torch.device("cuda")) == 1 << 30  # free, not total
+    with pytest.raises(MemoryError, match="more than the 1.00 GiB free on cuda"):
         MapElitesGrid(CartesianGrid((100, 100, 100)), 3000, device="cuda")  # 12 GB
 
 

@@ -17,7 +17,6 @@ same whatever the batch holds, and need no round trip to a GPU to size their out
 from __future__ import annotations
 
 import operator
-import os
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -26,9 +25,11 @@ import torch
 from dgtorch.checks import finite, finite_rows
 from dgtorch.containers.members import Member, elite_slots, member_columns, member_slots, records, to_dataframe
 from dgtorch.containers.restore import container_class, register_container_kind, state_config
+from dgtorch.containers.state_checks import check_cell_state, check_config_keys, check_members
 from dgtorch.grouping import first_of_runs
 from dgtorch.grids import grid_from_config
 from dgtorch.interfaces import Grid, Selector
+from dgtorch.memory import available_memory_bytes
 from dgtorch.selection import default_selector
 
 GIB = 1 << 30
@@ -170,7 +171,7 @@ class CellContainer:
             f"{type(self).__name__} of {self.num_cells} cells x depth {self.depth} x {self.num_replications} "
             f"replication(s), genotypes of {self.genotype_dim} genes, descriptors of {self.descriptor_dim} "
             f"dimensions ({str(self.dtype).removeprefix('torch.')}), needs {needed / GIB:.2f} GiB, more than the "
-            f"{limit / GIB:.2f} GiB of memory of {device}: use a coarser grid, a smaller depth or fewer "
+            f"{limit / GIB:.2f} GiB free on {device}: use a coarser grid, a smaller depth or fewer "
             "replications")
 
     @property
@@ -428,7 +429,14 @@ class CellContainer:
                 "tensors": {k: v.detach().clone() for k, v in self._state_tensors().items()}}
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore from ``state_dict()``; refuses a state of another shape or kind."""
+        """Restore from ``state_dict()``.
+
+        Raises:
+            ValueError: the state is of another shape or kind, its counts, fitness and filled
+                lists disagree, or a member holds what ``add`` refuses (a non-finite gene,
+                fitness or descriptor, a descriptor in no cell of the grid); the message
+                names the tensor and the first bad cell and slot. Nothing is loaded then.
+        """
         if state_config(state) != self.config():
             raise ValueError(f"container state does not match this container:\n"
                              f"  state:     {state['config']}\n  container: {self.config()}")
@@ -440,9 +448,11 @@ class CellContainer:
             value = tensors[name]
             if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
                 raise ValueError(f"container state tensor {name!r} has the wrong shape or dtype")
-        _check_cell_state(tensors["counts"], tensors["filled_list"], tensors["num_filled"],
+        check_cell_state(tensors["counts"], tensors["filled_list"], tensors["num_filled"],
                           tensors["fitness"], self.depth, self.num_replications, self.num_cells,
                           self.uses_filled_list)
+        check_members(tensors["genotypes"], tensors["descriptors"], tensors["counts"], self.grid, self.depth,
+                       self.num_replications, self.num_cells)
         for name, target in own.items():
             target.copy_(tensors[name])
 
@@ -451,9 +461,16 @@ class CellContainer:
         """An empty container built from ``config()``: the grid from ``config["grid"]``
         (``grid_from_config``), the dtype from its name, every other key but ``kind`` as a
         keyword argument of the constructor (a subclass whose config adds keys takes them
-        so, as ``AdaptiveGrid``'s ``drift``, or overrides this)."""
+        so, as ``AdaptiveGrid``'s ``drift``, or overrides this).
+
+        Raises:
+            ValueError: the config is of another kind, has an unknown dtype, or has keys
+                the constructor does not take (or lacks ones it needs); the message lists
+                the keys it accepts.
+        """
         if config.get("kind") != cls.kind:
             raise ValueError(f"the config is of a {config.get('kind')!r} container, {cls.__name__} is {cls.kind!r}")
+        check_config_keys(cls, config)
         dtype = getattr(torch, str(config.get("dtype")), None)
         if not isinstance(dtype, torch.dtype):
             raise ValueError(f"container config has an unknown dtype {config.get('dtype')!r}")
@@ -536,48 +553,15 @@ def write_rows(store: CellStore, targets: torch.Tensor, genotypes, fitness, desc
     store.descriptors.index_copy_(0, targets, _as(descriptors, dtype))
 
 
-def _check_cell_state(counts, filled_list, num_filled, fitness, depth, replications, cells,
-                      uses_filled_list: bool = True) -> None:
-    """Refuse container states whose counts, fitness and filled lists disagree."""
-    counts = counts.view(replications, cells)
-    if (counts < 0).any() or (counts > depth).any():
-        raise ValueError("container state has cell counts outside [0, depth]")
-    occupied = torch.arange(depth) < counts.reshape(-1, 1).cpu()
-    fitness = fitness.view(-1, depth).cpu()
-    if not bool(torch.isfinite(fitness[occupied]).all()) or not bool(torch.isnan(fitness[~occupied]).all()):
-        raise ValueError("container state: members must have finite fitness and empty slots NaN")
-    if not uses_filled_list:
-        return
-    filled = counts > 0
-    if not torch.equal(num_filled, filled.sum(dim=1)):
-        raise ValueError("container state: num_filled does not match the filled cells")
-    lists = filled_list.view(replications, cells)
-    for r in range(replications):
-        listed = lists[r, : int(num_filled[r])]
-        if listed.numel() and (listed.min() < 0 or listed.max() >= cells):
-            raise ValueError("container state: filled list holds cell ids out of range")
-        if listed.unique().numel() != listed.numel() or not bool(filled[r, listed].all()):
-            raise ValueError("container state: filled list does not match the filled cells")
-
-
 def _as(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return values if values.dtype == dtype else values.to(dtype)
 
 
 def device_memory_bytes(device: torch.device) -> int | None:
-    """Total memory of ``device`` in bytes: the physical RAM for the CPU, the GPU's total
-    memory for CUDA; None where it is not known (other devices, no CUDA)."""
-    if device.type == "cpu":
-        try:
-            return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-        except (AttributeError, OSError, ValueError):  # not a POSIX system
-            return None
-    if device.type == "cuda":
-        try:
-            return torch.cuda.mem_get_info(device)[1]
-        except (AssertionError, RuntimeError):  # no CUDA: the allocation raises its own error
-            return None
-    return None
+    """Memory that ``device`` can still allocate, in bytes (``dgtorch.memory``: what the
+    kernel and the cgroup leave free on the CPU, the GPU's free memory on CUDA); None where
+    it is not known."""
+    return available_memory_bytes(device)
 
 
 def _whole_number(name: str, value) -> int:
