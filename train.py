@@ -21,6 +21,7 @@ from pathlib import Path
 from dgtorch.checkpoint import CheckpointError
 from dgtorch.distributed import RayEvaluationError
 from dgtorch.experiment import Experiment, describe_summary, make_config
+from dgtorch.run_folder import RunFolderError
 from dgtorch.settings import add_setting_arguments, count, flag_name, settings_from_args
 from dgtorch.variants import PAPER_VARIANTS
 from tasks import TASK_NAMES, task_from_config, task_on_cores
@@ -207,6 +208,11 @@ def check_ray_flags(args, comparing: bool) -> str | None:
     return None
 
 
+# what a user's mistake (or a machine's limit) raises while a run is set up: one error line
+SETUP_ERRORS = (ValueError, TypeError, CheckpointError, RunFolderError, ImportError, ConnectionError,
+                RayEvaluationError, MemoryError, OSError)
+
+
 # the settings --reproduce takes from the command line (the protocol's own overrides)
 PROTOCOL_OVERRIDES = ("evals", "replications", "metrics_every", "n_repeat")
 
@@ -276,21 +282,28 @@ def main(argv=None) -> int:
             settings["task"] = task
         if args.resume is not None:
             experiment = Experiment.resume(args.resume, builder, overrides=settings, logdir=args.logdir)
+            for note in experiment.resume_notes:
+                print(f"warning: {note}; resuming from the previous checkpoint", file=sys.stderr)
             print(f"resuming {args.resume} at {experiment.loop.evaluations.min().item():,} evaluations",
                   file=sys.stderr)
         else:
             experiment = new_experiment(settings, args.logdir, build=builder)
-    except (ValueError, TypeError, CheckpointError, ImportError, ConnectionError, RayEvaluationError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except SETUP_ERRORS as error:
+        print(f"error: {one_line(error)}", file=sys.stderr)
         return 2
     return run_experiment(experiment, args.quiet)
+
+
+def one_line(error: BaseException) -> str:
+    """An exception as one line of text (an OSError with its file, others as they say)."""
+    if isinstance(error, OSError) and error.filename is not None and error.strerror:
+        return f"{error.filename}: {error.strerror}"
+    return " ".join(str(error).split()) or type(error).__name__
 
 
 def new_experiment(settings: dict, logdir: Path | None, build=build_task) -> Experiment:
     config = make_config(**settings)
     logdir = logdir or Path("runs") / f"{config['task']['name']}_{config['algo']}_{time.strftime('%Y%m%d-%H%M%S')}"
-    if (Path(logdir) / "checkpoint.pt").exists():
-        raise ValueError(f"{logdir} already holds a run; use --resume {logdir} or another --logdir")
     return Experiment(config, build(config["task"]), logdir)
 
 
@@ -309,6 +322,18 @@ def run_experiment(experiment: Experiment, quiet: bool) -> int:
               "20-40x faster (docs/hexapod.md)", file=sys.stderr)
     try:
         summary = experiment.run(progress=not quiet)
+    except (RunFolderError, MemoryError) as error:
+        print(f"error: {one_line(error)}", file=sys.stderr)
+        return 2
+    except OSError as error:  # a full disk, a folder made read-only: the last checkpoint is whole
+        then = (f"its last checkpoint is intact: fix that, then python train.py --resume {experiment.logdir}"
+                if experiment.checkpoint_path.exists() else "no checkpoint was written yet: fix that, then run "
+                "the same command again")
+        print(f"error: cannot write the run's files ({one_line(error)}); {then}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as stop:
+        print(f"\n{stop or 'interrupted'}: resume with  python train.py --resume {experiment.logdir}", file=sys.stderr)
+        return 130
     finally:
         close = getattr(experiment.task, "close", None)  # e.g. the DART hexapod's worker pool
         if close is not None:
@@ -339,8 +364,8 @@ def compare_all(args, settings: dict) -> int:
         runs = [SweepRun(algo, base / algo, make_config(**{**settings, "algo": algo})) for algo in PAPER_VARIANTS]
         build = functools.partial(task_on_cores, cores=1) if args.sweep == "ray" else build_task
         run_sweep(runs, build, on=args.sweep, address=args.ray_address, progress=not args.quiet)
-    except (SweepError, ValueError, TypeError, CheckpointError, ImportError, ConnectionError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (SweepError, *SETUP_ERRORS) as error:
+        print(f"error: {one_line(error)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as stop:
         print(f"{stop}\nresume with the same command and --logdir {base}", file=sys.stderr)

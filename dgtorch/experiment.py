@@ -14,16 +14,20 @@ import contextlib
 import json
 import math
 import signal
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from dgtorch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from dgtorch.checkpoint import CheckpointError, LoadedCheckpoint, read_checkpoint, save_checkpoint
 from dgtorch.logging import Progress, TensorBoardLog, format_count, format_duration
+from dgtorch.memory import check_fits, evaluation_rows_bytes
 from dgtorch.metrics import UQD_METRICS, corrected_container, corrected_metrics, estimate_cells, raw_metrics, uqd_metrics
 from dgtorch.plots import colourise, plot_containers, rasterise
+from dgtorch.run_folder import (EVENTS, RunFolderError, RunFolderLock, file_identity, remove_stale_temporaries, run_files,
+                                write_atomic)
 from dgtorch.settings import DEFAULTS, TRAJECTORY_KEYS, Settings, make_config
 
 __all__ = ["DEFAULTS", "TRAJECTORY_KEYS", "Experiment", "Settings", "describe_summary", "make_config",
@@ -50,11 +54,21 @@ class Experiment:
         config: the settings, as a config dict (``make_config``) or a ``Settings``.
         task: a task object (see ``dgtorch.task``) matching the ``task`` setting.
         logdir: where TensorBoard events, ``config.json``, ``checkpoint.pt`` and
-            ``summary.json`` go.
-        state: a checkpoint's state to continue from (see ``resume``).
+            ``summary.json`` go: a folder that holds no run (``dgtorch.run_folder``), or
+            the run's own folder when it resumes.
+        state: a checkpoint's state to continue from (see ``resume``): a state dict, or
+            the ``LoadedCheckpoint`` it came in; with the latter and ``logdir`` its own
+            folder, the run continues there (else ``logdir`` must hold no run).
+
+    Raises:
+        RunFolderError: a new run (no ``state``) pointed at a folder holding another run.
+        MemoryError: the metrics' re-evaluations of one cell cannot fit in memory.
+
+    While it runs, the experiment holds its folder's lock (``RunFolderLock``): a second
+    process that tries to write there is refused.
     """
 
-    def __init__(self, config: dict | Settings, task, logdir, state: dict | None = None):
+    def __init__(self, config: dict | Settings, task, logdir, state: dict | LoadedCheckpoint | None = None):
         self.settings = config if isinstance(config, Settings) else Settings.from_config(config)
         self.config = self.settings.as_config()
         self.task = task
@@ -71,8 +85,20 @@ class Experiment:
         self.metric_seconds = 0.0
         self.checkpoint_path = self.logdir / "checkpoint.pt"
         self.resumed = state is not None
+        loaded = state if isinstance(state, LoadedCheckpoint) else None
+        self.resume_notes: tuple[str, ...] = loaded.passed_over if loaded else ()  # newer checkpoints passed over
+        self._lock = RunFolderLock(self.logdir)
+        # the folder's run files are this run's (it resumed there or wrote there)
+        self._own_folder = loaded is not None and _same_folder(loaded.path.parent, self.logdir)
+        # file_identity of checkpoint.pt as this run last read or wrote it
+        self._expected_checkpoint = loaded.latest_identity if self._own_folder else None
+        # checkpoint.pt was read whole or written by this run: worth keeping as the previous one
+        self._latest_good = self._own_folder and loaded.path.name == "checkpoint.pt"
+        if not self._own_folder:
+            self._refuse_foreign_folder()
+        self._check_metric_sizes()
         if state is not None:
-            self._restore(state)
+            self._restore(loaded.state if loaded else state)
 
     # ------------------------------------------------------------ resume
     @classmethod
@@ -83,11 +109,13 @@ class Experiment:
         (``evals``) or change how often metrics/checkpoints are taken; any setting that
         shapes the search must match the checkpoint.
         """
-        state = load_checkpoint(path)
+        loaded = read_checkpoint(path)
+        state = loaded.state
         try:
             saved = state["config"]
         except KeyError as error:
-            raise CheckpointError(f"checkpoint {path} has no config") from error
+            raise CheckpointError(f"checkpoint {loaded.path} has no config") from error
+        _check_budget_override(loaded.path, state, (overrides or {}).get("evals"))
         config = dict(saved)
         for key, value in (overrides or {}).items():
             if value is None:
@@ -98,8 +126,71 @@ class Experiment:
                                       f"cannot resume it with {key}={value!r}")
             config[key] = value
         config = make_config(**config)
-        folder = Path(path) if Path(path).is_dir() else Path(path).parent
-        return cls(config, task_factory(config["task"]), logdir or folder, state=state)
+        folder = loaded.path.parent
+        target = Path(logdir) if logdir is not None else folder
+        if not _same_folder(target, folder) and run_files(target):
+            raise RunFolderError(f"{target} already holds another run ({', '.join(run_files(target))}); a resumed "
+                                 f"run writes into its own folder {folder}, or into a folder that holds no run")
+        return cls(config, task_factory(config["task"]), target, state=loaded)
+
+    # ------------------------------------------------------------ the folder
+    def _refuse_foreign_folder(self) -> None:
+        """A run not yet in its folder may start only where no run is, or (a new run) where
+        only this same run's start is (its config and events, no checkpoint: it starts over)."""
+        files = run_files(self.logdir)
+        if files and (self.resumed or not self._restartable()):
+            raise RunFolderError(f"{self.logdir} already holds {'another' if self.resumed else 'a'} run "
+                                 f"({', '.join(files)}): resume it (python train.py --resume {self.logdir}, or "
+                                 "Experiment.resume) or choose another folder")
+
+    def _restartable(self) -> bool:
+        """The folder holds only what this same run writes before its first checkpoint."""
+        files = run_files(self.logdir)
+        if any(name in files for name in ("checkpoint.pt", "checkpoint.prev.pt", "metrics.json", "summary.json")):
+            return False
+        try:
+            return json.loads((self.logdir / "config.json").read_text()) == json.loads(json.dumps(self.config))
+        except (OSError, ValueError):
+            return False
+
+    def _claim_folder(self) -> None:
+        """Take the folder's lock and check, under it, that the folder still holds what
+        this run expects (its own files, or none); then remove a killed writer's
+        temporaries. Raises RunFolderError (the lock is then released)."""
+        self._lock.acquire()
+        try:
+            if self._own_folder:
+                if file_identity(self.checkpoint_path) != self._expected_checkpoint:
+                    raise RunFolderError(f"{self.checkpoint_path} changed since this run read or wrote it: another "
+                                         "process wrote into the folder; resume from it again")
+            else:
+                self._refuse_foreign_folder()
+            remove_stale_temporaries(self.logdir)
+        except BaseException:
+            self._lock.release()
+            raise
+        self._own_folder = True
+
+    @contextlib.contextmanager
+    def _folder_owned(self):
+        """Hold the folder (``_claim_folder``) for a block, unless already held."""
+        if self._lock.held:
+            yield
+            return
+        self._claim_folder()
+        try:
+            yield
+        finally:
+            self._lock.release()
+
+    def _check_metric_sizes(self) -> None:
+        """Refuse metric re-evaluations whose one cell cannot fit in memory."""
+        container = self.loop.container
+        for name in ("n_repeat", "uqd_reevals"):
+            rows = int(self.config.get(name) or 0)
+            check_fits(evaluation_rows_bytes(rows, container.genotype_dim, container.descriptor_dim, container.dtype),
+                       self.loop.device, f"re-evaluating one cell {rows:,} times ({name})",
+                       f"use a smaller {name}")
 
     def _restore(self, state: dict) -> None:
         try:
@@ -131,8 +222,13 @@ class Experiment:
         }
 
     def save(self) -> Path:
-        path = save_checkpoint(self.checkpoint_path, self.state_dict())
-        self.write_metrics()
+        """Write the checkpoint (the one it replaces kept as ``checkpoint.prev.pt``, when
+        it was whole) and ``metrics.json``; returns the checkpoint's path."""
+        with self._folder_owned():
+            path = save_checkpoint(self.checkpoint_path, self.state_dict(), keep_previous=self._latest_good)
+            self._expected_checkpoint = file_identity(path)
+            self._latest_good = True
+            self.write_metrics()
         return path
 
     def write_metrics(self) -> None:
@@ -237,9 +333,16 @@ class Experiment:
         they never change the search. SIGINT/SIGTERM stop the run after the current
         generation with a checkpoint.
         """
-        self.logdir.mkdir(parents=True, exist_ok=True)
+        with self._folder_owned():
+            return self._run(progress, stop_after_evals)
+
+    def _run(self, progress: bool, stop_after_evals: int | None) -> dict:
         _write_json(self.logdir / "config.json", self.config)
-        log = TensorBoardLog(self.logdir, purge_step=self.logged_through + 1 if self.resumed else None)
+        if self.resumed:
+            purge_step = self.logged_through + 1
+        else:  # a restart of the same run over its first attempt's events drops them all
+            purge_step = 0 if EVENTS in run_files(self.logdir) else None
+        log = TensorBoardLog(self.logdir, purge_step=purge_step)
         if not self.resumed:
             log.config(self.config)
         loop, budget, r = self.loop, self.config["evals"], self.config["replications"]
@@ -336,10 +439,26 @@ def describe_summary(summary: dict) -> str:
 
 
 def _write_json(path: Path, data) -> None:
-    """Write JSON atomically (temporary file, then rename): readers never see half a file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    tmp.replace(path)
+    """Write JSON atomically (``write_atomic``): readers never see half a file."""
+    text = (json.dumps(data, indent=1) + "\n").encode()
+    write_atomic(path, lambda handle: handle.write(text))
+
+
+def _same_folder(a: Path, b: Path) -> bool:
+    return Path(a).resolve() == Path(b).resolve()
+
+
+def _check_budget_override(path: Path, state: dict, evals) -> None:
+    """Refuse a budget below what the checkpoint's run has already spent."""
+    if evals is None:
+        return
+    try:
+        spent = int(state["loop"]["evaluations"].max())
+    except (KeyError, TypeError, AttributeError, RuntimeError):
+        return  # a malformed state: _restore names the problem
+    if int(evals) < spent:
+        raise ValueError(f"checkpoint {path} has already spent {spent:,} evaluations per replication; cannot "
+                         f"resume it with evals={int(evals):,} (give at least {spent:,})")
 
 
 class _RunCallback:
@@ -375,10 +494,19 @@ class _RunCallback:
 @contextlib.contextmanager
 def _stop_requests():
     """SIGINT/SIGTERM, while inside, only record the signal in the yielded dict's
-    ``"signal"`` (in the main thread; elsewhere signals cannot be caught)."""
+    ``"signal"`` (in the main thread; elsewhere signals cannot be caught); a second one
+    raises ``KeyboardInterrupt`` where the program is (the last checkpoint is whole)."""
     stop = {"signal": None}
-    previous = {s: signal.signal(s, lambda num, frame: stop.update(signal=num))
-                for s in (signal.SIGINT, signal.SIGTERM)} if _main_thread() else {}
+
+    def request(number, frame) -> None:
+        if stop["signal"] is not None:  # the second: a hung evaluator must not keep the run alive
+            raise KeyboardInterrupt(f"second {signal.Signals(number).name}: stopped at once; the last checkpoint "
+                                    "is intact")
+        stop["signal"] = number
+        sys.stderr.write(f"\n{signal.Signals(number).name}: stopping after this generation with a checkpoint "
+                         "(send it again to stop at once)\n")
+
+    previous = {s: signal.signal(s, request) for s in (signal.SIGINT, signal.SIGTERM)} if _main_thread() else {}
     try:
         yield stop
     finally:

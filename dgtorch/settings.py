@@ -19,6 +19,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Callable
 
+import torch
+
 from dgtorch.selection import PAPER_SELECTORS, SELECTORS
 from dgtorch.variants import VARIANT_NAMES, VARIANTS, SearchOptions, build_loop, variant_spec
 
@@ -77,6 +79,34 @@ def noise_std(name: str, value):
     if not (float(value) >= 0 and math.isfinite(float(value))):
         raise ValueError(f"{name} must be a finite number >= 0, got {value}")
     return value
+
+
+def torch_device(name: str, value) -> str:
+    """A device string torch parses (``cpu``, ``cuda``, ``cuda:1``, ``mps``); whether this
+    machine has it is checked when the loop is built (``require_device``)."""
+    try:
+        torch.device(value)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"{name} must be a torch device such as cpu, cuda or cuda:1, got {value!r}") from None
+    return value
+
+
+def require_device(device: str) -> None:
+    """ValueError naming the device when this machine's torch cannot use it."""
+    parsed = torch.device(device)
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            built = "this torch is built without CUDA" if torch.version.cuda is None else "no CUDA GPU is visible"
+            raise ValueError(f"device {device!r} is not available: {built}; use --device cpu")
+        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r} is not available: this machine has {torch.cuda.device_count()} "
+                             "CUDA device(s), numbered from 0")
+    elif parsed.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise ValueError(f"device {device!r} is not available: no Apple MPS backend on this machine; use "
+                             "--device cpu")
+    elif parsed.type not in ("cpu", "meta"):
+        raise ValueError(f"device {device!r} is not supported here; use cpu or cuda")
 
 
 def task_dict(name: str, value) -> dict:
@@ -150,7 +180,7 @@ class Settings:
     replications: int = setting(1, section="experiment", trajectory=True, loop=True, parse=count,
                                 check=positive_int,
                                 help="independent runs advanced together in one batched program")
-    device: str = setting("cpu", section="experiment", trajectory=True, loop=True,
+    device: str = setting("cpu", section="experiment", trajectory=True, loop=True, check=torch_device,
                           help="torch device, e.g. cpu, cuda, cuda:1")
     # -- algorithm
     batch_size: int = setting(_SEARCH.batch_size, section="algorithm", trajectory=True, loop=True, parse=count,
@@ -236,7 +266,10 @@ class Settings:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata["setting"].loop}
 
     def build_loop(self, task, dtype=None):
-        """The ``MapElitesLoop`` of this experiment on ``task`` (a fresh, uninitialised one)."""
+        """The ``MapElitesLoop`` of this experiment on ``task`` (a fresh, uninitialised one).
+
+        Raises ValueError when this machine cannot use the ``device``."""
+        require_device(self.device)
         return build_loop(self.algo, task, dtype=dtype, **self.loop_options())
 
 

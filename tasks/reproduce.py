@@ -24,6 +24,7 @@ from pathlib import Path
 from dgtorch.checkpoint import CheckpointError
 from dgtorch.experiment import make_config
 from dgtorch.report import load_run
+from dgtorch.run_folder import RunFolderError
 from dgtorch.sweep import RESULT_FILES, SweepError, SweepRun, run_sweep
 from dgtorch.variants import PAPER_VARIANTS
 from tasks import task_from_config, task_on_cores
@@ -210,7 +211,8 @@ def run_protocols(protocols: list[Protocol], root: Path, on: str = "local", addr
     try:
         run_sweep(runs, functools.partial(task_on_cores, cores=1) if on == "ray" else task_from_config,
                   on=on, address=address, progress=not quiet)
-    except (SweepError, ValueError, TypeError, CheckpointError, ImportError, ConnectionError) as error:
+    except (SweepError, ValueError, TypeError, CheckpointError, RunFolderError, ImportError, ConnectionError,
+            MemoryError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as stop:
