@@ -77,11 +77,13 @@ def check_fits(needed: int, device: torch.device | str, what: str, advice: str) 
 
 
 def evaluation_rows_bytes(rows: int, genotype_dim: int, descriptor_dim: int, dtype: torch.dtype) -> int:
-    """A lower bound of the bytes a batch of ``rows`` evaluations holds at once: the
-    parents' and the offspring's genotypes, fitness, descriptors, validity and the int64
-    indices that route them (the task's own buffers come on top)."""
+    """A lower bound of the bytes a batch of ``rows`` evaluations holds at once: four
+    genotype-sized tensors (parents, offspring, the mutation's draws, the phenotypes) and
+    the mutation's mask, fitness, descriptors, validity and the int64 indices that route
+    them. The task's own buffers come on top (a noisy Rastrigin generation of a million
+    rows peaks at about twice this bound)."""
     item = dtype.itemsize
-    return rows * (2 * genotype_dim * item + (1 + descriptor_dim) * item + 1 + 2 * 8)
+    return rows * (4 * genotype_dim * item + genotype_dim + (1 + descriptor_dim) * item + 1 + 2 * 8)
 
 
 __all__ = ["available_memory_bytes", "check_fits", "evaluation_rows_bytes"]
