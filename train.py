@@ -23,7 +23,7 @@ from dgtorch.distributed import RayEvaluationError
 from dgtorch.experiment import Experiment, describe_summary, make_config
 from dgtorch.run_folder import RunFolderError
 from dgtorch.settings import add_setting_arguments, count, flag_name, settings_from_args
-from dgtorch.variants import PAPER_VARIANTS
+from dgtorch.variants import PAPER_VARIANTS, SAMPLED, VARIANTS
 from tasks import TASK_NAMES, task_from_config, task_on_cores
 from tasks.hexapod.torch_sim import CONTACT_MODELS
 from tasks.reproduce import PROTOCOLS, contact_model_setup, describe_protocols, reproduce
@@ -41,11 +41,7 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         description="Deep-Grid MAP-Elites and its comparison variants on the paper's noisy tasks.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Variants: deep-grid (depth 50, mutation 0.05, roulette), map-elites (1 noisy sample), "
-               "noise-free (map-elites without noise), naive-N (explicit averaging over N samples), "
-               "adaptive (adaptive sampling), adaptive-drift (adaptive sampling with drifting elites, "
-               "depth 10); all but deep-grid mutate at 0.1 (docs/variants.md).\n"
-               "Counts accept scientific notation: --evals 2e7.")
+        epilog=variants_epilog() + "\nCounts accept scientific notation: --evals 2e7.")
     run = p.add_argument_group("experiment")
     add_setting_arguments(run, "experiment", choices={"task": TASK_NAMES}, help_extra={
         "algo": "or all (the paper's six, one after the other, then compared)"})
@@ -60,7 +56,7 @@ def parser() -> argparse.ArgumentParser:
                           "--replications, --metrics-every, --n-repeat override the protocol (other settings and task "
                           "flags are refused); with "
                           "--hexapod-contact M, the hexapod's under contact model M into runs/reproduction-M/ and "
-                          f"docs/reproduction-M/. Protocols and their cost on this 2-core CPU: {describe_protocols()}")
+                          f"docs/reproduction-M/. Protocols: {describe_protocols()}")
     run.add_argument("--replication-batch", type=count, metavar="K",
                      help="with --reproduce: split each variant's replications into runs of K (seeds 0, 1, ...), "
                           "so that --sweep ray spreads them over more cores; results are merged per variant")
@@ -102,7 +98,8 @@ def parser() -> argparse.ArgumentParser:
                             "gaussian_desc_fitprop_variance; default gaussian_fit)")
     tasks.add_argument("--hexapod-backend", choices=("torch", "native", "dart"),
                        help="hexapod simulator: the batched torch approximation, the same model as native C "
-                            "on the CPU (fastest on a CPU), or DART (default: torch)")
+                            "on the CPU (fastest on a CPU), or DART (default: native on a CPU where it builds, "
+                            "torch on a GPU, with --hexapod-compile or without a C compiler)")
     tasks.add_argument("--workers", type=int,
                        help="hexapod: simulator worker processes, one torch thread each (DART default: "
                             "all CPU cores; torch default: 0, i.e. in this process with --threads threads; "
@@ -117,6 +114,14 @@ def parser() -> argparse.ArgumentParser:
                        help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
                             "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")
     return p
+
+
+def variants_epilog() -> str:
+    """Every variant with its cell depth and mutation rate, from the variant table."""
+    shown = [f"{name} ({spec.depth}, {spec.mutation_rate:g})" for name, spec in VARIANTS.items()]
+    shown += [f"{name}-N ({spec.depth}, {spec.mutation_rate:g}" + (f"; N = {default})" if default else ")")
+              for name, (spec, default) in SAMPLED.items()]
+    return f"Variants (cell depth, mutation rate): {', '.join(shown)}; docs/variants.md."
 
 
 # the task options' flags (argparse destination: flag), by the task they apply to
@@ -158,7 +163,7 @@ def task_config(args) -> dict | None:
     if name == "uqd-arm":
         config["noise"] = args.uqd_noise or "gaussian_fit"
     if name == "hexapod":
-        config["backend"] = args.hexapod_backend or "torch"
+        config["backend"] = args.hexapod_backend or default_hexapod_backend(args)
         if args.workers is not None:
             if args.workers < 0:
                 raise ValueError(f"--workers must be >= 0, got {args.workers}")
@@ -173,6 +178,25 @@ def task_config(args) -> dict | None:
             # The options themselves go into the run's config: a resumed run keeps them.
             config.update(CONTACT_MODELS[args.hexapod_contact])
     return config
+
+
+def default_hexapod_backend(args) -> str:
+    """The hexapod's simulator when none is named: the native C step on a CPU where it
+    builds, the batched torch step on a GPU, with --hexapod-compile or without a compiler;
+    says which it picked and why."""
+    device = args.device or "cpu"
+    if args.hexapod_compile or not device.startswith("cpu"):
+        backend, why = "torch", "--hexapod-compile" if args.hexapod_compile else f"the batched step on {device}"
+    else:
+        from tasks.hexapod.native_sim import library
+
+        try:
+            library()
+            backend, why = "native", "the C step, fastest on a CPU"
+        except RuntimeError as error:
+            backend, why = "torch", f"the native step cannot be built here: {error}"
+    print(f"hexapod backend: {backend} ({why}; --hexapod-backend torch|native|dart to choose)", file=sys.stderr)
+    return backend
 
 
 def build_task(config: dict):
@@ -319,7 +343,7 @@ def run_experiment(experiment: Experiment, quiet: bool) -> int:
     if (task["name"] == "hexapod" and task.get("backend", "torch") == "torch" and config["device"] == "cpu"
             and not task.get("compile") and not task.get("workers")):
         print("hint: on a CPU, --hexapod-backend native (the same model in C) simulates the hexapod "
-              "20-40x faster (docs/hexapod.md)", file=sys.stderr)
+              "much faster (docs/hexapod.md)", file=sys.stderr)
     try:
         summary = experiment.run(progress=not quiet)
     except (RunFolderError, MemoryError) as error:

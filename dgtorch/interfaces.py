@@ -133,7 +133,8 @@ class Container(Protocol):
 
     ``state_dict()`` holds plain tensors and a config (``torch.load(weights_only=True)``
     safe); ``load_state_dict`` refuses a state of another shape or kind; ``to(device)``
-    moves it in place. Implementations: ``DeepGrid``, ``MapElitesGrid``, ``AdaptiveGrid``.
+    moves it in place. Implementations: ``DeepGrid``, ``MapElitesGrid``, ``LowSpreadGrid``,
+    ``AdaptiveGrid``, ``ArchiveSamplingGrid``.
     """
 
     kind: str
@@ -276,7 +277,9 @@ class EvaluationProtocol(Protocol):
     spent per replication, ``(R,)`` long. Every call of the evaluator on a genotype counts,
     re-evaluations of members already stored included: that is the budget the paper's
     comparison runs on. Implementations: ``SingleEvaluation``, ``ExplicitAveraging``,
-    ``AdaptiveSampling`` (which needs a ``KeyedEvaluator`` and an ``AdaptiveGrid``).
+    ``LowSpreadSampling`` (ME-LS), ``AdaptiveSampling`` (which needs a ``KeyedEvaluator`` and an
+    ``AdaptiveGrid``), ``ArchiveSampling``, ``ParallelAdaptiveSampling`` and
+    ``ExtractMapElites`` (an ``ArchiveSamplingGrid``).
     """
 
     def __call__(self, container: Container, genotypes: torch.Tensor, replication: torch.Tensor,

@@ -205,8 +205,29 @@ def test_hexapod_contact_model_goes_into_the_task_config_as_options():
         assert task.simulator.friction_rule == "dart" and task.simulator.iterations == 25
     finally:
         task.close()
-    default = train.task_config(train.parser().parse_args(["--task", "hexapod", "--hexapod-contact", "coulomb"]))
+    default = train.task_config(train.parser().parse_args(["--task", "hexapod", "--hexapod-backend", "torch",
+                                                           "--hexapod-contact", "coulomb"]))
     assert default == {"name": "hexapod", "backend": "torch"}     # the default model: no options
+
+
+def test_the_hexapod_backend_default_follows_the_device_and_the_compiler(monkeypatch, capsys):
+    import tasks.hexapod.native_sim as native_sim
+
+    def config(*flags):
+        return train.task_config(train.parser().parse_args(["--task", "hexapod", *flags]))
+
+    assert config()["backend"] == "native"  # a CPU where the C step builds
+    assert config("--device", "cuda")["backend"] == "torch"
+    assert config("--hexapod-compile")["backend"] == "torch"
+
+    def no_compiler():
+        raise RuntimeError("no C compiler ('cc' is not on PATH)")
+
+    monkeypatch.setattr(native_sim, "library", no_compiler)
+    assert config()["backend"] == "torch"
+    said = capsys.readouterr().err.strip().splitlines()
+    assert said[0].startswith("hexapod backend: native") and "on cuda" in said[1] and "--hexapod-compile" in said[2]
+    assert "cannot be built here: no C compiler" in said[3]
 
 
 def test_bad_settings():

@@ -15,8 +15,15 @@ def run(tmp_path, *extra):
     return logdir, json.loads((logdir / "summary.json").read_text())
 
 
-def test_deep_grid_on_the_torch_hexapod(tmp_path):
+def test_the_default_backend_on_a_cpu_is_native_and_says_so(tmp_path, capsys):
     logdir, summary = run(tmp_path)
+    assert summary["evaluations"] == [120] and summary["median"]["corrected_size"] > 0
+    assert json.loads((logdir / "config.json").read_text())["task"]["backend"] == "native"
+    assert "hexapod backend: native (the C step, fastest on a CPU" in capsys.readouterr().err
+
+
+def test_deep_grid_on_the_torch_hexapod(tmp_path):
+    logdir, summary = run(tmp_path, "--hexapod-backend", "torch")
     assert summary["evaluations"] == [120] and summary["median"]["corrected_size"] > 0
     acc = EventAccumulator(str(logdir), size_guidance={"scalars": 0, "images": 0})
     acc.Reload()
@@ -32,7 +39,7 @@ def test_deep_grid_on_the_dart_hexapod(tmp_path):
 
 
 def test_torch_hexapod_in_worker_processes(tmp_path):
-    logdir, summary = run(tmp_path, "--workers", "2")
+    logdir, summary = run(tmp_path, "--hexapod-backend", "torch", "--workers", "2")
     assert summary["evaluations"] == [120] and summary["median"]["corrected_size"] > 0
     task = json.loads((logdir / "config.json").read_text())["task"]
     assert task["backend"] == "torch" and task["workers"] == 2

@@ -1,10 +1,16 @@
 """The paper's hexapod task (Flageat & Cully 2020, after Cully et al. 2015).
 
 ``HexapodTask(backend="torch" | "native" | "dart", device=None, workers=None, **model_options)``.
-Modules: ``model`` (our robot description + URDF writer), ``controller`` (36-parameter
-open-loop controller, servo law), ``torch_sim`` (batched torch simulator), ``native_sim``
-(the same step in C, ``native/step.c``), ``dart_sim`` (DART reference backend, process pool), ``task`` (descriptor, fitness, the Task),
-``crosscheck`` and ``bench`` (scripts).
+
+- the task: ``task`` (descriptor, fitness, the Task), ``model`` (the robot description and
+  its URDF writer), ``controller`` (the 36-parameter open-loop controller, servo law),
+  ``gaits`` (hand-made controllers for tests and the cross-check);
+- the simulators: ``torch_sim`` (batched torch rigid bodies; ``joint_rows`` and
+  ``pivoting`` its constraint rows and exact contact solve; ``torch_compiled`` the step
+  through torch.compile), ``native_sim`` (the same step in C, ``native/step.c``),
+  ``dart_sim`` (DART, in the process pool of ``pool``);
+- scripts: ``bench`` (speed), ``crosscheck``, ``step_check`` and ``ensemble`` (the
+  simulators against DART).
 """
 
 from tasks.hexapod.task import HexapodTask, arc_angle, arc_fitness, outcome
