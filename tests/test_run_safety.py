@@ -9,8 +9,10 @@ one).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -357,42 +359,44 @@ def test_train_refuses_a_logdir_that_is_a_file_or_under_one(tmp_path, capsys):
     assert (tmp_path / "file").read_text() == "mine"
 
 
-@pytest.fixture
-def small_tmpfs(tmp_path):
-    """A 16 MiB tmpfs (root only, where mounts are allowed): a disk that fills up."""
-    mount = tmp_path / "disk"
+@contextlib.contextmanager
+def tmpfs(mount: Path, options: str):
+    """A tmpfs mounted at ``mount`` with ``options`` (root only, where mounts are allowed;
+    the test is skipped elsewhere)."""
     mount.mkdir()
     if os.geteuid() != 0:
         pytest.skip("mounting a tmpfs needs root")
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mount)], capture_output=True, check=False)
-    if made.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
-    yield mount
-    subprocess.run(["umount", "-l", str(mount)], check=False)
-
-
-def test_a_full_disk_is_one_error_line_and_the_last_checkpoint_resumes(small_tmpfs, tmp_path, capsys):
-    folder = small_tmpfs / "run"
-    # deep-grid's 10000 x 50 x 6 genotypes: a 12 MB checkpoint; the second one does not fit
-    argv = ["--evals", "6000", "--checkpoint-every", "2000", "--no-images", "--quiet", "--n-repeat", "5"]
-    assert train.main([*argv, "--algo", "map-elites", "--logdir", str(folder)]) == 0  # small: fits
-    assert train.main([*argv, "--logdir", str(small_tmpfs / "big")]) == 1
-    last = error_line(capsys)
-    assert "No space left on device" in last and "then run the same command again" in last
-    assert not list((small_tmpfs / "big").glob(".*.tmp"))
-
-
-def test_a_read_only_logdir_is_one_error_line(tmp_path, capsys):
-    mount = tmp_path / "ro"
-    mount.mkdir()
-    if os.geteuid() != 0:
-        pytest.skip("mounting a read-only tmpfs needs root")
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(mount)], capture_output=True, check=False)
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(mount)], capture_output=True,
+                          check=False)
     if made.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
     try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_a_full_disk_is_one_error_line_and_the_last_checkpoint_resumes(tmp_path, capsys):
+    # deep-grid's 10000 x 50 x (6 + 1 + 2) floats: 18 MB checkpoints; a write needs room for
+    # three (the previous, the latest, the new): the third does not fit in 40 MiB
+    argv = ["--evals", "6000", "--checkpoint-every", "2000", "--no-images", "--quiet", "--n-repeat", "5"]
+    with tmpfs(tmp_path / "disk", "size=40m") as disk:
+        assert train.main([*argv, "--logdir", str(disk / "run")]) == 1
+        last = error_line(capsys)
+        assert "No space left on device" in last and "its last checkpoint is intact" in last
+        assert not list((disk / "run").glob(".*.tmp"))
+        assert int(read_checkpoint(disk / "run").state["loop"]["evaluations"].min()) == 4000
+        shutil.copytree(disk / "run", tmp_path / "run")  # the run moved to a disk with room
+    assert train.main(["--resume", str(tmp_path / "run"), "--quiet"]) == 0
+    assert train.main([*argv, "--logdir", str(tmp_path / "whole")]) == 0
+    assert (tmp_path / "run" / "metrics.json").read_bytes() == (tmp_path / "whole" / "metrics.json").read_bytes()
+    with tmpfs(tmp_path / "tiny", "size=2m") as disk:  # not even the first checkpoint fits
+        assert train.main([*argv, "--logdir", str(disk / "run")]) == 1
+        assert "no checkpoint was written yet" in error_line(capsys)
+
+
+def test_a_read_only_logdir_is_one_error_line(tmp_path, capsys):
+    with tmpfs(tmp_path / "ro", "ro,size=1m") as mount:
         for logdir in (mount, mount / "run"):
             assert train.main(["--evals", "1000", "--quiet", "--logdir", str(logdir)]) == 2
             assert "Read-only file system" in error_line(capsys)
-    finally:
-        subprocess.run(["umount", "-l", str(mount)], check=False)
