@@ -51,28 +51,84 @@ def quartile_curves(run: dict, metric: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(steps), np.array([np.percentile(v, [25, 50, 75]) if v else [math.nan] * 3 for v in values])
 
 
-EXACT_UP_TO = 50  # replications a side for which the rank-sum p-value is exact without ties
-PERMUTATIONS_UP_TO = 200_000  # splits of the pooled values enumerated when there are ties
+EXACT_POOLED_UP_TO = 400  # pooled values up to which rank_sum_p counts the splits exactly
+
+
+def paper_rank_sum_p(a: np.ndarray, b: np.ndarray) -> float:
+    """Two-sided Wilcoxon rank-sum p-value of samples ``a`` and ``b`` as the paper's analysis
+    script computed it: ``scipy.stats.ranksums``, the normal approximation of the rank sum
+    without continuity or tie correction. Its floor is that of the approximation, not of
+    the data: with ``n`` values against ``n`` the smallest p it can give (complete
+    separation) is ``2 (1 - Phi(z))``, ``z = (W_max - n (2n + 1) / 2) / sqrt(n^2 (2n + 1) / 12)``,
+    ``W_max = n (3n + 1) / 2``: about 0.0039 for 6 against 6, 1.6e-4 for 10 against 10 and
+    6.9e-18 for 50 against 50 (the exact test, ``rank_sum_p``: 0.0022, 1.1e-5 and 2.0e-29)."""
+    stats = require("scipy.stats", "the rank-sum tests")
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return float(stats.ranksums(a, b).pvalue)
+
+
+def _splits_at_most(values: np.ndarray, k: int, limit: int) -> float:
+    """How many of the ``C(len(values), k)`` ways to pick ``k`` of the non-negative integers
+    ``values`` have a sum of at most ``limit``: dynamic programming over the values, with
+    ``counts[j, s]`` the number of picks of ``j`` of the values seen so far summing to ``s``
+    (float64: exact up to 2^53, then to ~1e-16 relative; C(400, 200) ~ 1e119 fits)."""
+    values = np.sort(values)
+    low = int(values[0])
+    limit -= k * low  # every pick of k sums k * low more than with the values shifted to 0
+    values = values - low
+    step = int(np.gcd.reduce(values)) or 1
+    values, limit = values // step, limit // step  # sums of multiples of step
+    if limit < 0:
+        return 0.0
+    total = len(values)
+    counts = np.zeros((k + 1, limit + 1))
+    counts[0, 0] = 1.0
+    for i, v in enumerate(values.tolist()):
+        if v > limit:
+            break  # sorted: no later value fits under the limit either
+        # picks of j values among the first i + 1 that can still grow to k: j >= k - (total - i - 1)
+        top, bottom = min(i + 1, k), max(1, k - (total - i - 1))
+        if top >= bottom:  # numpy buffers the overlapping operands: each value is used once
+            counts[bottom:top + 1, v:] += counts[bottom - 1:top, :limit + 1 - v]
+    return float(counts[k].sum())
 
 
 def rank_sum_p(a: np.ndarray, b: np.ndarray) -> float:
-    """Two-sided Wilcoxon rank-sum (Mann-Whitney U) p-value of samples ``a`` and ``b``
-    (scipy.stats.mannwhitneyu): from the exact distribution of U when there are no ties
-    and both have at most ``EXACT_UP_TO`` values (as R's ``wilcox.test``); with ties, by
-    enumerating every split of the pooled values when there are at most
-    ``PERMUTATIONS_UP_TO`` of them (6 replications a side: 924); from the normal
-    approximation with continuity correction otherwise. (With 6 replications a side the
-    normal approximation could never go below 0.0039.)"""
+    """Two-sided Wilcoxon rank-sum (Mann-Whitney U) p-value of samples ``a`` and ``b``, exact
+    for any sample sizes, ties included: the share of the ``C(n + m, n)`` splits of the pooled
+    values into ``n`` and ``m`` whose rank sum (midranks for ties) is at least as far from
+    its mean as the observed one (the permutation, conditional, distribution of the rank
+    sum; without ties the same as ``scipy.stats.mannwhitneyu(method="exact")``). Complete
+    separation of n against n gives ``2 / C(2n, n)``: 0.0022 for 6 against 6, 1.1e-5 for 10 against 10, 2.0e-29 for 50
+    against 50, whatever the ties inside each sample. The splits are counted by dynamic
+    programming over the pooled values on doubled midranks (integers), keeping only the
+    sums in each tail; the work grows as ``n^2 (n + m)^2`` for the smaller sample's ``n``
+    (50 against 50: milliseconds; 200 against 200: seconds). Above ``EXACT_POOLED_UP_TO``
+    pooled values it falls back to the normal approximation with continuity and tie
+    correction (``scipy.stats.mannwhitneyu(method="asymptotic")``), no longer exact.
+    NaN when a value is NaN. For the paper's own (approximate) test see ``paper_rank_sum_p``."""
     stats = require("scipy.stats", "the rank-sum tests")
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    pooled = np.concatenate([a, b])
-    if len(np.unique(pooled)) == len(pooled) and max(len(a), len(b)) <= EXACT_UP_TO:
-        method = "exact"
-    elif math.comb(len(pooled), len(a)) <= PERMUTATIONS_UP_TO:
-        method = stats.PermutationMethod(n_resamples=np.inf)
-    else:
-        method = "asymptotic"
-    return float(stats.mannwhitneyu(a, b, alternative="two-sided", method=method).pvalue)
+    a, b = np.asarray(a, dtype=np.float64).ravel(), np.asarray(b, dtype=np.float64).ravel()
+    if len(a) == 0 or len(b) == 0:
+        raise ValueError("rank_sum_p needs at least one value in each sample")
+    if np.isnan(a).any() or np.isnan(b).any():
+        return math.nan
+    if len(a) + len(b) > EXACT_POOLED_UP_TO:
+        return float(stats.mannwhitneyu(a, b, alternative="two-sided", method="asymptotic").pvalue)
+    if len(b) < len(a):
+        a, b = b, a  # the rank sum of the smaller sample: fewer picks to count, same p
+    n, pooled = len(a), np.concatenate([a, b])
+    ranks = np.rint(2 * stats.rankdata(pooled)).astype(np.int64)  # doubled midranks
+    observed, mean = int(ranks[:n].sum()), n * (len(pooled) + 1)  # mean of the doubled rank sum
+    distance = abs(observed - mean)
+    if distance == 0:
+        return 1.0
+    top = int(ranks.max())
+    # sum <= mean - distance, and sum >= mean + distance (the picks of top - rank at most
+    # n * top - mean - distance): disjoint tails, as distance > 0
+    extreme = (_splits_at_most(ranks, n, mean - distance)
+               + _splits_at_most(top - ranks, n, n * top - mean - distance))
+    return min(1.0, extreme / math.comb(len(pooled), n))
 
 
 def _number(value: float) -> str:

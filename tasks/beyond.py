@@ -22,7 +22,7 @@ from pathlib import Path
 from dgtorch.report import final_values, quartile_curves
 from dgtorch.variants import BEYOND_THE_PAPER, PAPER_VARIANTS
 from tasks.reproduce import Protocol, collect, load_results, run_protocols
-from tasks.reproduction_report import final_cell, format_minutes, pyplot
+from tasks.reproduction_report import P_VALUES, final_cell, format_minutes, pyplot
 
 RUNS = Path("runs/beyond")
 RESULTS = Path("docs/beyond")
@@ -44,10 +44,8 @@ def write_report(results: dict[str, dict], out: Path) -> str:
     out.mkdir(parents=True, exist_ok=True)
     lines = ["# Beyond the paper: every method, both methodologies", "",
              "Made by `python -m tasks.beyond TASK` (module docstring). Median [first quartile, third "
-             "quartile] over replications at the last metric point; p: Wilcoxon rank-sum test against "
-             "deep-grid (two-sided, exact where the splits can be counted: dgtorch.report.rank_sum_p); "
-             "spreads: lower is more reproducible; time: search and metrics, minutes of "
-             "one core of this 2-core CPU.", ""]
+             "quartile] over replications at the last metric point. " + P_VALUES + " Spreads: lower is more "
+             "reproducible; time: search and metrics, minutes of one core.", ""]
     present = {task: runs for task, runs in results.items() if runs}
     if not present:
         lines.append("No finished runs yet.")
@@ -98,8 +96,8 @@ def compare(tasks: list[str], overrides: dict | None = None, report_only: bool =
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     protocols = [replace(PROTOCOLS[task], **overrides) for task in tasks]
     code = 0 if report_only else run_protocols(protocols, root, on, address, quiet)
-    for task in tasks:
-        collect(task, root, results, METHODS)
+    for protocol in protocols:
+        collect(protocol.task, root, results, METHODS, parts=len(protocol.parts()))
     print(write_report({task: load_results(task, results, METHODS) for task in PROTOCOLS}, results))
     return code
 

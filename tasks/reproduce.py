@@ -50,6 +50,8 @@ class Protocol:
     task_options: dict = field(default_factory=dict)
     paper: str = ""  # the paper's protocol, where ours departs from it
     cost: str = ""  # what it takes on this project's 2-core CPU
+    paper_evals: int | None = None  # the paper's budget and replications (None: ours), for the report's caveats
+    paper_replications: int | None = None
     replication_batch: int | None = None
     variants: tuple[str, ...] = PAPER_VARIANTS
     uqd_reevals: int = 0  # also the TEVC paper's metrics, with this many re-evaluations per elite
@@ -68,11 +70,13 @@ class Protocol:
 
 
 PROTOCOLS = {
-    "rastrigin": Protocol("rastrigin", 20_000_000, 50, 400_000,
+    "rastrigin": Protocol("rastrigin", 20_000_000, 50, 400_000, paper_evals=20_000_000, paper_replications=50,
                           cost="about 1.5 h for the six variants, adaptive-drift 38 min of it"),
-    "arm": Protocol("arm", 20_000_000, 10, 400_000, paper="50 replications",
+    "arm": Protocol("arm", 20_000_000, 10, 400_000, paper="50 replications", paper_evals=20_000_000,
+                    paper_replications=50,
                     cost="32-68 min per variant on one core, 4.4 h in all"),
     "hexapod": Protocol("hexapod", 500_000, 6, 250_000, task_options={"backend": "native"}, replication_batch=3,
+                        paper_evals=5_000_000, paper_replications=10,
                         paper="5e6 evaluations x 10 replications, projected at ~50-85 core-h on this CPU, docs/ray.md",
                         cost="measured 4.4 core-h with the runs sharing both cores: deep-grid 49 min per run of 3 "
                              "replications, the others 22-24 min, naive-50 0.6 min; ~2.3 h on both cores"),
@@ -94,11 +98,12 @@ def contact_model_setup(contact: str) -> tuple[dict, Path, Path]:
 
 
 def describe_protocols() -> str:
-    """The protocols, for ``--help``."""
+    """The protocols, for ``--help`` (what they cost on the machines that ran them is in
+    README's Reproduction section)."""
     lines = []
     for name, p in PROTOCOLS.items():
         text = f"{name}: {p.evals:.0e} evaluations x {p.replications} replications, metrics every {p.metrics_every:.0e}"
-        text += f" ({p.cost}" + (f"; the paper: {p.paper})" if p.paper else ")")
+        text += f" (the paper: {p.paper})" if p.paper else ""
         lines.append(text)
     return "; ".join(lines)
 
@@ -151,13 +156,18 @@ def merge_parts(folders: list[Path], target: Path) -> None:
         shutil.copy2(folders[0] / "containers.npz", target / "containers.npz")
 
 
-def collect(task: str, root: Path = RUNS, results: Path = RESULTS, variants=PAPER_VARIANTS) -> None:
-    """Copy each finished run's small files of ``task`` into ``results/TASK/VARIANT``."""
+def collect(task: str, root: Path = RUNS, results: Path = RESULTS, variants=PAPER_VARIANTS,
+            parts: int = 1) -> None:
+    """Copy each finished run's small files of ``task`` into ``results/TASK/VARIANT``; a
+    run split into ``parts`` runs (``replication_batch``) is merged once all of
+    ``part-0`` ... ``part-{parts-1}`` have finished, and left alone otherwise (a subset of
+    parts must never replace the results it would be merged with)."""
     for variant in variants:
         folder, target = root / task / variant, results / task / variant
-        parts = sorted(folder.glob("part-*"), key=lambda f: int(f.name.split("-")[1]))
-        if parts and all(_finished(part) for part in parts):  # a run split by replication_batch
-            merge_parts(parts, target)
+        if parts > 1:
+            folders = [folder / f"part-{k}" for k in range(parts)]
+            if all(_finished(part) for part in folders):
+                merge_parts(folders, target)
             continue
         if not _finished(folder):
             continue
@@ -195,10 +205,11 @@ def reproduce(tasks: list[str], overrides: dict | None = None, report_only: bool
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     protocols = [replace(PROTOCOLS[task], **overrides) for task in tasks]
     code = 0 if report_only else run_protocols(protocols, root, on, address, quiet)
-    for task in tasks:  # what finished is collected and reported, even after a failure
-        collect(task, root, results)
+    for protocol in protocols:  # what finished is collected and reported, even after a failure
+        collect(protocol.task, root, results, parts=len(protocol.parts()))
     notes = os.path.relpath(RESULTS / "adaptive_vs_reference.md", results)
-    report = write_report({task: load_results(task, results) for task in PROTOCOLS}, results, notes)
+    paper = {task: (p.paper_evals, p.paper_replications) for task, p in PROTOCOLS.items()}
+    report = write_report({task: load_results(task, results) for task in PROTOCOLS}, results, notes, paper)
     print(report)
     return code
 

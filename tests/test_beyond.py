@@ -15,7 +15,7 @@ def test_every_method_runs_with_both_methodologies_and_is_reported(tmp_path, cap
         assert set(METRICS) <= set(points["600"]), method
     report = (results / "results.md").read_text()
     assert all(f"| {method} | 2 |" in report for method in METHODS)
-    assert "p=" in report and (results / "curves_rastrigin.png").stat().st_size > 10_000
+    assert "p exact" in report and "normal" in report and (results / "curves_rastrigin.png").stat().st_size > 10_000
     capsys.readouterr()
     assert compare(["rastrigin"], tiny, quiet=True, root=root, results=results) == 0  # all skipped
     assert capsys.readouterr().err.count("finished earlier, skipped") == len(METHODS)

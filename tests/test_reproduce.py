@@ -9,8 +9,8 @@ import pytest
 from dgtorch.experiment import Experiment
 from dgtorch.variants import PAPER_VARIANTS
 from tasks import task_from_config
-from tasks.reproduce import PROTOCOLS, reproduce, sweep_runs
-from tasks.reproduction_report import claim_checks, reach
+from tasks.reproduce import PROTOCOLS, collect, reproduce, sweep_runs
+from tasks.reproduction_report import claim_checks, describe_leads, leads
 
 TINY = {"evals": 1200, "replications": 2, "metrics_every": 600, "n_repeat": 3}
 
@@ -35,7 +35,7 @@ def test_reproduce_runs_skips_resumes_and_reports(tmp_path, capsys):
     report = (results / "results.md").read_text()
     assert "## Final values" in report and "## The paper's claims, checked" in report
     assert report.count("| rastrigin |") == 7  # the seven claims, one row each
-    assert "p=" in report and "deep-grid" in report
+    assert "p exact" in report and "normal" in report and "deep-grid" in report
     capsys.readouterr()
 
     # a second call skips every finished run, and --report-only redraws from the results alone
@@ -53,8 +53,10 @@ def test_reach_and_claims_on_hand_made_runs():
         return {"points": points, "num_cells": 100, "folder": "."}
 
     fast, slow = run({1: 10, 2: 95, 3: 100}), run({1: 10, 2: 50, 3: 98})
-    assert reach(fast, "correct_bd", 90) == 2 and reach(slow, "correct_bd", 90) == 3
-    assert reach(slow, "correct_bd", 1000) == float("inf")
+    assert leads(fast, slow, "correct_bd", ("a", "b")) == [(1, "tie"), (2, "a"), (3, "a")]
+    late = run({1: 10, 2: 40, 3: 99, 4: 99})
+    assert describe_leads(leads(late, run({1: 9, 2: 50, 3: 98, 4: 99}), "correct_bd", ("a", "b"))) == \
+        "a 1, b 2, a 3, tie 4"
     checks = {claim: holds for claim, _, holds in claim_checks("toy", {"adaptive-drift": fast, "naive-50": slow})}
     similar = next(k for k in checks if k.startswith("Adaptive-drift and naive-50"))
     faster = next(k for k in checks if k.startswith("Adaptive-drift reaches"))
@@ -64,7 +66,8 @@ def test_reach_and_claims_on_hand_made_runs():
     # MAP-Elites with 10 of its 50 filled cells correct: 20 %, not fewer
     me = run({1: 10}, coverage=0.5)
     checks = {claim: holds for claim, _, holds in claim_checks("toy", {"map-elites": me})}
-    assert checks["MAP-Elites: fewer than 20 % of its elites are correctly placed"] is False
+    placed = next(k for k in checks if k.startswith("MAP-Elites: fewer than 20 % of its elites"))
+    assert checks[placed] is False
 
 
 @pytest.mark.parametrize("task", sorted(PROTOCOLS))
@@ -147,3 +150,20 @@ def test_reproduce_refuses_the_flags_its_protocol_would_ignore(capsys):
     args = train.parser().parse_args(["--reproduce", "hexapod", "--evals", "1e3", "--replications", "2",
                                       "--metrics-every", "500", "--n-repeat", "3", "--hexapod-contact", "dart"])
     assert train.reproduce_flag_error(args) is None
+
+
+def test_collect_never_merges_a_subset_of_a_variants_parts(tmp_path):
+    """Finished parts 2 and 3 alone (0 and 1 elsewhere) must not replace the results."""
+    root, results = tmp_path / "runs", tmp_path / "results"
+    for k in (2, 3):
+        part = root / "hexapod" / "deep-grid" / f"part-{k}"
+        part.mkdir(parents=True)
+        (part / "summary.json").write_text(json.dumps({"status": "finished", "evaluations": [1]}))
+        (part / "metrics.json").write_text(json.dumps({"replications": 1, "points": {"1": {"correct_bd": [k]}}}))
+        (part / "config.json").write_text(json.dumps({"seed": k}))
+    committed = results / "hexapod" / "deep-grid" / "metrics.json"
+    committed.parent.mkdir(parents=True)
+    committed.write_text("the committed results")
+    for parts in (2, 4):
+        collect("hexapod", root, results, ("deep-grid",), parts=parts)
+        assert committed.read_text() == "the committed results"
