@@ -53,7 +53,9 @@ class LoadedCheckpoint:
 def previous_checkpoint(path) -> Path:
     """Where the checkpoint that ``path`` replaces is kept."""
     path = Path(path)
-    return path.with_name(PREVIOUS_NAME) if path.name == CHECKPOINT_NAME else path.with_name(f"{path.stem}.prev{path.suffix}")
+    if path.name == CHECKPOINT_NAME:
+        return path.with_name(PREVIOUS_NAME)
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
 
 
 def save_checkpoint(path, state: dict, keep_previous: bool = True) -> Path:

@@ -204,5 +204,5 @@ def remove_stale_temporaries(folder: Path) -> list[str]:
     return removed
 
 
-__all__ = ["EVENTS", "LOCK_NAME", "RUN_FILE_NAMES", "RunFolderError", "RunFolderLock", "file_identity", "fsync_folder", "make_folder",
-           "remove_stale_temporaries", "run_files", "write_atomic"]
+__all__ = ["EVENTS", "LOCK_NAME", "RUN_FILE_NAMES", "RunFolderError", "RunFolderLock", "file_identity", "fsync_folder",
+           "make_folder", "remove_stale_temporaries", "run_files", "write_atomic"]
