@@ -25,15 +25,31 @@ The pieces, each usable on its own on any torch device:
 from dgtorch.adaptive import AdaptiveSampling
 from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites, ParallelAdaptiveSampling
 from dgtorch.ask_tell import AskTell, Request
+from dgtorch.containers import (
+                                AdaptiveGrid,
+                                AddResult,
+                                ArchiveSamplingGrid,
+                                CellContainer,
+                                CellStore,
+                                DeepGrid,
+                                LowSpreadGrid,
+                                MapElitesGrid,
+                                Member,
+                                SampledMember,
+                                load_container,
+)
 from dgtorch.distributed import RayEvaluationError, RayTask  # ray is imported only when a RayTask is built
-from dgtorch.containers import (AdaptiveGrid, AddResult, ArchiveSamplingGrid, CellContainer, CellStore, DeepGrid,
-                                LowSpreadGrid, MapElitesGrid, Member, SampledMember, load_container)
 from dgtorch.grids import CartesianGrid, PolarGrid, grid_from_config, register_grid
-from dgtorch.interfaces import (Container, EvaluationProtocol, Evaluator, Grid, KeyedEvaluator, Mutation,
-                                Selector, Task)
+from dgtorch.interfaces import Container, EvaluationProtocol, Evaluator, Grid, KeyedEvaluator, Mutation, Selector, Task
 from dgtorch.loop import MapElitesLoop
-from dgtorch.metrics import (all_metrics, corrected_container, corrected_metrics, estimate_cells, raw_metrics,
-                             uqd_metrics)
+from dgtorch.metrics import (
+                                all_metrics,
+                                corrected_container,
+                                corrected_metrics,
+                                estimate_cells,
+                                raw_metrics,
+                                uqd_metrics,
+)
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.protocols import ExplicitAveraging, LowSpreadSampling, SingleEvaluation
 from dgtorch.selection import EliteSelector, RouletteSelector, Selection, UniformSelector

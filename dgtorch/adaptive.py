@@ -364,7 +364,8 @@ class _Round:
         wants = loop & ((count == 0) | (n_x < n_m[:, 0].long()))
         final = loop & ~wants
         challenge = (phase == CHALLENGE) & ~done
-        samples = torch.where(count == 0, 1, (n_m[:, 0].long() - n_x).clamp(min=1)).minimum(current[:, col.burst].long())
+        samples = torch.where(count == 0, 1, (n_m[:, 0].long() - n_x).clamp(min=1))
+        samples = samples.minimum(current[:, col.burst].long())
         # A burst into a full cell may end with a challenge: its members' next samples are
         # drawn with the burst (keyed, so unused ones cost time only) to run it at once.
         needs_members = challenge | (wants & full & self.speculate)
@@ -445,7 +446,8 @@ class _Round:
         accept = final.clone()
         if self.drift:
             f = torch.nonzero(final).squeeze(1)
-            visits = (self.hist_count[jobs[f], frame[f]] * (self.hist_cell[jobs[f], frame[f]] == target[f, None])).sum(1)
+            visits = (self.hist_count[jobs[f], frame[f]]
+                      * (self.hist_cell[jobs[f], frame[f]] == target[f, None])).sum(1)
             accept[f] = visits > torch.div(current[f, self.col.total].long(), 2, rounding_mode="floor")
         return accept
 
@@ -481,7 +483,8 @@ class _Round:
         if b_ids.numel():
             k = samples[b_ids]
             owner = torch.repeat_interleave(b_ids, k)
-            offset = torch.arange(owner.numel(), device=self.device) - torch.repeat_interleave(torch.cumsum(k, 0) - k, k)
+            offset = (torch.arange(owner.numel(), device=self.device)
+                      - torch.repeat_interleave(torch.cumsum(k, 0) - k, k))
             genotypes.append(current[owner, col.geno])
             keys.append(key_of(self.seed, current[owner, col.uid].long(), current[owner, col.n].long() + offset))
         if c_ids.numel():
@@ -537,7 +540,8 @@ class _Round:
         x[:, col.sumbd] = sums[..., 1:].gather(1, pick[..., None].expand(-1, 1, dd)).squeeze(1)
         x[:, col.dead] = dead.gather(1, pick).squeeze(1).to(torch.float64)
         x[:, col.total] += taken
-        x[:, col.burst] = torch.where(has_event, float(self.first_burst), (2 * x[:, col.burst]).clamp(max=self.max_burst))
+        x[:, col.burst] = torch.where(has_event, float(self.first_burst),
+                                      (2 * x[:, col.burst]).clamp(max=self.max_burst))
         current[ids] = x
         self.evals.index_add_(0, jobs[ids], taken)
         final_cell = cell.gather(1, pick).squeeze(1)

@@ -24,10 +24,24 @@ import torch
 from dgtorch.checkpoint import CheckpointError, LoadedCheckpoint, read_checkpoint, save_checkpoint
 from dgtorch.logging import Progress, TensorBoardLog, format_count, format_duration
 from dgtorch.memory import check_fits, evaluation_rows_bytes
-from dgtorch.metrics import UQD_METRICS, corrected_container, corrected_metrics, estimate_cells, raw_metrics, uqd_metrics
+from dgtorch.metrics import (
+    UQD_METRICS,
+    corrected_container,
+    corrected_metrics,
+    estimate_cells,
+    raw_metrics,
+    uqd_metrics,
+)
 from dgtorch.plots import colourise, plot_containers, rasterise
-from dgtorch.run_folder import (EVENTS, RunFolderError, RunFolderLock, file_identity, remove_stale_temporaries,
-                                run_files, write_atomic)
+from dgtorch.run_folder import (
+    EVENTS,
+    RunFolderError,
+    RunFolderLock,
+    file_identity,
+    remove_stale_temporaries,
+    run_files,
+    write_atomic,
+)
 from dgtorch.settings import DEFAULTS, TRAJECTORY_KEYS, Settings, make_config
 
 __all__ = ["DEFAULTS", "TRAJECTORY_KEYS", "Experiment", "Settings", "describe_summary", "make_config",

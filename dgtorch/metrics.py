@@ -171,7 +171,8 @@ def uqd_metrics(container: Container, estimates: CellEstimates) -> dict[str, tor
         finite = torch.isfinite(values)
         total = torch.zeros(r, dtype=values.dtype, device=values.device).index_add_(
             0, replication, torch.where(finite, values, torch.zeros_like(values)))
-        cells = torch.zeros(r, dtype=values.dtype, device=values.device).index_add_(0, replication, finite.to(values.dtype))
+        cells = torch.zeros(r, dtype=values.dtype, device=values.device)
+        cells.index_add_(0, replication, finite.to(values.dtype))
         return total / cells
 
     return {

@@ -15,9 +15,9 @@ import warnings
 import torch
 
 from dgtorch.checks import finite, finite_rows
+from dgtorch.interfaces import Task
 from dgtorch.kernels import native_form
 from dgtorch.keys import SAMPLE_BITS, key_of, shift_right, splitmix64
-from dgtorch.interfaces import Task
 from dgtorch.task import Evaluation, check_task_output, task_noise_arguments
 
 __all__ = ["EvaluatorCounters", "NoisyEvaluator", "OUT_OF_RANGE_POLICIES", "SAMPLE_BITS", "key_of",

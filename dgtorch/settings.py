@@ -210,7 +210,8 @@ class Settings:
         help="in-cell selector",
         default_help=f"the variant's; deep-grid {PAPER_SELECTORS['deep-grid']}, "
                      f"others {PAPER_SELECTORS['map-elites']}")
-    fitness_noise: float = setting(_SEARCH.fitness_noise, section="algorithm", trajectory=True, loop=True, parse=non_negative,
+    fitness_noise: float = setting(_SEARCH.fitness_noise, section="algorithm", trajectory=True, loop=True,
+                                   parse=non_negative,
                                    check=noise_std, help="std of the noise on normalised fitness")
     descriptor_noise: float = setting(_SEARCH.descriptor_noise, section="algorithm", trajectory=True, loop=True,
                                       parse=non_negative, check=noise_std, help="std of the noise on descriptors")

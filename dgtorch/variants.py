@@ -79,7 +79,8 @@ VARIANTS = {
 # Variants with a number of samples per offspring in their name: pattern -> (spec, default N)
 SAMPLED = {
     "naive": (VariantSpec("naive", "map-elites", 1, 0.1), None),
-    "deep-grid-sampling": (VariantSpec("deep-grid-sampling", "deep-grid", 32, 0.05), 8),  # the TEVC runs' (UQD analysis/config.py)
+    # N = 8: the TEVC runs' (UQD analysis/config.py)
+    "deep-grid-sampling": (VariantSpec("deep-grid-sampling", "deep-grid", 32, 0.05), 8),
     "me-ls": (VariantSpec("me-ls", "low-spread", 1, 0.1), 32),
 }
 SAMPLED_NAME = re.compile(r"(naive|deep-grid-sampling|me-ls)(?:-(\d+))?$")

@@ -263,7 +263,8 @@ def suite_arm(args) -> None:
     arm_bench.main(["--threads", str(torch.get_num_threads())])
     print("arm: deep-grid loop, batch 100 (ratio: against the eager chain)")
     eager = None
-    for label, task in (("eager pytorch-kinematics", ArmTask()), ("compiled (compile_fk=True)", ArmTask(compile_fk=True))):
+    for label, task in (("eager pytorch-kinematics", ArmTask()),
+                        ("compiled (compile_fk=True)", ArmTask(compile_fk=True))):
         rate = loop_rate("deep-grid", 100, seconds=args.seconds, repeats=args.repeats, device=args.device,
                          task=task, warm_evals=100_000)
         eager = eager or rate
@@ -376,9 +377,9 @@ def suite_ray(args) -> None:
     ray_bench.main()
 
 
-SUITES = {"kernels": suite_kernels, "ask-tell": suite_ask_tell, "core": suite_core, "replications": suite_replications, "metrics": suite_metrics,
-          "paper": suite_paper, "variants": suite_variants, "arm": suite_arm, "hexapod": suite_hexapod,
-          "ray": suite_ray}
+SUITES = {"kernels": suite_kernels, "ask-tell": suite_ask_tell, "core": suite_core, "replications": suite_replications,
+          "metrics": suite_metrics, "paper": suite_paper, "variants": suite_variants, "arm": suite_arm,
+          "hexapod": suite_hexapod, "ray": suite_ray}
 
 
 def main(argv=None) -> int:

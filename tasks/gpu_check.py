@@ -111,7 +111,8 @@ def hexapod_figures(device: torch.device, deadline: float, sizes: dict) -> list[
         params = torch.rand(batch, 36, generator=g).to(device)
         projected = 0.0 if last is None else last * batch / batches[0]  # linear: a bound on a GPU
         if time.monotonic() + projected > deadline:
-            rows.append({"figure": f"torch hexapod batch {batch}", "skipped": f"out of time (projected {projected:.0f} s)"})
+            rows.append({"figure": f"torch hexapod batch {batch}",
+                         "skipped": f"out of time (projected {projected:.0f} s)"})
             continue
         elapsed = timed_run(simulator, params, sync)
         last = elapsed if last is None else last

@@ -185,7 +185,8 @@ def load_results(task: str, results: Path = RESULTS, variants=PAPER_VARIANTS) ->
         folder = results / task / variant
         if (folder / "metrics.json").exists():
             run = load_run(folder)
-            run["summary"] = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").exists() else {}
+            summary = folder / "summary.json"
+            run["summary"] = json.loads(summary.read_text()) if summary.exists() else {}
             runs[variant] = run
     return runs
 
@@ -232,5 +233,5 @@ def run_protocols(protocols: list[Protocol], root: Path, on: str = "local", addr
     return 0
 
 
-__all__ = ["PROTOCOLS", "Protocol", "collect", "describe_protocols", "load_results", "merge_parts", "reproduce", "run_protocols",
-           "sweep_runs"]
+__all__ = ["PROTOCOLS", "Protocol", "collect", "describe_protocols", "load_results", "merge_parts", "reproduce",
+           "run_protocols", "sweep_runs"]

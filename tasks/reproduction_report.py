@@ -8,7 +8,6 @@ Input: ``{task: {variant: run}}`` as ``tasks.reproduce.load_results`` gives it.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +15,7 @@ import torch
 
 from dgtorch.grids import grid_from_config
 from dgtorch.plots import rasterise, require
-from dgtorch.report import LABELS, PAPER_METRICS, final_values, quartile_curves
-from dgtorch.report import paper_rank_sum_p
+from dgtorch.report import LABELS, PAPER_METRICS, final_values, paper_rank_sum_p, quartile_curves
 from dgtorch.report import rank_sum_p as report_rank_sum_p
 from dgtorch.variants import PAPER_VARIANTS
 
@@ -299,7 +297,8 @@ def claim_checks(task: str, runs: dict[str, dict]) -> list[tuple[str, str, bool 
     if need(*NOISY):
         beaten = [f"{m}: " + ", ".join(f"{v} {format_value(final_median(runs[v], m))}" for v in NOISY)
                   for m in PAPER_METRICS]
-        holds = all(final_median(runs["deep-grid"], m) > max(final_median(runs[v], m) for v in NOISY if v != "deep-grid")
+        others = [v for v in NOISY if v != "deep-grid"]
+        holds = all(final_median(runs["deep-grid"], m) > max(final_median(runs[v], m) for v in others)
                     for m in PAPER_METRICS)
         checks.append(("Deep-Grid gets the highest score of the (noisy) algorithms on each metric",
                        "; ".join(beaten), holds))

@@ -5,13 +5,13 @@ from collections import Counter
 
 import pytest
 import torch
+from qd_oracles import AdaptiveOracle
+from toy_tasks import ReadOutTask
 
 from dgtorch.adaptive import AdaptiveSampling
 from dgtorch.containers import AdaptiveGrid
 from dgtorch.grids import CartesianGrid, PolarGrid
 from dgtorch.noise import NoisyEvaluator, key_of, splitmix64
-from qd_oracles import AdaptiveOracle
-from toy_tasks import ReadOutTask
 
 
 def scripted(grid, fitness_noise=0.1, descriptor_noise=0.06):
@@ -34,7 +34,8 @@ class Flaky:
 
 def compare(container, oracle, replication, depth):
     c = container.num_cells
-    view = lambda t: t[:-1].view(-1, c, depth)[replication]
+    def view(t):
+        return t[:-1].view(-1, c, depth)[replication]
     counts = container.counts.reshape(-1, c)[replication]
     for cell in range(c):
         members = oracle.cells.get(cell, [])

@@ -16,15 +16,22 @@ import time
 
 import pytest
 import torch
+from toy_tasks import ReadOutTask
 
 from dgtorch.adaptive import AdaptiveSampling
-from dgtorch.containers import (AdaptiveGrid, CellContainer, DeepGrid, MapElitesGrid, Member, SampledMember,
-                                load_container)
+from dgtorch.containers import (
+    AdaptiveGrid,
+    CellContainer,
+    DeepGrid,
+    MapElitesGrid,
+    Member,
+    SampledMember,
+    load_container,
+)
 from dgtorch.containers import base as containers_base
 from dgtorch.grids import CartesianGrid, PolarGrid, grid_from_config, register_grid, registered_grids
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.selection import RouletteSelector
-from toy_tasks import ReadOutTask
 
 GRID = CartesianGrid((4, 4), binning="floor")
 KINDS = ["deep-grid", "map-elites", "adaptive", "adaptive-drift"]

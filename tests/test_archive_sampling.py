@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from scipy import stats
+from toy_tasks import ReadOutTask
 
 from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites, ParallelAdaptiveSampling
 from dgtorch.containers import ArchiveSamplingGrid, load_container
@@ -17,7 +18,6 @@ from dgtorch.noise import NoisyEvaluator
 from dgtorch.task import Evaluation
 from dgtorch.variants import build_loop
 from tasks.rastrigin import RastriginTask
-from toy_tasks import ReadOutTask
 
 GRID = CartesianGrid((4, 4), binning="floor")
 

@@ -6,11 +6,11 @@ from collections import Counter
 
 import pytest
 import torch
+from qd_oracles import deep_grid_sequential, identical
 from scipy import stats
 
 from dgtorch.containers import DeepGrid
 from dgtorch.grids import CartesianGrid
-from qd_oracles import deep_grid_sequential, identical
 
 GRID = CartesianGrid((4, 4), binning="floor")
 

@@ -3,13 +3,13 @@ once (``NoisyEvaluator``); the answers, and everything built on them, stay the s
 
 import pytest
 import torch
+from toy_tasks import ReadOutTask
 
 from dgtorch.containers import DeepGrid
 from dgtorch.metrics import estimate_cells
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.selection import RouletteSelector
 from tasks.arm import ArmTask
-from toy_tasks import ReadOutTask
 
 
 class CountingTask(ReadOutTask):

@@ -14,22 +14,23 @@ from collections import Counter
 
 import pytest
 import torch
+from qd_oracles import deep_grid_sequential, identical, map_elites_sequential, roulette_probabilities
 from scipy import stats
+from test_adaptive import run_both
+from test_archive_sampling import run_against_the_oracle
+from test_low_spread import add_against_the_oracle
 
+from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites
 from dgtorch.containers import DeepGrid, MapElitesGrid
 from dgtorch.grids import CartesianGrid, PolarGrid
 from dgtorch.metrics import all_metrics
 from dgtorch.noise import NoisyEvaluator, key_of, keyed_normal
 from dgtorch.selection import EliteSelector, roulette_slots
 from dgtorch.variants import build_loop
-from qd_oracles import deep_grid_sequential, identical, map_elites_sequential, roulette_probabilities
 from tasks.arm import ArmTask
 from tasks.hexapod.torch_sim import TorchHexapodSimulator
 from tasks.rastrigin import RastriginTask
-from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites
-from test_adaptive import run_both
-from test_archive_sampling import run_against_the_oracle
-from test_low_spread import add_against_the_oracle
+
 
 def _available(name: str) -> bool:
     module = getattr(torch, name, None)

@@ -4,12 +4,12 @@ import json
 
 import pytest
 import torch
+from qd_oracles import identical
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import train
 from dgtorch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from dgtorch.experiment import Experiment, make_config, metric_steps
-from qd_oracles import identical
 from tasks.rastrigin import RastriginTask
 
 SMALL = dict(evals=3000, batch_size=50, init_size=100, metrics_every=1000, n_repeat=4, checkpoint_every=1000)

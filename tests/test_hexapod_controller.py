@@ -5,8 +5,13 @@ import math
 import pytest
 import torch
 
-from tasks.hexapod.controller import (control_schedule, gaussian_kernel, joint_target_table,
-                                      periodic_signals, servo_velocity)
+from tasks.hexapod.controller import (
+    control_schedule,
+    gaussian_kernel,
+    joint_target_table,
+    periodic_signals,
+    servo_velocity,
+)
 
 
 def test_kernel_is_normalised_gaussian_sigma_3():

@@ -9,8 +9,17 @@ import torch
 
 from dgtorch.grids import PolarGrid
 from tasks.hexapod.crosscheck import cells_within
-from tasks.hexapod.ensemble import (MIN_SPREAD, energy_score, leave_one_out_z, run_ensemble, slope, spread,
-                                    table, transfer, wilson_interval)
+from tasks.hexapod.ensemble import (
+    MIN_SPREAD,
+    energy_score,
+    leave_one_out_z,
+    run_ensemble,
+    slope,
+    spread,
+    table,
+    transfer,
+    wilson_interval,
+)
 
 
 def test_spread_and_energy_score_closed_forms():

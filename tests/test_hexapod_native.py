@@ -124,7 +124,8 @@ def test_result_does_not_depend_on_batch_or_threads(params, native_poses):
     many = native(threads=3).run(params).numpy()
     np.testing.assert_array_equal(many, native_poses)
     # Chunks of at most 32 controllers: a batch of 70 is cut differently.
-    others = torch.round(torch.rand(20, 36, generator=torch.Generator().manual_seed(3), dtype=torch.float64), decimals=3)
+    draws = torch.rand(20, 36, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    others = torch.round(draws, decimals=3)
     big = native(threads=2).run(torch.cat([params, others])).numpy()
     np.testing.assert_array_equal(big[:50], native_poses)
     np.testing.assert_array_equal(big[50:], native(threads=1).run(others).numpy())
@@ -150,7 +151,8 @@ def test_the_native_task_simulates_identical_controllers_once(params, native_pos
 
 @pytest.mark.parametrize("options", [{"friction": 1.0}, {"passes": 2}, {"passes": 1}, {"iterations": 3},
                                      {"velocity_limit_rows": False}, {"erp": 0.05, "max_erv": 0.01},
-                                     {"dt": 0.015}, {"friction_rule": "dart"}, {"friction_rule": "dart", "friction": 1.0},
+                                     {"dt": 0.015}, {"friction_rule": "dart"},
+                                     {"friction_rule": "dart", "friction": 1.0},
                                      {"relaxation": 1.3}, {"friction_rule": "dart", "friction": 1.0, "relaxation": 1.4},
                                      {"friction_rule": "dart", "friction": 1.0, "iterations": 4, "pivots": 30},
                                      {"model": HexapodModel(hip_length=0.06, effort_limit=3.0, foot_radius=0.027)}])

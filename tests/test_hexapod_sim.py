@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
+from tasks.hexapod import HexapodTask
 from tasks.hexapod.crosscheck import compare, controllers
 from tasks.hexapod.gaits import hand_made
 from tasks.hexapod.torch_sim import TorchHexapodSimulator
-from tasks.hexapod import HexapodTask
 
 N_CHECK = 100   # hand-made gaits + random controllers for the correlation floor
 

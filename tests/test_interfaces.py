@@ -3,6 +3,7 @@
 
 import pytest
 import torch
+from toy_tasks import ReadOutTask
 
 from dgtorch import interfaces
 from dgtorch.adaptive import AdaptiveSampling
@@ -16,7 +17,6 @@ from dgtorch.task import Evaluation
 from dgtorch.variants import VARIANT_NAMES, build_loop
 from dgtorch.variation import GaussianMutation, PolynomialMutation, make_mutation
 from tasks.rastrigin import RastriginTask
-from toy_tasks import ReadOutTask
 
 GRID = CartesianGrid((4, 4))
 

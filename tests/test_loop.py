@@ -2,7 +2,9 @@
 
 import pytest
 import torch
+from qd_oracles import identical
 from scipy import stats
+from toy_tasks import ReadOutTask
 
 from dgtorch.containers import AdaptiveGrid, DeepGrid, MapElitesGrid
 from dgtorch.loop import MapElitesLoop
@@ -10,9 +12,7 @@ from dgtorch.noise import NoisyEvaluator
 from dgtorch.selection import EliteSelector, RouletteSelector, UniformSelector
 from dgtorch.variants import VARIANTS, build_loop, variant_spec
 from dgtorch.variation import PolynomialMutation
-from qd_oracles import identical
 from tasks.rastrigin import RastriginTask
-from toy_tasks import ReadOutTask
 
 TASK = RastriginTask()
 

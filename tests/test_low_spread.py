@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from qd_oracles import low_spread_sequential, most_frequent_smallest
 
 from dgtorch.containers import LowSpreadGrid, load_container
 from dgtorch.grids import CartesianGrid
@@ -14,7 +15,6 @@ from dgtorch.noise import NoisyEvaluator
 from dgtorch.protocols import LowSpreadSampling, mean_pairwise_distance, most_frequent
 from dgtorch.task import Evaluation
 from dgtorch.variants import build_loop, variant_spec
-from qd_oracles import low_spread_sequential, most_frequent_smallest
 from tasks.rastrigin import RastriginTask
 
 GRID = CartesianGrid((4, 4), binning="floor")

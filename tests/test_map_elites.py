@@ -1,10 +1,10 @@
 """MapElitesGrid.add against the sequential strictly-better rule."""
 
 import torch
+from qd_oracles import map_elites_sequential
 
 from dgtorch.containers import MapElitesGrid
 from dgtorch.grids import CartesianGrid
-from qd_oracles import map_elites_sequential
 
 GRID = CartesianGrid((4, 4), binning="floor")
 

@@ -2,12 +2,12 @@
 
 import pytest
 import torch
+from toy_tasks import ReadOutTask
 
 from dgtorch.containers import DeepGrid, MapElitesGrid
 from dgtorch.metrics import all_metrics, corrected_container, estimate_cells, raw_metrics
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.selection import EliteSelector, RouletteSelector
-from toy_tasks import ReadOutTask
 
 TASK = ReadOutTask()
 CENTRE = {c: ((c // 4 + 0.5) / 4, (c % 4 + 0.5) / 4) for c in range(16)}

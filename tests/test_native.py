@@ -49,7 +49,8 @@ def hostile_batch(n, genotype_dim, cells_used, grid_side, g, dtype):
     genotypes = torch.rand(n, genotype_dim, generator=g, dtype=dtype)
     fitness = torch.randint(0, 6, (n,), generator=g).to(dtype)  # many ties
     cell = torch.randint(0, cells_used, (n,), generator=g)
-    descriptors = torch.stack([(cell // grid_side + 0.5) / grid_side, (cell % grid_side + 0.5) / grid_side], 1).to(dtype)
+    descriptors = torch.stack([(cell // grid_side + 0.5) / grid_side, (cell % grid_side + 0.5) / grid_side], 1)
+    descriptors = descriptors.to(dtype)
     kind = torch.randint(0, 12, (n,), generator=g)
     fitness[kind == 0] = float("nan")
     fitness[kind == 1] = float("inf")
@@ -380,10 +381,11 @@ class _BandGrid:
 
 
 def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False, grid=None):
+    from toy_tasks import ReadOutTask
+
     from dgtorch.adaptive import AdaptiveSampling
     from dgtorch.containers import AdaptiveGrid
     from dgtorch.noise import NoisyEvaluator, splitmix64
-    from toy_tasks import ReadOutTask
 
     grid = grid or CartesianGrid((5, 5), binning="floor")
     task = ReadOutTask()

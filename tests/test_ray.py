@@ -20,8 +20,8 @@ import pytest
 import torch
 
 from dgtorch import distributed
-from dgtorch.grids import CartesianGrid
 from dgtorch.experiment import make_config
+from dgtorch.grids import CartesianGrid
 from dgtorch.keys import splitmix64
 from dgtorch.noise import keyed_normal
 from dgtorch.sweep import SweepRun, run_sweep

@@ -120,9 +120,9 @@ def test_replication_batches_run_as_parts_and_merge_per_variant(tmp_path):
 
 
 def test_hexapod_reproduction_under_another_contact_model_has_its_own_folders(tmp_path, monkeypatch):
+    import train
     from tasks.hexapod.torch_sim import CONTACT_MODELS
     from tasks.reproduce import contact_model_setup
-    import train
 
     overrides, root, results = contact_model_setup("dart-pivoting")
     assert (str(root), str(results)) == ("runs/reproduction-dart-pivoting", "docs/reproduction-dart-pivoting")

@@ -13,13 +13,13 @@ import threading
 
 import pytest
 import torch
+from test_ask_tell import TaskSpec, assert_same_state, drive
 
 from dgtorch import AskTell, Evaluation, MapElitesLoop, build_loop
 from dgtorch.containers import CellContainer, DeepGrid, load_container
 from dgtorch.grids import CartesianGrid
 from dgtorch.variation import PolynomialMutation
 from tasks.rastrigin import RastriginTask
-from test_ask_tell import TaskSpec, assert_same_state, drive
 
 HANG = 30.0  # seconds: a refused call returns at once; one that waits this long hangs
 DRIVEN = r"this loop is driven by an AskTell with a generation in flight \(a request is pending\): answer it " \
@@ -167,7 +167,8 @@ def test_members_that_add_would_refuse_are_refused_naming_the_first(algo):
     first, later = int(slots[len(slots) // 2]), int(slots[-1])
     pick = torch.tensor([later, first])
     cases = [("genotypes", 1, float("nan"), rf"'genotypes': {where(first, state)} \(a member\) holds nan at index 1"),
-             ("descriptors", 0, float("inf"), rf"'descriptors': {where(first, state)} \(a member\) holds inf at index 0"),
+             ("descriptors", 0, float("inf"),
+              rf"'descriptors': {where(first, state)} \(a member\) holds inf at index 0"),
              ("descriptors", 1, 7.0, rf"'descriptors': {where(first, state)} \(a member\) holds \[.*7\.0\], in no cell "
                                      r"of CartesianGrid.*outside its bounds")]
     for name, column, value, message in cases:
@@ -199,7 +200,8 @@ def test_a_config_with_keys_the_constructor_does_not_take_is_refused(extra):
     state = DeepGrid(CartesianGrid((4, 4)), depth=2, genotype_dim=3).state_dict()
     bad = {"config": {**state["config"], **extra}, "tensors": state["tensors"]}
     accepted = r"it accepts \['kind', 'grid', 'dtype', 'depth', 'genotype_dim', 'replications'\]"
-    with pytest.raises(ValueError, match=rf"DeepGrid config has unknown keys {re.escape(str(sorted(extra)))}.*; {accepted}"):
+    unknown = re.escape(str(sorted(extra)))
+    with pytest.raises(ValueError, match=rf"DeepGrid config has unknown keys {unknown}.*; {accepted}"):
         load_container(bad)
     with pytest.raises(ValueError, match="unknown keys"):
         CellContainer.from_state_dict(bad)

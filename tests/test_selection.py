@@ -2,13 +2,20 @@
 
 import pytest
 import torch
+from qd_oracles import roulette_probabilities
 from scipy import stats
 
 from dgtorch.containers import DeepGrid, MapElitesGrid
 from dgtorch.grids import CartesianGrid
-from dgtorch.selection import (EliteSelector, RouletteSelector, UniformSelector, best_slots, make_selector,
-                               roulette_slots, uniform_filled_cells)
-from qd_oracles import roulette_probabilities
+from dgtorch.selection import (
+    EliteSelector,
+    RouletteSelector,
+    UniformSelector,
+    best_slots,
+    make_selector,
+    roulette_slots,
+    uniform_filled_cells,
+)
 
 NAN = float("nan")
 

@@ -19,8 +19,13 @@ from dgtorch.protocols import ExplicitAveraging
 from dgtorch.selection import EliteSelector
 from dgtorch.task import Evaluation, task_noise_arguments
 from dgtorch.variants import build_loop
-from dgtorch.variation import (GaussianMutation, PolynomialMutation, gaussian_mutation, make_mutation,
-                               polynomial_mutation)
+from dgtorch.variation import (
+    GaussianMutation,
+    PolynomialMutation,
+    gaussian_mutation,
+    make_mutation,
+    polynomial_mutation,
+)
 from tasks.rastrigin import RastriginTask
 
 TASK_SALT = 0x5DEECE66D  # mixes the keys into the task's own noise stream
@@ -276,7 +281,8 @@ def test_clip_keeps_the_loop_rejection_free():
                          PolynomialMutation(0.3), batch_size=50, init_size=100, seed=4)
     loop.run(1000)
     assert loop.container.num_rejected.item() == 0
-    assert loop.evaluator.out_of_range_rows.item() == int(out_of_range(task.raw_descriptors(torch.cat(task.batches))).sum())
+    raw = task.raw_descriptors(torch.cat(task.batches))
+    assert loop.evaluator.out_of_range_rows.item() == int(out_of_range(raw).sum())
 
 
 def test_non_finite_descriptors_are_invalid_under_both_policies():

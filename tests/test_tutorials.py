@@ -1,6 +1,7 @@
 """The tutorials run: every ```python block of each docs/tutorials/*.md, in order, in one
 namespace per file, from a temporary working directory (so what a tutorial writes, there or
-with ``tempfile``, lands in pytest's temporary folder). A tutorial added to the folder is picked up without touching this file."""
+with ``tempfile``, lands in pytest's temporary folder). A tutorial added to the folder is picked up
+without touching this file."""
 
 from __future__ import annotations
 

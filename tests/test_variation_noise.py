@@ -9,8 +9,13 @@ from scipy import stats
 
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.task import Evaluation
-from dgtorch.variation import (GaussianMutation, PolynomialMutation, bernoulli_positions, make_mutation,
-                               polynomial_mutation)
+from dgtorch.variation import (
+    GaussianMutation,
+    PolynomialMutation,
+    bernoulli_positions,
+    make_mutation,
+    polynomial_mutation,
+)
 
 
 def test_polynomial_mutation_matches_the_formula_for_given_draws():
@@ -193,7 +198,8 @@ def test_bernoulli_positions_are_independent_trials(margin, monkeypatch):
     totals, pairs = [], 0
     for _ in range(runs):
         p = bernoulli_positions(n, rate, g)
-        assert p.dtype == torch.long and bool((p[1:] > p[:-1]).all()) and (p.numel() == 0 or (0 <= p.min() and p.max() < n))
+        assert p.dtype == torch.long and bool((p[1:] > p[:-1]).all())
+        assert p.numel() == 0 or (0 <= p.min() and p.max() < n)
         hits[p] += 1
         totals.append(p.numel())
         mask = torch.zeros(n, dtype=torch.bool).index_fill_(0, p, True)

@@ -9,5 +9,6 @@ from dgtorch.containers.map_elites import MapElitesGrid
 from dgtorch.containers.members import Member, SampledMember
 from dgtorch.containers.restore import container_class, load_container
 
-__all__ = ["AdaptiveGrid", "AddResult", "ArchiveSamplingGrid", "CellContainer", "CellStore", "DeepGrid", "LowSpreadGrid", "MapElitesGrid",
-           "Member", "SampledMember", "SampledStore", "SpreadMember", "container_class", "load_container"]
+__all__ = ["AdaptiveGrid", "AddResult", "ArchiveSamplingGrid", "CellContainer", "CellStore", "DeepGrid",
+           "LowSpreadGrid", "MapElitesGrid", "Member", "SampledMember", "SampledStore", "SpreadMember",
+           "container_class", "load_container"]

@@ -10,9 +10,9 @@ re-evaluations, so offspring enter through ``dgtorch.adaptive.AdaptiveSampling``
 
 from __future__ import annotations
 
-import torch
-
 from dataclasses import dataclass
+
+import torch
 
 from dgtorch.containers.base import CellContainer, CellStore
 from dgtorch.containers.members import SampledMember

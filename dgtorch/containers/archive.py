@@ -110,11 +110,11 @@ class ArchiveSamplingGrid(AdaptiveGrid):
         moved = (staying_rank < depth) & (staying_rank != stay["column"])  # the others keep their slot
         entered = candidate_rank < depth
         members = torch.bincount(rows, minlength=touched_cells.shape[0]) + stay["count"]
-        self._rewrite(touched_cells, members.clamp(max=depth),
-                      sources=stay["slot"][moved],
-                      targets=torch.cat([touched_cells.index_select(0, stay["row"][moved]) * depth + staying_rank[moved],
-                                         touched_cells.index_select(0, rows[entered]) * depth + candidate_rank[entered]]),
-                      newcomers={name: column.index_select(0, entering[entered]) for name, column in candidates.items()})
+        targets = torch.cat([touched_cells.index_select(0, stay["row"][moved]) * depth + staying_rank[moved],
+                             touched_cells.index_select(0, rows[entered]) * depth + candidate_rank[entered]])
+        newcomers = {name: column.index_select(0, entering[entered]) for name, column in candidates.items()}
+        self._rewrite(touched_cells, members.clamp(max=depth), sources=stay["slot"][moved], targets=targets,
+                      newcomers=newcomers)
         result = torch.zeros_like(usable)
         result[entering] = entered
         return result

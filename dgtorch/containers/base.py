@@ -26,8 +26,8 @@ from dgtorch.checks import finite, finite_rows
 from dgtorch.containers.members import Member, elite_slots, member_columns, member_slots, records, to_dataframe
 from dgtorch.containers.restore import container_class, register_container_kind, state_config
 from dgtorch.containers.state_checks import check_cell_state, check_config_keys, check_members
-from dgtorch.grouping import first_of_runs
 from dgtorch.grids import grid_from_config
+from dgtorch.grouping import first_of_runs
 from dgtorch.interfaces import Grid, Selector
 from dgtorch.memory import available_memory_bytes
 from dgtorch.selection import default_selector

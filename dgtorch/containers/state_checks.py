@@ -76,12 +76,14 @@ def check_members(genotypes, descriptors, counts, grid: Grid, depth: int, replic
         bad = ~torch.isfinite(rows).all(dim=1)
         if bool(bad.any()):
             row = int(torch.nonzero(bad)[0, 0])
-            raise ValueError(f"container state tensor {name!r}: {_slot_name(int(slots[row]), depth, replications, cells)} "
+            where = _slot_name(int(slots[row]), depth, replications, cells)
+            raise ValueError(f"container state tensor {name!r}: {where} "
                              f"(a member) holds {_first_non_finite(rows[row])}, which add() refuses")
     outside = grid.index(points) < 0
     if bool(outside.any()):
         row = int(torch.nonzero(outside)[0, 0])
-        raise ValueError(f"container state tensor 'descriptors': {_slot_name(int(slots[row]), depth, replications, cells)} "
+        where = _slot_name(int(slots[row]), depth, replications, cells)
+        raise ValueError(f"container state tensor 'descriptors': {where} "
                          f"(a member) holds {points[row].tolist()}, in no cell of {grid!r} (outside its bounds), "
                          "which add() refuses")
 

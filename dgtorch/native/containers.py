@@ -17,7 +17,8 @@ def _check_store(store) -> None:
     dtype = store.fitness.dtype
     require(dtype in SUFFIX, f"container dtype must be float32 or float64, got {dtype}")
     for tensor in (store.genotypes, store.fitness, store.descriptors, store.counts, store.rejected):
-        require(tensor.is_contiguous() and tensor.device.type == "cpu", "container storage must be contiguous CPU tensors")
+        require(tensor.is_contiguous() and tensor.device.type == "cpu",
+                "container storage must be contiguous CPU tensors")
     require(store.genotypes.dtype == dtype and store.descriptors.dtype == dtype, "mixed container dtypes")
     require(store.counts.dtype == torch.long and store.rejected.dtype == torch.long, "counts must be int64")
 

@@ -30,7 +30,6 @@ import torch
 
 from tasks.hexapod.torch_sim import CONTACT_MODELS
 
-
 BATCH_SIZES = (100, 1024)  # the paper's batch, and a large one
 BACKENDS = ("torch", "native", "dart")
 

@@ -78,7 +78,7 @@ class HexapodModel:
 
     @property
     def total_mass(self) -> float:
-        return self.trunk.mass + sum(l.mass for leg in range(NUM_LEGS) for l in self.leg_links(leg))
+        return self.trunk.mass + sum(link.mass for leg in range(NUM_LEGS) for link in self.leg_links(leg))
 
     def to_dict(self) -> dict:
         return {"total_mass": self.total_mass, "hip_yaw": list(self.hip_yaw),

@@ -65,7 +65,7 @@ def solve_box_lcp(delassus_t: torch.Tensor, free_vel: torch.Tensor, goal: torch.
     todo = None                                            # the problems not solved yet (None: all)
     for attempt in range(1, max_pivots + 1):
         pick = (lambda t: t) if todo is None else (lambda t: t[todo])
-        a, c, l, h, fx, s, top = (pick(t) for t in (matrix, offset, lo, hi, fixed, side, best))
+        a, c, l, h, fx, s, top = (pick(t) for t in (matrix, offset, lo, hi, fixed, side, best))  # noqa: E741
         between = s == 0
         at_bound = torch.where(fx, torch.zeros_like(l), torch.where(s < 0, l, h))
         system = torch.where(between[:, :, None], a, eye)

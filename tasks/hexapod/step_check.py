@@ -58,7 +58,8 @@ def dart_states(params: np.ndarray, every: int = 5, **dart_options) -> dict[str,
             frame = sim.robot.getBodyNode(0).getWorldTransform().matrix().copy()
             q, v = sim.robot.getPositions()[6:].copy(), sim.robot.getVelocities().copy()
             target = table[int(math.floor(100 * sim.world.getTime())) % 100]
-            command[6:] = np.clip((target - q) / (math.pi * sim.dt), -sim.model.velocity_limit, sim.model.velocity_limit)
+            limit = sim.model.velocity_limit
+            command[6:] = np.clip((target - q) / (math.pi * sim.dt), -limit, limit)
             sim.robot.setCommands(command)
             sim.world.step()
             impulse, points, other = _contact_impulses(sim)

@@ -46,8 +46,8 @@ import numpy as np
 import torch
 
 from tasks.hexapod.controller import check_params, control_schedule, joint_target_table, servo_velocity
-from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
 from tasks.hexapod.joint_rows import joint_rows, project_released, update_active_set
+from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
 from tasks.hexapod.pivoting import solve_box_lcp
 from tasks.hexapod.pool import SimulatorPool
 
