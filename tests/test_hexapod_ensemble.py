@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from dgtorch.grids import PolarGrid
-from tasks.hexapod.crosscheck import cells_within
+from tasks.hexapod.agreement import cells_within
 from tasks.hexapod.ensemble import (
     MIN_SPREAD,
     energy_score,

@@ -19,7 +19,7 @@ import torch
 
 from tasks.hexapod import HexapodTask
 from tasks.hexapod.controller import joint_target_table
-from tasks.hexapod.crosscheck import controllers
+from tasks.hexapod.gaits import controllers
 from tasks.hexapod.model import HexapodModel
 from tasks.hexapod.torch_sim import TorchHexapodSimulator
 

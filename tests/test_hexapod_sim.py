@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from tasks.hexapod import HexapodTask
-from tasks.hexapod.crosscheck import compare, controllers
-from tasks.hexapod.gaits import hand_made
+from tasks.hexapod.crosscheck import compare
+from tasks.hexapod.gaits import controllers, hand_made
 from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
 N_CHECK = 100   # hand-made gaits + random controllers for the correlation floor

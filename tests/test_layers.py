@@ -2,7 +2,8 @@
 
 - ``dgtorch`` never imports the harness (``tasks``, ``train``): the installed wheel ships
   neither.
-- The import graph among ``dgtorch`` modules has no cycle, counting imports inside
+- The import graph among ``dgtorch`` modules has no cycle, nor has the harness's among
+  ``tasks`` modules (which never import ``train``), counting imports inside
   functions (a function-level import that "dodges" a cycle still is one) but not type-only
   imports under ``if TYPE_CHECKING:`` (they never run).
 - Only ``dgtorch/kernels.py`` and ``dgtorch/native/`` import ``dgtorch.native``: the C
@@ -331,6 +332,17 @@ def test_interfaces_import_no_dgtorch_module_at_run_time():
                if i.source == "dgtorch.interfaces" and i.target.split(".")[0] == PACKAGE and not i.type_only]
     assert not runtime, "dgtorch.interfaces may import dgtorch modules only under TYPE_CHECKING:\n  " + \
         "\n  ".join(runtime)
+
+
+def test_harness_import_graph_has_no_cycle():
+    cycles = import_cycles(ROOT, "tasks")
+    assert not cycles, "import cycles among tasks/ modules (function-level imports count):\n  " + "\n  ".join(cycles)
+
+
+def test_tasks_do_not_import_the_command_line():
+    offenders = [f"{_where(ROOT, i.source, i.line, 'tasks')} imports train" for i in scan_imports(ROOT, "tasks")
+                 if i.target.split(".")[0] == "train"]
+    assert not offenders, "tasks/ must not import train.py (it imports them):\n  " + "\n  ".join(offenders)
 
 
 def test_report_import_depth():

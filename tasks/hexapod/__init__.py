@@ -10,7 +10,7 @@
   through torch.compile), ``native_sim`` (the same step in C, ``native/step.c``),
   ``dart_sim`` (DART, in the process pool of ``pool``);
 - scripts: ``bench`` (speed), ``crosscheck``, ``step_check`` and ``ensemble`` (the
-  simulators against DART).
+  simulators against DART; ``agreement``: the cells around a descriptor they count in).
 """
 
 from tasks.hexapod.task import HexapodTask, arc_angle, arc_fitness, outcome

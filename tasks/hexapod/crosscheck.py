@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import time
 
@@ -36,37 +35,9 @@ import numpy as np
 import torch
 
 from dgtorch.grids import PolarGrid
-from tasks.hexapod.gaits import hand_made
+from tasks.hexapod.agreement import cells_within
+from tasks.hexapod.gaits import controllers
 from tasks.hexapod.task import outcome, wrap_angle
-
-
-def controllers(n: int, seed: int = 0) -> tuple[np.ndarray, list[str]]:
-    """``(n, 36)``: the hand-made gaits first, then uniform random controllers (rounded to
-    1e-3 as the phenotype); and a label per row."""
-    gaits = hand_made()
-    names = list(gaits)[:n]
-    rng = np.random.default_rng(seed)
-    random = np.round(rng.random((max(0, n - len(names)), 36)), 3)
-    params = np.concatenate([np.stack([gaits[k] for k in names]), random], 0)[:n]
-    return params, names + ["random"] * len(random)
-
-
-def cells_within(grid: PolarGrid, descriptors: torch.Tensor, steps: int = 1) -> torch.Tensor:
-    """``(B, 2)`` -> ``(B, (2 steps + 1)^2)`` cells of the descriptor and of the points up to
-    ``steps`` ring widths and sector arcs away (radially, tangentially and diagonally; -1
-    off the grid): with ``steps=1`` its cell and its neighbours."""
-    offset = torch.as_tensor(descriptors, dtype=torch.float64) - 0.5
-    r = torch.linalg.vector_norm(offset, dim=1)
-    t = torch.atan2(offset[:, 1], offset[:, 0])
-    ring = torch.clamp(torch.floor(r / grid.ring_width + 0.5), max=grid.rings - 1).long()
-    arc = 2 * math.pi / torch.tensor(grid.sectors_per_ring, dtype=torch.float64)[ring]
-    cells = []
-    for dr in range(-steps, steps + 1):
-        for dt in range(-steps, steps + 1):
-            rr = torch.clamp(r + dr * grid.ring_width, min=0.0)
-            tt = t + dt * arc
-            cells.append(grid.index(torch.stack([0.5 + rr * torch.cos(tt), 0.5 + rr * torch.sin(tt)], 1)))
-    return torch.stack(cells, 1)
 
 
 def compare(dart_pose: np.ndarray, torch_pose: np.ndarray) -> dict:

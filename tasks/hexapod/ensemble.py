@@ -180,7 +180,7 @@ def transfer(own_descriptors: np.ndarray, own_fitness: np.ndarray, dart_pose: np
     """Elites as found in a simulator (descriptors ``(M, 2)``, fitness ``(M,)``, rad) against
     their DART runs ``(M, 7)``: shares in the same or a neighbouring cell, within 2 cells,
     and with fitness within 0.1 rad."""
-    from tasks.hexapod.crosscheck import cells_within
+    from tasks.hexapod.agreement import cells_within
     from tasks.hexapod.task import outcome
     grid = PolarGrid()
     dart = outcome(torch.as_tensor(dart_pose, dtype=torch.float64))
@@ -226,7 +226,7 @@ def run_ensemble(n: int = 300, elites: int = 300, evals: int = 10_000, workers: 
     """The protocol of the module docstring; returns the report of ``rows``. With ``out``,
     writes the report there, merged with the rows of an earlier report of the same
     settings; each row's poses go to ``poses_dir`` (for the plot of a merged report)."""
-    from tasks.hexapod.crosscheck import controllers
+    from tasks.hexapod.gaits import controllers
     from tasks.hexapod.task import outcome
 
     unknown = [name for name in rows if name not in ROWS]

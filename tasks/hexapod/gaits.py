@@ -40,3 +40,14 @@ def hand_made() -> dict[str, np.ndarray]:
         gaits[f"tripod_{direction}_half"] = tripod(direction, amplitude=0.5, lift=0.7)
     gaits["tripod_forward_duty"] = tripod("forward", duty=0.6)
     return gaits
+
+
+def controllers(n: int, seed: int = 0) -> tuple[np.ndarray, list[str]]:
+    """``(n, 36)``: the hand-made gaits first, then uniform random controllers (rounded to
+    1e-3 as the phenotype); and a label per row."""
+    gaits = hand_made()
+    names = list(gaits)[:n]
+    rng = np.random.default_rng(seed)
+    random = np.round(rng.random((max(0, n - len(names)), 36)), 3)
+    params = np.concatenate([np.stack([gaits[k] for k in names]), random], 0)[:n]
+    return params, names + ["random"] * len(random)
