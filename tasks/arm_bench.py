@@ -58,6 +58,18 @@ def main(argv=None) -> None:
     torch.manual_seed(0)
 
     eager = ArmTask()
+    rows, compile_s = candidates(eager, with_default_compile=not args.no_default_compile)
+    print(f"torch {torch.__version__}, pytorch-kinematics {_version()}, {args.threads} thread(s), "
+          f"{_cpu()}, float32")
+    print("compile time: " + ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()))
+    inputs = {n: (torch.rand(n, 8) * 2 - 1) * math.pi for n in args.sizes}
+    table = time_rows(rows, inputs, args.rounds)
+    report(rows, table, inputs, eager.link_lengths, args.sizes)
+
+
+def candidates(eager: ArmTask, with_default_compile: bool) -> tuple[list, dict[str, float]]:
+    """The FK forms to time, as (label, function of ``(B, 8)`` angles), and the compile
+    time of each compiled one."""
     compiled = ArmTask(compile_fk=True)
     lengths = eager.link_lengths
     kin = eager._kinematics_for(torch.device("cpu"), torch.float32)
@@ -72,9 +84,6 @@ def main(argv=None) -> None:
 
     def rebuilt(th):  # what not caching the chain costs
         return pk.build_serial_chain_from_urdf(eager.urdf, end).forward_kinematics(th).get_matrix()[:, :3, 3]
-
-    def closed(th):
-        return planar_fk(th, lengths)
 
     def compiled_fk(fn, backend):
         graph = torch.compile(fn, dynamic=False, fullgraph=True, backend=backend)
@@ -92,7 +101,7 @@ def main(argv=None) -> None:
         ("pk: forward_kinematics_tensor, no_grad", tensor_api),
     ]
     compile_s = {}
-    if not args.no_default_compile:
+    if with_default_compile:
         fn, compile_s["inductor defaults"] = compiled_fk(tensor_api, "inductor")
         rows.append(("pk tensor API + torch.compile (inductor defaults)", fn))
     fused, compile_s["4x4 matmuls fused"] = compiled_fk(tensor_api, _fk_backend)
@@ -106,42 +115,47 @@ def main(argv=None) -> None:
     rows += [
         ("ArmTask.evaluate (FK + fitness + descriptor), eager", eager.evaluate),
         ("ArmTask.evaluate, compile_fk=True", compiled.evaluate),
-        (CLOSED, closed),
+        (CLOSED, lambda th: planar_fk(th, lengths)),
     ]
+    return rows, compile_s
 
-    print(f"torch {torch.__version__}, pytorch-kinematics {_version()}, {args.threads} thread(s), "
-          f"{_cpu()}, float32")
-    print("compile time: " + ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()))
-    inputs = {n: (torch.rand(n, 8) * 2 - 1) * math.pi for n in args.sizes}
-    reference = {n: planar_fk(x.double(), lengths) for n, x in inputs.items()}
+
+def time_rows(rows: list, inputs: dict[int, torch.Tensor], rounds: int) -> dict[str, list[float]]:
+    """Each row's best time per configuration (us) at each batch size, over ``rounds``."""
     # Rounds interleave the rows, so that a burst of other work on the shared machine slows
     # one round of every row rather than all rounds of one row.
     for label, fn in rows:
         for x in inputs.values():
             fn(x)  # warm-up
-    table = {label: [math.inf] * len(args.sizes) for label, _ in rows}
-    for _ in range(args.rounds):
+    table = {label: [math.inf] * len(inputs) for label, _ in rows}
+    for _ in range(rounds):
         for label, fn in rows:
-            for i, n in enumerate(args.sizes):
-                table[label][i] = min(table[label][i], time_per_config(fn, inputs[n], 0.04))
+            for i, x in enumerate(inputs.values()):
+                table[label][i] = min(table[label][i], time_per_config(fn, x, 0.04))
+    return table
+
+
+def report(rows: list, table: dict[str, list[float]], inputs: dict[int, torch.Tensor], lengths,
+           sizes: list[int]) -> None:
+    """Print the table (ratios to the closed form, errors against float64), the speed-up of
+    the fastest pytorch-kinematics path and a paper replication's FK time per form."""
+    reference = {n: planar_fk(x.double(), lengths) for n, x in inputs.items()}
     base = table[CLOSED]
     plain_row = table["pk: forward_kinematics -> Transform3d (plain)"]
-
     width = max(len(label) for label, _ in rows)
-    header = "  ".join(f"B={n:<6d} us  xCF" for n in args.sizes)
+    header = "  ".join(f"B={n:<6d} us  xCF" for n in sizes)
     print("\nFK cost per configuration (us) and ratio to the closed form (xCF)")
     print(f"{'':{width}}  {header}  max |err|")
     for label, fn in rows:
         cells = "  ".join(f"{t:8.3f} {t / b:5.1f}" for t, b in zip(table[label], base))
-        out = fn(inputs[args.sizes[0]])
+        out = fn(inputs[sizes[0]])
         out = out.descriptors * 2 - 1 if hasattr(out, "descriptors") else out[:, :2]
-        err = (out.double() - reference[args.sizes[0]]).abs().max().item()
+        err = (out.double() - reference[sizes[0]]).abs().max().item()
         print(f"{label:{width}}  {cells}  {err:.1e}")
 
     print("\nspeed-up of the fastest pytorch-kinematics path over the plain one: "
-          + ", ".join(f"B={n}: {p / c:.1f}x" for n, p, c in
-                      zip(args.sizes, plain_row, table[FASTEST])))
-    small, large = min(args.sizes), max(args.sizes)
+          + ", ".join(f"B={n}: {p / c:.1f}x" for n, p, c in zip(sizes, plain_row, table[FASTEST])))
+    small, large = min(sizes), max(sizes)
     print(f"\nFK time of one paper-configuration replication ({LOOP_EVALS:.0e} evaluations at B={LOOP_BATCH} "
           f"timed as B={small}, {METRIC_EVALS:.1e} metric evaluations timed as B={large}):")
     for label in ("pk: forward_kinematics -> Transform3d (plain)",
