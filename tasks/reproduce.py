@@ -133,17 +133,20 @@ def merge_parts(folders: list[Path], target: Path) -> None:
     """Write into ``target`` one variant's results from its finished part runs: metric
     points with every part's replications in part order (steps all parts reached), the
     first part's config with the total replications and the parts' seeds, the summed
-    search and metric seconds, and the first part's container panels."""
+    search and metric seconds, and the first part's container panels. A folder may itself
+    hold merged parts (its config's ``seeds``): more replications join results already
+    merged, and ``target`` may be that folder."""
     metrics = [json.loads((f / "metrics.json").read_text()) for f in folders]
+    configs = [json.loads((f / "config.json").read_text()) for f in folders]
+    summaries = [json.loads((f / "summary.json").read_text()) for f in folders]
     steps = set.intersection(*(set(m["points"]) for m in metrics))
     points = {step: {key: [v for m in metrics for v in m["points"][step][key]] for key in metrics[0]["points"][step]}
               for step in sorted(steps, key=int)}
     total = sum(m["replications"] for m in metrics)
-    config = json.loads((folders[0] / "config.json").read_text())
-    config.update(replications=total, seeds=[json.loads((f / "config.json").read_text())["seed"] for f in folders],
-                  replication_batch=metrics[0]["replications"])
-    summaries = [json.loads((f / "summary.json").read_text()) for f in folders]
-    summary = {"status": "finished", "parts": len(folders),
+    config = dict(configs[0])
+    config.update(replications=total, seeds=[seed for c in configs for seed in c.get("seeds", [c["seed"]])],
+                  replication_batch=configs[0].get("replication_batch", metrics[0]["replications"]))
+    summary = {"status": "finished", "parts": sum(s.get("parts", 1) for s in summaries),
                "search_seconds": sum(s.get("search_seconds") or 0 for s in summaries),
                "metric_seconds": sum(s.get("metric_seconds") or 0 for s in summaries),
                "evaluations": [e for s in summaries for e in s["evaluations"]]}
@@ -152,8 +155,9 @@ def merge_parts(folders: list[Path], target: Path) -> None:
                                                     indent=1) + "\n")
     (target / "config.json").write_text(json.dumps(config, indent=1) + "\n")
     (target / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    if (folders[0] / "containers.npz").exists():
-        shutil.copy2(folders[0] / "containers.npz", target / "containers.npz")
+    panels = folders[0] / "containers.npz"
+    if panels.exists() and panels.resolve() != (target / "containers.npz").resolve():
+        shutil.copy2(panels, target / "containers.npz")
 
 
 def collect(task: str, root: Path = RUNS, results: Path = RESULTS, variants=PAPER_VARIANTS,

@@ -9,7 +9,7 @@ import pytest
 from dgtorch.experiment import Experiment
 from dgtorch.variants import PAPER_VARIANTS
 from tasks import task_from_config
-from tasks.reproduce import PROTOCOLS, collect, reproduce, sweep_runs
+from tasks.reproduce import PROTOCOLS, collect, merge_parts, reproduce, sweep_runs
 from tasks.reproduction_report import claim_checks, describe_leads, leads
 
 TINY = {"evals": 1200, "replications": 2, "metrics_every": 600, "n_repeat": 3}
@@ -167,3 +167,30 @@ def test_collect_never_merges_a_subset_of_a_variants_parts(tmp_path):
     for parts in (2, 4):
         collect("hexapod", root, results, ("deep-grid",), parts=parts)
         assert committed.read_text() == "the committed results"
+
+
+def test_more_parts_join_results_already_merged(tmp_path):
+    """Six merged replications (seeds 0, 1) and two new parts (seeds 2, 3) become ten, in
+    the merged folder itself."""
+    def part(folder, seeds, replications, value, parts=None):
+        folder.mkdir(parents=True)
+        config = {"seed": seeds[0], "replications": replications, **({"seeds": seeds, "replication_batch": 3}
+                                                                      if parts else {})}
+        (folder / "config.json").write_text(json.dumps(config))
+        (folder / "metrics.json").write_text(json.dumps({"replications": replications,
+                                                         "points": {"1": {"correct_bd": [value] * replications}}}))
+        (folder / "summary.json").write_text(json.dumps({"status": "finished", "evaluations": [1] * replications,
+                                                         "search_seconds": 1.0, **({"parts": parts} if parts else {})}))
+        return folder
+
+    merged = part(tmp_path / "deep-grid", [0, 1], 6, 1.0, parts=2)
+    (merged / "containers.npz").write_bytes(b"panels")
+    news = [part(tmp_path / "deep-grid" / "part-2", [2], 3, 2.0), part(tmp_path / "deep-grid" / "part-3", [3], 1, 3.0)]
+    merge_parts([merged, *news], merged)
+    config = json.loads((merged / "config.json").read_text())
+    assert config["seeds"] == [0, 1, 2, 3] and config["replications"] == 10 and config["replication_batch"] == 3
+    metrics = json.loads((merged / "metrics.json").read_text())
+    assert metrics["points"]["1"]["correct_bd"] == [1.0] * 6 + [2.0] * 3 + [3.0]
+    summary = json.loads((merged / "summary.json").read_text())
+    assert summary["parts"] == 4 and summary["search_seconds"] == 3.0 and len(summary["evaluations"]) == 10
+    assert (merged / "containers.npz").read_bytes() == b"panels"
