@@ -100,7 +100,7 @@ class AdaptiveSampling:
         self.speculate_challenges = bool(speculate_challenges)
         self.lookahead = int(lookahead)
         self.last_rounds = 0  # rounds (or fetches) the last call needed (diagnostics)
-        self.last_passes = []  # the last call's optimistic passes (diagnostics)
+        self.last_passes: list[dict] = []  # the last call's optimistic passes (diagnostics)
 
     def config(self) -> dict:
         return {"name": self.name, "max_burst": self.max_burst, "first_burst": self.first_burst,
@@ -693,7 +693,8 @@ class _Round:
 
 def _slice(evaluation: Evaluation, start: int, stop: int, keep: torch.Tensor | None = None) -> Evaluation:
     """Rows ``start:stop`` of an evaluation, optionally only those flagged in ``keep``."""
-    parts = (evaluation.fitness[start:stop], evaluation.descriptors[start:stop], evaluation.valid[start:stop])
+    parts: tuple[torch.Tensor, ...] = (evaluation.fitness[start:stop], evaluation.descriptors[start:stop],
+                                       evaluation.valid[start:stop])
     if keep is not None:
         parts = tuple(p[keep] for p in parts)
     return Evaluation(*parts)

@@ -208,6 +208,7 @@ class ExtractMapElites(ArchiveSampling):
 
     def extracted_under_size(self) -> int:
         """Members extracted per replication under the sampling size (the reference's rule)."""
+        assert self.sampling_size is not None  # only asked with a sampling size
         return min(int(self.sampling_size * self.extract_share + 1e-9), self.extract_cap) // self.archive_samples
 
     def reevaluations(self, container: ArchiveSamplingGrid) -> torch.Tensor:

@@ -23,6 +23,7 @@ import atexit
 import threading
 import weakref
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 
@@ -55,11 +56,11 @@ class _Worker:
     their evaluator calls out as a request (one thread for a driver's life: a new thread
     per generation would pay torch's per-thread start-up every time)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.condition = threading.Condition()
         self.request: Request | None = None  # asked, not yet told
         self.answer: Evaluation | None = None
-        self.job = None  # the generation to run
+        self.job: Callable[[], None] | None = None  # the generation to run
         self.running = False  # a generation is in flight
         self.error: BaseException | None = None
         self.cancelled = False
@@ -75,6 +76,7 @@ class _Worker:
                 if self.stopped:
                     return
                 job = self.job
+            assert job is not None  # woken, not stopped: handed a job
             error = None
             try:
                 job()
@@ -129,6 +131,7 @@ class _Worker:
             if self.cancelled:
                 raise _Cancelled()
             answer, self.answer = self.answer, None
+            assert answer is not None  # woken, not cancelled: answered
             return answer
 
 
@@ -166,7 +169,7 @@ class _ExternalEvaluator:
 
     def __init__(self, worker: _Worker, noisy_evaluator=None):
         self.exchange = worker
-        self._task = None
+        self._task: _ExternalTask | None = None
         self._evaluator = None
         if noisy_evaluator is not None:
             self._task = _ExternalTask(noisy_evaluator.task, self)
@@ -176,6 +179,7 @@ class _ExternalEvaluator:
                  keys: torch.Tensor | None = None) -> Evaluation:
         if self._evaluator is None:
             return self.exchange.evaluate(genotypes, keys)
+        assert self._task is not None  # set with _evaluator
         self._task.keys = keys
         return self._evaluator(genotypes, generator, keys=keys)
 
@@ -206,6 +210,7 @@ class AskTell:
         self.budget = None if budget is None else int(budget)
         self.raw = hasattr(loop.evaluator, "with_task")
         self._worker: _Worker | None = None  # started by the first ask()
+        self._proxy: _ExternalEvaluator | None
         self._proxy, self._proxy_of = None, None  # the evaluator the worker's loop calls, and whose
 
     # ------------------------------------------------------------- state
@@ -246,6 +251,7 @@ class AskTell:
             if self.done:
                 raise RuntimeError(f"the budget of {self.budget} evaluations per replication is spent")
             self._start_generation()
+            assert self._worker is not None  # started by _start_generation
             self._worker.wait_for_request()
             self._raise_if_failed()
         return self.pending.genotypes
@@ -262,6 +268,7 @@ class AskTell:
         request = self.pending
         if request is None:
             raise RuntimeError("tell() without a pending request: call ask() first")
+        assert self._worker is not None  # a pending request is the worker's
         self._worker.give(self._answer(request, fitness, descriptors, valid))
         self._worker.wait_for_request()
         self._raise_if_failed()
@@ -314,6 +321,7 @@ class AskTell:
         self._worker.start(generation)
 
     def _raise_if_failed(self) -> None:
+        assert self._worker is not None  # called once a generation has started
         error = self._worker.error
         if error is not None and not self._worker.running:
             self._worker.error = None

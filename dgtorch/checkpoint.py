@@ -19,6 +19,7 @@ import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO, cast
 
 import torch
 
@@ -72,7 +73,7 @@ def save_checkpoint(path, state: dict, keep_previous: bool = True) -> Path:
     def write(handle) -> None:
         writer = _RecordingWriter(handle)
         try:
-            torch.save(payload, writer)
+            torch.save(payload, cast(IO[bytes], writer))  # torch takes any object with write(); its stub: IO
         except RuntimeError as error:  # torch reports a failed write (a full disk) as its own error
             if writer.error is not None:
                 raise OSError(writer.error.errno, writer.error.strerror, str(path)) from error
@@ -85,7 +86,7 @@ class _RecordingWriter:
     """A file handle's ``write`` that keeps the OSError it raised (torch replaces it by a
     RuntimeError that does not say "No space left on device")."""
 
-    def __init__(self, handle):
+    def __init__(self, handle) -> None:
         self.handle = handle
         self.error: OSError | None = None
 

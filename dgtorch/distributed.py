@@ -398,7 +398,8 @@ class RayTask:
             self.close()
             raise
         if not self.takes_keys:  # the signature NoisyEvaluator reads: no keys=
-            self.evaluate = self._evaluate_without_keys
+            # per instance on purpose (no typed form): the signature read depends on the task
+            self.evaluate = self._evaluate_without_keys  # type: ignore[method-assign, assignment]
 
     def _noise_by_keys(self) -> bool:
         """Whether the task's ``evaluate`` takes ``keys=``; TypeError if it takes ``generator=``."""

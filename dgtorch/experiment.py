@@ -17,6 +17,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -105,14 +106,14 @@ class Experiment:
         # the folder's run files are this run's (it resumed there or wrote there)
         self._own_folder = loaded is not None and _same_folder(loaded.path.parent, self.logdir)
         # file_identity of checkpoint.pt as this run last read or wrote it
-        self._expected_checkpoint = loaded.latest_identity if self._own_folder else None
+        self._expected_checkpoint = loaded.latest_identity if loaded is not None and self._own_folder else None
         # checkpoint.pt was read whole or written by this run: worth keeping as the previous one
-        self._latest_good = self._own_folder and loaded.path.name == "checkpoint.pt"
+        self._latest_good = loaded is not None and self._own_folder and loaded.path.name == "checkpoint.pt"
         if not self._own_folder:
             self._refuse_foreign_folder()
         self._check_metric_sizes()
         if state is not None:
-            self._restore(loaded.state if loaded else state)
+            self._restore(state.state if isinstance(state, LoadedCheckpoint) else state)
 
     # ------------------------------------------------------------ resume
     @classmethod
@@ -277,14 +278,14 @@ class Experiment:
         mask[due] = True
         estimates = estimate_cells(container, loop.selector, loop.evaluator, self.config["n_repeat"],
                                    loop.metrics_generator, replications=mask)
-        values = {**raw_metrics(container), **corrected_metrics(container, estimates)}
+        measured = {**raw_metrics(container), **corrected_metrics(container, estimates)}
         if self.config.get("uqd_reevals"):
-            values.update(uqd_metrics(container, estimate_cells(
+            measured.update(uqd_metrics(container, estimate_cells(
                 container, loop.selector, loop.evaluator, self.config["uqd_reevals"], loop.metrics_generator,
                 replications=mask, statistic="median")))
-        values["rejected"] = container.num_rejected
-        values["evaluations"] = loop.evaluations
-        values = {k: v.tolist() for k, v in values.items()}
+        measured["rejected"] = container.num_rejected
+        measured["evaluations"] = loop.evaluations
+        values = {k: v.tolist() for k, v in measured.items()}
         panels = self._panels(estimates) if (0 in due and self.config["images"]) else None
         images = None if panels is None else {
             name: torch.from_numpy(colourise(rasterise(self.task.grid, v))) for name, v in panels.items()}
@@ -297,8 +298,8 @@ class Experiment:
 
             plt.close(figure)
             # the panels as data (C,) each, to redraw or combine the figure without the run
-            np.savez_compressed(self.logdir / "containers.npz", grid=json.dumps(self.task.grid.config()),
-                                **{name: v.detach().to("cpu", torch.float32).numpy() for name, v in panels.items()})
+            arrays: dict[str, Any] = {name: v.detach().to("cpu", torch.float32).numpy() for name, v in panels.items()}
+            np.savez_compressed(self.logdir / "containers.npz", grid=json.dumps(self.task.grid.config()), **arrays)
         for r in due:
             evals = values["evaluations"][r]
             while self.next_metric[r] < len(self.steps) and evals >= self.steps[self.next_metric[r]]:
@@ -353,7 +354,7 @@ class Experiment:
     def _run(self, progress: bool, stop_after_evals: int | None) -> dict:
         _write_json(self.logdir / "config.json", self.config)
         if self.resumed:
-            purge_step = self.logged_through + 1
+            purge_step: int | None = self.logged_through + 1
         else:  # a restart of the same run over its first attempt's events drops them all
             purge_step = 0 if EVENTS in run_files(self.logdir) else None
         log = TensorBoardLog(self.logdir, purge_step=purge_step)

@@ -240,11 +240,11 @@ def grid_from_config(config: dict) -> Grid:
     if not isinstance(config, dict):
         raise ValueError(f"a grid config is a dict with a 'type', got {config!r}")
     kind = config.get("type")
-    grid_class = _GRID_TYPES.get(kind)
-    if grid_class is None:
+    if kind not in _GRID_TYPES:
         raise ValueError(f"unknown grid type {kind!r} (registered: {', '.join(sorted(_GRID_TYPES))}): register "
                          f"its class with @dgtorch.grids.register_grid({kind!r}) before rebuilding it")
-    build: Callable = getattr(grid_class, "from_config", None)
+    grid_class = _GRID_TYPES[kind]
+    build: Callable | None = getattr(grid_class, "from_config", None)
     if build is not None:
         return build(config)
     arguments = {k: v for k, v in config.items() if k != "type"}

@@ -132,9 +132,9 @@ class Container(Protocol):
     replication). ``flat_genotypes(cells (N,), slots (N,))`` -> ``(N, G)``.
 
     ``state_dict()`` holds plain tensors and a config (``torch.load(weights_only=True)``
-    safe); ``load_state_dict`` refuses a state of another shape or kind; ``to(device)``
-    moves it in place. Implementations: ``DeepGrid``, ``MapElitesGrid``, ``LowSpreadGrid``,
-    ``AdaptiveGrid``, ``ArchiveSamplingGrid``.
+    safe); ``load_state_dict`` refuses a state of another shape or kind; ``to(device,
+    dtype)`` moves and/or converts it in place. Implementations: ``DeepGrid``,
+    ``MapElitesGrid``, ``LowSpreadGrid``, ``AdaptiveGrid``, ``ArchiveSamplingGrid``.
     """
 
     kind: str
@@ -188,7 +188,7 @@ class Container(Protocol):
 
     def load_state_dict(self, state: dict) -> None: ...
 
-    def to(self, device) -> Container: ...
+    def to(self, device=None, dtype: torch.dtype | None = None) -> Container: ...
 
 
 @runtime_checkable

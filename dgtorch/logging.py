@@ -127,7 +127,7 @@ class Progress:
 
     def search_rate(self, count: int) -> float | None:
         """Search evaluations per second since the first ``set_clock``, None without one."""
-        if self.clock is None:
+        if self.clock is None or self._clock_start is None:  # set_clock sets both
             return None
         start_count, start_seconds = self._clock_start
         seconds = self.clock[0] - start_seconds
@@ -151,7 +151,7 @@ class Progress:
         eta = max(self.total - count, 0) / rate if rate > 0 else math.inf  # the last generation may overshoot
         bar = "#" * int(fraction * self.width)
         search = self.search_rate(count)
-        speed = (f"{format_count(rate)} evals/s" if search is None else
+        speed = (f"{format_count(rate)} evals/s" if search is None or self.clock is None else
                  f"search {format_count(search)} evals/s | metrics {format_duration(self.clock[1])}")
         line = (f"{self.label} [{bar:<{self.width}}] {format_count(count)}/{format_count(self.total)} evals "
                 f"{fraction:6.1%} | {speed} | ETA {format_duration(eta)}")

@@ -82,7 +82,7 @@ def estimate_cells(container: Container, selector: Selector, evaluator: Evaluato
     if replications is not None:
         filled = filled & replications.repeat_interleave(container.num_cells)
     cells = torch.nonzero(filled).squeeze(1)
-    quality, descriptors, fitness_spread, descriptor_spread = [], [], [], []
+    quality_parts, descriptor_parts, fitness_spread_parts, descriptor_spread_parts = [], [], [], []  # per chunk
     per_chunk = max(1, chunk_rows // n_repeat)
     for start in range(0, cells.shape[0], per_chunk):
         block = cells[start:start + per_chunk]
@@ -96,17 +96,17 @@ def estimate_cells(container: Container, selector: Selector, evaluator: Evaluato
         ok = evaluation.valid.view(-1, n_repeat)
         centre = f.mean(dim=1) if statistic == "mean" else torch.quantile(f, 0.5, dim=1)
         # An invalid draw (e.g. a dead robot) makes the cell's estimate invalid.
-        quality.append(torch.where(ok.all(dim=1), centre, torch.full_like(f[:, 0], float("nan"))))
-        descriptors.append(bd.mean(dim=1) if statistic == "mean" else torch.quantile(bd, 0.5, dim=1))
-        fitness_spread.append(f.std(dim=1, correction=0))
-        descriptor_spread.append(bd.std(dim=1, correction=0).mean(dim=1))
+        quality_parts.append(torch.where(ok.all(dim=1), centre, torch.full_like(f[:, 0], float("nan"))))
+        descriptor_parts.append(bd.mean(dim=1) if statistic == "mean" else torch.quantile(bd, 0.5, dim=1))
+        fitness_spread_parts.append(f.std(dim=1, correction=0))
+        descriptor_spread_parts.append(bd.std(dim=1, correction=0).mean(dim=1))
     dtype = container.dtype
     empty = torch.zeros(0, device=counts.device, dtype=dtype)
-    quality = torch.cat(quality) if quality else empty
-    descriptors = (torch.cat(descriptors) if descriptors else
+    quality = torch.cat(quality_parts) if quality_parts else empty
+    descriptors = (torch.cat(descriptor_parts) if descriptor_parts else
                    torch.zeros(0, container.descriptor_dim, device=counts.device, dtype=dtype))
-    fitness_spread = torch.cat(fitness_spread) if fitness_spread else empty
-    descriptor_spread = torch.cat(descriptor_spread) if descriptor_spread else empty
+    fitness_spread = torch.cat(fitness_spread_parts) if fitness_spread_parts else empty
+    descriptor_spread = torch.cat(descriptor_spread_parts) if descriptor_spread_parts else empty
     local = container.grid.index(descriptors)
     replication = cells // container.num_cells
     ok = (local >= 0) & torch.isfinite(quality)

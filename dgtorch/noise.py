@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from typing import Protocol, cast
 
 import torch
 
@@ -91,6 +92,18 @@ class EvaluatorCounters:
             with torch.inference_mode(False):
                 self.in_range_rows = self.in_range_rows.to(count.device)
         self.in_range_rows.add_(count)
+
+
+class _KeyedTask(Protocol):
+    """A task whose ``evaluate`` takes ``keys=`` (``interfaces.Task``, ``task_noise_arguments``)."""
+
+    def evaluate(self, phenotypes: torch.Tensor, *, keys: torch.Tensor | None = None) -> Evaluation: ...
+
+
+class _GeneratorTask(Protocol):
+    """A task whose ``evaluate`` takes ``generator=`` (``interfaces.Task``, ``task_noise_arguments``)."""
+
+    def evaluate(self, phenotypes: torch.Tensor, *, generator: torch.Generator | None = None) -> Evaluation: ...
 
 
 class NoisyEvaluator:
@@ -228,7 +241,7 @@ class NoisyEvaluator:
         """``task.evaluate`` with the noise source it declares (``dgtorch.task``)."""
         if keys is not None:
             if self.task_takes_keys:
-                return self.task.evaluate(phenotypes, keys=keys)
+                return cast(_KeyedTask, self.task).evaluate(phenotypes, keys=keys)
             if self.task_takes_generator:
                 raise TypeError(f"task {self.task.name!r} draws its noise from a generator (its evaluate takes "
                                 f"generator= but not keys=), but this call evaluates by keys (adaptive "
@@ -236,11 +249,11 @@ class NoisyEvaluator:
                                 f"let evaluate take keys= and draw with dgtorch.noise.keyed_normal")
             return self.task.evaluate(phenotypes)
         if self.task_takes_generator:
-            return self.task.evaluate(phenotypes, generator=generator)
+            return cast(_GeneratorTask, self.task).evaluate(phenotypes, generator=generator)
         if self.task_takes_keys:  # a keyed task on a generator call: keys from the generator
             drawn = torch.randint(-(2 ** 62), 2 ** 62, (phenotypes.shape[0],), generator=generator,
                                   device=phenotypes.device)
-            return self.task.evaluate(phenotypes, keys=drawn)
+            return cast(_KeyedTask, self.task).evaluate(phenotypes, keys=drawn)
         return self.task.evaluate(phenotypes)
 
     def _descriptor_policy(self, raw: Evaluation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

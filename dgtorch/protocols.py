@@ -9,10 +9,15 @@ What the evaluator returns is checked (``dgtorch.task.check_evaluator_output``):
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, cast
+
 import torch
 
 from dgtorch.interfaces import Container, Evaluator
 from dgtorch.task import Evaluation, check_evaluator_output
+
+if TYPE_CHECKING:
+    from dgtorch.containers.low_spread import LowSpreadGrid
 
 
 def evaluations_per_replication(replication: torch.Tensor, per_row: int | torch.Tensor,
@@ -107,8 +112,9 @@ class LowSpreadSampling:
         centres = container.grid.centers(device=genotypes.device, dtype=descriptors.dtype)
         cell_descriptors = centres.index_select(0, mode.clamp(min=0))
         rep = replication if container.replications is not None else None
-        container.add(genotypes, fitness.masked_fill(~valid, float("nan")), cell_descriptors, rep,
-                      generator=generator, spread=mean_pairwise_distance(descriptors))
+        # the spread is a LowSpreadGrid's own argument (any other kind refuses it)
+        cast("LowSpreadGrid", container).add(genotypes, fitness.masked_fill(~valid, float("nan")), cell_descriptors,
+                                             rep, generator=generator, spread=mean_pairwise_distance(descriptors))
         return evaluations_per_replication(replication, self.samples, container.num_replications)
 
     def config(self) -> dict:

@@ -156,7 +156,7 @@ def fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-def write_atomic(path: Path, write: Callable[[BinaryIO], None], keep_previous: Path | None = None) -> Path:
+def write_atomic(path: Path, write: Callable[[BinaryIO], object], keep_previous: Path | None = None) -> Path:
     """Write ``path`` through ``write(handle)`` into a unique temporary file beside it,
     fsync it, rename it over ``path`` and fsync the folder; on any failure the temporary
     file is removed and ``path`` is untouched. With ``keep_previous``, the file that

@@ -265,7 +265,7 @@ PAPER_SELECTORS = {"deep-grid": "roulette", "map-elites": "elite", "adaptive": "
 def default_selector(container: Container) -> CellSelector:
     """The paper's selector for ``container``'s kind (``PAPER_SELECTORS``; uniform for a
     kind it does not name)."""
-    return make_selector(PAPER_SELECTORS.get(getattr(container, "kind", None), "uniform"))
+    return make_selector(PAPER_SELECTORS.get(getattr(container, "kind", ""), "uniform"))
 
 
 def make_selector(name: str, **options) -> CellSelector:

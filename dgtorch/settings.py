@@ -238,7 +238,7 @@ class Settings:
     images: bool = setting(True, section="output", flag="--no-images", switch=False, default_help="",
                            help="do not log container images")
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for f in fields(self):
             meta: Setting = f.metadata["setting"]
             value = getattr(self, f.name)
@@ -319,7 +319,7 @@ def add_setting_arguments(group, section: str, choices: dict | None = None,
     for name, meta in SETTING_FIELDS.items():
         if meta.section != section:
             continue
-        options = {"dest": name, "default": None, "help": setting_help(name, help_extra.get(name))}
+        options: dict[str, Any] = {"dest": name, "default": None, "help": setting_help(name, help_extra.get(name))}
         if meta.switch is not None:
             options.update(action="store_const", const=meta.switch)
         else:

@@ -96,9 +96,9 @@ def variant_spec(name: str, **overrides) -> VariantSpec:
     match = SAMPLED_NAME.match(name)
     if match and match.group(1) in SAMPLED:
         base, default = SAMPLED[match.group(1)]
-        if match.group(2) is None and default is None:
-            raise ValueError(f"{base.name} needs its number of samples: {base.name}-N")
         samples = default if match.group(2) is None else int(match.group(2))
+        if samples is None:
+            raise ValueError(f"{base.name} needs its number of samples: {base.name}-N")
         if samples < 1:
             raise ValueError(f"{base.name}-N needs N >= 1")
         spec = replace(base, name=name, samples=samples)

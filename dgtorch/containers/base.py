@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import operator
 from dataclasses import dataclass
-from typing import Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
 import torch
 
@@ -234,6 +234,9 @@ class CellContainer:
 
     def flat_descriptors(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         return self._descriptors.index_select(0, cells * self.depth + slots)
+
+    if TYPE_CHECKING:  # each kind defines its own (see interfaces.Container)
+        def add(self, *args: Any, **kwargs: Any) -> AddResult: ...
 
     # -------------------------------------------------------------- sampling
     def sample(self, n: int, generator: torch.Generator | None = None, selector: Selector | None = None):

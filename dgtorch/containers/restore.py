@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from dgtorch.containers.base import CellContainer
 
-_KINDS: dict[str, type] = {}
+_KINDS: dict[str, type[CellContainer]] = {}
 
 
-def register_container_kind(container_class: type) -> type:
+def register_container_kind(container_class: type[CellContainer]) -> type[CellContainer]:
     """Register ``container_class`` under its ``kind`` (called for every subclass of
     ``CellContainer`` that sets ``kind``); returns the class.
 
@@ -34,18 +34,17 @@ def register_container_kind(container_class: type) -> type:
     return container_class
 
 
-def container_class(kind: str) -> type:
+def container_class(kind: str | None) -> type[CellContainer]:
     """The container class registered under ``kind``.
 
     Raises:
         ValueError: no class is registered under ``kind`` (the message lists the known ones).
     """
-    try:
-        return _KINDS[kind]
-    except KeyError:
+    if kind not in _KINDS:
         raise ValueError(f"unknown container kind {kind!r} (known: {', '.join(sorted(_KINDS))}); a custom "
                          "container is known once its CellContainer subclass, with its own `kind`, "
-                         "is defined (imported)") from None
+                         "is defined (imported)")
+    return _KINDS[kind]
 
 
 def load_container(state: dict, device=None) -> CellContainer:

@@ -204,7 +204,7 @@ def _lanes(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor
     return start, end, order
 
 
-def _store_pointers(store) -> list[int]:
+def _store_pointers(store) -> list[int | None]:
     """The container storage the kernels edit: counts, genotypes, fitness, descriptors,
     uids, sample counts, fitness and descriptor sums."""
     return [ptr(t) for t in (store.counts, store.genotypes, store.fitness, store.descriptors, store.uids,
@@ -242,7 +242,8 @@ def adaptive_advance(protocol, container, offspring, replication, evaluator, see
               *(ptr(t) for t in (start, end, position, order, genotypes, uid, x_n, x_sumf, x_sumbd, x_dead,
                                  cells, rep, burst, phase, evals, rejected)), *_store_pointers(store))
     after = (cap, *(ptr(t) for t in (req_uid, req_k, req_src, req_pred, req_base, *work)))
-    arguments, table_storage = None, None
+    arguments: tuple = ()  # set in the first round (table_storage is None there)
+    table_storage = None
     rounds = 0
     while True:
         rounds += 1

@@ -247,8 +247,8 @@ def build_shared(name: str, folder: Path, sources: list[str], headers: list[str]
     key = hashlib.sha256(source + " ".join([compiler, *flags, platform.machine()]).encode()).hexdigest()[:16]
     try:
         cache = _cache_folder()
-    except _Refused as refused:
-        return _build_privately(compiler, flags, folder, sources, refused)
+    except _Refused as error:
+        return _build_privately(compiler, flags, folder, sources, error)
     library = cache / f"{name}-{key}.so"
     refused = None
     try:

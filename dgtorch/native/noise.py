@@ -16,5 +16,7 @@ def keyed_box_muller_inputs(keys: torch.Tensor, pairs: int) -> tuple[torch.Tenso
     keys = keys.contiguous()
     u1 = torch.empty(keys.shape[0], pairs, dtype=torch.float64)
     angle = torch.empty(keys.shape[0], pairs, dtype=torch.float64)
-    library().keyed_box_muller_inputs(keys.shape[0], pairs, ptr(keys), 2 * math.pi, ptr(u1), ptr(angle))
+    lib = library()
+    assert lib is not None  # called where native.usable() holds (dgtorch.kernels.native_form)
+    lib.keyed_box_muller_inputs(keys.shape[0], pairs, ptr(keys), 2 * math.pi, ptr(u1), ptr(angle))
     return u1, angle
