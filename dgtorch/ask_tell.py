@@ -187,8 +187,9 @@ class _ExternalEvaluator:
 class AskTell:
     """Drive ``loop`` (any variant, any number of replications) by ask and tell.
 
-    ``ask()`` returns the next ``Request`` (offspring, or the re-evaluations a sampling
-    protocol needs), ``tell(fitness, descriptors, valid=None)`` answers it; a generation
+    ``ask()`` returns the genotypes ``(B, G)`` of the next request (offspring, or the
+    re-evaluations a sampling protocol needs; ``pending`` is the whole ``Request``, keys
+    included), ``tell(fitness, descriptors, valid=None)`` answers it; a generation
     ends when its protocol asks nothing more, and ``tell`` returns then with the container
     updated. Between generations (``in_generation`` False) the loop is consistent:
     ``loop.state_dict()`` checkpoints it, ``loop.step()`` may be mixed in. While a request
