@@ -24,11 +24,13 @@ import torch
 
 from dgtorch.checkpoint import CheckpointError, LoadedCheckpoint, read_checkpoint, save_checkpoint
 from dgtorch.logging import Progress, TensorBoardLog, format_count, format_duration
+from dgtorch.loop import make_generator
 from dgtorch.memory import check_fits, evaluation_rows_bytes
 from dgtorch.metrics import (
     UQD_METRICS,
     corrected_container,
     corrected_metrics,
+    elite_quality,
     estimate_cells,
     raw_metrics,
     uqd_metrics,
@@ -51,6 +53,7 @@ __all__ = ["DEFAULTS", "TRAJECTORY_KEYS", "Experiment", "Settings", "describe_su
 METRIC_NAMES = ("correct_bd", "corrected_size", "corrected_quality", "coverage", "qd_score",
                 "max_fitness", "size", "rejected", "evaluations")
 DEFAULT_METRIC_POINTS = 20
+ELITE_PANEL_MIX = 0x5851F42D4C957F2D  # the best-individual panel's own stream (seed ^ this)
 
 
 def metric_steps(config: dict, points: int = DEFAULT_METRIC_POINTS) -> list[int]:
@@ -290,16 +293,7 @@ class Experiment:
         images = None if panels is None else {
             name: torch.from_numpy(colourise(rasterise(self.task.grid, v))) for name, v in panels.items()}
         if panels is not None and values["evaluations"][0] >= self.config["evals"]:
-            # the paper's container figure, for replication 0 at the end of the run
-            figure = plot_containers(self.task.grid, panels, self.logdir / "containers.png",
-                                     title=f"{self.task.name} / {self.config['algo']}, replication 0, "
-                                           f"{values['evaluations'][0]:,} evaluations")
-            import matplotlib.pyplot as plt
-
-            plt.close(figure)
-            # the panels as data (C,) each, to redraw or combine the figure without the run
-            arrays: dict[str, Any] = {name: v.detach().to("cpu", torch.float32).numpy() for name, v in panels.items()}
-            np.savez_compressed(self.logdir / "containers.npz", grid=json.dumps(self.task.grid.config()), **arrays)
+            self._container_figure(panels, values["evaluations"][0])
         for r in due:
             evals = values["evaluations"][r]
             while self.next_metric[r] < len(self.steps) and evals >= self.steps[self.next_metric[r]]:
@@ -311,6 +305,24 @@ class Experiment:
                 if images is not None and r == 0:
                     self.pending_images[step] = images
                 self.next_metric[r] += 1
+
+    def _container_figure(self, panels: dict[str, torch.Tensor], evaluations: int) -> None:
+        """The paper's container figure (``containers.png``) and its panels as data
+        (``containers.npz``, ``(C,)`` each) for replication 0 at the end of the run, with
+        the best-individual container: each cell's best member re-evaluated ``n_repeat``
+        times (``best_reevaluated``), drawn from a stream of its own so that the run's
+        search and metrics are untouched."""
+        generator = make_generator(int(self.config["seed"]) ^ ELITE_PANEL_MIX, self.loop.device)
+        panels = {**panels, "best_reevaluated": elite_quality(self.loop.container, self.loop.evaluator,
+                                                              self.config["n_repeat"], generator)}
+        figure = plot_containers(self.task.grid, panels, self.logdir / "containers.png",
+                                 title=f"{self.task.name} / {self.config['algo']}, replication 0, "
+                                       f"{evaluations:,} evaluations")
+        import matplotlib.pyplot as plt
+
+        plt.close(figure)
+        arrays: dict[str, Any] = {name: v.detach().to("cpu", torch.float32).numpy() for name, v in panels.items()}
+        np.savez_compressed(self.logdir / "containers.npz", grid=json.dumps(self.task.grid.config()), **arrays)
 
     def _panels(self, estimates) -> dict[str, torch.Tensor]:
         """Replication 0's container views ``(C,)`` each, as in the paper's container figures:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dgtorch.containers.members import elite_slots
 from dgtorch.interfaces import Container, Evaluator, Selector
 from dgtorch.task import check_evaluator_output
 
@@ -112,6 +113,32 @@ def estimate_cells(container: Container, selector: Selector, evaluator: Evaluato
     ok = (local >= 0) & torch.isfinite(quality)
     corrected = torch.where(ok, replication * container.num_cells + local, torch.full_like(local, -1))
     return CellEstimates(cells, quality, descriptors, corrected, fitness_spread, descriptor_spread)
+
+
+def elite_quality(container: Container, evaluator: Evaluator, n_repeat: int = 50,
+                  generator: torch.Generator | None = None, replication: int = 0,
+                  chunk_rows: int = 1 << 18) -> torch.Tensor:
+    """``(C,)`` each filled cell's best stored member (by its stored, noisy fitness) of
+    ``replication``, evaluated ``n_repeat`` times: the mean of its fitness, NaN for empty
+    cells or when a draw is invalid. This is the reference's best-individual container; the
+    stored fitness alone is the best of the noisy samples (the winner's curse), not quality."""
+    slots = elite_slots(container.flat_fitness, container.flat_counts)  # flat: cell * depth + slot
+    flat_cells = torch.div(slots, container.depth, rounding_mode="floor")
+    mine = torch.div(flat_cells, container.num_cells, rounding_mode="floor") == replication
+    flat_cells, slots = flat_cells[mine], slots[mine]
+    genotypes = container.flat_genotypes(flat_cells, slots - flat_cells * container.depth)
+    cells = flat_cells - replication * container.num_cells
+    quality = torch.full((container.num_cells,), float("nan"), dtype=container.dtype, device=genotypes.device)
+    per_chunk = max(1, chunk_rows // n_repeat)
+    for start in range(0, cells.shape[0], per_chunk):
+        block = genotypes[start:start + per_chunk].repeat_interleave(n_repeat, dim=0)
+        evaluation = check_evaluator_output(evaluator(block, generator), evaluator, block.shape[0],
+                                            container.descriptor_dim)
+        fitness = evaluation.fitness.view(-1, n_repeat)
+        mean = torch.where(evaluation.valid.view(-1, n_repeat).all(dim=1), fitness.mean(dim=1),
+                           torch.full_like(fitness[:, 0], float("nan")))
+        quality[cells[start:start + per_chunk]] = mean.to(quality.dtype)
+    return quality
 
 
 def corrected_metrics(container: Container, estimates: CellEstimates) -> dict[str, torch.Tensor]:

@@ -143,9 +143,11 @@ def figure3(results: dict[str, dict], path: Path, paper: dict[str, tuple[int, in
 
 def container_figure(task: str, runs: dict[str, dict], path: Path) -> Path | None:
     """The paper's container figures (Figs. 2 and 4): each variant's re-evaluated and
-    corrected container (replication 0, end of the run), and apart, on its own colour scale,
-    Deep-Grid's best stored member per cell (a single noisy sample, not re-evaluated: not a
-    measure of quality). None when no run of ``task`` saved its panels (``containers.npz``)."""
+    corrected container (replication 0, end of the run), and Deep-Grid's best member per
+    cell re-evaluated ``N_repeat`` times (``best_reevaluated``); for runs saved before it
+    was, apart and on its own colour scale, the best stored fitness (a single noisy
+    sample, not re-evaluated: not a measure of quality). None when no run of ``task``
+    saved its panels (``containers.npz``)."""
     panels = _container_panels(runs)
     if not panels:
         return None
@@ -162,11 +164,21 @@ def container_figure(task: str, runs: dict[str, dict], path: Path) -> Path | Non
         ax.set_title(f"{variant}\n{name}", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
-    quality = [ax for row in axes for ax in (row[:-1] if extra else row)]
+    reevaluated_best = extra and "best_reevaluated" in panels["deep-grid"]
+    quality = [ax for row in axes for ax in (row[:-1] if extra and not reevaluated_best else row)]
     fig.colorbar(shown, ax=quality, shrink=0.6, label="fitness (normalised)")
-    if extra:
-        # The best of a cell's stored single noisy samples is the winner's curse, not quality:
-        # its own colour scale, away from the re-evaluated panels.
+    if extra and "best_reevaluated" in panels["deep-grid"]:
+        # the reference's best-individual container: each cell's best member re-evaluated
+        ax = axes[0][-1]
+        ax.imshow(_image(grid, panels["deep-grid"]["best_reevaluated"]), vmin=0, vmax=1, cmap="viridis",
+                  extent=(0, 1, 0, 1), interpolation="nearest")
+        ax.set_title("deep-grid\nbest member, re-evaluated", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        axes[1][-1].axis("off")
+    elif extra:
+        # Runs made before best_reevaluated was saved: the best of a cell's stored single noisy
+        # samples is the winner's curse, not quality: its own colour scale, apart.
         axes[0][-1].axis("off")
         ax = axes[1][-1]
         stored = ax.imshow(_image(grid, panels["deep-grid"]["best"]), vmin=0, vmax=1, cmap="magma",

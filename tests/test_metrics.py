@@ -5,7 +5,7 @@ import torch
 from toy_tasks import ReadOutTask
 
 from dgtorch.containers import DeepGrid, MapElitesGrid
-from dgtorch.metrics import all_metrics, corrected_container, estimate_cells, raw_metrics
+from dgtorch.metrics import all_metrics, corrected_container, elite_quality, estimate_cells, raw_metrics
 from dgtorch.noise import NoisyEvaluator
 from dgtorch.selection import EliteSelector, RouletteSelector
 
@@ -21,17 +21,17 @@ def place(container, stored_cell, genotypes, fitness, replication=None):
     container.add(torch.tensor(genotypes), torch.tensor(fitness), bd, rep, generator=torch.Generator())
 
 
-def build(container_cls, **kwargs):
+def build(container_cls, replication=None, **kwargs):
     container = container_cls(TASK.grid, genotype_dim=3, **kwargs)
     a, b, c = CENTRE[0], CENTRE[10], CENTRE[10]
     if container.depth > 1:
         # cell 0: its worse member is never drawn by the roulette, the better one scores 0.4
-        place(container, 0, [[*a, 0.1], [*a, 0.4]], [0.2, 0.5])
+        place(container, 0, [[*a, 0.1], [*a, 0.4]], [0.2, 0.5], replication)
     else:
-        place(container, 0, [[*a, 0.4]], [0.5])
-    place(container, 5, [[*b, 0.9]], [0.95])  # stored in 5, truly in 10 with quality 0.9
-    place(container, 10, [[*c, 0.6]], [0.7])  # truly in 10 with quality 0.6
-    place(container, 15, [[*CENTRE[15], -1.0]], [0.3])  # invalid on re-evaluation (dead)
+        place(container, 0, [[*a, 0.4]], [0.5], replication)
+    place(container, 5, [[*b, 0.9]], [0.95], replication)  # stored in 5, truly in 10 with quality 0.9
+    place(container, 10, [[*c, 0.6]], [0.7], replication)  # truly in 10 with quality 0.6
+    place(container, 15, [[*CENTRE[15], -1.0]], [0.3], replication)  # invalid on re-evaluation (dead)
     return container
 
 
@@ -154,3 +154,24 @@ def test_runs_take_the_uqd_metrics_when_asked(tmp_path):
         assert "uqd_coverage" not in plain[step]
     first = min(with_uqd, key=int)
     assert {k: with_uqd[first][k] for k in plain[first]} == plain[first]
+
+
+def test_elite_quality_re_evaluates_each_cells_best_stored_member():
+    container = build(DeepGrid, replication=0, depth=3, replications=2)
+    place(container, 3, [[*CENTRE[3], 0.25]], [0.99], replication=1)  # another replication's member
+    evaluator = NoisyEvaluator(TASK, 0.0, 0.0)
+    quality = elite_quality(container, evaluator, n_repeat=4, generator=torch.Generator().manual_seed(0))
+    # the best stored member of cell 0 (stored 0.5) is worth 0.4; cell 15's is dead
+    expected = {0: 0.4, 5: 0.9, 10: 0.6}
+    assert quality.shape == (16,)
+    for cell in range(16):
+        if cell in expected:
+            assert quality[cell].item() == pytest.approx(expected[cell]), cell
+        else:
+            assert torch.isnan(quality[cell]), cell
+    other = elite_quality(container, evaluator, 4, torch.Generator(), replication=1)
+    assert other[3].item() == pytest.approx(0.25) and int(torch.isfinite(other).sum()) == 1
+    # with noise it is the mean of n_repeat draws of the same genotype: the spread shrinks
+    noisy = NoisyEvaluator(TASK, 0.05, 0.0)
+    draws = torch.stack([elite_quality(container, noisy, 400, torch.Generator().manual_seed(s))[0] for s in range(5)])
+    assert float(draws.std()) < 0.05 / 400 ** 0.5 * 3 and abs(float(draws.mean()) - 0.4) < 0.01
