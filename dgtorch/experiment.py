@@ -156,15 +156,15 @@ class Experiment:
         """A run not yet in its folder may start only where no run is, or (a new run) where
         only this same run's start is (its config and events, no checkpoint: it starts over)."""
         files = run_files(self.logdir)
-        if files and (self.resumed or not self._restartable()):
+        if files and (self.resumed or not self._restartable(files)):
             raise RunFolderError(f"{self.logdir} already holds {'another' if self.resumed else 'a'} run "
                                  f"({', '.join(files)}): resume it (python train.py --resume {self.logdir}, or "
                                  "Experiment.resume) or choose another folder")
 
-    def _restartable(self) -> bool:
-        """The folder holds only what this same run writes before its first checkpoint."""
-        files = run_files(self.logdir)
-        if any(name in files for name in ("checkpoint.pt", "checkpoint.prev.pt", "metrics.json", "summary.json")):
+    def _restartable(self, files: list[str]) -> bool:
+        """``files`` (``run_files``) are only what this same run writes before its first
+        checkpoint: its config and TensorBoard events."""
+        if set(files) - {"config.json", EVENTS}:
             return False
         try:
             return json.loads((self.logdir / "config.json").read_text()) == json.loads(json.dumps(self.config))
