@@ -8,6 +8,14 @@ theme:
   name: mkdocs
   navigation_depth: 3
 strict: true
+# docs/reproduction, beyond and hexapod_dart link to the studies, docs/benchmarks to benchmarks/results:
+# their reports and figures are pages of the site, their run data not
+exclude_docs: |
+  *.json
+  *.npz
+  part-*/
+  *.py
+  __pycache__/
 validation:  # strict: each warning fails the build
   absolute_links: warn
   unrecognized_links: warn
@@ -66,9 +74,9 @@ nav:
       - Variants: variants.md
       - The arm: arm.md
       - The hexapod: hexapod.md
-      - "The hexapod: one step against DART": hexapod_step_check.md
-      - "The hexapod against a DART ensemble": hexapod_ensemble.md
+      - "The hexapod: one step against DART": hexapod_dart/results/hexapod_step_check.md
+      - "The hexapod against a DART ensemble": hexapod_dart/results/hexapod_ensemble.md
       - "Ray: evaluation and sweeps": ray.md
-      - "Reproduction: results": reproduction/results.md
-      - "Reproduction: adaptive sampling vs the reference code": reproduction/adaptive_vs_reference.md
-      - "Reproduction: the hexapod under dart-pivoting": reproduction-dart-pivoting/results.md
+      - "Reproduction: results": reproduction/results/results.md
+      - "Reproduction: adaptive sampling vs the reference code": reproduction/results/adaptive_vs_reference.md
+      - "Reproduction: the hexapod under dart-pivoting": reproduction/results-dart-pivoting/results.md

@@ -24,9 +24,9 @@ from dgtorch.experiment import Experiment, describe_summary, make_config
 from dgtorch.run_folder import RunFolderError
 from dgtorch.settings import add_setting_arguments, count, flag_name, settings_from_args
 from dgtorch.variants import PAPER_VARIANTS, SAMPLED, VARIANTS
+from studies.reproduction.reproduce import PROTOCOLS, contact_model_setup, describe_protocols, reproduce
 from tasks import TASK_NAMES, task_from_config, task_on_cores
-from tasks.hexapod.torch_sim import CONTACT_MODELS
-from tasks.reproduce import PROTOCOLS, contact_model_setup, describe_protocols, reproduce
+from tasks.hexapod.contact import CONTACT_MODELS, DEFAULT_CONTACT
 
 REPRODUCIBLE = tuple(PROTOCOLS)
 
@@ -52,11 +52,11 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--reproduce", choices=(*REPRODUCIBLE, "all"), metavar="TASK",
                      help="the paper's comparison on TASK (rastrigin, arm, hexapod or all): every variant at "
                           "the paper's protocol into runs/reproduction/ (finished runs are skipped, interrupted "
-                          "ones resumed), then figures, table and claims in docs/reproduction/; --evals, "
+                          "ones resumed), then figures, table and claims in studies/reproduction/results/; --evals, "
                           "--replications, --metrics-every, --n-repeat override the protocol (other settings and task "
                           "flags are refused); with "
                           "--hexapod-contact M, the hexapod's under contact model M into runs/reproduction-M/ and "
-                          f"docs/reproduction-M/. Protocols: {describe_protocols()}")
+                          f"studies/reproduction/results-M/. Protocols: {describe_protocols()}")
     run.add_argument("--replication-batch", type=count, metavar="K",
                      help="with --reproduce: split each variant's replications into runs of K (seeds 0, 1, ...), "
                           "so that --sweep ray spreads them over more cores; results are merged per variant")
@@ -106,10 +106,10 @@ def parser() -> argparse.ArgumentParser:
                             "on a CPU, --workers 2 beats --threads 2 for batches of 1000 and more); "
                             "native backend: its threads (default: all CPU cores)")
     tasks.add_argument("--hexapod-contact", choices=tuple(CONTACT_MODELS),
-                       help="hexapod, torch and native backends: the contact model (default coulomb: "
-                            "effective mu 0.6, 6 sweeps; dart: DART's friction rule, 25 over-relaxed sweeps, "
-                            "~0.6x the speed; dart-converged: 100 sweeps, closest to DART, ~0.26x; dart-pivoting: 10 "
-                            "sweeps then an exact solve, as close as dart-converged, ~0.6x native; docs/hexapod.md)")
+                       help="hexapod, torch and native backends: the contact model (default dart-pivoting: DART's "
+                            "friction rule, 10 sweeps then an exact solve, the closest to DART; coulomb: the first "
+                            "model, effective mu 0.6, 6 sweeps, the meaning of runs made before this option; dart: "
+                            "25 sweeps; dart-converged: 100 sweeps; docs/hexapod.md)")
     tasks.add_argument("--hexapod-compile", action="store_true",
                        help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
                             "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")
@@ -172,11 +172,11 @@ def task_config(args) -> dict | None:
             if config["backend"] != "torch":
                 raise ValueError("--hexapod-compile applies to the torch backend only")
             config["compile"] = True
-        if args.hexapod_contact is not None:
-            if config["backend"] == "dart":
+        if config["backend"] == "dart":
+            if args.hexapod_contact is not None:
                 raise ValueError("--hexapod-contact applies to the torch and native backends only")
-            # The options themselves go into the run's config: a resumed run keeps them.
-            config.update(CONTACT_MODELS[args.hexapod_contact])
+        else:  # the name goes into the run's config (a name never changes meaning): a resumed run keeps it
+            config["contact"] = args.hexapod_contact or DEFAULT_CONTACT
     return config
 
 

@@ -42,8 +42,15 @@ def make_task(name: str, **options):
 
 
 def task_from_config(config: dict):
-    """Build a task from its config (``{"name": ..., **options}``, as a run's config holds it)."""
+    """Build a task from its config (``{"name": ..., **options}``, as a run's config holds it).
+
+    A torch or native hexapod config without ``contact`` was written before that option
+    existed, when the simulators' defaults were the ``coulomb`` contact model: it keeps
+    meaning that model (its explicit contact settings, if any, override it as they did)."""
     options = {k: v for k, v in config.items() if k != "name"}
+    if config["name"] == "hexapod" and options.get("backend", "torch") != "dart" and "contact" not in options:
+        from tasks.hexapod.contact import LEGACY_CONTACT
+        options["contact"] = LEGACY_CONTACT
     return make_task(config["name"], **options)
 
 

@@ -1,8 +1,8 @@
-"""The comparison of every method (tasks.beyond) end to end at a tiny budget."""
+"""The comparison of every method (studies.beyond.beyond) end to end at a tiny budget."""
 
 import json
 
-from tasks.beyond import METHODS, METRICS, compare
+from studies.beyond.beyond import METHODS, METRICS, compare
 
 
 def test_every_method_runs_with_both_methodologies_and_is_reported(tmp_path, capsys):
@@ -22,11 +22,11 @@ def test_every_method_runs_with_both_methodologies_and_is_reported(tmp_path, cap
 
 
 def test_methods_option_runs_only_those_methods(tmp_path, monkeypatch, capsys):
-    from tasks.beyond import main
+    from studies.beyond.beyond import main
     monkeypatch.chdir(tmp_path)
     tiny = ["--evals", "300", "--replications", "2", "--metrics-every", "300", "--n-repeat", "2", "--uqd-reevals", "2"]
     assert main(["rastrigin", "--methods", "me-ls", "deep-grid", "--quiet", *tiny]) == 0
     assert sorted(p.name for p in (tmp_path / "runs/beyond/rastrigin").iterdir()) == ["deep-grid", "me-ls"]
-    report = (tmp_path / "docs/beyond/results.md").read_text()
+    report = (tmp_path / "studies/beyond/results/results.md").read_text()
     assert "| deep-grid | 2 |" in report and "| me-ls | 2 |" in report and "| pas |" not in report
     capsys.readouterr()

@@ -2,7 +2,7 @@
 keyed noise, the arm and the torch hexapod on ``cuda`` (skipped without one).
 
 ``DGTORCH_TEST_device`` names another device to test (``cpu`` runs these tests here, which
-checks the tests themselves). ``python -m tasks.gpu_check`` runs this file and the GPU
+checks the tests themselves). ``python -m benchmarks.gpu_check`` runs this file and the GPU
 figures in one go. A device's random stream differs from the CPU's, so the rules are checked
 against the sequential oracles with the device's own draws (a twin generator replays them),
 and the CPU serves as the oracle only where nothing is random.
@@ -203,7 +203,7 @@ def test_torch_hexapod_on_the_device_follows_the_cpu(device):
 
 
 def test_the_gpu_check_script_runs_its_phases_at_smoke_sizes(tmp_path, capsys):
-    from tasks import gpu_check
+    from benchmarks import gpu_check
 
     assert gpu_check.main(["--device", "cpu", "--smoke", "--seconds", "0.05", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "gpu_check.json").read_text())

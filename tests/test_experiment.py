@@ -192,22 +192,55 @@ def test_train_cli_rejects_bad_options(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_hexapod_contact_model_goes_into_the_task_config_as_options():
+def test_hexapod_contact_model_goes_into_the_task_config_by_name():
     from tasks import task_from_config
-    from tasks.hexapod.torch_sim import CONTACT_MODELS
+    from tasks.hexapod.contact import CONTACT_MODELS, DEFAULT_CONTACT
     args = train.parser().parse_args(["--task", "hexapod", "--hexapod-backend", "native", "--hexapod-contact", "dart"])
     config = train.task_config(args)
-    assert config == {"name": "hexapod", "backend": "native", "friction": 1.0, "friction_rule": "dart",
-                      "iterations": 25, "relaxation": 1.3}
+    assert config == {"name": "hexapod", "backend": "native", "contact": "dart"}
     task = task_from_config(config)
     try:
-        assert task.model_options == CONTACT_MODELS["dart"]
-        assert task.simulator.friction_rule == "dart" and task.simulator.iterations == 25
+        assert task.config()["contact"] == "dart" and task.config()["simulator"]["contact"] == "dart"
+        assert all(task.config()["simulator"][key] == value for key, value in CONTACT_MODELS["dart"].items())
     finally:
         task.close()
-    default = train.task_config(train.parser().parse_args(["--task", "hexapod", "--hexapod-backend", "torch",
-                                                           "--hexapod-contact", "coulomb"]))
-    assert default == {"name": "hexapod", "backend": "torch"}     # the default model: no options
+    default = train.task_config(train.parser().parse_args(["--task", "hexapod", "--hexapod-backend", "torch"]))
+    assert default == {"name": "hexapod", "backend": "torch", "contact": DEFAULT_CONTACT} == \
+        {"name": "hexapod", "backend": "torch", "contact": "dart-pivoting"}  # named in the config, never implied
+    dart = train.task_config(train.parser().parse_args(["--task", "hexapod", "--hexapod-backend", "dart"]))
+    assert dart == {"name": "hexapod", "backend": "dart"}  # DART has its own contact
+
+
+@pytest.mark.parametrize("backend", ["torch", "native"])
+def test_a_hexapod_config_from_before_the_contact_option_keeps_meaning_coulomb(backend):
+    from tasks import task_from_config
+    from tasks.hexapod.contact import CONTACT_MODELS
+    from tasks.hexapod.task import HexapodTask
+
+    old = task_from_config({"name": "hexapod", "backend": backend, "workers": 1})
+    # A run of the dart-pivoting protocol made before the option: its explicit settings stand.
+    explicit = task_from_config({"name": "hexapod", "backend": backend, "workers": 1,
+                                 **CONTACT_MODELS["dart-pivoting"]})
+    new = HexapodTask(backend=backend, workers=1)
+    try:
+        settings = lambda task: {key: task.config()["simulator"][key] for key in CONTACT_MODELS["coulomb"]}  # noqa: E731
+        assert old.contact == "coulomb" and settings(old) == CONTACT_MODELS["coulomb"]
+        assert settings(explicit) == CONTACT_MODELS["dart-pivoting"]
+        assert new.contact == "dart-pivoting" and settings(new) == CONTACT_MODELS["dart-pivoting"]
+    finally:
+        for task in (old, explicit, new):
+            task.close()
+    with pytest.raises(ValueError, match="unknown contact model 'bullet'"):
+        HexapodTask(backend=backend, contact="bullet")
+    with pytest.raises(ValueError, match="not contact settings"):
+        from tasks.hexapod.contact import contact_settings
+        contact_settings("coulomb", sweeps=3)
+
+
+def test_the_dart_backend_refuses_a_contact_model():
+    from tasks.hexapod.task import HexapodTask
+    with pytest.raises(ValueError, match="DART has its own"):
+        HexapodTask(backend="dart", contact="coulomb")
 
 
 def test_the_hexapod_backend_default_follows_the_device_and_the_compiler(monkeypatch, capsys):

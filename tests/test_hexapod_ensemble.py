@@ -1,4 +1,4 @@
-"""The DART-ensemble scores (tasks.hexapod.ensemble): closed forms, their statistics on
+"""The DART-ensemble scores (studies.hexapod_dart.ensemble): closed forms, their statistics on
 synthetic ensembles, and the protocol end to end at a tiny size."""
 
 import json
@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from dgtorch.grids import PolarGrid
-from tasks.hexapod.agreement import cells_within
-from tasks.hexapod.ensemble import (
+from studies.hexapod_dart.agreement import cells_within
+from studies.hexapod_dart.ensemble import (
     MIN_SPREAD,
     energy_score,
     leave_one_out_z,

@@ -31,11 +31,11 @@ MID = 60        # steps run before the mid-run comparisons (the robot walking, f
 
 def native(**options):
     from tasks.hexapod.native_sim import NativeHexapodSimulator
-    return NativeHexapodSimulator(**options)
+    return NativeHexapodSimulator(**{"contact": "coulomb", **options})  # the options are written against it
 
 
 def reference(**options):
-    return TorchHexapodSimulator(compute_dtype=torch.float64, **options)
+    return TorchHexapodSimulator(compute_dtype=torch.float64, **{"contact": "coulomb", **options})
 
 
 @contextlib.contextmanager

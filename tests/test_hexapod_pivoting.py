@@ -90,10 +90,10 @@ def test_unsolved_problems_keep_their_start_and_float32_comes_back_float32():
 
 def test_pivots_need_dart_rule_and_a_count():
     with pytest.raises(ValueError, match="pivots"):
-        TorchHexapodSimulator(pivots=5)
+        TorchHexapodSimulator(contact="coulomb", pivots=5)
     with pytest.raises(ValueError, match="pivots"):
         TorchHexapodSimulator(friction_rule="dart", pivots=-1)
-    assert TorchHexapodSimulator(friction_rule="dart", pivots=5).config()["pivots"] == 5
+    assert TorchHexapodSimulator(contact="coulomb", friction_rule="dart", pivots=5).config()["pivots"] == 5
 
 
 class RecordedSweeps(TorchHexapodSimulator):
@@ -135,8 +135,8 @@ def test_the_step_solves_its_contact_problems_exactly():
 
 
 def test_non_finite_targets_end_and_leave_the_other_controllers_alone():
+    from tasks.hexapod.contact import CONTACT_MODELS
     from tasks.hexapod.native_sim import NativeHexapodSimulator
-    from tasks.hexapod.torch_sim import CONTACT_MODELS
 
     params = torch.rand(4, 36, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
     table = joint_target_table(params).clone()

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+from studies.hexapod_dart.crosscheck import compare
 from tasks.hexapod import HexapodTask
-from tasks.hexapod.crosscheck import compare
 from tasks.hexapod.gaits import controllers, hand_made
 from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
@@ -26,7 +26,7 @@ def params():
 
 @pytest.fixture(scope="module")
 def torch_poses(params):
-    return TorchHexapodSimulator().run(torch.tensor(params[0], dtype=torch.float32)).double().numpy()
+    return TorchHexapodSimulator(contact="coulomb").run(torch.tensor(params[0], dtype=torch.float32)).double().numpy()
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_torch_result_does_not_depend_on_the_batch(params, torch_poses):
     # Later active-set passes run only on the controllers that need them: the other
     # controllers of a batch do not change a controller's trajectory.
     rows = [1, 3, 12, 57, 98]
-    poses = TorchHexapodSimulator().run(torch.tensor(params[0][rows], dtype=torch.float32))
+    poses = TorchHexapodSimulator(contact="coulomb").run(torch.tensor(params[0][rows], dtype=torch.float32))
     assert not poses.is_inference()  # simulated in inference mode, returned as a normal tensor
     alone = poses.double().numpy()
     np.testing.assert_allclose(alone, torch_poses[rows], atol=1e-4)
@@ -84,7 +84,7 @@ def test_correlation_floor(torch_poses, dart_poses):
 def test_dynamics_match_dart_mass_matrix_and_forces():
     pytest.importorskip("dartpy")
     from tasks.hexapod.dart_sim import DartSimulator
-    sim, ds = TorchHexapodSimulator(), DartSimulator()
+    sim, ds = TorchHexapodSimulator(contact="coulomb"), DartSimulator()
     rng = np.random.default_rng(0)
     pos = np.zeros(24)
     pos[:3], pos[3:6], pos[6:] = rng.uniform(-0.5, 0.5, 3), [0.1, -0.2, 0.15], rng.uniform(-0.8, 0.8, 18)
@@ -122,7 +122,7 @@ def test_first_steps_in_the_air_match_dart_exactly():
         command[6:] = np.clip((target - q) / (math.pi * 0.02), -5, 5)
         ds.robot.setCommands(command)
         ds.world.step()
-    sim = TorchHexapodSimulator()
+    sim = TorchHexapodSimulator(contact="coulomb")
     _, (rot, pos, q, v) = sim.simulate(table, steps=2)
     np.testing.assert_allclose(v[0].numpy(), ds.robot.getVelocities(), atol=1e-6)
     np.testing.assert_allclose(q[0].numpy(), ds.robot.getPositions()[6:], atol=1e-8)
@@ -177,12 +177,12 @@ def test_dart_pool_matches_single_process():
 def test_torch_pool_matches_the_simulator_on_each_part(params, torch_poses):
     from tasks.hexapod.torch_sim import TorchPool
     p = np.asarray(params[0][:9], dtype=np.float32)
-    pool = TorchPool(workers=2)
+    pool = TorchPool(workers=2, contact="coulomb")
     try:
         assert [(s.start, s.stop) for s in pool.chunks(9)] == [(0, 5), (5, 9)]
         got = pool.run(p)
         assert got.dtype == np.float32 and got.shape == (9, 7)
-        simulator = TorchHexapodSimulator()
+        simulator = TorchHexapodSimulator(contact="coulomb")
         for part in pool.chunks(9):  # each worker simulates its part as the simulator would
             np.testing.assert_array_equal(got[part], simulator.run(torch.from_numpy(p[part])).numpy())
         np.testing.assert_allclose(got, torch_poses[:9], atol=1e-4)
@@ -228,8 +228,8 @@ def test_compiled_step_matches_eager(request, params):
     if "slow" not in (request.config.getoption("markexpr") or ""):
         pytest.skip("compiles the step (minutes when inductor's cache is cold): run with -m slow")
     from torch._dynamo.utils import counters
-    eager = TorchHexapodSimulator()
-    compiled = TorchHexapodSimulator(compile=True)
+    eager = TorchHexapodSimulator(contact="coulomb")
+    compiled = TorchHexapodSimulator(contact="coulomb", compile=True)
     p = torch.tensor(params[0][:40], dtype=torch.float32)
     expected = eager.run(p).double().numpy()
     got = compiled.run(p).double().numpy()
@@ -254,7 +254,7 @@ def test_compiled_step_matches_eager(request, params):
 def test_dart_ceiling_compares_dart_with_itself():
     """The ceiling diagnostic: a 1e-9 m change of the start leaves DART's outcomes as they
     are (it is deterministic and smooth there); another collision detector moves them."""
-    from tasks.hexapod.crosscheck import CEILING_VARIANTS, dart_ceiling
+    from studies.hexapod_dart.crosscheck import CEILING_VARIANTS, dart_ceiling
 
     report = dart_ceiling(n=12, workers=0, out=None)
     assert set(report["variants"]) == set(CEILING_VARIANTS)

@@ -1,4 +1,4 @@
-"""One torch step against one DART step from DART's own states (tasks.hexapod.step_check):
+"""One torch step against one DART step from DART's own states (studies.hexapod_dart.step_check):
 the step API, and DART's friction rule reproducing DART's steps where Coulomb's does not."""
 
 import numpy as np
@@ -11,7 +11,7 @@ from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
 
 def test_the_step_api_is_the_simulation_step_by_step():
-    sim = TorchHexapodSimulator(friction_rule="dart")
+    sim = TorchHexapodSimulator(contact="coulomb", friction_rule="dart")
     table = joint_target_table(torch.tensor(np.stack([hand_made()["tripod_forward"], hand_made()["tripod_left"]])))
     _, expected = sim.simulate(table, steps=30)
     state, impulse = sim.initial_state(2, torch.float64, "cpu"), None
@@ -23,9 +23,9 @@ def test_the_step_api_is_the_simulation_step_by_step():
     with pytest.raises(ValueError, match="targets must be"):
         sim.step(state, table[:, 0, :17], impulse)
     with pytest.raises(ValueError, match="friction_rule"):
-        TorchHexapodSimulator(friction_rule="pyramid")
+        TorchHexapodSimulator(contact="coulomb", friction_rule="pyramid")
     with pytest.raises(ValueError, match="relaxation"):
-        TorchHexapodSimulator(relaxation=2.0)
+        TorchHexapodSimulator(contact="coulomb", relaxation=2.0)
 
 
 class FullSweeps(TorchHexapodSimulator):
@@ -39,8 +39,9 @@ def test_the_frictionless_solve_sweeps_normal_rows_only_with_the_same_impulses()
     params = torch.rand(12, 36, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
     table = joint_target_table(params)
     for options in ({"iterations": 6}, {"iterations": 9, "relaxation": 1.3, "passes": 2}):
-        got = TorchHexapodSimulator(friction_rule="dart", friction=1.0, **options).simulate(table, steps=60)
-        expected = FullSweeps(friction_rule="dart", friction=1.0, **options).simulate(table, steps=60)
+        options = {"contact": "coulomb", "friction_rule": "dart", "friction": 1.0, **options}
+        got = TorchHexapodSimulator(**options).simulate(table, steps=60)
+        expected = FullSweeps(**options).simulate(table, steps=60)
         for a, b in zip(expected[1], got[1]):
             assert torch.equal(a, b)
         assert float(got[1][1][2].min()) < 0.15                 # landed and walking: contacts were solved
@@ -86,7 +87,7 @@ def test_dart_rule_starts_the_step_from_the_frictionless_normals():
 @pytest.fixture(scope="module")
 def states():
     pytest.importorskip("dartpy")
-    from tasks.hexapod.step_check import dart_states, labels
+    from studies.hexapod_dart.step_check import dart_states, labels
     params = np.concatenate([np.stack([hand_made()["standing"], hand_made()["tripod_forward"]]),
                              np.round(np.random.default_rng(7).random((2, 36)), 3)])
     found = dart_states(params, every=7)
@@ -94,7 +95,7 @@ def states():
 
 
 def test_dart_friction_rule_reproduces_dart_steps(states):
-    from tasks.hexapod.step_check import differences, torch_step
+    from studies.hexapod_dart.step_check import differences, torch_step
     found, kinds = states
     assert {"standing", "sliding"} <= set(kinds.tolist()) and found["other"].sum() == 0
     moving = kinds != "standing"
@@ -113,7 +114,7 @@ def test_dart_friction_rule_reproduces_dart_steps(states):
 
 
 def test_over_relaxation_reaches_the_same_step_in_fewer_sweeps(states):
-    from tasks.hexapod.step_check import differences, torch_step
+    from studies.hexapod_dart.step_check import differences, torch_step
     found, kinds = states
     moving = kinds != "standing"
     rule = {"friction": 1.0, "friction_rule": "dart"}
@@ -125,7 +126,7 @@ def test_over_relaxation_reaches_the_same_step_in_fewer_sweeps(states):
 
 
 def test_pivoting_after_ten_sweeps_reaches_dart_steps(states):
-    from tasks.hexapod.step_check import differences, torch_step
+    from studies.hexapod_dart.step_check import differences, torch_step
     found, kinds = states
     moving = kinds != "standing"
     rule = {"friction": 1.0, "friction_rule": "dart", "iterations": 10, "relaxation": 1.3}
@@ -137,7 +138,7 @@ def test_pivoting_after_ten_sweeps_reaches_dart_steps(states):
 
 def test_relaxation_grid_tabulates_every_setting():
     pytest.importorskip("dartpy")
-    from tasks.hexapod.step_check import relaxation_grid
+    from studies.hexapod_dart.step_check import relaxation_grid
     table = relaxation_grid(n_random=1, every=25, sweeps=(3, 30), factors=(1.0, 1.3)).splitlines()
     assert table[0] == "| sweeps | relaxation 1.0 | relaxation 1.3 |" and len(table) == 4
     p90 = [[float(cell.split("/")[0]) for cell in line.strip("|").split("|")[1:]] for line in table[2:]]

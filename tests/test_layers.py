@@ -1,7 +1,9 @@
 """The library's layering, checked statically on its source (``ast``, no import needed).
 
-- ``dgtorch`` never imports the harness (``tasks``, ``train``): the installed wheel ships
-  neither.
+- ``dgtorch`` never imports the harness (``tasks``, ``benchmarks``, ``studies``,
+  ``train``): the installed wheel ships none of them. Within the harness, ``tasks`` imports
+  only the library, ``benchmarks`` and ``studies`` the library and the tasks (``LAYERS``),
+  and ``train.py`` anything.
 - The import graph among ``dgtorch`` modules has no cycle, nor has the harness's among
   ``tasks`` modules (which never import ``train``), counting imports inside
   functions (a function-level import that "dodges" a cycle still is one) but not type-only
@@ -26,9 +28,14 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "dgtorch"
-HARNESS = ("tasks", "train")  # top-level names of the harness, never imported by the library
+HARNESS = ("tasks", "benchmarks", "studies", "train")  # the harness, never imported by the library
+# What each top-level package of the harness may import (besides itself): the layers point
+# one way, train.py -> studies, benchmarks -> tasks -> dgtorch.
+LAYERS = {"tasks": ("dgtorch",), "benchmarks": ("dgtorch", "tasks"), "studies": ("dgtorch", "tasks")}
 NATIVE = "dgtorch.native"
 NATIVE_IMPORTERS = ("dgtorch.kernels",)  # besides the modules of dgtorch.native itself
 OWN_NAMES = ("self", "cls")
@@ -334,15 +341,33 @@ def test_interfaces_import_no_dgtorch_module_at_run_time():
         "\n  ".join(runtime)
 
 
-def test_harness_import_graph_has_no_cycle():
-    cycles = import_cycles(ROOT, "tasks")
-    assert not cycles, "import cycles among tasks/ modules (function-level imports count):\n  " + "\n  ".join(cycles)
+@pytest.mark.parametrize("package", list(LAYERS))
+def test_harness_import_graph_has_no_cycle(package):
+    cycles = import_cycles(ROOT, package)
+    assert not cycles, f"import cycles among {package}/ modules (function-level imports count):\n  " + \
+        "\n  ".join(cycles)
 
 
-def test_tasks_do_not_import_the_command_line():
-    offenders = [f"{_where(ROOT, i.source, i.line, 'tasks')} imports train" for i in scan_imports(ROOT, "tasks")
-                 if i.target.split(".")[0] == "train"]
-    assert not offenders, "tasks/ must not import train.py (it imports them):\n  " + "\n  ".join(offenders)
+def layer_violations(root: Path, package: str) -> list[str]:
+    """``file:line imports name`` for every import by ``package`` of a first-party top-level
+    package that ``LAYERS`` does not allow it."""
+    allowed = (package, *LAYERS[package])
+    first_party = (PACKAGE, *HARNESS)
+    return [f"{_where(root, i.source, i.line, package)} imports {i.target}" for i in scan_imports(root, package)
+            if i.target.split(".")[0] in first_party and i.target.split(".")[0] not in allowed and not i.implied]
+
+
+@pytest.mark.parametrize("package", list(LAYERS))
+def test_harness_layers_point_one_way(package):
+    offenders = layer_violations(ROOT, package)
+    assert not offenders, (f"{package}/ may import only {', '.join(LAYERS[package])}:\n  " + "\n  ".join(offenders))
+
+
+def test_layer_check_detects_a_study_imported_by_a_task(tmp_path):
+    root = _package(tmp_path, {"tasks/__init__.py": "", "tasks/a.py": "def f():\n    from studies.s import x\n",
+                               "studies/__init__.py": "", "studies/s.py": "x = 1\n"})
+    assert layer_violations(root, "tasks") == ["tasks/a.py:2 imports studies.s"]
+    assert layer_violations(root, "studies") == []
 
 
 def test_report_import_depth():

@@ -36,3 +36,27 @@ def test_layout_table_matches_the_tree():
     packages = [f"dgtorch/{p.name}/" for p in (ROOT / "dgtorch").iterdir() if (p / "__init__.py").exists()]
     missing = sorted(set(modules + packages) - listed)
     assert not missing, f"README layout table does not list {missing}"
+
+
+def _module_commands() -> dict[str, str]:
+    """Every ``python -m MODULE`` the README, the docs and the scripts' docstrings name,
+    with a file that names it."""
+    found = {}
+    sources = [ROOT / "README.md", *sorted((ROOT / "docs").glob("**/*.md")),
+               *sorted((ROOT / "benchmarks").glob("*.py")), *sorted((ROOT / "studies").glob("**/*.py")),
+               *sorted((ROOT / "studies").glob("*/results*/**/*.md"))]
+    for path in sources:
+        for module in re.findall(r"python3? -m ([\w.]+)", path.read_text()):
+            found.setdefault(module, str(path.relative_to(ROOT)))
+    return found
+
+
+def test_every_module_command_names_a_module_that_exists():
+    import importlib.util
+
+    commands = _module_commands()
+    assert "benchmarks.bench" in commands and "studies.beyond.beyond" in commands
+    external = {"pytest", "pip", "mkdocs", "tensorboard", "venv", "ray"}
+    missing = {module: where for module, where in commands.items()
+               if module.split(".")[0] not in external and importlib.util.find_spec(module) is None}
+    assert not missing, f"commands name modules that do not exist: {missing}"

@@ -8,9 +8,9 @@ import pytest
 
 from dgtorch.experiment import Experiment
 from dgtorch.variants import PAPER_VARIANTS
+from studies.reproduction.report import claim_checks, describe_leads, leads
+from studies.reproduction.reproduce import PROTOCOLS, collect, merge_parts, reproduce, sweep_runs
 from tasks import task_from_config
-from tasks.reproduce import PROTOCOLS, collect, merge_parts, reproduce, sweep_runs
-from tasks.reproduction_report import claim_checks, describe_leads, leads
 
 TINY = {"evals": 1200, "replications": 2, "metrics_every": 600, "n_repeat": 3}
 
@@ -81,7 +81,7 @@ def test_container_figure_nests_a_grid_of_more_dimensions(tmp_path):
     import numpy as np
 
     from dgtorch.grids import CartesianGrid
-    from tasks.reproduction_report import _image, container_figure
+    from studies.reproduction.report import _image, container_figure
 
     grid = CartesianGrid((3, 4, 2, 5))
     values = np.arange(grid.num_cells, dtype=np.float32) / grid.num_cells
@@ -121,20 +121,21 @@ def test_replication_batches_run_as_parts_and_merge_per_variant(tmp_path):
 
 def test_hexapod_reproduction_under_another_contact_model_has_its_own_folders(tmp_path, monkeypatch):
     import train
-    from tasks.hexapod.torch_sim import CONTACT_MODELS
-    from tasks.reproduce import contact_model_setup
+    from studies.reproduction.reproduce import RESULTS, RUNS, contact_model_setup
 
-    overrides, root, results = contact_model_setup("dart-pivoting")
-    assert (str(root), str(results)) == ("runs/reproduction-dart-pivoting", "docs/reproduction-dart-pivoting")
+    overrides, root, results = contact_model_setup("coulomb")
+    assert (str(root), str(results)) == ("runs/reproduction-coulomb", "studies/reproduction/results-coulomb")
     config = replace(PROTOCOLS["hexapod"], **overrides).config("deep-grid")
-    assert config["task"] == {"name": "hexapod", "backend": "native", **CONTACT_MODELS["dart-pivoting"]}
+    assert config["task"] == {"name": "hexapod", "backend": "native", "contact": "coulomb"}
+    assert PROTOCOLS["hexapod"].config("deep-grid")["task"]["contact"] == "dart-pivoting"
+    assert contact_model_setup("dart-pivoting")[1:] == (RUNS, RESULTS)  # the default model: the protocol's own
     with pytest.raises(ValueError, match="unknown contact model"):
         contact_model_setup("bullet")
     monkeypatch.chdir(tmp_path)   # the folders are relative: nothing is written into the repository
-    assert train.main(["--reproduce", "hexapod", "--hexapod-contact", "dart-pivoting", "--report-only"]) == 0
-    assert (tmp_path / "docs" / "reproduction-dart-pivoting" / "results.md").exists()
-    assert not (tmp_path / "docs" / "reproduction").exists()
-    assert train.main(["--reproduce", "arm", "--hexapod-contact", "dart-pivoting", "--report-only"]) == 2
+    assert train.main(["--reproduce", "hexapod", "--hexapod-contact", "coulomb", "--report-only"]) == 0
+    assert (tmp_path / "studies" / "reproduction" / "results-coulomb" / "results.md").exists()
+    assert not (tmp_path / "studies" / "reproduction" / "results").exists()
+    assert train.main(["--reproduce", "arm", "--hexapod-contact", "coulomb", "--report-only"]) == 2
 
 
 def test_reproduce_refuses_the_flags_its_protocol_would_ignore(capsys):

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from dgtorch.report import PAPER_METRICS, final_values
-from tasks.reproduce import PROTOCOLS, RESULTS, load_results
-from tasks.reproduction_report import format_value, rank_sum_ps, report_text
+from studies.reproduction.report import format_value, rank_sum_ps, report_text
+from studies.reproduction.reproduce import PROTOCOLS, RESULTS, load_results
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = {task: (p.paper_evals, p.paper_replications) for task, p in PROTOCOLS.items()}
@@ -23,11 +23,11 @@ def results(folder: Path) -> dict[str, dict]:
     return {task: load_results(task, folder) for task in PROTOCOLS}
 
 
-@pytest.mark.parametrize("name", ["reproduction", "reproduction-dart-pivoting"])
+@pytest.mark.parametrize("name", ["results", "results-dart-pivoting"])
 def test_results_md_is_what_the_committed_runs_give(name, monkeypatch):
     monkeypatch.chdir(ROOT)  # load_results reads relative folders, as the report does
-    folder = ROOT / "docs" / name
-    notes = "adaptive_vs_reference.md" if name == "reproduction" else "../reproduction/adaptive_vs_reference.md"
+    folder = ROOT / "studies" / "reproduction" / name
+    notes = "adaptive_vs_reference.md" if name == "results" else "../results/adaptive_vs_reference.md"
     assert (folder / "results.md").read_text() == report_text(results(folder.relative_to(ROOT)), notes, PAPER)
 
 

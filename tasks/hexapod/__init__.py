@@ -8,9 +8,10 @@
 - the simulators: ``torch_sim`` (batched torch rigid bodies; ``joint_rows`` and
   ``pivoting`` its constraint rows and exact contact solve; ``torch_compiled`` the step
   through torch.compile), ``native_sim`` (the same step in C, ``native/step.c``),
-  ``dart_sim`` (DART, in the process pool of ``pool``);
-- scripts: ``bench`` (speed), ``crosscheck``, ``step_check`` and ``ensemble`` (the
-  simulators against DART; ``agreement``: the cells around a descriptor they count in).
+  ``dart_sim`` (DART, in the process pool of ``pool``).
+
+Their speed is measured by ``benchmarks.hexapod_bench``, their agreement with DART by the
+study in ``studies/hexapod_dart``.
 """
 
 from tasks.hexapod.task import HexapodTask, arc_angle, arc_fitness, outcome

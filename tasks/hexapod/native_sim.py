@@ -31,10 +31,11 @@ import numpy as np
 import torch
 
 from dgtorch.distributed import machine_cores  # the cores this process may use; ray is not imported
+from tasks.hexapod.contact import DEFAULT_CONTACT
 from tasks.hexapod.controller import check_params, joint_target_table
 from tasks.hexapod.joint_rows import JOINT_SPEED_GUARD
 from tasks.hexapod.model import HexapodModel
-from tasks.hexapod.torch_sim import EFFECTIVE_FRICTION, GRAVITY, TorchHexapodSimulator
+from tasks.hexapod.torch_sim import GRAVITY, TorchHexapodSimulator
 
 _FOLDER = Path(__file__).parent / "native"
 _SOURCES = ["step.c"]
@@ -84,19 +85,20 @@ class NativeHexapodSimulator:
     threads the batch is spread over (default: the cores this process may use)."""
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
-                 start_height: float = 0.15, friction: float = EFFECTIVE_FRICTION,
-                 iterations: int = 6, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
-                 velocity_limit_rows: bool = True, threads: int | None = None, friction_rule: str = "coulomb",
-                 relaxation: float = 1.0, pivots: int = 0):
+                 start_height: float = 0.15, contact: str = DEFAULT_CONTACT, friction: float | None = None,
+                 iterations: int | None = None, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
+                 velocity_limit_rows: bool = True, threads: int | None = None, friction_rule: str | None = None,
+                 relaxation: float | None = None, pivots: int | None = None):
         if int(passes) < 1:
             raise ValueError(f"passes must be >= 1, got {passes}")
-        if int(iterations) < 0:
+        if iterations is not None and int(iterations) < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         if threads is not None and int(threads) < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
         # The torch simulator's constant arrays, so both backends read the same figures.
         reference = TorchHexapodSimulator(model=model, dt=dt, duration=duration, start_height=start_height,
-                                          friction=friction, iterations=iterations, passes=passes, erp=erp,
+                                          contact=contact, friction=friction, iterations=iterations, passes=passes,
+                                          erp=erp,
                                           max_erv=max_erv, velocity_limit_rows=velocity_limit_rows,
                                           friction_rule=friction_rule, relaxation=relaxation, pivots=pivots)
         self.model = reference.model
@@ -115,15 +117,16 @@ class NativeHexapodSimulator:
              float(reference._masses.sum()), m.velocity_limit, m.effort_limit, GRAVITY, JOINT_SPEED_GUARD],
         ]).astype(np.float64)
         self.friction_rule, self.relaxation = reference.friction_rule, reference.relaxation
-        self.pivots = reference.pivots
+        self.pivots, self.contact = reference.pivots, reference.contact
         self._options = np.array([self.dt, self.friction, self.erp, self.max_erv, self.start_height,
                                   m.effort_limit * self.dt, float(self.friction_rule == "dart"), self.relaxation,
                                   float(self.pivots)], dtype=np.float64)
         self._executor = None
 
     def config(self) -> dict:
-        return {"friction": self.friction, "iterations": self.iterations, "passes": self.passes,
-                "erp": self.erp, "max_erv": self.max_erv, "velocity_limit_rows": self.velocity_limit_rows,
+        return {"contact": self.contact, "friction": self.friction, "iterations": self.iterations,
+                "passes": self.passes, "erp": self.erp, "max_erv": self.max_erv,
+                "velocity_limit_rows": self.velocity_limit_rows,
                 "compute_dtype": "float64", "threads": self.threads, "friction_rule": self.friction_rule,
                 "relaxation": self.relaxation, "pivots": self.pivots}
 

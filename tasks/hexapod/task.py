@@ -16,6 +16,7 @@ import torch
 
 from dgtorch.grids import PolarGrid
 from dgtorch.task import Evaluation
+from tasks.hexapod.contact import DEFAULT_CONTACT, contact_settings
 from tasks.hexapod.controller import GENOTYPE_DIM, check_params, round_genes
 from tasks.hexapod.pool import SimulatorPool
 
@@ -62,6 +63,9 @@ def outcome(pose: torch.Tensor) -> Evaluation:
 class HexapodTask:
     """The hexapod task with a batched torch simulator (default), its native C port, or DART.
 
+    ``contact`` (torch and native): the contact model, a name of ``contact.CONTACT_MODELS``
+    (default ``dart-pivoting``, the closest to DART); ``model_options`` may override its
+    settings.
     ``backend="torch"``: ``TorchHexapodSimulator`` on the input's device (``model_options``
     go to it: friction, iterations, passes, compute_dtype, compile, ...); with ``workers=N``
     (N > 0) it runs in N single-threaded CPU processes instead (``TorchPool``: on a CPU,
@@ -83,8 +87,16 @@ class HexapodTask:
     # re-evaluates every filled cell 50 times, ~10^5 simulations once the grid fills.
     metric_points = 4
 
-    def __init__(self, backend: str = "torch", device=None, workers: int | None = None, **model_options):
+    def __init__(self, backend: str = "torch", device=None, workers: int | None = None, contact: str | None = None,
+                 **model_options):
         self.grid = PolarGrid()
+        if backend == "dart" and contact is not None:
+            raise ValueError(f"contact={contact!r}: contact models are of the torch and native backends; "
+                             "DART has its own")
+        self.contact = None if backend == "dart" else (contact or DEFAULT_CONTACT)
+        if self.contact is not None:
+            contact_settings(self.contact)  # an unknown name fails here, naming the models
+            model_options = {"contact": self.contact, **model_options}
         self.backend = backend
         # Native C simulates controller by controller in float64: a controller's pose does
         # not depend on its batch, so each distinct one is simulated once per call
@@ -109,7 +121,7 @@ class HexapodTask:
             raise ValueError(f"unknown hexapod backend {backend!r}; choose 'torch', 'native' or 'dart'")
 
     def config(self) -> dict:
-        cfg = {"name": self.name, "backend": self.backend, "grid": self.grid.config(),
+        cfg = {"name": self.name, "backend": self.backend, "contact": self.contact, "grid": self.grid.config(),
                "fitness_range": list(self.fitness_range), "dt": 0.02, "duration": 3.0,
                "model_options": {k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
                                  for k, v in self.model_options.items()}}

@@ -45,6 +45,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from tasks.hexapod.contact import DEFAULT_CONTACT, contact_settings
 from tasks.hexapod.controller import check_params, control_schedule, joint_target_table, servo_velocity
 from tasks.hexapod.joint_rows import joint_rows, project_released, update_active_set
 from tasks.hexapod.model import NUM_LEGS, HexapodModel, inertia_matrix
@@ -53,18 +54,7 @@ from tasks.hexapod.pool import SimulatorPool
 
 GRAVITY = 9.81
 NDOF = 24
-EFFECTIVE_FRICTION = 0.6
 FRICTION_RULES = ("coulomb", "dart")
-# Named contact models of the torch and native backends (docs/hexapod.md, "Where this leaves
-# the goals"): the default; DART's friction rule with 25 over-relaxed sweeps (the speed goals
-# met); the same converged, 100 sweeps (every accuracy goal met, at ~0.26x the default's speed);
-# 10 sweeps then solved exactly by principal pivoting (pivoting.py).
-CONTACT_MODELS = {
-    "coulomb": {},
-    "dart": {"friction": 1.0, "friction_rule": "dart", "iterations": 25, "relaxation": 1.3},
-    "dart-converged": {"friction": 1.0, "friction_rule": "dart", "iterations": 100, "relaxation": 1.3},
-    "dart-pivoting": {"friction": 1.0, "friction_rule": "dart", "iterations": 10, "relaxation": 1.3, "pivots": 40},
-}
 COMPILED_CHUNK = 1024
 
 
@@ -557,6 +547,9 @@ class TorchHexapodSimulator:
     pose ``(x, y, z, yaw, roll, pitch, 0)`` in the initial base frame (the columns of
     ``DartSimulator.run``), on the device of ``params`` and in its floating dtype.
 
+    ``contact``: the contact model, a name of ``contact.CONTACT_MODELS`` (default
+    ``dart-pivoting``, the closest to DART); ``friction``, ``friction_rule``, ``iterations``,
+    ``relaxation`` and ``pivots``, when given, override its settings.
     ``compute_dtype``: dtype used inside (default: the input's; float32 and float64 final
     poses agree to ~3e-5 m). ``iterations``: Gauss-Seidel sweeps over the contacts per
     active-set pass; ``passes``: active-set passes over the joint rows; ``chunk``: largest
@@ -567,8 +560,8 @@ class TorchHexapodSimulator:
     (it sets the bounds of the friction rows when it reaches them, after every other row:
     docs/hexapod.md, "One step against DART"). It solves each step twice; the frictionless
     solve sweeps the normal rows only after its first sweep (which drops the warm start's
-    friction), and its normal impulses are the warm start of the step proper. ``CONTACT_MODELS``
-    names the settings measured in docs/hexapod.md. ``relaxation``: successive over-relaxation
+    friction), and its normal impulses are the warm start of the step proper.
+    ``relaxation``: successive over-relaxation
     factor of the sweeps, in (0, 2) (1: plain Gauss-Seidel; docs/hexapod.md, "Faster
     convergence"). ``pivots``: under DART's rule, after the sweeps, solve each contact problem
     exactly by principal pivoting (``pivoting.py``; at most ``pivots`` linear solves,
@@ -578,11 +571,16 @@ class TorchHexapodSimulator:
     """
 
     def __init__(self, model: HexapodModel | None = None, dt: float = 0.02, duration: float = 3.0,
-                 start_height: float = 0.15, friction: float = EFFECTIVE_FRICTION,
-                 iterations: int = 6, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
+                 start_height: float = 0.15, contact: str = DEFAULT_CONTACT, friction: float | None = None,
+                 iterations: int | None = None, passes: int = 4, erp: float = 0.01, max_erv: float = 1e-3,
                  chunk: int | None = None, compute_dtype: torch.dtype | None = None,
-                 velocity_limit_rows: bool = True, compile: bool = False, friction_rule: str = "coulomb",
-                 relaxation: float = 1.0, pivots: int = 0):
+                 velocity_limit_rows: bool = True, compile: bool = False, friction_rule: str | None = None,
+                 relaxation: float | None = None, pivots: int | None = None):
+        settings = contact_settings(contact, friction=friction, friction_rule=friction_rule, iterations=iterations,
+                                    relaxation=relaxation, pivots=pivots)
+        friction, friction_rule, iterations = settings["friction"], settings["friction_rule"], settings["iterations"]
+        relaxation, pivots = settings["relaxation"], settings["pivots"]
+        self.contact = contact
         if friction_rule not in FRICTION_RULES:
             raise ValueError(f"friction_rule must be one of {FRICTION_RULES}, got {friction_rule!r}")
         if not 0.0 < float(relaxation) < 2.0:
@@ -616,8 +614,9 @@ class TorchHexapodSimulator:
         self._kernel_set = None
 
     def config(self) -> dict:
-        return {"friction": self.friction, "iterations": self.iterations, "passes": self.passes,
-                "erp": self.erp, "max_erv": self.max_erv, "velocity_limit_rows": self.velocity_limit_rows,
+        return {"contact": self.contact, "friction": self.friction, "iterations": self.iterations,
+                "passes": self.passes, "erp": self.erp, "max_erv": self.max_erv,
+                "velocity_limit_rows": self.velocity_limit_rows,
                 "compute_dtype": str(self.compute_dtype).replace("torch.", "") if self.compute_dtype else None,
                 "compile": self.compile, "friction_rule": self.friction_rule, "relaxation": self.relaxation,
                 "pivots": self.pivots}
@@ -711,7 +710,7 @@ class TorchHexapodSimulator:
         batch-first) towards joint ``targets (B, 18)``, warm-started from the previous step's
         contact impulses ``impulse (B, 6, 3)`` (per foot, world x, y, z in N s; None: zero,
         as at the start of ``simulate``). Returns the next state and this step's contact
-        impulses ``(B, 6, 3)``: the step-level view that ``tasks.hexapod.step_check`` compares
+        impulses ``(B, 6, 3)``: the step-level view that ``studies.hexapod_dart.step_check`` compares
         with DART's."""
         batch, dtype, dev = targets.shape[0], targets.dtype, targets.device
         if targets.shape != (batch, 18) or len(state) != 4 or any(x.shape[0] != batch for x in state):

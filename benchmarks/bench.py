@@ -1,8 +1,8 @@
 """Benchmarks: evaluations per second, with ratios against baselines measured in the same run.
 
-    python -m tasks.bench                       # core suite (run from the repository root)
-    python -m tasks.bench --suite all --threads 1
-    python -m tasks.bench --suite paper --full  # time a whole paper-configuration replication
+    python -m benchmarks.bench                       # core suite (run from the repository root)
+    python -m benchmarks.bench --suite all --threads 1
+    python -m benchmarks.bench --suite paper --full  # time a whole paper-configuration replication
 
 Suites: ``kernels`` (each native form's gain in the whole loop), ``ask-tell`` (ask/tell
 against ``step()``), ``core`` (deep-grid and map-elites on noisy 6-D Rastrigin at batch 100 and 4096,
@@ -10,7 +10,7 @@ against a bare vectorised torch MAP-Elites loop and, when installed, pyribs), ``
 (R runs in one batched program against R lone runs), ``metrics`` (one corrected-metrics
 point), ``paper`` (projected cost of the paper's Rastrigin protocol), ``variants`` (every
 variant at batch 100 and 4096), ``arm`` and ``hexapod`` (the robot tasks' own benchmarks),
-``ray`` (evaluation through Ray actors against this process, ``tasks/ray_bench.py``).
+``ray`` (evaluation through Ray actors against this process, ``benchmarks/ray_bench.py``).
 
 Each figure is the best of ``--repeats`` timed windows after a warm-up; the machine's other
 load makes single timings noisy, ratios within one run are what to compare.
@@ -255,9 +255,9 @@ def suite_variants(args) -> None:
 
 
 def suite_arm(args) -> None:
-    """Forward kinematics (tasks/arm_bench.py), then the whole deep-grid loop on the arm and
+    """Forward kinematics (benchmarks/arm_bench.py), then the whole deep-grid loop on the arm and
     the projected cost of a paper-configuration replication."""
-    from tasks import arm_bench
+    from benchmarks import arm_bench
     from tasks.arm import ArmTask
 
     arm_bench.main(["--threads", str(torch.get_num_threads())])
@@ -284,7 +284,7 @@ def _metric_seconds_on(task, device, warm_evals=200_000) -> float:
 
 def suite_hexapod(args) -> None:
     try:
-        from tasks.hexapod import bench as hexapod_bench
+        from benchmarks import hexapod_bench
     except ImportError as error:
         print(f"hexapod: benchmark unavailable ({error})")
         return
@@ -372,7 +372,7 @@ def suite_ask_tell(args) -> None:
 
 
 def suite_ray(args) -> None:
-    from tasks import ray_bench
+    from benchmarks import ray_bench
 
     ray_bench.main()
 

@@ -1,6 +1,6 @@
 """Cross-check of the torch simulator against DART on the same controllers.
 
-    python -m tasks.hexapod.crosscheck --n 1000 --workers 2 --out docs
+    python -m studies.hexapod_dart.crosscheck --n 1000 --workers 2
 
 Simulates the hand-made gaits (``gaits.hand_made``) plus uniform random controllers (the
 reference's initial population) in both backends and reports: Pearson correlation of final
@@ -10,7 +10,7 @@ or in a neighbouring one, agreement of validity, and evaluations/s of each backe
 ``hexapod_crosscheck.json`` and ``hexapod_crosscheck.png`` (torch vs DART scatter) to
 ``--out``.
 
-    python -m tasks.hexapod.crosscheck --ceiling --n 1000 --workers 2 --out docs
+    python -m studies.hexapod_dart.crosscheck --ceiling --n 1000 --workers 2
 
 compares DART with itself instead: the reference set-up against the same set-up with the
 base started 1e-9, 1e-6 and 1e-4 m higher, and with DART's own and FCL's collision
@@ -18,10 +18,10 @@ detectors instead of Bullet (``hexapod_dart_ceiling.json``). It measures how muc
 agreement any re-implementation can reach: how fast nearby trajectories of this robot part,
 and how far two sound contact implementations of the same simulator are apart.
 
-    python -m tasks.hexapod.crosscheck --ensemble --n 300 --elites 300 --workers 2 --out docs
+    python -m studies.hexapod_dart.crosscheck --ensemble --n 300 --elites 300 --workers 2
 
 scores the native backend and DART variants against a 9-height DART ensemble, on random
-controllers and on elites found in each simulator (``tasks.hexapod.ensemble``).
+controllers and on elites found in each simulator (``studies.hexapod_dart.ensemble``).
 """
 
 from __future__ import annotations
@@ -35,7 +35,8 @@ import numpy as np
 import torch
 
 from dgtorch.grids import PolarGrid
-from tasks.hexapod.agreement import cells_within
+from studies.hexapod_dart import RESULTS
+from studies.hexapod_dart.agreement import cells_within
 from tasks.hexapod.gaits import controllers
 from tasks.hexapod.task import outcome, wrap_angle
 
@@ -65,7 +66,7 @@ def compare(dart_pose: np.ndarray, torch_pose: np.ndarray) -> dict:
 
 
 def run(n: int = 1000, workers: int | None = 2, seed: int = 0, batch: int = 1024,
-        device: str = "cpu", out: str | None = "docs", plot: bool = True, compile: bool = False) -> dict:
+        device: str = "cpu", out: str | None = RESULTS, plot: bool = True, compile: bool = False) -> dict:
     """``compile``: also run ``TorchHexapodSimulator(compile=True)`` on the same controllers
     and report it against DART and against the eager backend (``report["compiled"]``)."""
     from tasks.hexapod.dart_sim import DartPool
@@ -126,7 +127,7 @@ CEILING_VARIANTS = {"start 1e-9 m higher": {"start_height": 0.15 + 1e-9},
                     "FCL collision detector": {"collision": "fcl"}}
 
 
-def dart_ceiling(n: int = 1000, workers: int | None = 2, seed: int = 0, out: str | None = "docs") -> dict:
+def dart_ceiling(n: int = 1000, workers: int | None = 2, seed: int = 0, out: str | None = RESULTS) -> dict:
     """The reference DART set-up against each of ``CEILING_VARIANTS`` on the cross-check's
     controllers: ``compare`` figures per variant (the reference plays DART's part)."""
     from tasks.hexapod.dart_sim import DartPool
@@ -179,21 +180,21 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--out", default="docs")
+    parser.add_argument("--out", default=RESULTS, help=f"where the results go (default {RESULTS})")
     parser.add_argument("--compile", action="store_true",
                         help="also cross-check the compiled torch backend (TorchHexapodSimulator(compile=True))")
     parser.add_argument("--ceiling", action="store_true",
                         help="compare DART with itself (perturbed start, other collision detectors) instead")
     parser.add_argument("--ensemble", action="store_true",
-                        help="score simulators against a 9-height DART ensemble (tasks.hexapod.ensemble)")
+                        help="score simulators against a 9-height DART ensemble (studies.hexapod_dart.ensemble)")
     parser.add_argument("--elites", type=int, default=300, help="--ensemble: elites per row")
     parser.add_argument("--evals", type=int, default=10_000,
                         help="--ensemble: evaluations of the MAP-Elites run that finds each row's elites")
     parser.add_argument("--rows", nargs="+", default=None,
-                        help="--ensemble: simulators to score (default: all of tasks.hexapod.ensemble.ROWS)")
+                        help="--ensemble: simulators to score (default: all of studies.hexapod_dart.ensemble.ROWS)")
     args = parser.parse_args()
     if args.ensemble:
-        from tasks.hexapod.ensemble import ROWS, run_ensemble, table
+        from studies.hexapod_dart.ensemble import ROWS, run_ensemble, table
         report = run_ensemble(300 if args.n is None else args.n, args.elites, args.evals, args.workers, args.seed,
                               tuple(args.rows or ROWS), args.out)
         print(table(report))

@@ -1,8 +1,8 @@
 """One step of the torch simulator against one step of DART, from the same states.
 
-    python -m tasks.hexapod.step_check --out docs
-    python -m tasks.hexapod.step_check --relaxation-grid     # DART's rule: sweeps x over-relaxation
-    python -m tasks.hexapod.step_check --relaxation-grid --sweeps 10 --factors 1.3 --pivots 40
+    python -m studies.hexapod_dart.step_check
+    python -m studies.hexapod_dart.step_check --relaxation-grid     # DART's rule: sweeps x over-relaxation
+    python -m studies.hexapod_dart.step_check --relaxation-grid --sweeps 10 --factors 1.3 --pivots 40
 
 Whole runs of this robot part fast (docs/hexapod.md, "Cross-check"), so a difference in
 the final positions does not say which modelling choice causes it. Here chaos is taken
@@ -28,6 +28,7 @@ import os
 import numpy as np
 import torch
 
+from studies.hexapod_dart import RESULTS
 from tasks.hexapod.controller import joint_target_table
 from tasks.hexapod.gaits import hand_made
 
@@ -135,7 +136,7 @@ def torch_step(states: dict[str, np.ndarray], warm_start: bool = True, sim=None,
     with ``options``."""
     from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
-    sim = sim if sim is not None else TorchHexapodSimulator(**options)
+    sim = sim if sim is not None else TorchHexapodSimulator(**{"contact": "coulomb", **options})
     t = lambda key: torch.as_tensor(states[key], dtype=torch.float64)  # noqa: E731
     (_, _, _, v), impulse = sim.step((t("rot"), t("pos"), t("q"), t("v")), t("targets"),
                                      t("warm") if warm_start else None)
@@ -162,7 +163,9 @@ def friction_ratio(states: dict[str, np.ndarray]) -> np.ndarray:
     return np.linalg.norm(impulse[..., :2], axis=-1)[on] / impulse[..., 2][on]
 
 
-SETTINGS = {  # name -> (torch simulator options, warm start from DART's impulses)
+# name -> (torch simulator options over the coulomb model, the default when they were measured;
+# warm start from DART's impulses)
+SETTINGS = {
     "default (mu 0.6, 6 sweeps)": ({}, True),
     "mu 1.0 (DART's)": ({"friction": 1.0}, True),
     "mu 1.0, 200 sweeps": ({"friction": 1.0, "iterations": 200}, True),
@@ -185,7 +188,7 @@ def controllers(n_random: int, seed: int) -> np.ndarray:
                            np.round(np.random.default_rng(seed).random((n_random, 36)), 3)])
 
 
-def run(n_random: int = 8, every: int = 5, seed: int = 0, out: str | None = "docs") -> dict:
+def run(n_random: int = 8, every: int = 5, seed: int = 0, out: str | None = RESULTS) -> dict:
     """DART states of the hand-made gaits and ``n_random`` random controllers, one torch
     step from each under every ``SETTINGS`` entry; the report (also written to ``out``)."""
     states = dart_states(controllers(n_random, seed), every)
@@ -226,8 +229,7 @@ def relaxation_grid(n_random: int = 8, every: int = 5, seed: int = 0, sweeps=GRI
     for count in sweeps:
         cells = []
         for factor in factors:
-            sim = TorchHexapodSimulator(friction=1.0, friction_rule="dart", iterations=count, relaxation=factor,
-                                        pivots=pivots)
+            sim = TorchHexapodSimulator(contact="dart", iterations=count, relaxation=factor, pivots=pivots)
             diff = differences(states, *torch_step(states, sim=sim))["base_linear"][moving]
             cells.append(f"{1e3 * np.quantile(diff, 0.9):.2f} / {1e3 * np.quantile(diff, 0.99):.1f}")
             if pivots:
@@ -248,7 +250,7 @@ def summary(diff: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, float]:
 def markdown(report: dict) -> str:
     ratio = report["dart_friction_over_normal"]
     lines = ["# One torch step against one DART step, from DART's states", "",
-             f"`python -m tasks.hexapod.step_check --every {report['every']}`: "
+             f"`python -m studies.hexapod_dart.step_check --every {report['every']}`: "
              + ", ".join(f"{count} {kind}" for kind, count in report["states"].items())
              + f" states; {report['other_contacts']} contacts on a shape other than a foot sphere; feet with "
              + ", ".join(f"{k} point{'s' * (k != '1')}: {n}" for k, n in report["points_per_foot"].items() if n)
@@ -273,7 +275,7 @@ def main(argv=None) -> None:
     parser.add_argument("--random", type=int, default=8, help="random controllers beside the hand-made gaits")
     parser.add_argument("--every", type=int, default=5, help="keep every N-th step of each DART run")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="docs")
+    parser.add_argument("--out", default=RESULTS)
     parser.add_argument("--relaxation-grid", action="store_true",
                         help="only print DART's rule's step error per number of sweeps and relaxation factor")
     parser.add_argument("--sweeps", type=int, nargs="+", default=list(GRID_SWEEPS), help="--relaxation-grid")

@@ -2,7 +2,7 @@
 columns), its container figures, the table of final values with rank-sum tests and wall
 times, and each claim of its results section checked against our numbers.
 
-Input: ``{task: {variant: run}}`` as ``tasks.reproduce.load_results`` gives it.
+Input: ``{task: {variant: run}}`` as ``studies.reproduction.reproduce.load_results`` gives it.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ MISEVALUATED = (0.10, 0.30)  # "about 20 %" of Deep-Grid's cells mis-evaluated: 
 def write_report(results: dict[str, dict], out: Path, notes: str = "adaptive_vs_reference.md",
                  paper: dict[str, tuple[int, int]] | None = None) -> str:
     """Draw the figures into ``out`` and write ``out/results.md``; returns its text.
-    ``notes``: the link from ``out`` to docs/reproduction/adaptive_vs_reference.md;
+    ``notes``: the link from ``out`` to studies/reproduction/results/adaptive_vs_reference.md;
     ``paper``: per task, the paper's (evaluations, replications), for the caveats of a
     reduced protocol."""
     out = Path(out)

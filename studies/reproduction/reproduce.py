@@ -2,11 +2,11 @@
 then its figures, its table and its claims checked.
 
     python train.py --reproduce rastrigin              # runs, then the report
-    python train.py --reproduce all --report-only      # redraw from docs/reproduction/
+    python train.py --reproduce all --report-only      # redraw from studies/reproduction/results/
 
 Runs go to ``runs/reproduction/TASK/VARIANT`` (a finished run is skipped, an interrupted
 one resumed from its checkpoint); each finished run's ``metrics.json``, ``config.json``,
-``summary.json`` and ``containers.npz`` are copied to ``docs/reproduction/TASK/VARIANT``,
+``summary.json`` and ``containers.npz`` are copied to ``studies/reproduction/results/TASK/VARIANT``,
 from which the report is drawn: ``figure3.png`` (the paper's Fig. 3), ``containers_TASK.png``
 (its Figs. 2 and 4), ``results.md`` (table and claims).
 """
@@ -28,9 +28,10 @@ from dgtorch.run_folder import RunFolderError
 from dgtorch.sweep import RESULT_FILES, SweepError, SweepRun, run_sweep
 from dgtorch.variants import PAPER_VARIANTS
 from tasks import task_from_config, task_on_cores
+from tasks.hexapod.contact import DEFAULT_CONTACT
 
 RUNS = Path("runs/reproduction")
-RESULTS = Path("docs/reproduction")
+RESULTS = Path("studies/reproduction/results")
 
 
 @dataclass(frozen=True)
@@ -75,8 +76,9 @@ PROTOCOLS = {
     "arm": Protocol("arm", 20_000_000, 10, 400_000, paper="50 replications", paper_evals=20_000_000,
                     paper_replications=50,
                     cost="32-68 min per variant on one core, 4.4 h in all"),
-    "hexapod": Protocol("hexapod", 500_000, 6, 250_000, task_options={"backend": "native"}, replication_batch=3,
-                        paper_evals=5_000_000, paper_replications=10,
+    "hexapod": Protocol("hexapod", 500_000, 10, 250_000, replication_batch=3,
+                        task_options={"backend": "native", "contact": DEFAULT_CONTACT}, paper_evals=5_000_000,
+                        paper_replications=10,
                         paper="5e6 evaluations x 10 replications, projected at ~50-85 core-h on this CPU, docs/ray.md",
                         cost="measured 4.4 core-h with the runs sharing both cores: deep-grid 49 min per run of 3 "
                              "replications, the others 22-24 min, naive-50 0.6 min; ~2.3 h on both cores"),
@@ -85,14 +87,17 @@ PROTOCOLS = {
 
 def contact_model_setup(contact: str) -> tuple[dict, Path, Path]:
     """The hexapod protocol under the contact model ``contact`` (a key of
-    ``tasks.hexapod.torch_sim.CONTACT_MODELS``), for ``reproduce``: its overrides (the task
-    options) and its own runs and results folders, ``runs/reproduction-CONTACT`` and
-    ``docs/reproduction-CONTACT``, apart from the default model's."""
-    from tasks.hexapod.torch_sim import CONTACT_MODELS
+    ``tasks.hexapod.contact.CONTACT_MODELS``), for ``reproduce``: its overrides (the task
+    options) and its runs and results folders. The default model's are ``RUNS`` and
+    ``RESULTS``; another model's its own, ``runs/reproduction-CONTACT`` and
+    ``studies/reproduction/results-CONTACT``, apart from the default's."""
+    from tasks.hexapod.contact import CONTACT_MODELS
 
     if contact not in CONTACT_MODELS:
         raise ValueError(f"unknown contact model {contact!r}; choose from {list(CONTACT_MODELS)}")
-    options = {**PROTOCOLS["hexapod"].task_options, **CONTACT_MODELS[contact]}
+    options = {**PROTOCOLS["hexapod"].task_options, "contact": contact}
+    if contact == DEFAULT_CONTACT:
+        return {"task_options": options}, RUNS, RESULTS
     return ({"task_options": options}, RUNS.with_name(f"{RUNS.name}-{contact}"),
             RESULTS.with_name(f"{RESULTS.name}-{contact}"))
 
@@ -205,7 +210,7 @@ def reproduce(tasks: list[str], overrides: dict | None = None, report_only: bool
     each, on a local instance or the cluster at ``address``); otherwise they run here, one
     after the other.
     """
-    from tasks.reproduction_report import write_report
+    from studies.reproduction.report import write_report
 
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     protocols = [replace(PROTOCOLS[task], **overrides) for task in tasks]

@@ -1,5 +1,5 @@
 """Forward-kinematics cost of the arm task: pytorch-kinematics used plainly, used well, and the
-closed form, measured in one run. ``python -m tasks.arm_bench [--threads 1] [--sizes ...]``.
+closed form, measured in one run. ``python -m benchmarks.arm_bench [--threads 1] [--sizes ...]``.
 
 Each figure is microseconds per configuration, the best of a few timed blocks (the machine is
 shared, so the minimum is the figure least disturbed by other work); ratios are to the closed

@@ -1,12 +1,12 @@
 """Evaluations per second of the hexapod backends, measured in one run.
 
-    python -m tasks.hexapod.bench [--batch-sizes 100 1024] [--dart-n 64] [--workers 2]   # torch, native, DART
-    python -m tasks.hexapod.bench --backend torch --compile both --batch-sizes 100 1024 4096
-    python -m tasks.hexapod.bench --backend torch --compile yes --batch-sizes 2048 --threads 1 --torch-workers 2
-    python -m tasks.hexapod.bench --backend torch native --compile both --batch-sizes 100 1024 4096
-    python -m tasks.hexapod.bench --models default dart-6 dart-15 --batch-sizes 100 1024   # contact models
-    python -m tasks.hexapod.bench --models default dart-20-sor --backend native --native-threads 2
-    python -m tasks.hexapod.bench --models default dart-20-sor --backend torch --compile yes   # compiled torch
+    python -m benchmarks.hexapod_bench [--batch-sizes 100 1024] [--dart-n 64] [--workers 2]   # torch, native, DART
+    python -m benchmarks.hexapod_bench --backend torch --compile both --batch-sizes 100 1024 4096
+    python -m benchmarks.hexapod_bench --backend torch --compile yes --batch-sizes 2048 --threads 1 --torch-workers 2
+    python -m benchmarks.hexapod_bench --backend torch native --compile both --batch-sizes 100 1024 4096
+    python -m benchmarks.hexapod_bench --models coulomb dart-6 dart-15 --batch-sizes 100 1024   # contact models
+    python -m benchmarks.hexapod_bench --models coulomb dart-20-sor --backend native --native-threads 2
+    python -m benchmarks.hexapod_bench --models coulomb dart-20-sor --backend torch --compile yes   # compiled torch
 
 Each figure is a full evaluation (controller signals, 150 steps of 0.02 s, final pose) of
 uniform random controllers. The torch backend is timed per batch size (after a small
@@ -27,8 +27,6 @@ import time
 
 import numpy as np
 import torch
-
-from tasks.hexapod.torch_sim import CONTACT_MODELS
 
 BATCH_SIZES = (100, 1024)  # the paper's batch, and a large one
 BACKENDS = ("torch", "native", "dart")
@@ -100,15 +98,16 @@ def benchmark(batch_sizes=BATCH_SIZES, backend=BACKENDS, dart_n: int = 64,
     return rows
 
 
-MODELS = {  # contact-model settings timed against each other by --models (the first is the baseline)
-    "default": {},
-    "dart-6": {"friction": 1.0, "friction_rule": "dart"},   # the default 6 sweeps
-    "dart-15": {"friction": 1.0, "friction_rule": "dart", "iterations": 15},
-    "dart-20-sor": {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3},
-    "dart-25-sor": CONTACT_MODELS["dart"],
-    "dart-50": {"friction": 1.0, "friction_rule": "dart", "iterations": 50},
-    "dart-100-sor": CONTACT_MODELS["dart-converged"],
-    "dart-pivoting": CONTACT_MODELS["dart-pivoting"],
+MODELS = {  # contact-model settings timed against each other by --models (the first named is the baseline)
+    "coulomb": {"contact": "coulomb"},
+    "dart-6": {"contact": "coulomb", "friction": 1.0, "friction_rule": "dart"},   # coulomb's 6 sweeps
+    "dart-15": {"contact": "coulomb", "friction": 1.0, "friction_rule": "dart", "iterations": 15},
+    "dart-20-sor": {"contact": "coulomb", "friction": 1.0, "friction_rule": "dart", "iterations": 20,
+                    "relaxation": 1.3},
+    "dart-25-sor": {"contact": "dart"},
+    "dart-50": {"contact": "coulomb", "friction": 1.0, "friction_rule": "dart", "iterations": 50},
+    "dart-100-sor": {"contact": "dart-converged"},
+    "dart-pivoting": {"contact": "dart-pivoting"},
 }
 
 

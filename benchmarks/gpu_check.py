@@ -1,7 +1,7 @@
 """The GPU check: the device tests and the GPU figures, in one command of under 8 minutes.
 
-    python -m tasks.gpu_check                 # on a machine with CUDA, from the repository root
-    python -m tasks.gpu_check --out DIR       # also write DIR/gpu_check.md and .json
+    python -m benchmarks.gpu_check                 # on a machine with CUDA, from the repository root
+    python -m benchmarks.gpu_check --out DIR       # also write DIR/gpu_check.md and .json
 
 It runs, on ``cuda`` (or ``--device``):
 
@@ -13,7 +13,7 @@ It runs, on ``cuda`` (or ``--device``):
 3. the torch hexapod at batch 4096, 16384 and 65536 (float32), the contact model
    ``dart-pivoting`` at 4096 with its ratio to the default, beside the native backend on
    every CPU core;
-4. ``python -m tasks.bench --suite core --device cuda``.
+4. ``python -m benchmarks.bench --suite core --device cuda``.
 
 Every figure names the card and the CPU it was measured on. A phase that would run past
 its share of the time is skipped and says so; the report is written whatever fails.
@@ -26,7 +26,7 @@ pytorch-kinematics is not, and nothing can be fetched there), carry its three sm
         -d .whl pytorch-kinematics==0.10.0 arm-pytorch-utilities==0.5.0 pytorch-seed==0.2.0
     # the device command, carrying .whl:
     python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl &&
-        PYTHONPATH=/tmp/site:. PYTHONUNBUFFERED=1 python3 -m tasks.gpu_check --out $OUT
+        PYTHONPATH=/tmp/site:. PYTHONUNBUFFERED=1 python3 -m benchmarks.gpu_check --out $OUT
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def run_tests(device: torch.device, timeout: float) -> dict:
 def loop_figures(device: torch.device, deadline: float, seconds: float, sizes: dict) -> list[dict]:
     """Evaluations/s of deep-grid and map-elites loops on ``device`` and, at the first batch
     size without replications, on the CPU."""
-    from tasks.bench import loop_rate
+    from benchmarks.bench import loop_rate
 
     rows = []
     plan = [(algo, batch, r) for batch in sizes["loop_batches"] for r in (None, sizes["replications"])
@@ -97,7 +97,7 @@ def loop_figures(device: torch.device, deadline: float, seconds: float, sizes: d
 def hexapod_figures(device: torch.device, deadline: float, sizes: dict) -> list[dict]:
     """Evaluations/s of one call of the torch hexapod per batch size (after a warm-up call),
     and the native backend's on every CPU core at the first batch size."""
-    from tasks.bench import device_sync
+    from benchmarks.bench import device_sync
     from tasks.hexapod.native_sim import NativeHexapodSimulator
     from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
@@ -135,7 +135,8 @@ def contact_model_figure(device: torch.device, model: str, batch: int, default: 
                          sync) -> dict:
     """Evaluations/s of the torch hexapod with ``CONTACT_MODELS[model]`` at ``batch`` and its
     ratio to the default model's figure ``default`` (same batch, same run)."""
-    from tasks.hexapod.torch_sim import CONTACT_MODELS, TorchHexapodSimulator
+    from tasks.hexapod.contact import CONTACT_MODELS
+    from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
     figure = f"torch hexapod {model} (float32), batch {batch}"
     if time.monotonic() + 3 * default["seconds"] > deadline:   # DART's rule costs more than the default
@@ -159,7 +160,7 @@ def timed_run(simulator, params: torch.Tensor, sync) -> float:
 
 def bench_core(device: torch.device, timeout: float) -> str:
     try:
-        done = subprocess.run([sys.executable, "-m", "tasks.bench", "--suite", "core", "--device", str(device),
+        done = subprocess.run([sys.executable, "-m", "benchmarks.bench", "--suite", "core", "--device", str(device),
                                "--repeats", "2"], capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         return f"timed out after {timeout:.0f} s"
@@ -185,7 +186,7 @@ def report(result: dict) -> str:
              f"## Device tests: exit {result['tests']['exit']}", "", "```text", result["tests"]["tail"].strip(), "```",
              "", "## Figures", ""]
     lines += [describe(row).strip() for row in result["loops"] + result["hexapod"]]
-    lines += ["", "## tasks.bench --suite core", "", "```text", result["bench"].strip(), "```", ""]
+    lines += ["", "## benchmarks.bench --suite core", "", "```text", result["bench"].strip(), "```", ""]
     return "\n".join(lines)
 
 

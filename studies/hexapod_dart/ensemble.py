@@ -1,6 +1,6 @@
 """How close a hexapod simulator comes to DART, measured against DART's own spread.
 
-    python -m tasks.hexapod.crosscheck --ensemble --workers 2 --out docs
+    python -m studies.hexapod_dart.crosscheck --ensemble --workers 2
 
 This robot's trajectories part fast: DART against itself with the start raised 1e-4 m keeps
 only ~55-62 % of controllers in the same or a neighbouring cell (docs/hexapod.md). So a
@@ -39,23 +39,27 @@ import numpy as np
 import torch
 
 from dgtorch.grids import PolarGrid
-from tasks.hexapod.torch_sim import CONTACT_MODELS
+from studies.hexapod_dart import RESULTS
 
 HEIGHTS = 0.15 + 1e-4 * np.arange(-4, 5)  # the DART ensemble's start heights
 MIN_SPREAD = 1e-3  # m: ensembles tighter than this count as this wide
+# The native rows are written against the first contact model, the default when they were
+# measured: their options override it.
+COULOMB = {"contact": "coulomb"}
 POSES = "runs/hexapod_ensemble"  # each row's poses (not committed): the plot of a merged report
-ROWS = {  # name -> (backend, options); the DART rows use the reference set-up otherwise
-    "native": ("native", {}),
+ROWS = {  # name -> (backend, options); native options override the coulomb model (COULOMB), the DART
+        # rows the reference set-up
+    "native": ("native", {}),  # the coulomb model
     "native, DART's friction rule": ("native", {"friction": 1.0, "friction_rule": "dart"}),
     "native, DART's friction rule, 15 sweeps": ("native", {"friction": 1.0, "friction_rule": "dart", "iterations": 15}),
     "native, DART's friction rule, 50 sweeps": ("native", {"friction": 1.0, "friction_rule": "dart", "iterations": 50}),
     "native, DART's friction rule, 20 sweeps, SOR 1.3": (
         "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 20, "relaxation": 1.3}),
-    "native, DART's friction rule, 25 sweeps, SOR 1.3": ("native", CONTACT_MODELS["dart"]),
+    "native, DART's friction rule, 25 sweeps, SOR 1.3": ("native", {"contact": "dart"}),
     "native, DART's friction rule, 50 sweeps, SOR 1.3": (
         "native", {"friction": 1.0, "friction_rule": "dart", "iterations": 50, "relaxation": 1.3}),
-    "native, DART's friction rule, 100 sweeps, SOR 1.3": ("native", CONTACT_MODELS["dart-converged"]),
-    "native, DART's friction rule, 10 sweeps, SOR 1.3, pivoting": ("native", CONTACT_MODELS["dart-pivoting"]),
+    "native, DART's friction rule, 100 sweeps, SOR 1.3": ("native", {"contact": "dart-converged"}),
+    "native, DART's friction rule, 10 sweeps, SOR 1.3, pivoting": ("native", {"contact": "dart-pivoting"}),
     "DART, FCL detector": ("dart", {"collision": "fcl"}),
     "DART, DART's detector": ("dart", {"collision": "dart"}),
     "DART, feet-only contacts": ("dart", {"contacts": "feet"}),
@@ -96,6 +100,7 @@ class Simulators:
         if backend == "native":
             from tasks.hexapod.native_sim import NativeHexapodSimulator
             genes = torch.as_tensor(params, dtype=torch.float64)
+            options = {**COULOMB, **options}
             return np.stack([NativeHexapodSimulator(start_height=float(h), threads=1, **options).run(genes).numpy()
                              for h in heights])
         if backend != "dart":
@@ -130,6 +135,7 @@ def map_elites_elites(backend: str, options: dict, evals: int, count: int, seed:
     offset = options.pop("height_offset", 0.0)
     if offset:
         options["start_height"] = float(HEIGHTS[len(HEIGHTS) // 2]) + offset  # the nominal start, moved
+    options = options if backend == "dart" else {**COULOMB, **options}
     task = HexapodTask(backend=backend, workers=workers if backend == "dart" else 1, **options)
     try:
         loop = build_loop("noise-free", task, seed=seed, batch_size=100)
@@ -180,7 +186,7 @@ def transfer(own_descriptors: np.ndarray, own_fitness: np.ndarray, dart_pose: np
     """Elites as found in a simulator (descriptors ``(M, 2)``, fitness ``(M,)``, rad) against
     their DART runs ``(M, 7)``: shares in the same or a neighbouring cell, within 2 cells,
     and with fitness within 0.1 rad."""
-    from tasks.hexapod.agreement import cells_within
+    from studies.hexapod_dart.agreement import cells_within
     from tasks.hexapod.task import outcome
     grid = PolarGrid()
     dart = outcome(torch.as_tensor(dart_pose, dtype=torch.float64))
@@ -221,7 +227,7 @@ def score_row(dart: np.ndarray, row: np.ndarray, threshold: float) -> dict:
 
 # ---------------------------------------------------------------- the protocol
 def run_ensemble(n: int = 300, elites: int = 300, evals: int = 10_000, workers: int = 2, seed: int = 0,
-                 rows: tuple[str, ...] = tuple(ROWS), out: str | None = "docs", log=print,
+                 rows: tuple[str, ...] = tuple(ROWS), out: str | None = RESULTS, log=print,
                  poses_dir: str = POSES) -> dict:
     """The protocol of the module docstring; returns the report of ``rows``. With ``out``,
     writes the report there, merged with the rows of an earlier report of the same
@@ -322,9 +328,9 @@ def write_report(report: dict, out: str, poses_dir: str = POSES) -> dict:
                 poses[name] = (stored["dart"], stored["row"])
     with open(path, "w") as f:
         json.dump(report, f, indent=2)
-    text = (f"# Hexapod simulators against a DART ensemble\n\n`python -m tasks.hexapod.crosscheck --ensemble "
+    text = (f"# Hexapod simulators against a DART ensemble\n\n`python -m studies.hexapod_dart.crosscheck --ensemble "
             f"--n {report['n_random']} --elites {report['elites']} --evals {report['map_elites_evals']} "
-            f"--seed {report['seed']}` (tasks/hexapod/ensemble.py explains every criterion).\n\n"
+            f"--seed {report['seed']}` (studies/hexapod_dart/ensemble.py explains every criterion).\n\n"
             + table(report) + "\n")
     with open(os.path.join(out, "hexapod_ensemble.md"), "w") as f:
         f.write(text)

@@ -2,14 +2,14 @@
 compared on one task with both methodologies' metrics (the 2020 paper's and the TEVC
 paper's), their curves and Wilcoxon rank-sum tests against Deep-Grid.
 
-    python -m tasks.beyond rastrigin                 # runs, then docs/beyond/
-    python -m tasks.beyond arm --sweep ray           # the runs as Ray tasks, one core each
-    python -m tasks.beyond all --report-only         # redraw from docs/beyond/
-    python -m tasks.beyond arm --methods deep-grid me-ls   # only these methods' runs, then the report
+    python -m studies.beyond.beyond rastrigin                 # runs, then studies/beyond/results/
+    python -m studies.beyond.beyond arm --sweep ray           # the runs as Ray tasks, one core each
+    python -m studies.beyond.beyond all --report-only         # redraw from studies/beyond/results/
+    python -m studies.beyond.beyond arm --methods deep-grid me-ls   # only these methods' runs, then the report
 
 Runs go to ``runs/beyond/TASK/VARIANT`` (finished ones skipped, interrupted ones resumed,
-as ``train.py --reproduce``); their small files to ``docs/beyond/TASK/VARIANT``, from which
-``docs/beyond/curves_TASK.png`` and ``docs/beyond/results.md`` are drawn.
+as ``train.py --reproduce``); their small files to ``studies/beyond/results/TASK/VARIANT``, from which
+``studies/beyond/results/curves_TASK.png`` and ``studies/beyond/results/results.md`` are drawn.
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ from pathlib import Path
 
 from dgtorch.report import final_values, quartile_curves
 from dgtorch.variants import BEYOND_THE_PAPER, PAPER_VARIANTS
-from tasks.reproduce import Protocol, collect, load_results, run_protocols
-from tasks.reproduction_report import P_VALUES, final_cell, format_minutes, pyplot
+from studies.reproduction.report import P_VALUES, final_cell, format_minutes, pyplot
+from studies.reproduction.reproduce import Protocol, collect, load_results, run_protocols
 
 RUNS = Path("runs/beyond")
-RESULTS = Path("docs/beyond")
+RESULTS = Path("studies/beyond/results")
 METHODS = (*PAPER_VARIANTS, *BEYOND_THE_PAPER)
 METRICS = {"correct_bd": "correct BD (2020)", "corrected_quality": "corrected quality (2020)",
            "uqd_qd_score": "corrected QD-score (TEVC)", "uqd_coverage": "corrected coverage (TEVC)",
@@ -43,7 +43,7 @@ def write_report(results: dict[str, dict], out: Path) -> str:
     """Curves per task and the table of final values into ``out``; returns results.md's text."""
     out.mkdir(parents=True, exist_ok=True)
     lines = ["# Beyond the paper: every method, both methodologies", "",
-             "Made by `python -m tasks.beyond TASK` (module docstring). Median [first quartile, third "
+             "Made by `python -m studies.beyond.beyond TASK` (module docstring). Median [first quartile, third "
              "quartile] over replications at the last metric point. " + P_VALUES + " Spreads: lower is more "
              "reproducible; time: search and metrics, minutes of one core.", ""]
     present = {task: runs for task, runs in results.items() if runs}
@@ -112,8 +112,9 @@ def main(argv=None) -> int:
     parser.add_argument("--n-repeat", type=int, help="re-evaluations per cell, 2020 metrics (default: 50)")
     parser.add_argument("--uqd-reevals", type=int, help="re-evaluations per elite, TEVC metrics (default: 512)")
     parser.add_argument("--methods", nargs="+", choices=METHODS, help="run only these methods (default: all); "
-                        "the report keeps the others' results already in docs/beyond/")
-    parser.add_argument("--report-only", action="store_true", help="only redraw the report from docs/beyond/")
+                        "the report keeps the others' results already in studies/beyond/results/")
+    parser.add_argument("--report-only", action="store_true",
+                        help="only redraw the report from studies/beyond/results/")
     parser.add_argument("--sweep", choices=("local", "ray"), default="local", help="where the runs run")
     parser.add_argument("--ray-address", help="--sweep ray: the cluster to join (default: a local instance)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")

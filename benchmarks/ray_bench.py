@@ -1,6 +1,6 @@
 """Evaluation on Ray against evaluation in this process, measured in one run.
 
-    python -m tasks.bench --suite ray      # from the repository root; needs the ray extra
+    python -m benchmarks.bench --suite ray      # from the repository root; needs the ray extra
 
 - the native hexapod (C, one thread per actor): evaluations/s in this process with 1 and 2
   threads, and through ``RayTask`` with 1 and 2 actors, at batch 100 and 1000;

@@ -1,0 +1,1 @@
+"""The later uncertain-QD methods against Deep-Grid, on Rastrigin and the arm (``beyond``)."""

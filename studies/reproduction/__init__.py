@@ -1,0 +1,1 @@
+"""The paper's reproduction: protocols and runs (``reproduce``), its report (``report``)."""
