@@ -71,12 +71,19 @@ nav:
       - Interfaces: api/interfaces.md
       - Native kernels: api/kernels.md
   - Notes:
+      - Running experiments: running.md
+      - The library at a glance: library.md
+      - Architecture: architecture.md
       - Variants: variants.md
       - The arm: arm.md
       - The hexapod: hexapod.md
       - "The hexapod: one step against DART": hexapod_dart/results/hexapod_step_check.md
       - "The hexapod against a DART ensemble": hexapod_dart/results/hexapod_ensemble.md
       - "Ray: evaluation and sweeps": ray.md
+      - Reproducing the paper: paper_reproduction.md
       - "Reproduction: results": reproduction/results/results.md
       - "Reproduction: adaptive sampling vs the reference code": reproduction/results/adaptive_vs_reference.md
       - "Reproduction: the hexapod under dart-pivoting": reproduction/results-dart-pivoting/results.md
+      - Performance: performance.md
+      - Correctness: correctness.md
+      - Reference and deviations: deviations.md

@@ -1,6 +1,7 @@
 """The reproduction's headline numbers, recomputed from the committed metrics.json files:
-results.md is what the report code writes from them, and every median and p-value the
-README quotes is the table's. Nothing is rerun; a number that drifts fails here."""
+results.md is what the report code writes from them, and every median and p-value that
+docs/paper_reproduction.md (the README's reproduction, in full) quotes is the table's.
+Nothing is rerun; a number that drifts fails here."""
 
 from __future__ import annotations
 
@@ -31,8 +32,8 @@ def test_results_md_is_what_the_committed_runs_give(name, monkeypatch):
     assert (folder / "results.md").read_text() == report_text(results(folder.relative_to(ROOT)), notes, PAPER)
 
 
-def readme_paragraph(start: str) -> str:
-    text = (ROOT / "README.md").read_text()
+def reproduction_paragraph(start: str) -> str:
+    text = (ROOT / "docs" / "paper_reproduction.md").read_text()
     begin = text.index(start)
     return text[begin:text.index("\n\n", begin)]
 
@@ -40,10 +41,10 @@ def readme_paragraph(start: str) -> str:
 @pytest.mark.parametrize("task, start", [("rastrigin", "**Rastrigin at the full protocol**"),
                                          ("arm", "**The arm at 2e7 x 10**"),
                                          ("hexapod", "**The hexapod at 5e5 x 6**")])
-def test_readme_medians_and_p_values_are_the_tables(task, start, monkeypatch):
+def test_quoted_medians_and_p_values_are_the_tables(task, start, monkeypatch):
     monkeypatch.chdir(ROOT)
     runs = load_results(task, RESULTS)
-    paragraph = " ".join(readme_paragraph(start).split())
+    paragraph = " ".join(reproduction_paragraph(start).split())
     quoted = re.findall(VARIANT + r" (\d+) / (\d+) / (\d+)", paragraph)
     assert {variant for variant, *_ in quoted} == set(runs)
     for variant, *values in quoted:

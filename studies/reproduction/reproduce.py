@@ -104,7 +104,7 @@ def contact_model_setup(contact: str) -> tuple[dict, Path, Path]:
 
 def describe_protocols() -> str:
     """The protocols, for ``--help`` (what they cost on the machines that ran them is in
-    README's Reproduction section)."""
+    docs/paper_reproduction.md)."""
     lines = []
     for name, p in PROTOCOLS.items():
         text = f"{name}: {p.evals:.0e} evaluations x {p.replications} replications, metrics every {p.metrics_every:.0e}"
