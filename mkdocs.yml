@@ -77,6 +77,8 @@ nav:
       - Variants: variants.md
       - The arm: arm.md
       - The hexapod: hexapod.md
+      - "The hexapod against DART": hexapod_validation.md
+      - "The hexapod: performance": hexapod_performance.md
       - "The hexapod: one step against DART": hexapod_dart/results/hexapod_step_check.md
       - "The hexapod against a DART ensemble": hexapod_dart/results/hexapod_ensemble.md
       - "Ray: evaluation and sweeps": ray.md

@@ -37,6 +37,7 @@ import torch
 from dgtorch.grids import PolarGrid
 from studies.hexapod_dart import RESULTS
 from studies.hexapod_dart.agreement import cells_within
+from tasks.hexapod.contact import CONTACT_MODELS, DEFAULT_CONTACT
 from tasks.hexapod.gaits import controllers
 from tasks.hexapod.task import outcome, wrap_angle
 
@@ -66,20 +67,22 @@ def compare(dart_pose: np.ndarray, torch_pose: np.ndarray) -> dict:
 
 
 def run(n: int = 1000, workers: int | None = 2, seed: int = 0, batch: int = 1024,
-        device: str = "cpu", out: str | None = RESULTS, plot: bool = True, compile: bool = False) -> dict:
-    """``compile``: also run ``TorchHexapodSimulator(compile=True)`` on the same controllers
-    and report it against DART and against the eager backend (``report["compiled"]``)."""
+        device: str = "cpu", out: str | None = RESULTS, plot: bool = True, compile: bool = False,
+        contact: str = DEFAULT_CONTACT) -> dict:
+    """The torch backend under the contact model ``contact``. ``compile``: also run
+    ``TorchHexapodSimulator(compile=True)`` on the same controllers and report it against
+    DART and against the eager backend (``report["compiled"]``)."""
     from tasks.hexapod.dart_sim import DartPool
     from tasks.hexapod.torch_sim import TorchHexapodSimulator
 
     params, labels = controllers(n, seed)
-    sim = TorchHexapodSimulator(chunk=batch)
+    sim = TorchHexapodSimulator(chunk=batch, contact=contact)
     start = time.perf_counter()
     torch_pose = sim.run(torch.tensor(params, dtype=torch.float32, device=device)).double().cpu().numpy()
     torch_time = time.perf_counter() - start
     compiled = None
     if compile:
-        csim = TorchHexapodSimulator(compile=True)
+        csim = TorchHexapodSimulator(compile=True, contact=contact)
         p32 = torch.tensor(params, dtype=torch.float32, device=device)
         start = time.perf_counter()
         csim.run(p32[:2])
@@ -181,6 +184,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", default=RESULTS, help=f"where the results go (default {RESULTS})")
+    parser.add_argument("--contact", choices=tuple(CONTACT_MODELS), default=DEFAULT_CONTACT,
+                        help=f"the torch backend's contact model (default {DEFAULT_CONTACT})")
     parser.add_argument("--compile", action="store_true",
                         help="also cross-check the compiled torch backend (TorchHexapodSimulator(compile=True))")
     parser.add_argument("--ceiling", action="store_true",
@@ -207,7 +212,8 @@ def main() -> None:
                   f"median error {100 * figures['median_position_error_m']:.1f} cm  "
                   f"same or neighbour cell {100 * figures['same_or_neighbour_cell']:.1f} %")
         return
-    report = run(args.n, args.workers, args.seed, args.batch, args.device, args.out, compile=args.compile)
+    report = run(args.n, args.workers, args.seed, args.batch, args.device, args.out, compile=args.compile,
+                 contact=args.contact)
     print(json.dumps({k: v for k, v in report.items() if k != "hand_made"}, indent=2))
 
 

@@ -3,7 +3,7 @@
     python -m studies.hexapod_dart.crosscheck --ensemble --workers 2
 
 This robot's trajectories part fast: DART against itself with the start raised 1e-4 m keeps
-only ~55-62 % of controllers in the same or a neighbouring cell (docs/hexapod.md). So a
+only ~55-62 % of controllers in the same or a neighbouring cell (docs/hexapod_validation.md). So a
 simulator is not scored against one DART run but against an *ensemble*: DART (the
 reference set-up, Bullet) started at 9 heights 1e-4 m apart around 0.15 m. For each
 simulator under test (a *row*: the native backend, DART with another collision detector,

@@ -4,7 +4,7 @@
     python -m studies.hexapod_dart.step_check --relaxation-grid     # DART's rule: sweeps x over-relaxation
     python -m studies.hexapod_dart.step_check --relaxation-grid --sweeps 10 --factors 1.3 --pivots 40
 
-Whole runs of this robot part fast (docs/hexapod.md, "Cross-check"), so a difference in
+Whole runs of this robot part fast (docs/hexapod_validation.md, "Cross-check"), so a difference in
 the final positions does not say which modelling choice causes it. Here chaos is taken
 out: DART runs a few controllers (standing, tripod gaits, turning gaits, random ones); at
 every ``--every``-th step its state (base frame, joint positions, all velocities), the

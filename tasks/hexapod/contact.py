@@ -8,7 +8,7 @@ a new model gets a new name.
 - ``dart-pivoting`` (the default): DART's friction rule (mu 1, each tangential impulse
   bounded by mu times the current normal impulse), 10 over-relaxed Gauss-Seidel sweeps, then
   the box LCP solved exactly by principal pivoting (``pivoting.py``). Of the models, the
-  closest to DART on the ensemble protocol (docs/hexapod.md, "Against a DART ensemble").
+  closest to DART on the ensemble protocol (docs/hexapod_validation.md, "Against a DART ensemble").
 - ``coulomb``: the first model, the default of runs made before the ``contact`` option
   existed: an effective mu of 0.6 on a Coulomb cone, 6 plain sweeps, no exact solve.
 - ``dart``: DART's friction rule with 25 over-relaxed sweeps, no exact solve.

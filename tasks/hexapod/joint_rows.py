@@ -1,4 +1,4 @@
-"""The joint rows and their active set, as used by the torch step (``torch_sim.HexapodStep``).
+"""The joint rows and their active set, as used by the torch step (``torch_step.HexapodStep``).
 
 Elementwise rules only, so they hold for any layout (the step passes ``(6, 3, B)``
 batch-last tensors, eager and compiled alike). Per joint: ``held`` (the row holds the joint

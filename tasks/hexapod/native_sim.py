@@ -35,7 +35,8 @@ from tasks.hexapod.contact import DEFAULT_CONTACT
 from tasks.hexapod.controller import check_params, joint_target_table
 from tasks.hexapod.joint_rows import JOINT_SPEED_GUARD
 from tasks.hexapod.model import HexapodModel
-from tasks.hexapod.torch_sim import GRAVITY, TorchHexapodSimulator
+from tasks.hexapod.torch_sim import TorchHexapodSimulator
+from tasks.hexapod.torch_step import GRAVITY
 
 _FOLDER = Path(__file__).parent / "native"
 _SOURCES = ["step.c"]

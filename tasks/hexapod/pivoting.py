@@ -7,7 +7,7 @@ is a box-constrained LCP: find ``x`` in ``[lo, hi]`` with ``w = u + A x - goal``
 operator ``W + 1e-5 diag(W)`` (its constraint force mixing): positive definite, so the
 solution is unique, and it is what DART's Dantzig solver finds with the same bounds. W has
 rank 6 plus the released joints (four feet on one rigid base), which is why Gauss-Seidel
-sweeps converge slowly along its near-null directions (docs/hexapod.md, "Faster
+sweeps converge slowly along its near-null directions (docs/hexapod_validation.md, "Faster
 convergence").
 
 The method (principal pivoting, after Judice and Pires): guess which rows sit at a bound
@@ -17,7 +17,7 @@ not bring the number of broken rows below its best so far, move the last broken 
 instead (Murty's rule, which terminates for a positive definite ``A``). After ten
 over-relaxed sweeps the guess is right for ~90 % of the problems (one solve); a problem
 not solved within ``max_pivots`` solves keeps the sweeps' impulses (~0.2 % of them at 40,
-docs/hexapod.md). One pivot at a time needed fewer solves than moving every broken row at
+docs/hexapod_validation.md). One pivot at a time needed fewer solves than moving every broken row at
 once (the block rule), which overshoots along W's near-null directions.
 
 The batch is solved together; after each solve only the problems not yet solved go on.

@@ -1,7 +1,7 @@
 """``TorchHexapodSimulator(compile=True)``: the step's own functions through torch.compile.
 
 The seam between the eager and the compiled step: ``CompiledStep`` wraps the functions of
-``torch_sim.HexapodStep`` (the one formulation of the step, batch-last) with torch.compile and
+``torch_step.HexapodStep`` (the one formulation of the step, batch-last) with torch.compile and
 pads the batch; nothing of the model is written here. Each function is compiled once and
 called many times (``front``: dynamics, unconstrained step, constraint rows and the first
 active-set pass's set-up; ``sweep``: one Gauss-Seidel sweep; ``gather``/``pass_setup``/
