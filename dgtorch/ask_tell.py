@@ -23,12 +23,16 @@ import atexit
 import threading
 import weakref
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, cast
 
 import torch
 
+from dgtorch.interfaces import Container, Evaluator, Task
 from dgtorch.loop import MapElitesLoop
 from dgtorch.task import Evaluation, check_task_output
+
+if TYPE_CHECKING:
+    from dgtorch.noise import NoisyEvaluator
 
 __all__ = ["AskTell", "Request"]
 
@@ -90,7 +94,7 @@ class _Worker:
                 self.condition.notify_all()
 
     # -- caller side
-    def start(self, job) -> None:
+    def start(self, job: Callable[[], None]) -> None:
         with self.condition:
             self.job, self.running, self.error = job, True, None
             self.condition.notify_all()
@@ -149,7 +153,7 @@ class _ExternalTask:
     """The loop's task with ``evaluate`` answered through ``tell`` (raw mode). The
     phenotype map is the identity: the caller gets genotypes and maps them itself."""
 
-    def __init__(self, task, caller: "_ExternalEvaluator"):
+    def __init__(self, task: Task, caller: "_ExternalEvaluator"):
         self.name, self.grid = task.name, task.grid
         self.genotype_dim, self.descriptor_dim = task.genotype_dim, task.descriptor_dim
         self.fitness_range = task.fitness_range
@@ -167,7 +171,7 @@ class _ExternalEvaluator:
     """Raw mode: the loop's ``NoisyEvaluator`` around an ``_ExternalTask``, noting each
     call's keys so the request can show them. Evaluator mode: every call is a request."""
 
-    def __init__(self, worker: _Worker, noisy_evaluator=None):
+    def __init__(self, worker: _Worker, noisy_evaluator: NoisyEvaluator | None = None):
         self.exchange = worker
         self._task: _ExternalTask | None = None
         self._evaluator = None
@@ -212,11 +216,12 @@ class AskTell:
         self.raw = hasattr(loop.evaluator, "with_task")
         self._worker: _Worker | None = None  # started by the first ask()
         self._proxy: _ExternalEvaluator | None
+        self._proxy_of: Evaluator | None
         self._proxy, self._proxy_of = None, None  # the evaluator the worker's loop calls, and whose
 
     # ------------------------------------------------------------- state
     @property
-    def container(self):
+    def container(self) -> Container:
         return self.loop.container
 
     @property
@@ -257,7 +262,7 @@ class AskTell:
             self._raise_if_failed()
         return self.pending.genotypes
 
-    def tell(self, fitness, descriptors, valid=None) -> None:
+    def tell(self, fitness: torch.Tensor, descriptors: torch.Tensor, valid: torch.Tensor | None = None) -> None:
         """Answer the pending request.
 
         Args:
@@ -285,7 +290,8 @@ class AskTell:
             self._worker.stop()
 
     # ---------------------------------------------------------- internals
-    def _answer(self, request: Request, fitness, descriptors, valid) -> Evaluation:
+    def _answer(self, request: Request, fitness: torch.Tensor, descriptors: torch.Tensor,
+                valid: torch.Tensor | None) -> Evaluation:
         """The told values as an ``Evaluation``, checked as a task's output would be."""
         genotypes = request.genotypes
         rows, device = genotypes.shape[0], genotypes.device
@@ -305,7 +311,8 @@ class AskTell:
             active = loop.evaluations < self.budget
         if self._proxy is None or self._proxy_of is not loop.evaluator:
             self._proxy_of = loop.evaluator
-            self._proxy = _ExternalEvaluator(self._worker, loop.evaluator if self.raw else None)
+            # raw: the evaluator has with_task (a NoisyEvaluator, or one like it)
+            self._proxy = _ExternalEvaluator(self._worker, cast("NoisyEvaluator", loop.evaluator) if self.raw else None)
         proxy, threads = self._proxy, torch.get_num_threads()
 
         def generation():

@@ -15,15 +15,20 @@ to the previous one and says so.
 
 from __future__ import annotations
 
+import os
 import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, cast
+from typing import IO, TYPE_CHECKING, BinaryIO, cast
 
 import torch
 
 from dgtorch.run_folder import file_identity, make_folder, write_atomic
+
+if TYPE_CHECKING:
+    from torch.serialization import MAP_LOCATION  # what torch.load's map_location takes
+    from typing_extensions import Buffer
 
 FORMAT = "dgtorch-checkpoint"
 VERSION = 1
@@ -51,7 +56,7 @@ class LoadedCheckpoint:
     latest_identity: tuple[int, int, int, int] | None = None
 
 
-def previous_checkpoint(path) -> Path:
+def previous_checkpoint(path: str | os.PathLike[str]) -> Path:
     """Where the checkpoint that ``path`` replaces is kept."""
     path = Path(path)
     if path.name == CHECKPOINT_NAME:
@@ -59,7 +64,7 @@ def previous_checkpoint(path) -> Path:
     return path.with_name(f"{path.stem}.prev{path.suffix}")
 
 
-def save_checkpoint(path, state: dict, keep_previous: bool = True) -> Path:
+def save_checkpoint(path: str | os.PathLike[str], state: dict, keep_previous: bool = True) -> Path:
     """Write ``state`` atomically to ``path`` (the file it replaces kept as
     ``previous_checkpoint(path)`` unless ``keep_previous`` is false); returns the path.
 
@@ -70,7 +75,7 @@ def save_checkpoint(path, state: dict, keep_previous: bool = True) -> Path:
     make_folder(path.parent)
     payload = {"format": FORMAT, "version": VERSION, "state": state}
 
-    def write(handle) -> None:
+    def write(handle: BinaryIO) -> None:
         writer = _RecordingWriter(handle)
         try:
             torch.save(payload, cast(IO[bytes], writer))  # torch takes any object with write(); its stub: IO
@@ -86,11 +91,11 @@ class _RecordingWriter:
     """A file handle's ``write`` that keeps the OSError it raised (torch replaces it by a
     RuntimeError that does not say "No space left on device")."""
 
-    def __init__(self, handle) -> None:
+    def __init__(self, handle: BinaryIO) -> None:
         self.handle = handle
         self.error: OSError | None = None
 
-    def write(self, data) -> int:
+    def write(self, data: Buffer) -> int:  # torch.save writes memoryviews
         try:
             return self.handle.write(data)
         except OSError as error:
@@ -114,7 +119,7 @@ def verify_checkpoint_file(path: Path) -> None:
         raise CheckpointError(f"checkpoint {path} is damaged: its record {bad!r} does not match its CRC-32")
 
 
-def _read_file(path: Path, map_location) -> dict:
+def _read_file(path: Path, map_location: MAP_LOCATION) -> dict:
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
     verify_checkpoint_file(path)
@@ -138,7 +143,7 @@ class _NewerFormat(CheckpointError):
     """A whole checkpoint of another format version: no reason to pass it over."""
 
 
-def read_checkpoint(path, map_location="cpu") -> LoadedCheckpoint:
+def read_checkpoint(path: str | os.PathLike[str], map_location: MAP_LOCATION = "cpu") -> LoadedCheckpoint:
     """Read the checkpoint at ``path`` (a file, or a run folder's ``checkpoint.pt``), its
     records' CRCs checked first. If it is missing or damaged and the previous one
     (``checkpoint.prev.pt``) is whole, that one is read instead and ``passed_over`` says
@@ -165,7 +170,7 @@ def read_checkpoint(path, map_location="cpu") -> LoadedCheckpoint:
     raise CheckpointError("no usable checkpoint: " + "; ".join(problems))
 
 
-def load_checkpoint(path, map_location="cpu") -> dict:
+def load_checkpoint(path: str | os.PathLike[str], map_location: MAP_LOCATION = "cpu") -> dict:
     """``read_checkpoint(path).state``; a fallback to the previous checkpoint is reported
     as a ``CheckpointWarning``."""
     loaded = read_checkpoint(path, map_location)

@@ -13,11 +13,13 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from types import FrameType
+from typing import TYPE_CHECKING, Any, Callable, Iterator, cast
 
 import numpy as np
 import torch
@@ -46,6 +48,12 @@ from dgtorch.run_folder import (
     write_atomic,
 )
 from dgtorch.settings import DEFAULTS, TRAJECTORY_KEYS, Settings, make_config
+
+if TYPE_CHECKING:
+    from dgtorch.containers.base import CellContainer
+    from dgtorch.interfaces import Task
+    from dgtorch.loop import MapElitesLoop
+    from dgtorch.metrics import CellEstimates
 
 __all__ = ["DEFAULTS", "TRAJECTORY_KEYS", "Experiment", "Settings", "describe_summary", "make_config",
            "metric_steps"]  # the settings' names are dgtorch.settings', re-exported
@@ -86,7 +94,8 @@ class Experiment:
     process that tries to write there is refused.
     """
 
-    def __init__(self, config: dict | Settings, task, logdir, state: dict | LoadedCheckpoint | None = None):
+    def __init__(self, config: dict | Settings, task: Task, logdir: str | os.PathLike[str],
+                 state: dict | LoadedCheckpoint | None = None):
         self.settings = config if isinstance(config, Settings) else Settings.from_config(config)
         self.config = self.settings.as_config()
         self.task = task
@@ -120,7 +129,8 @@ class Experiment:
 
     # ------------------------------------------------------------ resume
     @classmethod
-    def resume(cls, path, task_factory, overrides: dict | None = None, logdir=None) -> "Experiment":
+    def resume(cls, path: str | os.PathLike[str], task_factory: Callable[[dict], Task], overrides: dict | None = None,
+               logdir: str | os.PathLike[str] | None = None) -> "Experiment":
         """Continue the run saved at ``path`` (a checkpoint file or its run folder).
 
         ``task_factory(task_config)`` rebuilds the task. ``overrides`` may raise the budget
@@ -190,7 +200,7 @@ class Experiment:
         self._own_folder = True
 
     @contextlib.contextmanager
-    def _folder_owned(self):
+    def _folder_owned(self) -> Iterator[None]:
         """Hold the folder (``_claim_folder``) for a block, unless already held."""
         if self._lock.held:
             yield
@@ -276,7 +286,7 @@ class Experiment:
         return METRIC_NAMES + (UQD_METRICS if self.config.get("uqd_reevals") else ())
 
     def _metrics_for(self, due: list[int]) -> None:
-        loop, container = self.loop, self.loop.container
+        loop, container = self.loop, cast("CellContainer", self.loop.container)  # build_loop's: num_rejected
         mask = torch.zeros(loop.num_replications, dtype=torch.bool, device=loop.device)
         mask[due] = True
         estimates = estimate_cells(container, loop.selector, loop.evaluator, self.config["n_repeat"],
@@ -324,11 +334,11 @@ class Experiment:
         arrays: dict[str, Any] = {name: v.detach().to("cpu", torch.float32).numpy() for name, v in panels.items()}
         np.savez_compressed(self.logdir / "containers.npz", grid=json.dumps(self.task.grid.config()), **arrays)
 
-    def _panels(self, estimates) -> dict[str, torch.Tensor]:
+    def _panels(self, estimates: CellEstimates) -> dict[str, torch.Tensor]:
         """Replication 0's container views ``(C,)`` each, as in the paper's container figures:
         re-evaluated (each cell's N_repeat-sample quality, in place), corrected (cells moved to
         their re-evaluated descriptor), best (best member's stored fitness), mean (depth > 1)."""
-        container = self.loop.container
+        container = cast("CellContainer", self.loop.container)  # build_loop's: mean_fitness
         c = container.num_cells
         own = estimates.cells < c  # replication 0's cells
         reevaluated = torch.full((c,), float("nan"), dtype=estimates.quality.dtype, device=estimates.quality.device)
@@ -465,7 +475,7 @@ def describe_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def _write_json(path: Path, data) -> None:
+def _write_json(path: Path, data: object) -> None:
     """Write JSON atomically (``write_atomic``): readers never see half a file."""
     text = (json.dumps(data, indent=1) + "\n").encode()
     write_atomic(path, lambda handle: handle.write(text))
@@ -475,7 +485,7 @@ def _same_folder(a: Path, b: Path) -> bool:
     return Path(a).resolve() == Path(b).resolve()
 
 
-def _check_budget_override(path: Path, state: dict, evals) -> None:
+def _check_budget_override(path: Path, state: dict, evals: int | None) -> None:
     """Refuse a budget below what the checkpoint's run has already spent."""
     if evals is None:
         return
@@ -502,7 +512,7 @@ class _RunCallback:
         self.interrupted = False
         self.tick = time.perf_counter()  # the search clock: restarted after each callback
 
-    def __call__(self, loop) -> bool:
+    def __call__(self, loop: MapElitesLoop) -> bool:
         experiment = self.experiment
         experiment.search_seconds += time.perf_counter() - self.tick
         experiment.after_generation(self.log, self.bar)
@@ -519,13 +529,13 @@ class _RunCallback:
 
 
 @contextlib.contextmanager
-def _stop_requests():
+def _stop_requests() -> Iterator[dict[str, int | None]]:
     """SIGINT/SIGTERM, while inside, only record the signal in the yielded dict's
     ``"signal"`` (in the main thread; elsewhere signals cannot be caught); a second one
     raises ``KeyboardInterrupt`` where the program is (the last checkpoint is whole)."""
-    stop = {"signal": None}
+    stop: dict[str, int | None] = {"signal": None}
 
-    def request(number, frame) -> None:
+    def request(number: int, frame: FrameType | None) -> None:
         if stop["signal"] is not None:  # the second: a hung evaluator must not keep the run alive
             raise KeyboardInterrupt(f"second {signal.Signals(number).name}: stopped at once; the last checkpoint "
                                     "is intact")

@@ -13,7 +13,7 @@ shipped ones are).
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence, TypeVar
+from typing import Callable, Sequence, TypeVar, overload
 
 import torch
 
@@ -26,7 +26,17 @@ GridClass = TypeVar("GridClass", bound=type)
 _GRID_TYPES: dict[str, type] = {}
 
 
-def register_grid(type_name: str, grid_class: GridClass | None = None, *, replace: bool = False):
+@overload
+def register_grid(type_name: str, grid_class: None = None, *, replace: bool = False
+                  ) -> Callable[[GridClass], GridClass]: ...
+
+
+@overload
+def register_grid(type_name: str, grid_class: GridClass, *, replace: bool = False) -> GridClass: ...
+
+
+def register_grid(type_name: str, grid_class: GridClass | None = None, *, replace: bool = False
+                  ) -> GridClass | Callable[[GridClass], GridClass]:
     """Register a grid class under ``type_name``, the ``"type"`` of its ``config()``, so that
     ``grid_from_config`` (and so checkpoints and ``load_container``) can rebuild it.
 
@@ -141,7 +151,7 @@ class CartesianGrid:
         scale, last, strides = self._tables(descriptors.device, descriptors.dtype)
         return cartesian_index(descriptors, scale, last, strides, self.binning == "round")
 
-    def centers(self, device=None, dtype=torch.float32) -> torch.Tensor:
+    def centers(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """``(C, d)`` descriptor at the centre of each cell."""
         axes = []
         for n in self.shape:
@@ -213,7 +223,7 @@ class PolarGrid:
         cells = offsets_table.index_select(0, ring) + sector
         return torch.where(valid, cells, torch.full_like(cells, INVALID_CELL))
 
-    def centers(self, device=None, dtype=torch.float32) -> torch.Tensor:
+    def centers(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """``(C, 2)`` descriptor at the centre of each cell.
 
         Ring 0's nominal radius is 0, where all its sectors meet; its centres are placed at a

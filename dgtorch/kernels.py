@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-from typing import Callable, TypeVar
+from typing import Any, Callable, Iterator, TypeVar
 
 import torch
 
@@ -31,7 +31,7 @@ _disabled: set[str] = set()  # names switched off by ``without``
 FORMS: dict[str, Callable] = {}  # name -> the torch rule that has a native form
 
 
-def native_form(name: str, reads: Callable[..., tuple[torch.Tensor, ...]]):
+def native_form(name: str, reads: Callable[..., tuple[torch.Tensor, ...]]) -> Callable[[Rule], Rule]:
     """Mark a torch rule as having the native form ``dgtorch.native.<name>``.
 
     ``reads(*args, **kwargs)`` returns the tensors that decide whether the native form can
@@ -43,7 +43,7 @@ def native_form(name: str, reads: Callable[..., tuple[torch.Tensor, ...]]):
         FORMS[name] = rule
 
         @functools.wraps(rule)
-        def dispatch(*args, **kwargs):
+        def dispatch(*args: Any, **kwargs: Any) -> Any:
             if name not in _disabled and native.usable(*reads(*args, **kwargs)):
                 return fast(*args, **kwargs)
             return rule(*args, **kwargs)
@@ -53,7 +53,7 @@ def native_form(name: str, reads: Callable[..., tuple[torch.Tensor, ...]]):
 
 
 @contextlib.contextmanager
-def without(*names: str):
+def without(*names: str) -> Iterator[None]:
     """``with without("roulette"): ...`` runs a block with those native forms off."""
     unknown = set(names) - set(FORMS)
     if unknown:

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 
 class TensorBoardLog:
@@ -19,7 +24,7 @@ class TensorBoardLog:
     by the interrupted run.
     """
 
-    def __init__(self, logdir, purge_step: int | None = None):
+    def __init__(self, logdir: str | os.PathLike[str], purge_step: int | None = None):
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ModuleNotFoundError as error:
@@ -52,7 +57,7 @@ class TensorBoardLog:
                     if v is not None:
                         self.writer.add_scalar(f"{name}/rep_{r:02d}", float(v), step)
 
-    def image(self, tag: str, chw_uint8, step: int) -> None:
+    def image(self, tag: str, chw_uint8: np.ndarray | torch.Tensor, step: int) -> None:
         self.writer.add_image(tag, chw_uint8, step, dataformats="CHW")
 
     def flush(self) -> None:
@@ -103,7 +108,7 @@ class Progress:
     prints a new line every ``log_interval`` s.
     """
 
-    def __init__(self, total: int, label: str, start: int = 0, stream=None, enabled: bool = True,
+    def __init__(self, total: int, label: str, start: int = 0, stream: TextIO | None = None, enabled: bool = True,
                  interval: float = 0.25, log_interval: float = 15.0, width: int = 24):
         self.total, self.label, self.enabled = max(int(total), 1), label, enabled
         self.stream = stream or sys.stderr

@@ -8,8 +8,11 @@ lone run (they are not bit-identical to lone runs with other seeds).
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
+from dgtorch.interfaces import Container, EvaluationProtocol, Evaluator, Mutation, Selector
 from dgtorch.memory import check_fits, evaluation_rows_bytes
 from dgtorch.protocols import SingleEvaluation, evaluations_per_replication
 from dgtorch.selection import default_selector
@@ -19,7 +22,7 @@ _OWN_STEP = ("running a generation of step() (this call comes from inside it: it
              "selector or protocol): let step() return")
 
 
-def make_generator(seed: int, device) -> torch.Generator:
+def make_generator(seed: int, device: torch.device | str) -> torch.Generator:
     generator = torch.Generator(device=torch.device(device))
     generator.manual_seed(int(seed) % (2**63))
     return generator
@@ -54,8 +57,9 @@ class MapElitesLoop:
 
     _in_flight: str | None = None  # who runs the generation in flight (see ``in_flight``)
 
-    def __init__(self, container, evaluator, mutation, selector=None, protocol=None,
-                 batch_size: int = 100, init_size: int = 200, seed: int = 0, inference_mode: bool = True):
+    def __init__(self, container: Container, evaluator: Evaluator, mutation: Mutation, selector: Selector | None = None,
+                 protocol: EvaluationProtocol | None = None, batch_size: int = 100, init_size: int = 200,
+                 seed: int = 0, inference_mode: bool = True):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if init_size < 1:
@@ -165,7 +169,7 @@ class MapElitesLoop:
         self.evaluations += self.protocol(self.container, offspring, replication, self.evaluator,
                                           self.generator)
 
-    def run(self, budget: int, callback=None) -> bool:
+    def run(self, budget: int, callback: Callable[[MapElitesLoop], object] | None = None) -> bool:
         """Step until every replication has spent ``budget`` evaluations.
 
         Replications that reach the budget sit out the following generations. This is the
@@ -221,7 +225,7 @@ class MapElitesLoop:
         self.generation = int(state["generation"])
 
 
-def _check_parts(container, evaluator, mutation) -> None:
+def _check_parts(container: object, evaluator: object, mutation: object) -> None:
     """Catch the common mix-ups of the loop's parts with an error that says what to do."""
     for name in ("num_replications", "genotype_dim", "device", "add"):
         if not hasattr(container, name):

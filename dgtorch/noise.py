@@ -25,7 +25,7 @@ __all__ = ["EvaluatorCounters", "NoisyEvaluator", "OUT_OF_RANGE_POLICIES", "SAMP
            "keyed_normal", "splitmix64"]
 
 
-def keyed_normal(keys: torch.Tensor, count: int, dtype=torch.float32) -> torch.Tensor:
+def keyed_normal(keys: torch.Tensor, count: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """``(B,)`` int64 keys -> ``(B, count)`` standard normals, a fixed function of each key."""
     pairs = (count + 1) // 2
     u1, angle = box_muller_inputs(keys, pairs)  # (B, pairs) each
@@ -237,7 +237,8 @@ class NoisyEvaluator:
         return Evaluation(raw.fitness.index_select(0, copies), raw.descriptors.index_select(0, copies),
                           raw.valid.index_select(0, copies))
 
-    def _task_evaluation(self, phenotypes: torch.Tensor, generator, keys) -> Evaluation:
+    def _task_evaluation(self, phenotypes: torch.Tensor, generator: torch.Generator | None,
+                         keys: torch.Tensor | None) -> Evaluation:
         """``task.evaluate`` with the noise source it declares (``dgtorch.task``)."""
         if keys is not None:
             if self.task_takes_keys:

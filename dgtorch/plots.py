@@ -7,16 +7,22 @@ with the same code, and the picture is exactly the binning the container uses.
 from __future__ import annotations
 
 import importlib
+import os
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from dgtorch.interfaces import Grid
 
+if TYPE_CHECKING:  # optional (require imports it when called)
+    from matplotlib.figure import Figure
+
 HARNESS_EXTRA = 'pip install "dgtorch[harness]"  (in a checkout: pip install -e ".[harness]")'
 
 
-def require(module: str, purpose: str):
+def require(module: str, purpose: str) -> ModuleType:
     """Import ``module`` (an optional dependency, e.g. ``matplotlib.pyplot``); if its package
     is missing, raise an ``ImportError`` saying that ``purpose`` needs it and which extra
     installs it. The library itself needs only torch and numpy."""
@@ -55,8 +61,8 @@ def colourise(image: np.ndarray, vmin: float = 0.0, vmax: float = 1.0, cmap: str
     return (rgba[..., :3] * 255).astype(np.uint8).transpose(2, 0, 1)
 
 
-def plot_containers(grid: Grid, panels: dict[str, torch.Tensor], path=None, vmin=0.0, vmax=1.0,
-                    resolution: int = 400, title: str | None = None):
+def plot_containers(grid: Grid, panels: dict[str, torch.Tensor], path: str | os.PathLike[str] | None = None,
+                    vmin: float = 0.0, vmax: float = 1.0, resolution: int = 400, title: str | None = None) -> Figure:
     """Side-by-side container plots (one per entry of ``panels``, each ``(C,)``) with a
     shared colour bar; saved to ``path`` when given. Returns the matplotlib figure."""
     matplotlib = require("matplotlib", "plotting containers")

@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -23,7 +25,7 @@ LABELS = {"correct_bd": "number of correct BD", "corrected_size": "corrected col
           "corrected_quality": "total corrected quality"}
 
 
-def load_run(folder) -> dict:
+def load_run(folder: str | os.PathLike[str]) -> dict:
     """``metrics.json`` of a run folder, with steps as ints, sorted."""
     folder = Path(folder)
     path = folder / "metrics.json"
@@ -158,7 +160,7 @@ def summary_table(runs: list[dict], reference: str | None = "deep-grid") -> str:
     return "\n".join(lines)
 
 
-def plot_curves(runs: list[dict], path, title: str | None = None):
+def plot_curves(runs: list[dict], path: str | os.PathLike[str], title: str | None = None) -> str | os.PathLike[str]:
     """The paper's figure: each metric against evaluations, median line and quartile band."""
     matplotlib = require("matplotlib", "plotting curves")
     matplotlib.use("Agg", force=False)
@@ -182,7 +184,7 @@ def plot_curves(runs: list[dict], path, title: str | None = None):
     return path
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (with metrics.json)")
     parser.add_argument("--reference", default="deep-grid", help="variant the others are tested against")

@@ -119,7 +119,7 @@ class RunFolderLock:
     def __enter__(self) -> RunFolderLock:
         return self.acquire()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.release()
 
 

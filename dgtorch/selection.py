@@ -8,6 +8,7 @@ in-cell rule alone; metrics reuse it to re-sample cells as the variant itself wo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -55,10 +56,10 @@ def uniform_filled_cells(counts: torch.Tensor, n: int,
 class _Zero:
     """A zero per device and dtype, for torch.nextafter (which takes no Python scalar)."""
 
-    def __init__(self):
-        self.cache = {}
+    def __init__(self) -> None:
+        self.cache: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
 
-    def get(self, device, dtype):
+    def get(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
         key = (device, dtype)
         if key not in self.cache:
             self.cache[key] = torch.zeros((), dtype=dtype, device=device)
@@ -66,10 +67,10 @@ class _Zero:
 
 
 _ZERO = _Zero()
-_REPLICATION_IDS: dict = {}
+_REPLICATION_IDS: dict[tuple[int, int, torch.device], torch.Tensor] = {}
 
 
-def _replication_ids(replications: int, n: int, device) -> torch.Tensor:
+def _replication_ids(replications: int, n: int, device: torch.device) -> torch.Tensor:
     """``(R*n,)`` replication of each row, cached: the same every generation."""
     key = (replications, n, device)
     ids = _REPLICATION_IDS.get(key)
@@ -163,11 +164,13 @@ class CellSelector:
 
     name = "cell"
 
-    def in_cell(self, fitness_rows, counts_rows, generator=None) -> torch.Tensor:
+    def in_cell(self, fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
+                generator: torch.Generator | None = None) -> torch.Tensor:
         """One member per cell: ``(N, D), (N,) -> (N,)`` slots."""
         raise NotImplementedError
 
-    def in_cell_draws(self, fitness_rows, counts_rows, draws: int, generator=None) -> torch.Tensor:
+    def in_cell_draws(self, fitness_rows: torch.Tensor, counts_rows: torch.Tensor, draws: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
         """``draws`` independent members per cell: ``(N, D), (N,) -> (N, draws)`` slots."""
         n = counts_rows.shape[0]
         slots = self.in_cell(fitness_rows.repeat_interleave(draws, 0), counts_rows.repeat_interleave(draws),
@@ -186,7 +189,8 @@ class CellSelector:
         return Selection(genotypes, cells, slots, _replication_ids(container.num_replications, n, cells.device),
                          valid)
 
-    def _slots(self, container: Container, cells: torch.Tensor, generator=None) -> torch.Tensor:
+    def _slots(self, container: Container, cells: torch.Tensor,
+               generator: torch.Generator | None = None) -> torch.Tensor:
         """``in_cell`` on the rows of flat ``cells (N,)`` -> slots ``(N,)``."""
         return self.in_cell(container.flat_fitness.index_select(0, cells),
                             container.flat_counts.index_select(0, cells), generator)
@@ -205,10 +209,12 @@ class RouletteSelector(CellSelector):
             raise ValueError(f"unknown roulette method {method!r}; use 'inverse-cdf' or 'multinomial'")
         self.method = method
 
-    def in_cell(self, fitness_rows, counts_rows, generator=None):
+    def in_cell(self, fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
+                generator: torch.Generator | None = None) -> torch.Tensor:
         return roulette_slots(fitness_rows, counts_rows, generator, self.method)
 
-    def _slots(self, container: Container, cells, generator=None):
+    def _slots(self, container: Container, cells: torch.Tensor,
+               generator: torch.Generator | None = None) -> torch.Tensor:
         if self.method != "inverse-cdf":
             return super()._slots(container, cells, generator)
         fitness = container.flat_fitness
@@ -216,7 +222,8 @@ class RouletteSelector(CellSelector):
         uniforms = torch.rand(cells.shape[0], generator=generator, device=cells.device, dtype=fitness.dtype)
         return roulette_in_cells(cells, uniforms, fitness, container.flat_counts)
 
-    def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
+    def in_cell_draws(self, fitness_rows: torch.Tensor, counts_rows: torch.Tensor, draws: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
         return roulette_slots(fitness_rows, counts_rows, generator, self.method, draws=draws)
 
     def config(self) -> dict:
@@ -228,15 +235,18 @@ class EliteSelector(CellSelector):
 
     name = "elite"
 
-    def in_cell(self, fitness_rows, counts_rows, generator=None):
+    def in_cell(self, fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
+                generator: torch.Generator | None = None) -> torch.Tensor:
         return best_slots(fitness_rows, counts_rows)
 
-    def _slots(self, container: Container, cells, generator=None):
+    def _slots(self, container: Container, cells: torch.Tensor,
+               generator: torch.Generator | None = None) -> torch.Tensor:
         if container.depth == 1:  # a cell's only slot is its best (slot 0 of an empty one too)
             return torch.zeros_like(cells)
         return super()._slots(container, cells, generator)
 
-    def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
+    def in_cell_draws(self, fitness_rows: torch.Tensor, counts_rows: torch.Tensor, draws: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
         return best_slots(fitness_rows, counts_rows)[:, None].expand(-1, draws)
 
 
@@ -245,10 +255,12 @@ class UniformSelector(CellSelector):
 
     name = "uniform"
 
-    def in_cell(self, fitness_rows, counts_rows, generator=None):
+    def in_cell(self, fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
+                generator: torch.Generator | None = None) -> torch.Tensor:
         return uniform_slots(fitness_rows, counts_rows, generator)
 
-    def in_cell_draws(self, fitness_rows, counts_rows, draws, generator=None):
+    def in_cell_draws(self, fitness_rows: torch.Tensor, counts_rows: torch.Tensor, draws: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
         return uniform_slots(fitness_rows, counts_rows, generator, draws=draws)
 
 
@@ -268,7 +280,7 @@ def default_selector(container: Container) -> CellSelector:
     return make_selector(PAPER_SELECTORS.get(getattr(container, "kind", ""), "uniform"))
 
 
-def make_selector(name: str, **options) -> CellSelector:
+def make_selector(name: str, **options: Any) -> CellSelector:
     if name not in SELECTORS:
         raise ValueError(f"unknown selector {name!r}; choose from {sorted(SELECTORS)}")
     return SELECTORS[name](**options)

@@ -17,12 +17,22 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import torch
 
 from dgtorch.selection import PAPER_SELECTORS, SELECTORS
 from dgtorch.variants import VARIANT_NAMES, VARIANTS, SearchOptions, build_loop, variant_spec
+
+if TYPE_CHECKING:
+    from dgtorch.interfaces import Task
+    from dgtorch.loop import MapElitesLoop
+
+    class _ArgumentAdder(Protocol):
+        """What ``add_setting_arguments`` adds flags to: an argparse parser or argument group."""
+
+        def add_argument(self, *name_or_flags: str, **options: Any) -> argparse.Action: ...
+
 
 SECTIONS = ("experiment", "algorithm", "output")  # the --help groups, in order
 
@@ -53,19 +63,19 @@ def non_negative(text: str) -> float:
 # ------------------------------------------------------------------------- checks
 # A check takes the setting's name and value and returns the value to keep (the same
 # value, or its normalised form), raising ValueError for a bad one.
-def positive_int(name: str, value) -> int:
+def positive_int(name: str, value: Any) -> int:
     if int(value) < 1:
         raise ValueError(f"{name} must be >= 1, got {value}")
     return int(value)
 
 
-def non_negative_int(name: str, value) -> int:
+def non_negative_int(name: str, value: Any) -> int:
     if int(value) < 0:
         raise ValueError(f"{name} must be >= 0, got {value}")
     return int(value)
 
 
-def evaluation_count(name: str, value) -> int | None:
+def evaluation_count(name: str, value: Any) -> int | None:
     """``None`` (the setting's schedule default) or a positive whole number of evaluations."""
     if value is None:
         return None
@@ -74,14 +84,14 @@ def evaluation_count(name: str, value) -> int | None:
     return int(value)
 
 
-def noise_std(name: str, value):
+def noise_std(name: str, value: Any) -> Any:
     # Checked, not converted: the config keeps the number as given.
     if not (float(value) >= 0 and math.isfinite(float(value))):
         raise ValueError(f"{name} must be a finite number >= 0, got {value}")
     return value
 
 
-def torch_device(name: str, value) -> str:
+def torch_device(name: str, value: Any) -> str:
     """A device string torch parses (``cpu``, ``cuda``, ``cuda:1``, ``mps``); whether this
     machine has it is checked when the loop is built (``require_device``)."""
     try:
@@ -109,7 +119,7 @@ def require_device(device: str) -> None:
         raise ValueError(f"device {device!r} is not supported here; use cpu or cuda")
 
 
-def task_dict(name: str, value) -> dict:
+def task_dict(name: str, value: object) -> dict:
     if not isinstance(value, dict) or "name" not in value:
         raise ValueError("task must be a dict with a 'name'")
     return value
@@ -146,7 +156,7 @@ class Setting:
     from_cli: Callable[[Any], Any] | None = None
 
 
-def setting(default=None, *, factory: Callable[[], Any] | None = None, **meta):
+def setting(default: Any = None, *, factory: Callable[[], Any] | None = None, **meta: Any) -> Any:
     """A ``Settings`` field with ``default`` (or ``factory()``) and ``Setting(**meta)``."""
     metadata = {"setting": Setting(**meta)}
     if factory is not None:
@@ -266,7 +276,7 @@ class Settings:
         """The settings that ``build_loop`` takes, by name."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata["setting"].loop}
 
-    def build_loop(self, task, dtype=None):
+    def build_loop(self, task: Task, dtype: torch.dtype | None = None) -> MapElitesLoop:
         """The ``MapElitesLoop`` of this experiment on ``task`` (a fresh, uninitialised one).
 
         Raises ValueError when this machine cannot use the ``device``."""
@@ -281,7 +291,7 @@ TRAJECTORY_KEYS = tuple(name for name, meta in SETTING_FIELDS.items() if meta.tr
 LOOP_KEYS = tuple(name for name, meta in SETTING_FIELDS.items() if meta.loop)
 
 
-def make_config(**settings) -> dict:
+def make_config(**settings: Any) -> dict:
     """``DEFAULTS`` updated with ``settings``, checked; unknown keys and bad values raise
     ``ValueError``."""
     return Settings.from_config(settings).as_config()
@@ -302,7 +312,7 @@ def setting_help(name: str, extra: str | None = None) -> str:
     return f"{text} (default: {shown})" if shown else text
 
 
-def add_setting_arguments(group, section: str, choices: dict | None = None,
+def add_setting_arguments(group: _ArgumentAdder, section: str, choices: dict | None = None,
                           help_extra: dict | None = None) -> None:
     """Add the flags of the settings of ``section`` to the argparse ``group``.
 

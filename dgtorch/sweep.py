@@ -26,10 +26,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Callable
 
 from dgtorch.checkpoint import CheckpointError
 from dgtorch.experiment import DEFAULTS, Experiment, describe_summary
 from dgtorch.task import describe_callable
+
+if TYPE_CHECKING:
+    from dgtorch.interfaces import Task
 
 __all__ = ["PROTOCOL_KEYS", "RESULT_FILES", "SweepError", "SweepRun", "run_or_resume", "run_sweep"]
 
@@ -73,7 +78,8 @@ def _finished_summary(run: SweepRun) -> dict | None:
     return None
 
 
-def run_or_resume(run: SweepRun, build_task, progress: bool = True, log=None) -> dict:
+def run_or_resume(run: SweepRun, build_task: Callable[[dict], Task], progress: bool = True,
+                  log: Callable[[str], object] | None = None) -> dict:
     """Skip ``run`` if its folder holds it finished, continue it from its checkpoint if one
     is there (raising the budget to ``run.config["evals"]``), else start it; returns its
     summary (``status`` "finished", "interrupted" or "stopped").
@@ -106,7 +112,7 @@ def run_or_resume(run: SweepRun, build_task, progress: bool = True, log=None) ->
             close()
 
 
-def _run_in_worker(run: SweepRun, build_task, threads: int) -> tuple[dict, dict[str, bytes]]:
+def _run_in_worker(run: SweepRun, build_task: Callable[[dict], Task], threads: int) -> tuple[dict, dict[str, bytes]]:
     """A Ray task's body: ``run_or_resume`` with ``threads`` torch threads; returns the
     summary and the run's result files (for a driver that does not share the filesystem)."""
     import torch
@@ -117,8 +123,9 @@ def _run_in_worker(run: SweepRun, build_task, threads: int) -> tuple[dict, dict[
     return summary, files
 
 
-def run_sweep(runs: list[SweepRun], build_task, *, on: str = "local", address: str | None = None,
-              cpus_per_run: int = 1, progress: bool = True, log=None) -> dict[str, dict]:
+def run_sweep(runs: list[SweepRun], build_task: Callable[[dict], Task], *, on: str = "local",
+              address: str | None = None, cpus_per_run: int = 1, progress: bool = True,
+              log: Callable[[str], object] | None = None) -> dict[str, dict]:
     """Run every run of ``runs`` (see ``run_or_resume``); returns the summaries by name.
 
     Args:
@@ -147,7 +154,8 @@ def run_sweep(runs: list[SweepRun], build_task, *, on: str = "local", address: s
     return _run_on_ray(runs, build_task, address, int(cpus_per_run), say)
 
 
-def _run_here(runs, build_task, progress, say) -> dict[str, dict]:
+def _run_here(runs: list[SweepRun], build_task: Callable[[dict], Task], progress: bool,
+              say: Callable[[str], object]) -> dict[str, dict]:
     summaries, failures = {}, {}
     for run in runs:
         try:
@@ -165,7 +173,8 @@ def _run_here(runs, build_task, progress, say) -> dict[str, dict]:
     return summaries
 
 
-def _run_on_ray(runs, build_task, address, cpus, say) -> dict[str, dict]:
+def _run_on_ray(runs: list[SweepRun], build_task: Callable[[dict], Task], address: str | None, cpus: int,
+                say: Callable[[str], object]) -> dict[str, dict]:
     from dgtorch.distributed import connect, disconnect, import_ray
 
     ray = import_ray()
@@ -190,7 +199,7 @@ def _absolute(run: SweepRun) -> SweepRun:
     return SweepRun(run.name, run.folder.resolve(), run.config)
 
 
-def _collect(ray, pending: dict, say) -> dict[str, dict]:
+def _collect(ray: ModuleType, pending: dict, say: Callable[[str], object]) -> dict[str, dict]:
     """Wait for the Ray runs in ``pending`` (object ref -> run); write back result files a
     worker without our filesystem made; cancel the rest on KeyboardInterrupt."""
     summaries, failures, total, start = {}, {}, len(pending), time.perf_counter()

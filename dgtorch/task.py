@@ -57,7 +57,7 @@ class Evaluation:
         return self.fitness.shape[0]
 
 
-def task_noise_arguments(task) -> tuple[bool, bool]:
+def task_noise_arguments(task: object) -> tuple[bool, bool]:
     """Whether ``task.evaluate`` takes a ``generator`` and a ``keys`` keyword argument.
 
     Returns:
@@ -93,7 +93,7 @@ def check_evaluation(evaluation: Evaluation, batch_size: int, descriptor_dim: in
     return Evaluation(f, bd, evaluation.valid & finite(f) & finite_rows(bd))
 
 
-def check_task_output(evaluation, batch_size: int, descriptor_dim: int, source: str = "task") -> None:
+def check_task_output(evaluation: object, batch_size: int, descriptor_dim: int, source: str = "task") -> None:
     """Raise unless ``evaluation`` is an ``Evaluation`` of ``batch_size`` rows with float
     fitness ``(B,)``, float descriptors ``(B, d)`` and bool valid ``(B,)``.
 
@@ -108,7 +108,7 @@ def check_task_output(evaluation, batch_size: int, descriptor_dim: int, source: 
     _check_fields(evaluation, batch_size, descriptor_dim, source)
 
 
-def check_evaluator_output(evaluation, evaluator, batch_size: int, descriptor_dim: int) -> Evaluation:
+def check_evaluator_output(evaluation: object, evaluator: object, batch_size: int, descriptor_dim: int) -> Evaluation:
     """What ``evaluator`` returned, checked where the library calls an evaluator (the
     protocols, adaptive sampling, the metrics); returned unchanged.
 
@@ -156,14 +156,14 @@ def _check_fields(evaluation: Evaluation, batch_size: int, descriptor_dim: int, 
                          f"{_describe(valid)}")
 
 
-def describe_callable(obj) -> str:
+def describe_callable(obj: object) -> str:
     """A short name for an evaluator in error messages: its class, or ``function name``."""
     if inspect.isfunction(obj) or inspect.ismethod(obj):
         return f"function {obj.__qualname__}"
     return type(obj).__qualname__
 
 
-def _describe(x) -> str:
+def _describe(x: object) -> str:
     if isinstance(x, torch.Tensor):
         return f"{x.dtype} tensor of shape {tuple(x.shape)}"
     return type(x).__name__

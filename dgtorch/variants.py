@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import asdict, dataclass, replace
+from typing import TYPE_CHECKING, Any
 
 from dgtorch.adaptive import AdaptiveSampling
 from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites, ParallelAdaptiveSampling
@@ -45,6 +46,13 @@ from dgtorch.noise import NoisyEvaluator
 from dgtorch.protocols import ExplicitAveraging, LowSpreadSampling, SingleEvaluation
 from dgtorch.selection import default_selector, make_selector
 from dgtorch.variation import make_mutation
+
+if TYPE_CHECKING:  # torch is imported where it is used (build_container)
+    import torch
+
+    from dgtorch.containers.base import CellContainer
+    from dgtorch.interfaces import Container, EvaluationProtocol, Task
+    from dgtorch.selection import CellSelector
 
 
 @dataclass(frozen=True)
@@ -90,7 +98,7 @@ BEYOND_THE_PAPER = ("deep-grid-sampling", "me-ls", "archive-sampling", "pas", "e
 PAPER_VARIANTS = ("noise-free", "map-elites", "naive-50", "adaptive", "adaptive-drift", "deep-grid")  # its Fig. 3
 
 
-def variant_spec(name: str, **overrides) -> VariantSpec:
+def variant_spec(name: str, **overrides: Any) -> VariantSpec:
     """The spec of variant ``name`` (``naive-N`` for any N >= 1), with ``overrides``
     (``None`` values are ignored)."""
     match = SAMPLED_NAME.match(name)
@@ -116,7 +124,8 @@ def variant_spec(name: str, **overrides) -> VariantSpec:
     return spec
 
 
-def build_container(spec: VariantSpec, task, replications=None, device=None, dtype=None):
+def build_container(spec: VariantSpec, task: Task, replications: int | None = None,
+                    device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> CellContainer:
     import torch
 
     dtype = dtype or torch.float32
@@ -133,24 +142,26 @@ def build_container(spec: VariantSpec, task, replications=None, device=None, dty
     raise ValueError(f"unknown container {spec.container!r}")
 
 
-def build_evaluator(spec: VariantSpec, task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
-                    out_of_range: str = "reject"):
+def build_evaluator(spec: VariantSpec, task: Task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
+                    out_of_range: str = "reject") -> NoisyEvaluator:
     if not spec.noisy:
         return NoisyEvaluator(task, 0.0, 0.0, out_of_range=out_of_range)
     return NoisyEvaluator(task, fitness_noise, descriptor_noise, out_of_range=out_of_range)
 
 
-def build_protocol(spec: VariantSpec, sampling_size: int | None = None):
+def build_protocol(spec: VariantSpec, sampling_size: int | None = None) -> EvaluationProtocol:
     if spec.container == "adaptive":
         return AdaptiveSampling()
     if spec.container == "low-spread":
         return LowSpreadSampling(spec.samples)
     if spec.container == "archive-sampling":
+        # These type their container as ArchiveSamplingGrid (refusing others at run time), so they are not
+        # structurally EvaluationProtocols (which take any Container): hence the ignores.
         if spec.extract:
-            return ExtractMapElites(spec.samples, sampling_size=sampling_size)
+            return ExtractMapElites(spec.samples, sampling_size=sampling_size)  # type: ignore[return-value]
         if spec.adaptive_samples:
-            return ParallelAdaptiveSampling(spec.samples, sampling_size=sampling_size)
-        return ArchiveSampling(spec.samples, sampling_size=sampling_size)
+            return ParallelAdaptiveSampling(spec.samples, sampling_size=sampling_size)  # type: ignore[return-value]
+        return ArchiveSampling(spec.samples, sampling_size=sampling_size)  # type: ignore[return-value]
     return ExplicitAveraging(spec.samples) if spec.samples > 1 else SingleEvaluation()
 
 
@@ -171,13 +182,13 @@ class SearchOptions:
     sigma: float = 0.05  # gaussian mutation
 
 
-def build_selector(spec: VariantSpec, container):
+def build_selector(spec: VariantSpec, container: Container) -> CellSelector:
     """The variant's in-cell selector: the one it names, else the paper's for ``container``."""
     return make_selector(spec.selector) if spec.selector is not None else default_selector(container)
 
 
-def build_loop(name: str, task, replications: int | None = None, device=None, dtype=None,
-               **options) -> MapElitesLoop:
+def build_loop(name: str, task: Task, replications: int | None = None, device: torch.device | str | None = None,
+               dtype: torch.dtype | None = None, **options: Any) -> MapElitesLoop:
     """A ``MapElitesLoop`` for variant ``name`` on ``task``.
 
     Args:

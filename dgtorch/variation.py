@@ -75,7 +75,7 @@ _MARGIN_SIGMAS = 6.0
 
 
 def bernoulli_positions(n: int, rate: float, generator: torch.Generator | None = None,
-                        device=None) -> torch.Tensor:
+                        device: torch.device | str | None = None) -> torch.Tensor:
     """The sorted positions ``(k,)`` long of the successes among ``n`` independent
     Bernoulli(``rate``) trials, ``0 < rate < 1``.
 

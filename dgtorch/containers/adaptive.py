@@ -11,6 +11,7 @@ re-evaluations, so offspring enter through ``dgtorch.adaptive.AdaptiveSampling``
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, NoReturn
 
 import torch
 
@@ -46,11 +47,11 @@ class AdaptiveGrid(CellContainer):
     member_type = SampledMember
 
     def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
-                 device=None, dtype: torch.dtype = torch.float32, drift: bool = False):
+                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32, drift: bool = False):
         self.drift = bool(drift)
         super().__init__(grid, depth, genotype_dim, replications, device, dtype)
 
-    def _extra_allocate(self, device) -> None:
+    def _extra_allocate(self, device: torch.device) -> None:
         slots = self._fitness.shape[0]
         self._samples = torch.zeros(slots, dtype=torch.long, device=device)
         self._uids = torch.full((slots,), -1, dtype=torch.long, device=device)
@@ -80,11 +81,12 @@ class AdaptiveGrid(CellContainer):
                 "sum_fitness": self._sum_fitness.index_select(0, slots),
                 "sum_descriptors": self._sum_descriptors.index_select(0, slots)}
 
-    def add(self, *args, **kwargs):
+    def add(self, *args: Any, **kwargs: Any) -> NoReturn:
         raise TypeError("an AdaptiveGrid fills through re-evaluations: insert offspring with "
                         "dgtorch.adaptive.AdaptiveSampling()(container, genotypes, replication, evaluator)")
 
-    def random_filled_cells(self, n: int, generator: torch.Generator | None = None):
+    def random_filled_cells(self, n: int, generator: torch.Generator | None = None
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
         # Cells can empty again here, so draw from the counts rather than an append-only list.
         counts = self.flat_counts.view(self.num_replications, self.num_cells)
         return uniform_filled_cells(counts, n, generator)

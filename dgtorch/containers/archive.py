@@ -13,11 +13,14 @@ fittest, best first (ties: the earlier). Offspring enter through the protocols o
 
 from __future__ import annotations
 
+from typing import Any, NoReturn
+
 import torch
 
 from dgtorch.containers.adaptive import AdaptiveGrid
 from dgtorch.containers.members import member_slots
 from dgtorch.grouping import rank_in_runs
+from dgtorch.interfaces import Grid
 
 
 class ArchiveSamplingGrid(AdaptiveGrid):
@@ -26,8 +29,8 @@ class ArchiveSamplingGrid(AdaptiveGrid):
 
     kind = "archive-sampling"
 
-    def __init__(self, grid, depth: int, genotype_dim: int, replications: int | None = None, device=None,
-                 dtype: torch.dtype = torch.float32):
+    def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
+                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32):
         super().__init__(grid, depth, genotype_dim, replications, device, dtype, drift=True)
 
     def config(self) -> dict:
@@ -35,7 +38,7 @@ class ArchiveSamplingGrid(AdaptiveGrid):
         config.pop("drift")  # cells always follow the mean descriptor here
         return config
 
-    def add(self, *args, **kwargs):
+    def add(self, *args: Any, **kwargs: Any) -> NoReturn:
         raise TypeError("an ArchiveSamplingGrid is rebuilt from re-evaluated members every generation: insert "
                         "offspring with dgtorch.archive_sampling.ArchiveSampling()(container, genotypes, "
                         "replication, evaluator)")

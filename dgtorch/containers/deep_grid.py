@@ -24,7 +24,7 @@ class DeepGrid(CellContainer):
 
     kind = "deep-grid"
 
-    def _extra_allocate(self, device) -> None:
+    def _extra_allocate(self, device: torch.device) -> None:
         # "Latest writer per slot" table, at -1 between calls (each add resets what it set).
         self._writer = torch.full((self._fitness.shape[0],), -1, dtype=torch.int32, device=device)
 
@@ -58,7 +58,7 @@ class DeepGrid(CellContainer):
 @native_form("deep_grid_insert", reads=lambda store, *rest: (store.fitness,))
 def deep_grid_insert(store: CellStore, writer: torch.Tensor, cells: torch.Tensor, replication: torch.Tensor | None,
                      random_slots: torch.Tensor, genotypes: torch.Tensor, fitness: torch.Tensor,
-                     descriptors: torch.Tensor):
+                     descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The Deep-Grid insert of ``B`` rows, batched, into ``store`` (in place).
 
     Args:

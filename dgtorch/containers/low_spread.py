@@ -40,7 +40,7 @@ class LowSpreadGrid(MapElitesGrid):
     kind = "low-spread"
     member_type = SpreadMember
 
-    def _extra_allocate(self, device) -> None:
+    def _extra_allocate(self, device: torch.device) -> None:
         super()._extra_allocate(device)
         self._spread = torch.full((self._fitness.shape[0],), float("inf"), dtype=self.dtype, device=device)
 
@@ -97,7 +97,9 @@ class LowSpreadGrid(MapElitesGrid):
         return AddResult(inserted=accepted, survived=final, rejected=~valid)
 
 
-def _sequential_low_spread(stored_fitness, stored_spread, counts, cells, valid, fitness, spread):
+def _sequential_low_spread(stored_fitness: torch.Tensor, stored_spread: torch.Tensor, counts: torch.Tensor,
+                           cells: torch.Tensor, valid: torch.Tensor, fitness: torch.Tensor, spread: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
     """The rule applied to the rows in order, vectorised over cells: rows sorted by cell,
     then one pass per arrival rank (a cell's k-th row meets the elite its first k-1 left).
 

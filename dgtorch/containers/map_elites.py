@@ -34,12 +34,12 @@ class MapElitesGrid(CellContainer):
     kind = "map-elites"
 
     def __init__(self, grid: Grid, genotype_dim: int, replications: int | None = None,
-                 device=None, dtype: torch.dtype = torch.float32, depth: int = 1):
+                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32, depth: int = 1):
         if depth != 1:
             raise ValueError("MapElitesGrid has depth 1")
         super().__init__(grid, 1, genotype_dim, replications, device, dtype)
 
-    def _extra_allocate(self, device) -> None:
+    def _extra_allocate(self, device: torch.device) -> None:
         cells = self._counts.shape[0]
         self._scratch = EliteScratch(
             best=torch.full((cells,), float("-inf"), dtype=self.dtype, device=device),
@@ -67,7 +67,7 @@ class MapElitesGrid(CellContainer):
 @native_form("map_elites_insert", reads=lambda store, *rest: (store.fitness,))
 def map_elites_insert(store: CellStore, scratch: EliteScratch, cells: torch.Tensor,
                       replication: torch.Tensor | None, genotypes: torch.Tensor, fitness: torch.Tensor,
-                      descriptors: torch.Tensor):
+                      descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The MAP-Elites insert (depth 1, strictly better replaces) of ``B`` rows, batched,
     into ``store`` (in place); arguments as ``deep_grid_insert``.
 

@@ -19,10 +19,14 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from dgtorch.interfaces import Container
+
+if TYPE_CHECKING:  # optional (to_dataframe imports it when called)
+    import pandas
 
 FIRST_COLUMNS = ("replication", "cell", "slot", "fitness", "genotypes", "descriptors")
 
@@ -99,7 +103,7 @@ def records(table: dict[str, torch.Tensor], member_type: type) -> list:
     return [member_type(**dict(zip(fields, values))) for values in zip(*(rows[name] for name in fields))]
 
 
-def to_dataframe(table: dict[str, torch.Tensor], owner: str):
+def to_dataframe(table: dict[str, torch.Tensor], owner: str) -> pandas.DataFrame:
     """A pandas DataFrame of ``table``: one column per 1-D column, ``name_0 .. name_k`` for
     each 2-D one (``genotypes`` -> ``genotype_0 ..``), in the order replication, cell,
     slot, fitness, genotypes, descriptors, then the rest.

@@ -13,6 +13,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    import torch
+
     from dgtorch.containers.base import CellContainer
 
 _KINDS: dict[str, type[CellContainer]] = {}
@@ -47,7 +49,7 @@ def container_class(kind: str | None) -> type[CellContainer]:
     return _KINDS[kind]
 
 
-def load_container(state: dict, device=None) -> CellContainer:
+def load_container(state: dict, device: torch.device | str | None = None) -> CellContainer:
     """Rebuild a container of any registered kind from its ``state_dict()``.
 
     Args:
@@ -69,7 +71,7 @@ def load_container(state: dict, device=None) -> CellContainer:
     return container
 
 
-def state_config(state) -> dict:
+def state_config(state: object) -> dict:
     """The config of a container ``state``, checked to be one (a dict with ``config``
     and ``tensors``)."""
     if not isinstance(state, dict) or not isinstance(state.get("config"), dict) or "tensors" not in state:

@@ -32,8 +32,8 @@ def check_config_keys(cls: type, config: dict) -> None:
         raise ValueError(f"{cls.__name__} config lacks keys {missing}; it accepts {accepted}")
 
 
-def check_cell_state(counts, filled_list, num_filled, fitness, depth, replications, cells,
-                      uses_filled_list: bool = True) -> None:
+def check_cell_state(counts: torch.Tensor, filled_list: torch.Tensor, num_filled: torch.Tensor, fitness: torch.Tensor,
+                     depth: int, replications: int, cells: int, uses_filled_list: bool = True) -> None:
     """Refuse container states whose counts, fitness and filled lists disagree."""
     counts = counts.view(replications, cells)
     if (counts < 0).any() or (counts > depth).any():
@@ -60,7 +60,8 @@ def check_cell_state(counts, filled_list, num_filled, fitness, depth, replicatio
             raise ValueError("container state: filled list does not match the filled cells")
 
 
-def check_members(genotypes, descriptors, counts, grid: Grid, depth: int, replications: int, cells: int) -> None:
+def check_members(genotypes: torch.Tensor, descriptors: torch.Tensor, counts: torch.Tensor, grid: Grid, depth: int,
+                  replications: int, cells: int) -> None:
     """Refuse a state whose members hold what ``add`` refuses: a non-finite gene or
     descriptor, or a descriptor in no cell of ``grid`` (outside its bounds). Only occupied
     slots count: empty ones hold stale values. (Whether a member sits in the cell of its

@@ -8,12 +8,19 @@ allocates the outputs. ``store`` is a container's ``CellStore`` (public flat buf
 
 from __future__ import annotations
 
+import ctypes
+from typing import TYPE_CHECKING, cast
+
 import torch
 
 from dgtorch.native.loader import SUFFIX, library, ptr, require
 
+if TYPE_CHECKING:  # type-only: the containers import this module (through dgtorch.kernels)
+    from dgtorch.containers.base import CellStore
+    from dgtorch.containers.map_elites import EliteScratch
 
-def _check_store(store) -> None:
+
+def _check_store(store: CellStore) -> None:
     dtype = store.fitness.dtype
     require(dtype in SUFFIX, f"container dtype must be float32 or float64, got {dtype}")
     for tensor in (store.genotypes, store.fitness, store.descriptors, store.counts, store.rejected):
@@ -29,7 +36,9 @@ def _check_status(status: int, cells: torch.Tensor, num_cells: int) -> None:
                          f"outside [0, {num_cells}) and not -1")
 
 
-def _insert_rows(store, cells, replication, genotypes, fitness, descriptors):
+def _insert_rows(store: CellStore, cells: torch.Tensor, replication: torch.Tensor | None, genotypes: torch.Tensor,
+                 fitness: torch.Tensor, descriptors: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor, torch.Tensor]:
     """An insert's rows checked against the storage, in its dtype and contiguous."""
     _check_store(store)
     dtype = store.fitness.dtype
@@ -45,7 +54,9 @@ def _insert_rows(store, cells, replication, genotypes, fitness, descriptors):
     return cells.contiguous(), replication, *rows
 
 
-def deep_grid_insert(store, writer, cells, replication, random_slots, genotypes, fitness, descriptors):
+def deep_grid_insert(store: CellStore, writer: torch.Tensor, cells: torch.Tensor, replication: torch.Tensor | None,
+                     random_slots: torch.Tensor, genotypes: torch.Tensor, fitness: torch.Tensor,
+                     descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``dgtorch.containers.deep_grid.deep_grid_insert`` as one loop over the rows in order.
 
     Returns ``valid``, ``survived`` ``(B,)`` bool and the newly filled cells (flat ids in
@@ -73,7 +84,9 @@ def deep_grid_insert(store, writer, cells, replication, random_slots, genotypes,
     return valid, survived, opened, torch.ones_like(opened, dtype=torch.bool)
 
 
-def map_elites_insert(store, scratch, cells, replication, genotypes, fitness, descriptors):
+def map_elites_insert(store: CellStore, scratch: EliteScratch, cells: torch.Tensor, replication: torch.Tensor | None,
+                      genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``dgtorch.containers.map_elites.map_elites_insert`` as one loop over the rows in
     order (``scratch.writer`` is its table). Returns ``valid``, ``survived`` ``(B,)`` and
     ``(cells (B,), newly_filled (B,))``."""
@@ -94,7 +107,7 @@ def map_elites_insert(store, scratch, cells, replication, genotypes, fitness, de
     return valid, survived, cells.clamp(min=0), newly_filled
 
 
-def roulette(cells, uniforms, fitness, counts):
+def roulette(cells: torch.Tensor, uniforms: torch.Tensor, fitness: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
     """``dgtorch.selection.roulette_in_cells`` read in place from ``fitness (R*C, D)`` (a
     contiguous view of the container's storage) and ``counts (R*C,)``. Returns slots
     ``(N,)`` long."""
@@ -106,14 +119,15 @@ def roulette(cells, uniforms, fitness, counts):
     cells, uniforms = cells.contiguous(), uniforms.contiguous()
     depth = fitness.shape[1]
     slots = torch.empty(cells.shape[0], dtype=torch.long)
-    lib = library()
+    lib = cast(ctypes.CDLL, library())  # built: called where native.usable() holds (dgtorch.kernels)
     work = torch.empty(lib.roulette_lanes() * depth, dtype=dtype)
     getattr(lib, f"roulette_{SUFFIX[dtype]}")(
         cells.shape[0], depth, ptr(cells), ptr(fitness), ptr(counts), ptr(uniforms), ptr(slots), ptr(work))
     return slots
 
 
-def cartesian_index(descriptors, scale, last, strides, round_binning: bool):
+def cartesian_index(descriptors: torch.Tensor, scale: torch.Tensor, last: torch.Tensor, strides: torch.Tensor,
+                    round_binning: bool) -> torch.Tensor:
     """``dgtorch.grids.cartesian_index`` in one loop (float32/float64 descriptors, tables
     in their dtype, strides long). Returns cells ``(B,)`` long."""
     dtype = descriptors.dtype

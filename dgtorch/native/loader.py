@@ -28,6 +28,7 @@ import subprocess
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Iterator
 
 import torch
 
@@ -56,7 +57,7 @@ def set_enabled(enabled: bool) -> None:
 
 
 @contextlib.contextmanager
-def switched(enabled: bool):
+def switched(enabled: bool) -> Iterator[None]:
     """``with switched(False): ...`` runs a block with the kernels off (or on), then
     restores the previous setting; benchmarks and tests time or compare both paths."""
     before = _enabled
