@@ -32,6 +32,8 @@ from dgtorch.loop import MapElitesLoop
 from dgtorch.task import Evaluation, check_task_output
 
 if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
     from dgtorch.noise import NoisyEvaluator
 
 __all__ = ["AskTell", "Request"]
@@ -262,7 +264,8 @@ class AskTell:
             self._raise_if_failed()
         return self.pending.genotypes
 
-    def tell(self, fitness: torch.Tensor, descriptors: torch.Tensor, valid: torch.Tensor | None = None) -> None:
+    def tell(self, fitness: torch.Tensor | ArrayLike, descriptors: torch.Tensor | ArrayLike,
+             valid: torch.Tensor | ArrayLike | None = None) -> None:
         """Answer the pending request.
 
         Args:
