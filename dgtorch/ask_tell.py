@@ -293,8 +293,8 @@ class AskTell:
             self._worker.stop()
 
     # ---------------------------------------------------------- internals
-    def _answer(self, request: Request, fitness: torch.Tensor, descriptors: torch.Tensor,
-                valid: torch.Tensor | None) -> Evaluation:
+    def _answer(self, request: Request, fitness: torch.Tensor | ArrayLike, descriptors: torch.Tensor | ArrayLike,
+                valid: torch.Tensor | ArrayLike | None) -> Evaluation:
         """The told values as an ``Evaluation``, checked as a task's output would be."""
         genotypes = request.genotypes
         rows, device = genotypes.shape[0], genotypes.device
