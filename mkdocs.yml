@@ -85,7 +85,7 @@ nav:
       - Reproducing the paper: paper_reproduction.md
       - "Reproduction: results": reproduction/results/results.md
       - "Reproduction: adaptive sampling vs the reference code": reproduction/results/adaptive_vs_reference.md
-      - "Reproduction: the hexapod under dart-pivoting": reproduction/results-dart-pivoting/results.md
+      - "Reproduction: the hexapod under coulomb": reproduction/results-coulomb/results.md
       - Performance: performance.md
       - Correctness: correctness.md
       - Reference and deviations: deviations.md

@@ -108,6 +108,10 @@ MODELS = {  # contact-model settings timed against each other by --models (the f
     "dart-50": {"contact": "coulomb", "friction": 1.0, "friction_rule": "dart", "iterations": 50},
     "dart-100-sor": {"contact": "dart-converged"},
     "dart-pivoting": {"contact": "dart-pivoting"},
+    # where dart-pivoting's time goes: without its exact solve, and with fewer sweeps before it
+    "dart-pivoting-sweeps-only": {"contact": "dart-pivoting", "pivots": 0},
+    "dart-pivoting-4": {"contact": "dart-pivoting", "iterations": 4},
+    "dart-pivoting-2": {"contact": "dart-pivoting", "iterations": 2},
 }
 
 

@@ -48,9 +48,9 @@ def task_from_config(config: dict):
     existed, when the simulators' defaults were the ``coulomb`` contact model: it keeps
     meaning that model (its explicit contact settings, if any, override it as they did)."""
     options = {k: v for k, v in config.items() if k != "name"}
-    if config["name"] == "hexapod" and options.get("backend", "torch") != "dart" and "contact" not in options:
-        from tasks.hexapod.contact import LEGACY_CONTACT
-        options["contact"] = LEGACY_CONTACT
+    if config["name"] == "hexapod" and options.get("backend", "torch") != "dart":
+        from tasks.hexapod.contact import config_contact
+        options["contact"] = config_contact(options)
     return make_task(config["name"], **options)
 
 

@@ -237,6 +237,17 @@ def test_a_hexapod_config_from_before_the_contact_option_keeps_meaning_coulomb(b
         contact_settings("coulomb", sweeps=3)
 
 
+def test_a_config_names_the_contact_model_it_runs():
+    from tasks.hexapod.contact import CONTACT_MODELS, describe_contact
+
+    assert describe_contact({"backend": "native"}) == "coulomb"  # written before the option
+    assert describe_contact({"backend": "native", **CONTACT_MODELS["dart-pivoting"]}) == "dart-pivoting"
+    assert describe_contact({"backend": "torch", "contact": "dart"}) == "dart"
+    assert describe_contact({"contact": "dart", "iterations": 30}) == "dart with iterations 30"
+    assert describe_contact({"contact": "coulomb", "friction": 1.0, "iterations": 10}) == \
+        "coulomb with friction 1.0, iterations 10"
+
+
 def test_the_dart_backend_refuses_a_contact_model():
     from tasks.hexapod.task import HexapodTask
     with pytest.raises(ValueError, match="DART has its own"):

@@ -24,7 +24,7 @@ def results(folder: Path) -> dict[str, dict]:
     return {task: load_results(task, folder) for task in PROTOCOLS}
 
 
-@pytest.mark.parametrize("name", ["results", "results-dart-pivoting"])
+@pytest.mark.parametrize("name", ["results", "results-coulomb"])
 def test_results_md_is_what_the_committed_runs_give(name, monkeypatch):
     monkeypatch.chdir(ROOT)  # load_results reads relative folders, as the report does
     folder = ROOT / "studies" / "reproduction" / name
@@ -40,7 +40,7 @@ def reproduction_paragraph(start: str) -> str:
 
 @pytest.mark.parametrize("task, start", [("rastrigin", "**Rastrigin at the full protocol**"),
                                          ("arm", "**The arm at 2e7 x 10**"),
-                                         ("hexapod", "**The hexapod at 5e5 x 6**")])
+                                         ("hexapod", "**The hexapod at 5e5 x 10**")])
 def test_quoted_medians_and_p_values_are_the_tables(task, start, monkeypatch):
     monkeypatch.chdir(ROOT)
     runs = load_results(task, RESULTS)

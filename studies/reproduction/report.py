@@ -58,12 +58,30 @@ def report_text(results: dict[str, dict], notes: str = "adaptive_vs_reference.md
             lines += [f"![{task} containers](containers_{task}.png)", ""]
         else:
             lines += [f"No container figure for {task}: none of its runs saved its panels (containers.npz).", ""]
+    simulators = hexapod_simulators(present.get("hexapod", {}))
+    if simulators:
+        lines += [f"The hexapod's simulator: {simulators} (tasks/hexapod/contact.py).", ""]
     lines += table(present, paper) + [""] + claims(present, paper) + [
         "", f"The adaptive protocols are compared with the authors' code line by line in "
         f"[adaptive_vs_reference.md]({notes}), which also shows how the reference's way of stopping and "
         "measuring adaptive runs (each variant's own last point, ~2.5e7 evaluations for adaptive-drift "
         "against 2e7, coarse logging) shapes the paper's curves."]
     return "\n".join(lines) + "\n"
+
+
+def hexapod_simulators(runs: dict[str, dict]) -> str:
+    """The backends and contact models of the hexapod's runs, from their configs: "the
+    native backend, contact model dart-pivoting" ("" without hexapod runs)."""
+    from tasks.hexapod.contact import describe_contact
+
+    found = []
+    for run in runs.values():
+        task = run.get("config", {}).get("task", {})
+        backend = task.get("backend", "torch")
+        text = f"the {backend} backend" + ("" if backend == "dart" else f", contact model {describe_contact(task)}")
+        if text not in found:
+            found.append(text)
+    return "; ".join(found)
 
 
 def budget(runs: dict[str, dict]) -> tuple[int, int, int]:

@@ -80,8 +80,8 @@ PROTOCOLS = {
                         task_options={"backend": "native", "contact": DEFAULT_CONTACT}, paper_evals=5_000_000,
                         paper_replications=10,
                         paper="5e6 evaluations x 10 replications, projected at ~50-85 core-h on this CPU, docs/ray.md",
-                        cost="measured 4.4 core-h with the runs sharing both cores: deep-grid 49 min per run of 3 "
-                             "replications, the others 22-24 min, naive-50 0.6 min; ~2.3 h on both cores"),
+                        cost="measured under dart-pivoting, the parts one or two at a time on both cores: "
+                             "deep-grid 140 wall minutes for its 10 replications, the others 51-60, naive-50 2"),
 }
 
 
@@ -194,8 +194,9 @@ def load_results(task: str, results: Path = RESULTS, variants=PAPER_VARIANTS) ->
         folder = results / task / variant
         if (folder / "metrics.json").exists():
             run = load_run(folder)
-            summary = folder / "summary.json"
+            summary, config = folder / "summary.json", folder / "config.json"
             run["summary"] = json.loads(summary.read_text()) if summary.exists() else {}
+            run["config"] = json.loads(config.read_text()) if config.exists() else {}
             runs[variant] = run
     return runs
 

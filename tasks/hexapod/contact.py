@@ -44,3 +44,22 @@ def contact_settings(contact: str = DEFAULT_CONTACT, **overrides) -> dict:
     if unknown:
         raise ValueError(f"{unknown} are not contact settings; they are {list(CONTACT_KEYS)}")
     return {**CONTACT_MODELS[contact], **{key: value for key, value in overrides.items() if value is not None}}
+
+
+def config_contact(task_config: dict) -> str:
+    """The model a torch or native hexapod task config names (``LEGACY_CONTACT`` for a
+    config without ``contact``); its explicit settings, if any, override it."""
+    return task_config.get("contact", LEGACY_CONTACT)
+
+
+def describe_contact(task_config: dict) -> str:
+    """The contact model a torch or native hexapod task config runs, by name: the named
+    model whose settings it resolves to (``"dart-pivoting"``), else its model with the
+    settings that differ (``"coulomb with iterations 10"``)."""
+    base = config_contact(task_config)
+    settings = contact_settings(base, **{key: task_config[key] for key in CONTACT_KEYS if key in task_config})
+    for name, model in CONTACT_MODELS.items():
+        if model == settings:
+            return name
+    changed = ", ".join(f"{key} {settings[key]}" for key in CONTACT_KEYS if settings[key] != CONTACT_MODELS[base][key])
+    return f"{base} with {changed}"
