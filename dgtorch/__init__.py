@@ -19,11 +19,9 @@ The pieces, each usable on its own on any torch device:
 - metrics: ``raw_metrics``, ``estimate_cells``, ``corrected_metrics``, ``all_metrics``, and the
   TEVC paper's ``uqd_metrics``
 - extension points, as typed protocols (``dgtorch.interfaces``): ``Task``, ``Grid``,
-  ``Container``, ``Selector``, ``Evaluator``, ``Mutation``, ``EvaluationProtocol``
+  ``ContainerView``, ``Container``, ``Selector``, ``Evaluator``, ``Mutation``, ``EvaluationProtocol``
 """
 
-from dgtorch.adaptive import AdaptiveSampling
-from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites, ParallelAdaptiveSampling
 from dgtorch.ask_tell import AskTell, Request
 from dgtorch.containers import (
                                 AdaptiveGrid,
@@ -40,7 +38,17 @@ from dgtorch.containers import (
 )
 from dgtorch.distributed import RayEvaluationError, RayTask  # ray is imported only when a RayTask is built
 from dgtorch.grids import CartesianGrid, PolarGrid, grid_from_config, register_grid
-from dgtorch.interfaces import Container, EvaluationProtocol, Evaluator, Grid, KeyedEvaluator, Mutation, Selector, Task
+from dgtorch.interfaces import (
+                                Container,
+                                ContainerView,
+                                EvaluationProtocol,
+                                Evaluator,
+                                Grid,
+                                KeyedEvaluator,
+                                Mutation,
+                                Selector,
+                                Task,
+)
 from dgtorch.loop import MapElitesLoop
 from dgtorch.metrics import (
                                 all_metrics,
@@ -51,7 +59,15 @@ from dgtorch.metrics import (
                                 uqd_metrics,
 )
 from dgtorch.noise import NoisyEvaluator
-from dgtorch.protocols import ExplicitAveraging, LowSpreadSampling, SingleEvaluation
+from dgtorch.protocols import (
+                                AdaptiveSampling,
+                                ArchiveSampling,
+                                ExplicitAveraging,
+                                ExtractMapElites,
+                                LowSpreadSampling,
+                                ParallelAdaptiveSampling,
+                                SingleEvaluation,
+)
 from dgtorch.selection import EliteSelector, RouletteSelector, Selection, UniformSelector
 from dgtorch.settings import Settings
 from dgtorch.sweep import SweepRun, run_sweep
@@ -64,7 +80,8 @@ __version__ = "0.1.0"
 __all__ = [
     "AdaptiveGrid", "AdaptiveSampling", "AskTell", "CellStore", "Member", "Request", "SampledMember", "Settings",
     "grid_from_config", "load_container", "register_grid", "RayEvaluationError", "RayTask",
-    "AddResult", "CartesianGrid", "CellContainer", "Container", "DeepGrid", "EliteSelector", "Evaluation",
+    "AddResult", "CartesianGrid", "CellContainer", "Container", "ContainerView", "DeepGrid", "EliteSelector",
+    "Evaluation",
     "EvaluationProtocol", "Evaluator", "ExplicitAveraging", "GaussianMutation", "Grid", "KeyedEvaluator",
     "MapElitesGrid", "MapElitesLoop", "Mutation", "NoisyEvaluator", "PolarGrid", "PolynomialMutation",
     "RouletteSelector", "Selection", "Selector", "SingleEvaluation", "Task", "UniformSelector", "VARIANTS",

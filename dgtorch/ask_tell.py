@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Callable, cast
 
 import torch
 
-from dgtorch.interfaces import Container, Evaluator, Task
+from dgtorch.interfaces import ContainerView, Evaluator, Task
 from dgtorch.loop import MapElitesLoop
 from dgtorch.task import Evaluation, check_task_output
 
@@ -223,7 +223,7 @@ class AskTell:
 
     # ------------------------------------------------------------- state
     @property
-    def container(self) -> Container:
+    def container(self) -> ContainerView:
         return self.loop.container
 
     @property

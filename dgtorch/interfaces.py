@@ -12,9 +12,16 @@ Every implementation works on the device and dtype of its inputs (or, for a cont
 its own storage) and draws its random numbers only from the ``torch.Generator`` it is
 passed, so that a run is reproducible from its seed.
 
-This module imports no other dgtorch module at run time (the names below
-``TYPE_CHECKING`` are for type checkers only): any module may import it without creating
-an import cycle.
+Containers have two contracts: ``ContainerView``, the read side that selectors, metrics,
+the loop and the protocols read, and ``Container``, a view that also inserts rows with
+``add``. Every container is a view; ``AdaptiveGrid`` and ``ArchiveSamplingGrid``, which
+fill only through their protocols' re-evaluations, are views only.
+
+This module imports no other dgtorch module at run time; the records its signatures name
+come from ``dgtorch.types`` (``Evaluation``, and the read-only protocols ``SelectionLike``,
+``CellStoreLike``, ``AddResultLike`` of the records it only reads), a module at the bottom
+of the library that imports nothing from it. So any module may import this one without
+creating an import cycle, and it points at nothing above it.
 """
 
 from __future__ import annotations
@@ -24,12 +31,10 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import torch
 
 if TYPE_CHECKING:
-    from dgtorch.containers.base import AddResult, CellStore
-    from dgtorch.selection import Selection
-    from dgtorch.task import Evaluation
+    from dgtorch.types import AddResultLike, CellStoreLike, Evaluation, SelectionLike
 
-__all__ = ["Container", "EvaluationProtocol", "Evaluator", "Grid", "KeyedEvaluator", "Mutation", "Selector",
-           "Task"]
+__all__ = ["Container", "ContainerView", "EvaluationProtocol", "Evaluator", "Grid", "KeyedEvaluator", "Mutation",
+           "Selector", "Task"]
 
 
 @runtime_checkable
@@ -111,21 +116,17 @@ class Task(Protocol):
 
 
 @runtime_checkable
-class Container(Protocol):
-    """A grid of ``C`` cells of depth ``D`` holding individuals, for ``R`` replications at
-    once (``dgtorch.containers``).
+class ContainerView(Protocol):
+    """The read side of a container: a grid of ``C`` cells of depth ``D`` holding
+    individuals, for ``R`` replications at once (``dgtorch.containers``). What selectors,
+    metrics, the loop and the evaluation protocols read.
 
-    Storage (views, see ``dgtorch.containers.base``): ``counts`` ``(C,)`` (``(R, C)`` with
-    replications) members per cell, in slots ``0 .. counts-1``; the flat views over all
-    replications' cells ``flat_fitness (R*C, D)`` (NaN in empty slots) and ``flat_counts
-    (R*C,)``, where replication ``r``'s cells are ``r*C .. r*C + C - 1``; ``store`` the flat
-    buffers themselves (``CellStore``), the one view kernels and protocols write through.
-
-    ``add(genotypes (B, G), fitness (B,), descriptors (B, d), replication (B,) | None,
-    generator)`` inserts a batch exactly as if its rows arrived one at a time in order;
-    ``replication`` is None for a container built without replications, else each row's
-    replication (long). Rows with no cell or non-finite values are rejected and counted,
-    never raised on. Returns an ``AddResult`` of ``(B,)`` bool masks.
+    Storage (views, see ``dgtorch.containers.CellStore``): ``counts`` ``(C,)`` (``(R, C)``
+    with replications) members per cell, in slots ``0 .. counts-1``; the flat views over
+    all replications' cells ``flat_fitness (R*C, D)`` (NaN in empty slots) and
+    ``flat_counts (R*C,)``, where replication ``r``'s cells are ``r*C .. r*C + C - 1``;
+    ``store`` the flat buffers themselves (``CellStoreLike``), the one view kernels and
+    protocols write through.
 
     ``random_filled_cells(n, generator)`` draws ``n`` filled cells per replication
     uniformly -> flat ids ``(R*n,)`` and ``valid (R*n,)`` (False for an empty
@@ -133,8 +134,9 @@ class Container(Protocol):
 
     ``state_dict()`` holds plain tensors and a config (``torch.load(weights_only=True)``
     safe); ``load_state_dict`` refuses a state of another shape or kind; ``to(device,
-    dtype)`` moves and/or converts it in place. Implementations: ``DeepGrid``,
-    ``MapElitesGrid``, ``LowSpreadGrid``, ``AdaptiveGrid``, ``ArchiveSamplingGrid``.
+    dtype)`` moves and/or converts it in place. Implementations: every container;
+    ``AdaptiveGrid`` and ``ArchiveSamplingGrid`` are views only (their protocols,
+    ``AdaptiveSampling`` and ``ArchiveSampling``, fill them).
     """
 
     kind: str
@@ -151,7 +153,7 @@ class Container(Protocol):
     def device(self) -> torch.device: ...
 
     @property
-    def store(self) -> CellStore: ...
+    def store(self) -> CellStoreLike: ...
 
     @property
     def counts(self) -> torch.Tensor: ...
@@ -161,11 +163,6 @@ class Container(Protocol):
 
     @property
     def flat_counts(self) -> torch.Tensor: ...
-
-    def add(self, genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
-            replication: torch.Tensor | None = None, generator: torch.Generator | None = None) -> AddResult:
-        """Insert ``B`` rows as if one at a time, in order (see the class docstring)."""
-        ...
 
     def random_filled_cells(self, n: int, generator: torch.Generator | None = None
                             ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -188,7 +185,24 @@ class Container(Protocol):
 
     def load_state_dict(self, state: dict) -> None: ...
 
-    def to(self, device=None, dtype: torch.dtype | None = None) -> Container: ...
+    def to(self, device=None, dtype: torch.dtype | None = None) -> ContainerView: ...
+
+
+@runtime_checkable
+class Container(ContainerView, Protocol):
+    """A ``ContainerView`` that inserts rows: ``add(genotypes (B, G), fitness (B,),
+    descriptors (B, d), replication (B,) | None, generator)`` inserts a batch exactly as if
+    its rows arrived one at a time in order; ``replication`` is None for a container built
+    without replications, else each row's replication (long). Rows with no cell or
+    non-finite values are rejected and counted, never raised on. Returns an
+    ``AddResultLike`` of ``(B,)`` bool masks (``dgtorch.containers.AddResult``).
+    Implementations: ``DeepGrid``, ``MapElitesGrid``, ``LowSpreadGrid``.
+    """
+
+    def add(self, genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
+            replication: torch.Tensor | None = None, generator: torch.Generator | None = None) -> AddResultLike:
+        """Insert ``B`` rows as if one at a time, in order (see the class docstring)."""
+        ...
 
 
 @runtime_checkable
@@ -207,7 +221,8 @@ class Selector(Protocol):
     ``RouletteSelector``, ``EliteSelector``, ``UniformSelector``.
     """
 
-    def __call__(self, container: Container, n: int, generator: torch.Generator | None = None) -> Selection:
+    def __call__(self, container: ContainerView, n: int, generator: torch.Generator | None = None
+                 ) -> SelectionLike:
         """Draw ``n`` parents per replication of ``container``."""
         ...
 
@@ -244,7 +259,7 @@ class Evaluator(Protocol):
 @runtime_checkable
 class KeyedEvaluator(Evaluator, Protocol):
     """An ``Evaluator`` that can also draw its noise from integer keys, as adaptive
-    sampling needs (``dgtorch.adaptive``): with ``keys (B,)`` int64 each row's noise is a
+    sampling needs (``dgtorch.protocols.adaptive``): with ``keys (B,)`` int64 each row's noise is a
     fixed function of its key (``dgtorch.noise.keyed_normal``) and ``generator`` is not
     used, so a sample re-drawn later, or in another order, is the same sample."""
 
@@ -268,13 +283,15 @@ class Mutation(Protocol):
 @runtime_checkable
 class EvaluationProtocol(Protocol):
     """How a batch of offspring is evaluated and handed to a container
-    (``dgtorch.protocols``, ``dgtorch.adaptive``).
+    (``dgtorch.protocols``).
 
     ``protocol(container, genotypes (B, G), replication (B,) long, evaluator, generator)``
     evaluates the offspring (once, N times, or adaptively), inserts them into
     ``container`` (``replication`` gives each row's replication; a container without
     replications gets ``replication=None`` in its ``add``) and returns the evaluations it
-    spent per replication, ``(R,)`` long. Every call of the evaluator on a genotype counts,
+    spent per replication, ``(R,)`` long. A protocol takes the containers it names in its
+    ``accepts`` class attribute (classes, or ``Container`` for any with an ``add``) and
+    refuses others with a ``TypeError``. Every call of the evaluator on a genotype counts,
     re-evaluations of members already stored included: that is the budget the paper's
     comparison runs on. Implementations: ``SingleEvaluation``, ``ExplicitAveraging``,
     ``LowSpreadSampling`` (ME-LS), ``AdaptiveSampling`` (which needs a ``KeyedEvaluator`` and an
@@ -282,7 +299,7 @@ class EvaluationProtocol(Protocol):
     ``ExtractMapElites`` (an ``ArchiveSamplingGrid``).
     """
 
-    def __call__(self, container: Container, genotypes: torch.Tensor, replication: torch.Tensor,
+    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
                  evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
         """Evaluate and insert ``B`` offspring -> ``(R,)`` long evaluations spent."""
         ...

@@ -12,7 +12,7 @@ from typing import Callable
 
 import torch
 
-from dgtorch.interfaces import Container, EvaluationProtocol, Evaluator, Mutation, Selector
+from dgtorch.interfaces import ContainerView, EvaluationProtocol, Evaluator, Mutation, Selector
 from dgtorch.memory import check_fits, evaluation_rows_bytes
 from dgtorch.protocols import SingleEvaluation, evaluations_per_replication
 from dgtorch.selection import default_selector
@@ -57,9 +57,9 @@ class MapElitesLoop:
 
     _in_flight: str | None = None  # who runs the generation in flight (see ``in_flight``)
 
-    def __init__(self, container: Container, evaluator: Evaluator, mutation: Mutation, selector: Selector | None = None,
-                 protocol: EvaluationProtocol | None = None, batch_size: int = 100, init_size: int = 200,
-                 seed: int = 0, inference_mode: bool = True):
+    def __init__(self, container: ContainerView, evaluator: Evaluator, mutation: Mutation,
+                 selector: Selector | None = None, protocol: EvaluationProtocol | None = None, batch_size: int = 100,
+                 init_size: int = 200, seed: int = 0, inference_mode: bool = True):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if init_size < 1:
@@ -227,7 +227,7 @@ class MapElitesLoop:
 
 def _check_parts(container: object, evaluator: object, mutation: object) -> None:
     """Catch the common mix-ups of the loop's parts with an error that says what to do."""
-    for name in ("num_replications", "genotype_dim", "device", "add"):
+    for name in ("num_replications", "genotype_dim", "device", "store"):
         if not hasattr(container, name):
             raise TypeError(f"container must be a grid container (DeepGrid, MapElitesGrid, ...), got "
                             f"{type(container).__name__} without {name!r}")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from dgtorch.containers.members import elite_slots
-from dgtorch.interfaces import Container, Evaluator, Selector
+from dgtorch.interfaces import ContainerView, Evaluator, Selector
 from dgtorch.task import check_evaluator_output
 
 CORRECTED_METRICS = ("correct_bd", "corrected_size", "corrected_quality")
@@ -33,7 +33,7 @@ UQD_METRICS = ("uqd_coverage", "uqd_qd_score", "uqd_max_fitness", "fitness_repro
 STATISTICS = ("mean", "median")
 
 
-def raw_metrics(container: Container) -> dict[str, torch.Tensor]:
+def raw_metrics(container: ContainerView) -> dict[str, torch.Tensor]:
     """Coverage (fraction of cells filled), QD-score (sum over filled cells of the best
     member's stored normalised fitness), max fitness and number of individuals; ``(R,)``."""
     r, c = container.num_replications, container.num_cells
@@ -66,7 +66,7 @@ class CellEstimates:
     descriptor_spread: torch.Tensor
 
 
-def estimate_cells(container: Container, selector: Selector, evaluator: Evaluator, n_repeat: int = 50,
+def estimate_cells(container: ContainerView, selector: Selector, evaluator: Evaluator, n_repeat: int = 50,
                    generator: torch.Generator | None = None, replications: torch.Tensor | None = None,
                    chunk_rows: int = 1 << 18, statistic: str = "mean") -> CellEstimates:
     """Draw ``n_repeat`` members of every filled cell with ``selector.in_cell_draws`` and
@@ -115,7 +115,7 @@ def estimate_cells(container: Container, selector: Selector, evaluator: Evaluato
     return CellEstimates(cells, quality, descriptors, corrected, fitness_spread, descriptor_spread)
 
 
-def elite_quality(container: Container, evaluator: Evaluator, n_repeat: int = 50,
+def elite_quality(container: ContainerView, evaluator: Evaluator, n_repeat: int = 50,
                   generator: torch.Generator | None = None, replication: int = 0,
                   chunk_rows: int = 1 << 18) -> torch.Tensor:
     """``(C,)`` each filled cell's best stored member (by its stored, noisy fitness) of
@@ -141,7 +141,7 @@ def elite_quality(container: Container, evaluator: Evaluator, n_repeat: int = 50
     return quality
 
 
-def corrected_metrics(container: Container, estimates: CellEstimates) -> dict[str, torch.Tensor]:
+def corrected_metrics(container: ContainerView, estimates: CellEstimates) -> dict[str, torch.Tensor]:
     """The paper's three metrics from ``estimate_cells``, ``(R,)`` each.
 
     ``correct_bd``: cells whose corrected descriptor maps back to their own cell.
@@ -162,7 +162,7 @@ def corrected_metrics(container: Container, estimates: CellEstimates) -> dict[st
     }
 
 
-def corrected_container(container: Container, estimates: CellEstimates) -> torch.Tensor:
+def corrected_container(container: ContainerView, estimates: CellEstimates) -> torch.Tensor:
     """``(R, C)`` quality of the corrected container, NaN where no cell landed."""
     r, c = container.num_replications, container.num_cells
     ok = estimates.corrected_cells >= 0
@@ -173,14 +173,14 @@ def corrected_container(container: Container, estimates: CellEstimates) -> torch
     return out.view(r, c)
 
 
-def all_metrics(container: Container, selector: Selector, evaluator: Evaluator, n_repeat: int = 50,
+def all_metrics(container: ContainerView, selector: Selector, evaluator: Evaluator, n_repeat: int = 50,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """Raw and corrected metrics together, ``(R,)`` each."""
     estimates = estimate_cells(container, selector, evaluator, n_repeat, generator)
     return {**raw_metrics(container), **corrected_metrics(container, estimates)}
 
 
-def uqd_metrics(container: Container, estimates: CellEstimates) -> dict[str, torch.Tensor]:
+def uqd_metrics(container: ContainerView, estimates: CellEstimates) -> dict[str, torch.Tensor]:
     """The TEVC paper's metrics from ``estimate_cells(..., n_repeat=512, statistic="median")``,
     ``(R,)`` each: the corrected container (each elite at its re-evaluated descriptor, the
     best where several land) read as an archive, ``uqd_coverage`` (fraction of cells

@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from dgtorch.interfaces import Container
+from dgtorch.interfaces import ContainerView
 from dgtorch.kernels import native_form
 
 
@@ -177,7 +177,7 @@ class CellSelector:
                              generator)
         return slots.view(n, draws)
 
-    def __call__(self, container: Container, n: int, generator: torch.Generator | None = None) -> Selection:
+    def __call__(self, container: ContainerView, n: int, generator: torch.Generator | None = None) -> Selection:
         """Draw ``n`` parents per replication from ``container``."""
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
@@ -189,7 +189,7 @@ class CellSelector:
         return Selection(genotypes, cells, slots, _replication_ids(container.num_replications, n, cells.device),
                          valid)
 
-    def _slots(self, container: Container, cells: torch.Tensor,
+    def _slots(self, container: ContainerView, cells: torch.Tensor,
                generator: torch.Generator | None = None) -> torch.Tensor:
         """``in_cell`` on the rows of flat ``cells (N,)`` -> slots ``(N,)``."""
         return self.in_cell(container.flat_fitness.index_select(0, cells),
@@ -213,7 +213,7 @@ class RouletteSelector(CellSelector):
                 generator: torch.Generator | None = None) -> torch.Tensor:
         return roulette_slots(fitness_rows, counts_rows, generator, self.method)
 
-    def _slots(self, container: Container, cells: torch.Tensor,
+    def _slots(self, container: ContainerView, cells: torch.Tensor,
                generator: torch.Generator | None = None) -> torch.Tensor:
         if self.method != "inverse-cdf":
             return super()._slots(container, cells, generator)
@@ -239,7 +239,7 @@ class EliteSelector(CellSelector):
                 generator: torch.Generator | None = None) -> torch.Tensor:
         return best_slots(fitness_rows, counts_rows)
 
-    def _slots(self, container: Container, cells: torch.Tensor,
+    def _slots(self, container: ContainerView, cells: torch.Tensor,
                generator: torch.Generator | None = None) -> torch.Tensor:
         if container.depth == 1:  # a cell's only slot is its best (slot 0 of an empty one too)
             return torch.zeros_like(cells)
@@ -274,7 +274,7 @@ PAPER_SELECTORS = {"deep-grid": "roulette", "map-elites": "elite", "adaptive": "
                    "archive-sampling": "elite"}  # Archive-Sampling: a cell's top layer
 
 
-def default_selector(container: Container) -> CellSelector:
+def default_selector(container: ContainerView) -> CellSelector:
     """The paper's selector for ``container``'s kind (``PAPER_SELECTORS``; uniform for a
     kind it does not name)."""
     return make_selector(PAPER_SELECTORS.get(getattr(container, "kind", ""), "uniform"))

@@ -38,23 +38,11 @@ contract as a typed protocol (``isinstance(task, Task)`` checks the members exis
 from __future__ import annotations
 
 import inspect
-from dataclasses import dataclass
 
 import torch
 
 from dgtorch.checks import finite, finite_rows
-
-
-@dataclass(frozen=True)
-class Evaluation:
-    """One evaluation of a batch: fitness ``(B,)``, descriptors ``(B, d)``, valid ``(B,)`` bool."""
-
-    fitness: torch.Tensor
-    descriptors: torch.Tensor
-    valid: torch.Tensor
-
-    def __len__(self) -> int:
-        return self.fitness.shape[0]
+from dgtorch.types import Evaluation  # the record lives at the bottom of the library
 
 
 def task_noise_arguments(task: object) -> tuple[bool, bool]:

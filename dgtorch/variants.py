@@ -38,12 +38,18 @@ import re
 from dataclasses import asdict, dataclass, replace
 from typing import TYPE_CHECKING, Any
 
-from dgtorch.adaptive import AdaptiveSampling
-from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites, ParallelAdaptiveSampling
 from dgtorch.containers import AdaptiveGrid, ArchiveSamplingGrid, DeepGrid, LowSpreadGrid, MapElitesGrid
 from dgtorch.loop import MapElitesLoop
 from dgtorch.noise import NoisyEvaluator
-from dgtorch.protocols import ExplicitAveraging, LowSpreadSampling, SingleEvaluation
+from dgtorch.protocols import (
+    AdaptiveSampling,
+    ArchiveSampling,
+    ExplicitAveraging,
+    ExtractMapElites,
+    LowSpreadSampling,
+    ParallelAdaptiveSampling,
+    SingleEvaluation,
+)
 from dgtorch.selection import default_selector, make_selector
 from dgtorch.variation import make_mutation
 
@@ -51,7 +57,7 @@ if TYPE_CHECKING:  # torch is imported where it is used (build_container)
     import torch
 
     from dgtorch.containers.base import CellContainer
-    from dgtorch.interfaces import Container, EvaluationProtocol, Task
+    from dgtorch.interfaces import ContainerView, EvaluationProtocol, Task
     from dgtorch.selection import CellSelector
 
 
@@ -155,13 +161,11 @@ def build_protocol(spec: VariantSpec, sampling_size: int | None = None) -> Evalu
     if spec.container == "low-spread":
         return LowSpreadSampling(spec.samples)
     if spec.container == "archive-sampling":
-        # These type their container as ArchiveSamplingGrid (refusing others at run time), so they are not
-        # structurally EvaluationProtocols (which take any Container): hence the ignores.
         if spec.extract:
-            return ExtractMapElites(spec.samples, sampling_size=sampling_size)  # type: ignore[return-value]
+            return ExtractMapElites(spec.samples, sampling_size=sampling_size)
         if spec.adaptive_samples:
-            return ParallelAdaptiveSampling(spec.samples, sampling_size=sampling_size)  # type: ignore[return-value]
-        return ArchiveSampling(spec.samples, sampling_size=sampling_size)  # type: ignore[return-value]
+            return ParallelAdaptiveSampling(spec.samples, sampling_size=sampling_size)
+        return ArchiveSampling(spec.samples, sampling_size=sampling_size)
     return ExplicitAveraging(spec.samples) if spec.samples > 1 else SingleEvaluation()
 
 
@@ -182,7 +186,7 @@ class SearchOptions:
     sigma: float = 0.05  # gaussian mutation
 
 
-def build_selector(spec: VariantSpec, container: Container) -> CellSelector:
+def build_selector(spec: VariantSpec, container: ContainerView) -> CellSelector:
     """The variant's in-cell selector: the one it names, else the paper's for ``container``."""
     return make_selector(spec.selector) if spec.selector is not None else default_selector(container)
 

@@ -8,10 +8,11 @@ import torch
 from qd_oracles import AdaptiveOracle
 from toy_tasks import ReadOutTask
 
-from dgtorch.adaptive import AdaptiveSampling
 from dgtorch.containers import AdaptiveGrid
 from dgtorch.grids import CartesianGrid, PolarGrid
+from dgtorch.interfaces import Container, ContainerView
 from dgtorch.noise import NoisyEvaluator, key_of, splitmix64
+from dgtorch.protocols import AdaptiveSampling, SingleEvaluation
 
 
 def scripted(grid, fitness_noise=0.1, descriptor_noise=0.06):
@@ -149,12 +150,16 @@ def test_elites_accumulate_samples_as_the_protocol_says():
     assert container.fitness[0, 0].item() == pytest.approx(0.9)
 
 
-def test_adaptive_grid_refuses_plain_adds_and_checks_its_state():
+def test_adaptive_grid_is_a_view_only_and_checks_its_state():
     grid = CartesianGrid((4, 4), "floor")
     container = AdaptiveGrid(grid, 2, 3, drift=True)
-    with pytest.raises(TypeError, match="AdaptiveSampling"):
-        container.add(torch.rand(2, 3), torch.rand(2), torch.rand(2, 2))
-    with pytest.raises(TypeError, match="AdaptiveGrid"):
+    # it fills through the protocol's re-evaluations: no add, not an inserting Container
+    assert isinstance(container, ContainerView) and not isinstance(container, Container)
+    assert not hasattr(container, "add")
+    with pytest.raises(TypeError, match=r"SingleEvaluation accepts Container \(dgtorch.interfaces\); got AdaptiveGrid"):
+        SingleEvaluation()(container, torch.rand(2, 3), torch.zeros(2, dtype=torch.long), scripted(grid))
+    with pytest.raises(TypeError, match=r"AdaptiveSampling accepts AdaptiveGrid \(dgtorch.containers.adaptive\); "
+                                        r"got object"):
         AdaptiveSampling()(object(), torch.rand(2, 3), None, scripted(grid))
     AdaptiveSampling()(container, torch.rand(20, 3), None, scripted(grid), torch.Generator().manual_seed(1))
     state = container.state_dict()

@@ -18,7 +18,6 @@ import pytest
 import torch
 from toy_tasks import ReadOutTask
 
-from dgtorch.adaptive import AdaptiveSampling
 from dgtorch.containers import (
     AdaptiveGrid,
     CellContainer,
@@ -28,9 +27,10 @@ from dgtorch.containers import (
     SampledMember,
     load_container,
 )
-from dgtorch.containers import base as containers_base
+from dgtorch.containers import store as containers_store
 from dgtorch.grids import CartesianGrid, PolarGrid, grid_from_config, register_grid, registered_grids
 from dgtorch.noise import NoisyEvaluator
+from dgtorch.protocols import AdaptiveSampling
 from dgtorch.selection import RouletteSelector
 
 GRID = CartesianGrid((4, 4), binning="floor")
@@ -252,7 +252,7 @@ def test_adaptive_float64_sums_stay_float64_in_a_narrower_container():
 def test_to_moves_every_tensor_and_a_refused_move_changes_nothing(monkeypatch):
     container = build("map-elites", replications=2)
     before = load_container(container.state_dict())
-    monkeypatch.setattr(containers_base, "device_memory_bytes", lambda device: 100)
+    monkeypatch.setattr(containers_store, "device_memory_bytes", lambda device: 100)
     with pytest.raises(MemoryError, match="more than the 0.00 GiB free on cpu"):
         container.to(dtype=torch.float64)
     assert container.dtype == torch.float32
@@ -441,7 +441,7 @@ def test_an_impossible_allocation_fails_fast_and_names_the_sizes():
 
 def test_free_gpu_memory_is_the_limit_on_cuda(monkeypatch):
     monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device=None: (1 << 30, 8 << 30))
-    assert containers_base.device_memory_bytes(torch.device("cuda")) == 1 << 30  # free, not total
+    assert containers_store.device_memory_bytes(torch.device("cuda")) == 1 << 30  # free, not total
     with pytest.raises(MemoryError, match="more than the 1.00 GiB free on cuda"):
         MapElitesGrid(CartesianGrid((100, 100, 100)), 3000, device="cuda")  # 12 GB
 

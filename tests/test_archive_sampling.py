@@ -11,10 +11,11 @@ import torch
 from scipy import stats
 from toy_tasks import ReadOutTask
 
-from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites, ParallelAdaptiveSampling
-from dgtorch.containers import ArchiveSamplingGrid, load_container
+from dgtorch.containers import AdaptiveGrid, ArchiveSamplingGrid, load_container
 from dgtorch.grids import CartesianGrid
+from dgtorch.interfaces import Container, ContainerView
 from dgtorch.noise import NoisyEvaluator
+from dgtorch.protocols import ArchiveSampling, ExtractMapElites, ParallelAdaptiveSampling
 from dgtorch.task import Evaluation
 from dgtorch.variants import build_loop
 from tasks.rastrigin import RastriginTask
@@ -172,8 +173,10 @@ def check_pas(cap, size):
 
 def test_the_container_is_rebuilt_only_through_the_protocol_and_round_trips():
     container = ArchiveSamplingGrid(GRID, 2, 3, replications=2)
-    with pytest.raises(TypeError, match="ArchiveSampling"):
-        container.add(torch.zeros(1, 3), torch.zeros(1), torch.zeros(1, 2))
+    assert isinstance(container, ContainerView) and not isinstance(container, Container)
+    assert not hasattr(container, "add")
+    with pytest.raises(TypeError, match=r"ArchiveSampling accepts ArchiveSamplingGrid .*; got AdaptiveGrid"):
+        ArchiveSampling()(AdaptiveGrid(GRID, 2, 3), torch.rand(2, 3), torch.zeros(2, dtype=torch.long), Recording())
     evaluator = Recording()
     ArchiveSampling()(container, torch.rand(40, 3), torch.arange(2).repeat_interleave(20), evaluator,
                       torch.Generator().manual_seed(0))

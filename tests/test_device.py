@@ -20,11 +20,11 @@ from test_adaptive import run_both
 from test_archive_sampling import run_against_the_oracle
 from test_low_spread import add_against_the_oracle
 
-from dgtorch.archive_sampling import ArchiveSampling, ExtractMapElites
 from dgtorch.containers import DeepGrid, MapElitesGrid
 from dgtorch.grids import CartesianGrid, PolarGrid
 from dgtorch.metrics import all_metrics
 from dgtorch.noise import NoisyEvaluator, key_of, keyed_normal
+from dgtorch.protocols import ArchiveSampling, ExtractMapElites
 from dgtorch.selection import EliteSelector, roulette_slots
 from dgtorch.variants import build_loop
 from tasks.arm import ArmTask

@@ -6,12 +6,29 @@ import torch
 from toy_tasks import ReadOutTask
 
 from dgtorch import interfaces
-from dgtorch.adaptive import AdaptiveSampling
-from dgtorch.containers import AdaptiveGrid, DeepGrid, MapElitesGrid
+from dgtorch.containers import AdaptiveGrid, ArchiveSamplingGrid, DeepGrid, LowSpreadGrid, MapElitesGrid
 from dgtorch.grids import CartesianGrid, PolarGrid
-from dgtorch.interfaces import Container, EvaluationProtocol, Evaluator, Grid, KeyedEvaluator, Mutation, Selector, Task
+from dgtorch.interfaces import (
+    Container,
+    ContainerView,
+    EvaluationProtocol,
+    Evaluator,
+    Grid,
+    KeyedEvaluator,
+    Mutation,
+    Selector,
+    Task,
+)
 from dgtorch.noise import NoisyEvaluator
-from dgtorch.protocols import ExplicitAveraging, SingleEvaluation
+from dgtorch.protocols import (
+    AdaptiveSampling,
+    ArchiveSampling,
+    ExplicitAveraging,
+    ExtractMapElites,
+    LowSpreadSampling,
+    ParallelAdaptiveSampling,
+    SingleEvaluation,
+)
 from dgtorch.selection import EliteSelector, RouletteSelector, UniformSelector
 from dgtorch.task import Evaluation
 from dgtorch.variants import VARIANT_NAMES, build_loop
@@ -28,10 +45,15 @@ def test_grids_are_grids(grid):
 
 
 @pytest.mark.parametrize("container", [DeepGrid(GRID, 3, 2), DeepGrid(GRID, 3, 2, replications=2),
-                                       MapElitesGrid(GRID, 2), AdaptiveGrid(GRID, 1, 2),
-                                       AdaptiveGrid(GRID, 4, 2, replications=3, drift=True)], ids=repr)
+                                       MapElitesGrid(GRID, 2), LowSpreadGrid(GRID, 2)], ids=repr)
 def test_containers_are_containers(container):
-    assert isinstance(container, Container)
+    assert isinstance(container, Container) and isinstance(container, ContainerView)
+
+
+@pytest.mark.parametrize("container", [AdaptiveGrid(GRID, 1, 2), AdaptiveGrid(GRID, 4, 2, replications=3, drift=True),
+                                       ArchiveSamplingGrid(GRID, 2, 2)], ids=repr)
+def test_containers_filled_by_their_protocols_are_views_only(container):
+    assert isinstance(container, ContainerView) and not isinstance(container, Container)
 
 
 @pytest.mark.parametrize("selector", [RouletteSelector(), RouletteSelector("multinomial"), EliteSelector(),
@@ -53,10 +75,32 @@ def test_mutations_are_mutations(mutation):
     assert isinstance(mutation, Mutation)
 
 
-@pytest.mark.parametrize("protocol", [SingleEvaluation(), ExplicitAveraging(5), AdaptiveSampling()],
+@pytest.mark.parametrize("protocol", [SingleEvaluation(), ExplicitAveraging(5), LowSpreadSampling(4),
+                                      AdaptiveSampling(), ArchiveSampling(), ParallelAdaptiveSampling(),
+                                      ExtractMapElites()],
                          ids=lambda p: type(p).__name__)
 def test_evaluation_protocols_are_protocols(protocol):
     assert isinstance(protocol, EvaluationProtocol)
+    assert protocol.accepts and all(isinstance(kind, type) for kind in protocol.accepts)
+
+
+@pytest.mark.parametrize("protocol,container", [
+    (SingleEvaluation(), AdaptiveGrid(GRID, 1, 2)), (ExplicitAveraging(3), ArchiveSamplingGrid(GRID, 2, 2)),
+    (LowSpreadSampling(4), DeepGrid(GRID, 3, 2)), (AdaptiveSampling(), MapElitesGrid(GRID, 2)),
+    (ArchiveSampling(), AdaptiveGrid(GRID, 1, 2))], ids=lambda x: type(x).__name__)
+def test_a_protocol_refuses_a_container_it_does_not_accept(protocol, container):
+    """Before evaluating anything, naming itself, the container and those it accepts."""
+    accepted = " or ".join(kind.__name__ for kind in protocol.accepts)
+    calls = []
+
+    def evaluator(genotypes, generator=None, keys=None):
+        calls.append(genotypes)
+        raise AssertionError("evaluated")
+
+    with pytest.raises(TypeError, match=f"{type(protocol).__name__} accepts {accepted} .*; got "
+                                        f"{type(container).__name__}"):
+        protocol(container, torch.rand(2, 2), torch.zeros(2, dtype=torch.long), evaluator)
+    assert calls == []
 
 
 def test_harness_tasks_are_tasks():
@@ -74,7 +118,9 @@ def test_harness_tasks_are_tasks():
 @pytest.mark.parametrize("algo", [n.replace("-N", "-3") for n in VARIANT_NAMES])
 def test_every_variant_is_built_from_the_extension_points(algo):
     loop = build_loop(algo, ReadOutTask(), replications=2)
-    assert isinstance(loop.container, Container)
+    assert isinstance(loop.container, ContainerView)
+    assert isinstance(loop.container, Container) == (loop.container.kind in ("deep-grid", "map-elites", "low-spread"))
+    assert isinstance(loop.container, loop.protocol.accepts)
     assert isinstance(loop.selector, Selector)
     assert isinstance(loop.evaluator, Evaluator)
     assert isinstance(loop.mutation, Mutation)

@@ -265,8 +265,8 @@ def test_keyed_noise_is_bit_identical(count, dtype):
 
 def test_sample_table_keeps_every_sample_through_growth():
     from dgtorch.keys import SAMPLE_BITS
-    from dgtorch.native.adaptive import DEAD, SampleTable
     from dgtorch.native.loader import TABLE_BLOCK
+    from dgtorch.native.sample_table import DEAD, SampleTable
 
     table = SampleTable(2, capacity=16)
     g = torch.Generator().manual_seed(3)
@@ -309,7 +309,7 @@ def test_sample_table_keeps_every_sample_through_growth():
 def test_a_fetch_forms_the_running_sums_in_the_kernels_order():
     """Requests of one individual chain (each after the previous one's sums), others start
     from the sums the kernel handed over; each slot gets the grid's cell of its mean."""
-    from dgtorch.native.adaptive import DEAD, SampleTable
+    from dgtorch.native.sample_table import DEAD, SampleTable
 
     grid = PolarGrid(rings=4, outer_sectors=10)
     table = SampleTable(2, capacity=16)
@@ -383,9 +383,9 @@ class _BandGrid:
 def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False, grid=None):
     from toy_tasks import ReadOutTask
 
-    from dgtorch.adaptive import AdaptiveSampling
     from dgtorch.containers import AdaptiveGrid
     from dgtorch.noise import NoisyEvaluator, splitmix64
+    from dgtorch.protocols import AdaptiveSampling
 
     grid = grid or CartesianGrid((5, 5), binning="floor")
     task = ReadOutTask()
@@ -415,14 +415,20 @@ def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False, grid
     return containers, evaluator, AdaptiveSampling(max_burst=8)
 
 
-def _insert_through_both(protocol, containers, genotypes, replication, evaluator, generators) -> None:
+def _insert_through_both(protocol, containers, genotypes, replication, evaluator, generators):
     """Insert one batch with the native forms on (into ``containers[0]``, drawing from
-    ``generators[0]``) and off (the others); both must spend, store and draw the same."""
-    spent = [through(use, lambda c=c, gen=gen: protocol(c, genotypes, replication, evaluator, gen))
-             for use, c, gen in zip((True, False), containers, generators)]
+    ``generators[0]``) and off (the others); both must spend, store and draw the same.
+    Returns the two calls' diagnostics (``AdaptiveStats``: native, torch)."""
+    from dgtorch.protocols import AdaptiveStats
+
+    stats = [AdaptiveStats(), AdaptiveStats()]
+    spent = [through(use, lambda c=c, gen=gen, s=s: protocol(c, genotypes, replication, evaluator, gen, stats=s))
+             for use, c, gen, s in zip((True, False), containers, generators, stats)]
     assert torch.equal(spent[0], spent[1])
     assert_same_state(*containers)
     assert torch.equal(generators[0].get_state(), generators[1].get_state())
+    assert stats[1].rounds >= 1 and stats[1].passes == []  # the torch rounds make no optimistic passes
+    return stats
 
 
 @pytest.mark.parametrize("drift,depth,replications,dtype,kind", [
@@ -514,12 +520,11 @@ def test_optimistic_passes_change_nothing_but_speed(setting):
     for step in range(10):
         genotypes = torch.rand(80, 3, generator=data) * torch.tensor([0.6, 0.6, 1.0])
         rep = torch.arange(2).repeat_interleave(40)
-        _insert_through_both(protocol, containers, genotypes, rep, evaluator, g)
-        passes = protocol.last_passes
+        passes = _insert_through_both(protocol, containers, genotypes, rep, evaluator, g)[0].passes
         for p in passes:
-            seen["cut short"] += p["cut_short"]
-            seen["kept" if p["misses"] == 0 and not p["cut_short"] else "undone"] += 1
-        seen["exact run after passes"] += bool(passes) and (passes[-1]["misses"] > 0 or passes[-1]["cut_short"])
+            seen["cut short"] += p.cut_short
+            seen["kept" if p.misses == 0 and not p.cut_short else "undone"] += 1
+        seen["exact run after passes"] += bool(passes) and (passes[-1].misses > 0 or passes[-1].cut_short)
     if setting == "exact run only":
         assert sum(seen.values()) == 0
     elif setting == "backup overflows":
@@ -548,3 +553,31 @@ def test_an_evaluator_error_inside_the_adaptive_kernels_reaches_the_caller(drift
     container = containers[0]
     state = container.state_dict()
     container.load_state_dict(state)  # what it holds is still a valid container
+
+
+@pytest.mark.parametrize("name,count", [("adaptive_advance_f32", 47), ("adaptive_drift_run_f64", 52)])
+def test_a_kernel_is_called_with_exactly_its_declared_arguments(name, count):
+    """The adaptive kernels' arguments go through one record per kernel, flattened in
+    field order (nested records in place); a record of the wrong length is refused
+    before the call (ctypes would pass extra arguments on)."""
+    from dataclasses import dataclass
+
+    from dgtorch.native.kernel_arguments import call_kernel, kernel_values
+
+    @dataclass(frozen=True)
+    class Inner:
+        a: torch.Tensor
+        b: int
+
+    @dataclass(frozen=True)
+    class Outer:
+        x: int
+        inner: Inner
+        y: object
+
+    t = torch.zeros(3)
+    assert kernel_values(Outer(1, Inner(t, 2), None)) == [1, t.data_ptr(), 2, None]
+    kernel = getattr(native.library(), name)
+    assert len(kernel.argtypes) == count
+    with pytest.raises(TypeError, match=f"takes {count} arguments, its record gives {count - 1}"):
+        call_kernel(kernel, [0] * (count - 1))

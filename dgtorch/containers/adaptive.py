@@ -4,14 +4,13 @@ Each member keeps its number of samples ``n``, the sums of its sampled fitness a
 descriptors (``fitness``/``descriptors`` are their means) and a unique id that keys its
 noise. Cells are sorted by mean fitness, best first; cells can empty again (a member whose
 re-evaluations turn invalid is dropped, a drifting one moves). Inserting needs
-re-evaluations, so offspring enter through ``dgtorch.adaptive.AdaptiveSampling``, not
-``add``.
+re-evaluations, so offspring enter through ``dgtorch.protocols.AdaptiveSampling``: the grid
+has no ``add`` and is a ``dgtorch.interfaces.ContainerView``, not an inserting ``Container``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NoReturn
 
 import torch
 
@@ -80,10 +79,6 @@ class AdaptiveGrid(CellContainer):
         return {"samples": self._samples.index_select(0, slots), "uid": self._uids.index_select(0, slots),
                 "sum_fitness": self._sum_fitness.index_select(0, slots),
                 "sum_descriptors": self._sum_descriptors.index_select(0, slots)}
-
-    def add(self, *args: Any, **kwargs: Any) -> NoReturn:
-        raise TypeError("an AdaptiveGrid fills through re-evaluations: insert offspring with "
-                        "dgtorch.adaptive.AdaptiveSampling()(container, genotypes, replication, evaluator)")
 
     def random_filled_cells(self, n: int, generator: torch.Generator | None = None
                             ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -8,12 +8,10 @@ hold the means) and a unique id. ``reinsert`` takes some members out (all of the
 Archive-Sampling, the extracted ones for Extract-MAP-Elites) and inserts candidates: each
 goes to the cell of its mean descriptor, and each cell touched keeps its ``depth``
 fittest, best first (ties: the earlier). Offspring enter through the protocols of
-``dgtorch.archive_sampling``, not ``add``.
+``dgtorch.protocols.archive_sampling``: the grid has no ``add`` (a ``ContainerView``).
 """
 
 from __future__ import annotations
-
-from typing import Any, NoReturn
 
 import torch
 
@@ -37,11 +35,6 @@ class ArchiveSamplingGrid(AdaptiveGrid):
         config = super().config()
         config.pop("drift")  # cells always follow the mean descriptor here
         return config
-
-    def add(self, *args: Any, **kwargs: Any) -> NoReturn:
-        raise TypeError("an ArchiveSamplingGrid is rebuilt from re-evaluated members every generation: insert "
-                        "offspring with dgtorch.archive_sampling.ArchiveSampling()(container, genotypes, "
-                        "replication, evaluator)")
 
     def occupied_slots(self, replications: torch.Tensor | None = None) -> torch.Tensor:
         """Flat slot ids ``(M,)`` of every member (of ``replications``, ``(R,)`` bool), ascending."""

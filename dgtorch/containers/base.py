@@ -1,4 +1,4 @@
-"""Storage shared by the grid containers: cells of fixed depth, as flat tensors.
+"""The base of the grid containers: ``CellContainer``, cells of fixed depth over flat storage.
 
 Every container stores, for ``R`` replications of ``C`` cells of depth ``D``:
 
@@ -7,67 +7,37 @@ Every container stores, for ``R`` replications of ``C`` cells of depth ``D``:
 - ``descriptors`` ``(C, D, d)``
 - ``counts``      ``(C,)``  members per cell; slots ``0 .. counts-1`` are occupied.
 
-The public tensors are views of flat buffers that carry one extra "scratch" row at the
-end. Batched inserts write every row of a batch in one indexed store: rows that must not
-land (invalid, or overwritten later in the same batch) are aimed at the scratch row,
-which nothing ever reads. That keeps inserts free of data-dependent shapes: they cost the
-same whatever the batch holds, and need no round trip to a GPU to size their outputs.
+The public tensors are views of flat buffers with one extra "scratch" row at the end,
+where batched inserts aim the rows that must not land. Those buffers (``CellStore``), the
+row helpers of the insert rules (``valid_rows_of``, ``write_rows``) and the memory probe
+(``device_memory_bytes``) are ``dgtorch.containers.store``'s, importable from here too;
+the checks of a container's arguments and ``add`` batches are
+``dgtorch.containers.input_checks``'s.
 """
 
 from __future__ import annotations
 
-import operator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Iterator
+from typing import Iterator
 
 import torch
 
-from dgtorch.checks import finite, finite_rows
+from dgtorch.containers.input_checks import check_batch, check_float_dtype, whole_number
 from dgtorch.containers.members import Member, elite_slots, member_columns, member_slots, records, to_dataframe
 from dgtorch.containers.restore import container_class, register_container_kind, state_config
 from dgtorch.containers.state_checks import check_cell_state, check_config_keys, check_members
+from dgtorch.containers.store import CellStore, free_memory_below
+
+# re-exported (``x as x``): importable from here, as before the storage had its own module
+from dgtorch.containers.store import device_memory_bytes as device_memory_bytes
+from dgtorch.containers.store import valid_rows_of as valid_rows_of
+from dgtorch.containers.store import write_rows as write_rows
 from dgtorch.grids import grid_from_config
 from dgtorch.grouping import first_of_runs
 from dgtorch.interfaces import Grid, Selector
-from dgtorch.memory import available_memory_bytes
 from dgtorch.selection import default_selector
 
 GIB = 1 << 30
-
-
-@dataclass(frozen=True)
-class CellStore:
-    """A container's flat storage: the one documented view that kernels, protocols and
-    exporters read (they never reach into a container's private attributes).
-
-    ``S = R*C*D`` slots and ``R*C`` cells, each buffer with one scratch row at the end
-    (the last slot / cell) that batched writes aim discarded rows at and nothing reads:
-
-    - ``genotypes (S + 1, G)``, ``fitness (S + 1,)`` (NaN in empty slots),
-      ``descriptors (S + 1, d)``, all in the container's dtype;
-    - ``counts (R*C + 1,)`` long: members of each cell, in slots ``0 .. counts-1``;
-    - ``rejected (R,)`` long: invalid rows refused so far, per replication.
-
-    The tensors are the container's own (writing to them writes the container).
-    """
-
-    genotypes: torch.Tensor
-    fitness: torch.Tensor
-    descriptors: torch.Tensor
-    counts: torch.Tensor
-    rejected: torch.Tensor
-    depth: int
-    num_cells: int  # C, cells of one replication
-
-    @property
-    def scratch_slot(self) -> int:
-        """The slot that discarded rows are written to."""
-        return self.fitness.shape[0] - 1
-
-    @property
-    def scratch_cell(self) -> int:
-        """The cell that invalid rows are aimed at (its count stays 0)."""
-        return self.counts.shape[0] - 1
 
 
 @dataclass(frozen=True)
@@ -104,16 +74,16 @@ class CellContainer:
 
     def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
                  device=None, dtype: torch.dtype = torch.float32):
-        depth = _whole_number("depth", depth)
-        genotype_dim = _whole_number("genotype_dim", genotype_dim)
-        replications = None if replications is None else _whole_number("replications", replications)
+        depth = whole_number("depth", depth)
+        genotype_dim = whole_number("genotype_dim", genotype_dim)
+        replications = None if replications is None else whole_number("replications", replications)
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
         if genotype_dim < 1:
             raise ValueError(f"genotype_dim must be >= 1, got {genotype_dim}")
         if replications is not None and replications < 1:
             raise ValueError(f"replications must be >= 1 or None, got {replications}")
-        _check_float_dtype(dtype)
+        check_float_dtype(dtype)
         self.grid = grid
         self.depth = depth
         self.genotype_dim = genotype_dim
@@ -164,8 +134,9 @@ class CellContainer:
 
     def _check_fits(self, device: torch.device) -> None:
         """Refuse, before allocating, a container larger than the memory of ``device``."""
-        needed, limit = self.nbytes, device_memory_bytes(device)
-        if limit is None or needed <= limit:
+        needed = self.nbytes
+        limit = free_memory_below(needed, device)
+        if limit is None:
             return
         raise MemoryError(
             f"{type(self).__name__} of {self.num_cells} cells x depth {self.depth} x {self.num_replications} "
@@ -234,9 +205,6 @@ class CellContainer:
 
     def flat_descriptors(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         return self._descriptors.index_select(0, cells * self.depth + slots)
-
-    if TYPE_CHECKING:  # each kind defines its own (see interfaces.Container)
-        def add(self, *args: Any, **kwargs: Any) -> AddResult: ...
 
     # -------------------------------------------------------------- sampling
     def sample(self, n: int, generator: torch.Generator | None = None, selector: Selector | None = None):
@@ -370,40 +338,10 @@ class CellContainer:
 
     # -------------------------------------------------------------- checking
     def _check_batch(self, genotypes, fitness, descriptors, replication):
-        """Validate shapes, dtypes and devices of an ``add`` batch; returns ``replication``."""
-        for name, value in (("genotypes", genotypes), ("fitness", fitness), ("descriptors", descriptors)):
-            if not isinstance(value, torch.Tensor):
-                raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
-            if not value.is_floating_point():
-                raise TypeError(f"{name} must be floating point, got {value.dtype}")
-            if value.device != self.device:
-                raise ValueError(f"{name} is on {value.device} but the container is on {self.device}")
-        if genotypes.ndim != 2 or genotypes.shape[1] != self.genotype_dim:
-            rows = genotypes.shape[0] if genotypes.ndim == 2 else "B"
-            raise ValueError(f"genotypes must have shape ({rows}, {self.genotype_dim}) (one row of "
-                             f"genotype_dim={self.genotype_dim} genes per individual), got {tuple(genotypes.shape)}")
-        b = genotypes.shape[0]  # the batch size: the other tensors must agree with genotypes
-        matching = f"to match genotypes {tuple(genotypes.shape)}"
-        if fitness.shape != (b,):
-            raise ValueError(f"fitness must have shape ({b},) {matching}, got {tuple(fitness.shape)}")
-        if descriptors.shape != (b, self.descriptor_dim):
-            raise ValueError(f"descriptors must have shape ({b}, {self.descriptor_dim}) {matching}, "
-                             f"got {tuple(descriptors.shape)}")
-        if replication is None:
-            if self.replications is not None:
-                raise ValueError("this container holds several replications: pass replication=(B,) indices")
-            return None
-        if self.replications is None:
-            raise ValueError("this container has no replications: call add without replication")
-        if not isinstance(replication, torch.Tensor) or replication.dtype != torch.long or replication.shape != (b,):
-            given = (f"{str(replication.dtype).removeprefix('torch.')} {tuple(replication.shape)}"
-                     if isinstance(replication, torch.Tensor) else type(replication).__name__)
-            raise ValueError(f"replication must be a long tensor of shape ({b},) {matching}, got {given}")
-        if replication.device != self.device:
-            raise ValueError(f"replication is on {replication.device} but the container is on {self.device}")
-        if bool(((replication < 0) | (replication >= self.num_replications)).any()):
-            raise ValueError(f"replication indices must lie in [0, {self.num_replications})")
-        return replication
+        """Validate shapes, dtypes and devices of an ``add`` batch; returns ``replication``
+        (``dgtorch.containers.input_checks.check_batch``)."""
+        return check_batch(genotypes, fitness, descriptors, replication, genotype_dim=self.genotype_dim,
+                           descriptor_dim=self.descriptor_dim, device=self.device, replications=self.replications)
 
     def flat_cells(self, descriptors: torch.Tensor, replication: torch.Tensor | None) -> torch.Tensor:
         """Flat cell ids ``(B,)`` of a batch's descriptors (``replication * C + cell``), -1
@@ -512,7 +450,7 @@ class CellContainer:
         """
         device = self.device if device is None else torch.device(device)
         dtype = self.dtype if dtype is None else dtype
-        _check_float_dtype(dtype)
+        check_float_dtype(dtype)
         if device == self.device and dtype == self.dtype:
             return self
         state, before = self._state_tensors(), dict(vars(self))
@@ -532,51 +470,3 @@ class CellContainer:
         return (f"{type(self).__name__}({self.grid!r}, depth={self.depth}, "
                 f"genotype_dim={self.genotype_dim}{reps}, device={self.device})")
 
-
-def valid_rows_of(store: CellStore, cells: torch.Tensor, replication: torch.Tensor | None,
-                  genotypes: torch.Tensor, fitness: torch.Tensor) -> torch.Tensor:
-    """``(B,)`` bool: the row has a cell (``cells >= 0``) and finite fitness and genotype;
-    the others are counted in ``store.rejected`` (per ``replication``, or all in one)."""
-    dtype = store.fitness.dtype
-    # Checked in the container's dtype: a float64 value beyond float32's range is not stored as inf.
-    valid = (cells >= 0) & finite(_as(fitness, dtype)) & finite_rows(_as(genotypes, dtype))
-    invalid = ~valid
-    if replication is None:
-        store.rejected.add_(invalid.sum())
-    else:
-        store.rejected.index_add_(0, replication, invalid.long())
-    return valid
-
-
-def write_rows(store: CellStore, targets: torch.Tensor, genotypes, fitness, descriptors) -> None:
-    """Store each row at flat slot ``targets (B,)``; losers point at the scratch slot."""
-    dtype = store.fitness.dtype
-    store.genotypes.index_copy_(0, targets, _as(genotypes, dtype))
-    store.fitness.index_copy_(0, targets, _as(fitness, dtype))
-    store.descriptors.index_copy_(0, targets, _as(descriptors, dtype))
-
-
-def _as(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    return values if values.dtype == dtype else values.to(dtype)
-
-
-def device_memory_bytes(device: torch.device) -> int | None:
-    """Memory that ``device`` can still allocate, in bytes (``dgtorch.memory``: what the
-    kernel and the cgroup leave free on the CPU, the GPU's free memory on CUDA); None where
-    it is not known."""
-    return available_memory_bytes(device)
-
-
-def _whole_number(name: str, value) -> int:
-    """``value`` as an int; TypeError for a float, a bool or anything not integral."""
-    if isinstance(value, bool):
-        raise TypeError(f"{name} must be an int, got the bool {value}")
-    try:
-        return operator.index(value)
-    except TypeError:
-        raise TypeError(f"{name} must be an int, got {value!r} ({type(value).__name__})") from None
-
-
-def _check_float_dtype(dtype) -> None:
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise TypeError(f"dtype must be a floating point dtype, got {dtype}")

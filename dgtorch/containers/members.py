@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from dgtorch.interfaces import Container
+from dgtorch.interfaces import ContainerView
 
 if TYPE_CHECKING:  # optional (to_dataframe imports it when called)
     import pandas
@@ -78,7 +78,7 @@ def elite_slots(flat_fitness: torch.Tensor, flat_counts: torch.Tensor) -> torch.
     return cells * depth + fitness.argmax(dim=1)
 
 
-def member_columns(container: Container, slots: torch.Tensor) -> dict[str, torch.Tensor]:
+def member_columns(container: ContainerView, slots: torch.Tensor) -> dict[str, torch.Tensor]:
     """The table columns of the members at flat ``slots (N,)`` of ``container``: genotypes,
     fitness, descriptors, cell, slot and replication (see the module docstring)."""
     store = container.store

@@ -10,7 +10,8 @@ parents and evaluation counts (tests/test_native.py), so the choice never change
 run's results, only its speed.
 
 - ``loader`` builds and loads the library; ``containers``, ``noise`` and ``adaptive`` wrap
-  its kernels (each checks what its loop assumes).
+  its kernels (each checks what its loop assumes); ``sample_table`` holds the keyed samples
+  the adaptive kernels read, ``kernel_arguments`` their arguments as records.
 - ``DGTORCH_NATIVE=0`` in the environment, or ``set_enabled(False)``, turns it off.
 - The build goes to ``$DGTORCH_CACHE`` (default ``~/.cache/dgtorch``); when it fails
   (no compiler, read-only disk) a warning says why once and the torch rules are used.

@@ -26,10 +26,14 @@ re-evaluates and counts every slot, empty ones too), and the mean is not windowe
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 
 from dgtorch.containers.archive import ArchiveSamplingGrid
 from dgtorch.grouping import rank_in_runs, unpermute
+from dgtorch.interfaces import ContainerView, Evaluator
+from dgtorch.protocols.base import check_container
 from dgtorch.task import check_evaluator_output
 
 __all__ = ["ArchiveSampling", "ExtractMapElites", "ParallelAdaptiveSampling"]
@@ -45,6 +49,7 @@ class ArchiveSampling:
     so give the loop ``sampling_size // samples`` or more). None: every offspring."""
 
     name = "archive-sampling"
+    accepts: tuple[type, ...] = (ArchiveSamplingGrid,)
 
     def __init__(self, samples: int = 2, archive_samples: int = 1, sampling_size: int | None = None):
         for label, value in (("samples", samples), ("archive_samples", archive_samples)):
@@ -85,10 +90,12 @@ class ArchiveSampling:
         offspring evaluations ``offspring (R,)``."""
         return container.occupied_slots(taking_part)
 
-    def __call__(self, container: ArchiveSamplingGrid, genotypes: torch.Tensor, replication: torch.Tensor,
-                 evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
-        if not isinstance(container, ArchiveSamplingGrid):
-            raise TypeError(f"{type(self).__name__} rebuilds an ArchiveSamplingGrid, got {type(container).__name__}")
+    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
+                 evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One generation: re-sample the archive, evaluate the offspring ``genotypes (B, G)``
+        (``replication (B,)``), rebuild -> ``(R,)`` evaluations spent."""
+        check_container(self, container)
+        container = cast(ArchiveSamplingGrid, container)  # checked
         r, device = container.num_replications, genotypes.device
         if container.replications is None:
             replication = torch.zeros_like(replication)

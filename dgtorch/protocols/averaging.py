@@ -1,72 +1,38 @@
-"""Evaluation protocols: how a batch of offspring is evaluated and handed to a container.
-
-A protocol is a callable ``protocol(container, genotypes, replication, evaluator, generator)``
-returning the number of evaluations it spent per replication, ``(R,)`` long. Every call of
-the evaluator on a genotype counts: that is the budget the paper's comparison is run on.
-What the evaluator returns is checked (``dgtorch.task.check_evaluator_output``): an
-``Evaluation`` of the right shapes and dtypes, else a ``TypeError``/``ValueError`` that says so.
-"""
+"""Protocols that evaluate every offspring N times: explicit averaging (the paper's
+"Naive-N") and MAP-Elites Low-Spread's sampling, with the row statistics the latter needs.
+All N evaluations of a row count against the budget."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, cast
+from typing import cast
 
 import torch
 
-from dgtorch.interfaces import Container, Evaluator
+from dgtorch.containers.low_spread import LowSpreadGrid
+from dgtorch.interfaces import Container, ContainerView, Evaluator
+from dgtorch.protocols.base import check_container, evaluations_per_replication, insert_evaluated
 from dgtorch.task import Evaluation, check_evaluator_output
-
-if TYPE_CHECKING:
-    from dgtorch.containers.low_spread import LowSpreadGrid
-
-
-def evaluations_per_replication(replication: torch.Tensor, per_row: int | torch.Tensor,
-                                num_replications: int) -> torch.Tensor:
-    """``(B,)`` replication ids -> ``(R,)`` evaluations, ``per_row`` each (int or ``(B,)``)."""
-    if isinstance(per_row, int):
-        if num_replications == 1:  # a lone run: no need to count rows per replication
-            return torch.full((1,), replication.shape[0] * per_row, dtype=torch.long, device=replication.device)
-        return torch.bincount(replication, minlength=num_replications) * per_row
-    counts = torch.zeros(num_replications, dtype=torch.long, device=replication.device)
-    return counts.index_add_(0, replication, per_row.long())
-
-
-def _insert(container: Container, genotypes, evaluation: Evaluation, replication, generator):
-    fitness = evaluation.fitness.masked_fill(~evaluation.valid, float("nan"))
-    rep = replication if container.replications is not None else None
-    return container.add(genotypes, fitness, evaluation.descriptors, rep, generator=generator)
-
-
-class SingleEvaluation:
-    """Evaluate each offspring once and add it (MAP-Elites, Deep-Grid)."""
-
-    name = "single"
-
-    def __call__(self, container: Container, genotypes: torch.Tensor, replication: torch.Tensor,
-                 evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
-        evaluation = check_evaluator_output(evaluator(genotypes, generator), evaluator, genotypes.shape[0],
-                                            container.descriptor_dim)
-        _insert(container, genotypes, evaluation, replication, generator)
-        return evaluations_per_replication(replication, 1, container.num_replications)
-
-    def config(self) -> dict:
-        return {"name": self.name}
 
 
 class ExplicitAveraging:
     """Evaluate each offspring ``samples`` times; add it with its mean fitness and
     mean descriptor (the paper's "Naive-N"). All ``samples`` evaluations count; a row is
-    invalid if any of its evaluations is."""
+    invalid if any of its evaluations is. Any container with an ``add``."""
 
     name = "explicit-averaging"
+    accepts: tuple[type, ...] = (Container,)
 
     def __init__(self, samples: int = 50):
         if samples < 1:
             raise ValueError(f"samples must be >= 1, got {samples}")
         self.samples = int(samples)
 
-    def __call__(self, container: Container, genotypes: torch.Tensor, replication: torch.Tensor,
+    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
                  evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Evaluate ``genotypes (B, G)`` ``samples`` times and add their means -> ``(R,)``
+        evaluations spent."""
+        check_container(self, container)
+        container = cast(Container, container)  # checked
         n = genotypes.shape[0]
         repeated = genotypes.repeat(self.samples, 1)  # (samples * B, G), sample-major
         evaluation = check_evaluator_output(evaluator(repeated, generator), evaluator, repeated.shape[0],
@@ -74,7 +40,7 @@ class ExplicitAveraging:
         fitness = evaluation.fitness.view(self.samples, n).mean(dim=0)
         descriptors = evaluation.descriptors.view(self.samples, n, -1).mean(dim=0)
         valid = evaluation.valid.view(self.samples, n).all(dim=0)
-        _insert(container, genotypes, Evaluation(fitness, descriptors, valid), replication, generator)
+        insert_evaluated(container, genotypes, Evaluation(fitness, descriptors, valid), replication, generator)
         return evaluations_per_replication(replication, self.samples, container.num_replications)
 
     def config(self) -> dict:
@@ -93,14 +59,19 @@ class LowSpreadSampling:
     count."""
 
     name = "low-spread"
+    accepts: tuple[type, ...] = (LowSpreadGrid,)
 
     def __init__(self, samples: int = 32):
         if samples < 1:
             raise ValueError(f"samples must be >= 1, got {samples}")
         self.samples = int(samples)
 
-    def __call__(self, container: Container, genotypes: torch.Tensor, replication: torch.Tensor,
+    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
                  evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Evaluate ``genotypes (B, G)`` ``samples`` times and offer them with their spread
+        -> ``(R,)`` evaluations spent."""
+        check_container(self, container)
+        container = cast(LowSpreadGrid, container)  # checked
         n, d = genotypes.shape[0], container.descriptor_dim
         repeated = genotypes.repeat(self.samples, 1)  # (samples * B, G), sample-major
         evaluation = check_evaluator_output(evaluator(repeated, generator), evaluator, repeated.shape[0], d)
@@ -112,9 +83,8 @@ class LowSpreadSampling:
         centres = container.grid.centers(device=genotypes.device, dtype=descriptors.dtype)
         cell_descriptors = centres.index_select(0, mode.clamp(min=0))
         rep = replication if container.replications is not None else None
-        # the spread is a LowSpreadGrid's own argument (any other kind refuses it)
-        cast("LowSpreadGrid", container).add(genotypes, fitness.masked_fill(~valid, float("nan")), cell_descriptors,
-                                             rep, generator=generator, spread=mean_pairwise_distance(descriptors))
+        container.add(genotypes, fitness.masked_fill(~valid, float("nan")), cell_descriptors, rep,
+                      generator=generator, spread=mean_pairwise_distance(descriptors))
         return evaluations_per_replication(replication, self.samples, container.num_replications)
 
     def config(self) -> dict:
