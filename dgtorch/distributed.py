@@ -35,6 +35,7 @@ import socket
 import time
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, NoReturn, overload
 
 import numpy as np
 import torch
@@ -42,6 +43,11 @@ import torch
 from dgtorch.interfaces import Task
 from dgtorch.ray_session import LOOPBACK_ENV, connect, disconnect, import_ray, machine_cores, parse_address
 from dgtorch.task import Evaluation, check_task_output, describe_callable, task_noise_arguments
+
+if TYPE_CHECKING:
+    from types import ModuleType
+
+    from ray.exceptions import ObjectLostError, RayActorError, RayTaskError
 
 __all__ = ["DEFAULT_MAX_RETRIES", "LOOPBACK_ENV", "RayEvaluationError", "RayTask", "connect", "disconnect",
            "from_wire", "import_ray", "machine_cores", "parse_address", "to_wire"]
@@ -56,7 +62,15 @@ class RayEvaluationError(RuntimeError):
 
 
 # ------------------------------------------------------------------------ the actors
-def to_wire(tensor: torch.Tensor | None):
+@overload
+def to_wire(tensor: torch.Tensor) -> np.ndarray | torch.Tensor: ...
+
+
+@overload
+def to_wire(tensor: None) -> None: ...
+
+
+def to_wire(tensor: torch.Tensor | None) -> np.ndarray | torch.Tensor | None:
     """A CPU tensor as Ray sends it fastest: a numpy array (same bytes; Ray pickles arrays
     out of band), or the tensor itself for a dtype numpy lacks (bfloat16, ...)."""
     if tensor is None:
@@ -67,14 +81,22 @@ def to_wire(tensor: torch.Tensor | None):
         return tensor.detach().cpu().clone()
 
 
-def from_wire(value) -> torch.Tensor | None:
+@overload
+def from_wire(value: np.ndarray | torch.Tensor) -> torch.Tensor: ...
+
+
+@overload
+def from_wire(value: None) -> None: ...
+
+
+def from_wire(value: np.ndarray | torch.Tensor | None) -> torch.Tensor | None:
     """``to_wire``'s output back as a tensor (a copy: arrays from Ray's store are read-only)."""
     if value is None or isinstance(value, torch.Tensor):
         return value
     return torch.from_numpy(np.array(value))
 
 
-def _describe(obj) -> str:
+def _describe(obj: object) -> str:
     """A short name for a task or factory in error messages."""
     if isinstance(obj, functools.partial):
         text = repr(obj)
@@ -86,12 +108,12 @@ def _describe(obj) -> str:
     return f"{type(obj).__qualname__} instance"
 
 
-def _is_factory(obj) -> bool:
+def _is_factory(obj: object) -> bool:
     """A class, or a callable that is not itself a task."""
     return isinstance(obj, type) or (callable(obj) and not isinstance(obj, Task))
 
 
-def _build(source, is_factory: bool):
+def _build(source: Any, is_factory: bool):
     """The task: ``source()`` for a factory, else ``source``; TypeError unless it is a task."""
     task = source() if is_factory else source
     if isinstance(task, type) or not isinstance(task, Task):
@@ -108,7 +130,7 @@ class _TaskHost:
     A failure to build is kept and reported by ``ready`` and ``evaluate`` (an actor whose
     constructor raises would look like a dead one and be replaced again and again)."""
 
-    def __init__(self, payload: bytes, is_factory: bool, slot: int, threads: int):
+    def __init__(self, payload: bytes, is_factory: bool, slot: int, threads: int) -> None:
         self.slot, self.name, self.task, self.error = slot, "task", None, None
         try:
             torch.set_num_threads(threads)
@@ -124,7 +146,8 @@ class _TaskHost:
         """``(pid, host name, the build error as text or None)``."""
         return os.getpid(), socket.gethostname(), None if self.error is None else repr(self.error)
 
-    def evaluate(self, phenotypes, keys=None):
+    def evaluate(self, phenotypes: np.ndarray | torch.Tensor, keys: np.ndarray | torch.Tensor | None = None
+                 ) -> tuple[np.ndarray | torch.Tensor, np.ndarray | torch.Tensor, np.ndarray | torch.Tensor]:
         """``(b, P)`` phenotypes (and ``(b,)`` int64 keys), as ``to_wire`` sends them ->
         ``(fitness (b,), descriptors (b, d), valid (b,))``, checked, as ``to_wire`` sends them."""
         if self.task is None:
@@ -191,10 +214,10 @@ class RayTask:
         RayEvaluationError: the actors could not start or build the task.
     """
 
-    def __init__(self, task, actors: int | None = None, *, address: str | None = None,
+    def __init__(self, task: Task | Callable[[], Task], actors: int | None = None, *, address: str | None = None,
                  num_cpus: int | None = None, chunk_size: int | None = None,
                  max_retries: int = DEFAULT_MAX_RETRIES, chunk_timeout_s: float | None = None,
-                 threads: int = 1, actor_options: dict | None = None, start_timeout_s: float = 300.0):
+                 threads: int = 1, actor_options: dict | None = None, start_timeout_s: float = 300.0) -> None:
         if actors is not None and int(actors) < 1:
             raise ValueError(f"actors must be >= 1, got {actors}")
         if int(threads) < 1 or int(max_retries) < 0:
@@ -233,7 +256,7 @@ class RayTask:
                             f"into chunks with the rows")
         return takes_keys
 
-    def _pickled(self, task) -> bytes:
+    def _pickled(self, task: Task | Callable[[], Task]) -> bytes:
         what = "task factory" if self.is_factory else "task"
         try:
             return import_ray().cloudpickle.dumps(task)
@@ -345,7 +368,7 @@ class RayTask:
                 free.append(flight.slot)
         return results
 
-    def _wait(self, ray, flights: dict) -> list:
+    def _wait(self, ray: ModuleType, flights: dict) -> list:
         """Refs of finished chunks (at least one, unless a chunk timed out: its actor is then
         killed, and its ref finishes as a dead actor's on the next wait)."""
         timeout = None
@@ -392,7 +415,7 @@ class RayTask:
     def _actor(self, flight: _Flight) -> str:
         return f"Ray actor {flight.slot} of {len(self.hosts)}"
 
-    def _raise_task_error(self, error, flight: _Flight, slices: list[slice]):
+    def _raise_task_error(self, error: RayTaskError, flight: _Flight, slices: list[slice]) -> NoReturn:
         """Raise the task's own exception (with the remote traceback), a note naming where."""
         note = f"raised by task {self.name!r} in {self._actor(flight)}, {self._chunk(flight, slices)}"
         cause = error.as_instanceof_cause()
@@ -401,7 +424,8 @@ class RayTask:
             raise cause from None
         raise RayEvaluationError(f"{note}: {error}") from error
 
-    def _lost_message(self, flight: _Flight, slices: list[slice], attempts: list[int], error) -> str:
+    def _lost_message(self, flight: _Flight, slices: list[slice], attempts: list[int],
+                      error: RayActorError | ObjectLostError) -> str:
         last = str(error).strip().splitlines()[0][:300] if str(error).strip() else type(error).__name__
         why = f" (the last one killed after chunk_timeout_s={self.chunk_timeout_s:g} s)" if flight.timed_out else ""
         return (f"task {self.name!r}: the Ray actors evaluating {self._chunk(flight, slices)} died "
@@ -434,10 +458,10 @@ class RayTask:
     def __enter__(self) -> "RayTask":
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def __getattr__(self, name: str):
+    def __getattr__(self, name: str) -> Any:
         # Only for attributes RayTask lacks: the local copy's public ones (config(), metric_points, ...).
         local = self.__dict__.get("local")
         if local is None or name.startswith("_"):

@@ -58,7 +58,7 @@ class Grid(Protocol):
         """``(B, d)`` descriptors -> ``(B,)`` long cell ids, ``-1`` where there is no cell."""
         ...
 
-    def centers(self, device=None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def centers(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """``(C, d)``: a descriptor inside each cell, which ``index`` maps back to that cell."""
         ...
 
@@ -185,7 +185,7 @@ class ContainerView(Protocol):
 
     def load_state_dict(self, state: dict) -> None: ...
 
-    def to(self, device=None, dtype: torch.dtype | None = None) -> ContainerView: ...
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> ContainerView: ...
 
 
 @runtime_checkable

@@ -18,6 +18,10 @@ import os
 import socket
 import sys
 import threading
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 __all__ = ["LOOPBACK_ENV", "connect", "disconnect", "import_ray", "machine_cores", "parse_address"]
 
@@ -28,7 +32,7 @@ RAY_EXTRA = 'pip install "dgtorch[ray]" (in a checkout: pip install -e ".[ray]")
 class _Session:
     """Whether this module started the running Ray instance, and how many holders share it."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.lock = threading.RLock()
         self.started = False
         self.shares = 0
@@ -37,7 +41,7 @@ class _Session:
 _SESSION = _Session()
 
 
-def import_ray():
+def import_ray() -> ModuleType:
     """The ``ray`` module, imported on first use.
 
     On its first import in the process, ``LOOPBACK_ENV`` is set to ``"0"`` during the import
@@ -140,7 +144,7 @@ def _is_loopback(host: str) -> bool:
         return host == "localhost"
 
 
-def _start_local(ray, num_cpus: int) -> None:
+def _start_local(ray: ModuleType, num_cpus: int) -> None:
     """``ray.init`` of a new local instance on 127.0.0.1, without the dashboard."""
     node_ip = ray.util.get_node_ip_address()
     if not _is_loopback(node_ip):
@@ -177,7 +181,7 @@ def parse_address(address: str) -> tuple[str, int] | None:
     return host.strip("[]"), int(port)
 
 
-def _join(ray, address: str, timeout_s: float) -> None:
+def _join(ray: ModuleType, address: str, timeout_s: float) -> None:
     """Connect to the cluster at ``address``, after checking that its port answers."""
     where = parse_address(address)
     if ray.is_initialized():

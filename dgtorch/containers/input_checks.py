@@ -9,11 +9,12 @@ what it got; none of them changes anything. (The checks a loaded state passes ar
 from __future__ import annotations
 
 import operator
+from typing import Any
 
 import torch
 
 
-def whole_number(name: str, value) -> int:
+def whole_number(name: str, value: Any) -> int:
     """``value`` as an int; TypeError for a float, a bool or anything not integral."""
     if isinstance(value, bool):
         raise TypeError(f"{name} must be an int, got the bool {value}")
@@ -23,13 +24,14 @@ def whole_number(name: str, value) -> int:
         raise TypeError(f"{name} must be an int, got {value!r} ({type(value).__name__})") from None
 
 
-def check_float_dtype(dtype) -> None:
+def check_float_dtype(dtype: torch.dtype) -> None:
     """TypeError unless ``dtype`` is a floating point ``torch.dtype``."""
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
         raise TypeError(f"dtype must be a floating point dtype, got {dtype}")
 
 
-def check_batch(genotypes, fitness, descriptors, replication, *, genotype_dim: int, descriptor_dim: int,
+def check_batch(genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
+                replication: torch.Tensor | None, *, genotype_dim: int, descriptor_dim: int,
                 device: torch.device, replications: int | None) -> torch.Tensor | None:
     """Validate shapes, dtypes and devices of an ``add`` batch for a container of
     ``genotype_dim`` genes, ``descriptor_dim`` descriptor dimensions and ``replications``

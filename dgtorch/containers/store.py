@@ -74,7 +74,8 @@ def valid_rows_of(store: CellStore, cells: torch.Tensor, replication: torch.Tens
     return valid
 
 
-def write_rows(store: CellStore, targets: torch.Tensor, genotypes, fitness, descriptors) -> None:
+def write_rows(store: CellStore, targets: torch.Tensor, genotypes: torch.Tensor, fitness: torch.Tensor,
+               descriptors: torch.Tensor) -> None:
     """Store each row at flat slot ``targets (B,)``; losers point at the scratch slot."""
     dtype = store.fitness.dtype
     store.genotypes.index_copy_(0, targets, _as(genotypes, dtype))

@@ -13,7 +13,7 @@ of each running mean is stored in. Each kernel's arguments are one record
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import torch
 
@@ -33,6 +33,12 @@ from dgtorch.native.kernel_arguments import (
 from dgtorch.native.loader import FETCH, SUFFIX, library
 from dgtorch.native.sample_table import SampleTable, forget_scratch, reused_scratch, reused_table
 from dgtorch.types import AdaptiveStats, Offspring, OptimisticPass
+
+if TYPE_CHECKING:
+    import _ctypes
+
+    from dgtorch.native.kernel_arguments import AdaptiveContainerLike
+    from dgtorch.native.sample_table import KeyedEvaluatorLike
 
 HEDGE = 2  # samples asked per miss after the first pass
 
@@ -58,8 +64,8 @@ def _lanes(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor
     return start, end, order
 
 
-def advance_arguments(protocol: Settings, container, offspring: Offspring, replication: torch.Tensor,
-                      table: SampleTable) -> AdvanceArguments:
+def advance_arguments(protocol: Settings, container: AdaptiveContainerLike, offspring: Offspring,
+                      replication: torch.Tensor, table: SampleTable) -> AdvanceArguments:
     """The arguments of ``adaptive_advance``: lanes of one cell's offspring (no cell: one
     lane of rejects) in arrival order, copies of the offspring's state for the kernel to
     edit, zero tallies, request buffers for every lane's largest fetch."""
@@ -80,8 +86,9 @@ def advance_arguments(protocol: Settings, container, offspring: Offspring, repli
         CellScratch.new(container))
 
 
-def adaptive_advance(protocol: Settings, container, offspring: Offspring, replication: torch.Tensor, evaluator,
-                     seed: int, stats: AdaptiveStats) -> torch.Tensor:
+def adaptive_advance(protocol: Settings, container: AdaptiveContainerLike, offspring: Offspring,
+                     replication: torch.Tensor, evaluator: KeyedEvaluatorLike, seed: int,
+                     stats: AdaptiveStats) -> torch.Tensor:
     """Adaptive sampling without drift (adaptive.c): lanes of one cell's offspring in
     arrival order, run as far as the table's samples go; the lanes' requests are then
     evaluated in one call, and the lanes go on, until every lane has finished. Returns
@@ -119,7 +126,8 @@ class Fetcher:
     in ``errors`` (the kernel stops; it is raised once the kernel returns); ``calls``
     counts the fetches."""
 
-    def __init__(self, table: SampleTable, evaluator, seed: int, container, requests: DriftRequests):
+    def __init__(self, table: SampleTable, evaluator: KeyedEvaluatorLike, seed: int, container: AdaptiveContainerLike,
+                 requests: DriftRequests) -> None:
         self.table, self.evaluator, self.seed, self.container = table, evaluator, seed, container
         self.requests = requests
         self.state = torch.zeros(5, dtype=torch.long)
@@ -148,7 +156,7 @@ class Fetcher:
             return 1
 
 
-def drift_requests(protocol: Settings, container, n: int) -> DriftRequests:
+def drift_requests(protocol: Settings, container: AdaptiveContainerLike, n: int) -> DriftRequests:
     """Request buffers for ``n`` offspring: room for the samples of ``lookahead + 1``
     offspring (or, with optimistic passes, ``16 n + 1024``), kept between calls."""
     g, d, depth = container.genotype_dim, container.descriptor_dim, container.depth
@@ -165,8 +173,9 @@ def drift_requests(protocol: Settings, container, n: int) -> DriftRequests:
                          reused_scratch("seen_row", seen.shape, torch.long))
 
 
-def adaptive_drift_run(protocol: Settings, container, offspring: Offspring, replication: torch.Tensor, evaluator,
-                       seed: int, stats: AdaptiveStats) -> torch.Tensor:
+def adaptive_drift_run(protocol: Settings, container: AdaptiveContainerLike, offspring: Offspring,
+                       replication: torch.Tensor, evaluator: KeyedEvaluatorLike, seed: int,
+                       stats: AdaptiveStats) -> torch.Tensor:
     """Adaptive sampling with drift (drift.c): the sequential program, one replication's
     offspring after another in arrival order, in place.
 
@@ -210,7 +219,7 @@ def adaptive_drift_run(protocol: Settings, container, offspring: Offspring, repl
     return totals[0]
 
 
-def _run_drift(kernel, arguments: DriftArguments, fetcher: Fetcher) -> int:
+def _run_drift(kernel: _ctypes.CFuncPtr, arguments: DriftArguments, fetcher: Fetcher) -> int:
     """One call of the drift kernel; raises what a fetch raised, or a ``RuntimeError`` for
     a failed run. Returns the kernel's status (3: an optimistic pass's backup overflowed)."""
     failed = call_kernel(kernel, kernel_values(arguments))
@@ -224,8 +233,8 @@ def _run_drift(kernel, arguments: DriftArguments, fetcher: Fetcher) -> int:
     return failed
 
 
-def _drift_passes(kernel, arguments: DriftArguments, fetcher: Fetcher, container, n: int,
-                  protocol: Settings) -> list[OptimisticPass]:
+def _drift_passes(kernel: _ctypes.CFuncPtr, arguments: DriftArguments, fetcher: Fetcher,
+                  container: AdaptiveContainerLike, n: int, protocol: Settings) -> list[OptimisticPass]:
     """The optimistic passes, then (unless one was exact) the exact run; see
     ``adaptive_drift_run``. ``arguments``: the exact run's, counting into the call's
     evaluations and rejections ``(R,)``."""
@@ -262,7 +271,8 @@ def _drift_passes(kernel, arguments: DriftArguments, fetcher: Fetcher, container
     return passes
 
 
-def undo_buffers(container, capacity: int, kept_evals, kept_rejected) -> tuple[torch.Tensor, list[torch.Tensor]]:
+def undo_buffers(container: AdaptiveContainerLike, capacity: int, kept_evals: torch.Tensor,
+                 kept_rejected: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """Backup of the cells an optimistic pass edits: a flag per cell, the list of edited
     cells, and each one's count and members (room for ``capacity`` cells); then where the
     kernel writes the evaluations and rejections ``(R,)`` of the part of the pass it kept.

@@ -17,11 +17,61 @@ list, then calls it. The records are built in one place per kernel
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, is_dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 
-from dgtorch.types import Offspring
+from dgtorch.types import CellStoreLike, Offspring
+
+if TYPE_CHECKING:
+    from dgtorch.native.sample_table import GridLike, SampleTable
+
+
+class SampledStoreLike(CellStoreLike, Protocol):
+    """The storage of an adaptive-sampling container (``dgtorch.containers.adaptive.SampledStore``):
+    ``CellStoreLike``'s buffers plus, flat over slots ``(S + 1,)``, each member's ``samples`` and
+    ``uids`` (long) and float64 ``sum_fitness`` and ``sum_descriptors (S + 1, d)``."""
+
+    @property
+    def samples(self) -> torch.Tensor: ...
+
+    @property
+    def uids(self) -> torch.Tensor: ...
+
+    @property
+    def sum_fitness(self) -> torch.Tensor: ...
+
+    @property
+    def sum_descriptors(self) -> torch.Tensor: ...
+
+
+class AdaptiveContainerLike(Protocol):
+    """What the kernels read of an adaptive-sampling container (``dgtorch.containers.AdaptiveGrid``):
+    its sizes, dtype, grid and storage."""
+
+    @property
+    def depth(self) -> int: ...
+
+    @property
+    def genotype_dim(self) -> int: ...
+
+    @property
+    def descriptor_dim(self) -> int: ...
+
+    @property
+    def num_cells(self) -> int: ...
+
+    @property
+    def num_replications(self) -> int: ...
+
+    @property
+    def dtype(self) -> torch.dtype: ...
+
+    @property
+    def grid(self) -> GridLike: ...
+
+    @property
+    def store(self) -> SampledStoreLike: ...
 
 
 @dataclass(frozen=True)
@@ -40,7 +90,7 @@ class StoreArrays:
     sum_descriptors: torch.Tensor
 
     @classmethod
-    def of(cls, store) -> StoreArrays:
+    def of(cls, store: SampledStoreLike) -> StoreArrays:
         """The arrays of a ``SampledStore``."""
         return cls(store.counts, store.genotypes, store.fitness, store.descriptors, store.uids, store.samples,
                    store.sum_fitness, store.sum_descriptors)
@@ -58,7 +108,7 @@ class TableArrays:
     code: torch.Tensor
 
     @classmethod
-    def of(cls, table) -> TableArrays:
+    def of(cls, table: SampleTable) -> TableArrays:
         return cls(table.mask, table.key, table.fitness, table.sums, table.code)
 
 
@@ -75,7 +125,7 @@ class CellScratch:
     sum_descriptors: torch.Tensor
 
     @classmethod
-    def new(cls, container) -> CellScratch:
+    def new(cls, container: AdaptiveContainerLike) -> CellScratch:
         depth, g, d = container.depth, container.genotype_dim, container.descriptor_dim
         return cls(torch.empty(depth, dtype=torch.long), torch.empty(depth * g, dtype=container.dtype),
                    torch.empty(depth, dtype=torch.long), torch.empty(depth, dtype=torch.long),

@@ -16,6 +16,7 @@ each generation cost more than the kernels' work on them.
 from __future__ import annotations
 
 import threading
+from typing import TYPE_CHECKING, Protocol
 
 import torch
 
@@ -23,7 +24,24 @@ from dgtorch.keys import SAMPLE_BITS, key_of
 from dgtorch.native.loader import SUFFIX, TABLE_BLOCK, library, ptr
 from dgtorch.task import check_evaluator_output
 
+if TYPE_CHECKING:
+    from dgtorch.types import Evaluation
+
 DEAD = -2  # a slot's code for an invalid sample (adaptive.h: A_DEAD); else its cell, or -1
+
+
+class GridLike(Protocol):
+    """What the fetch reads of a container's grid (``dgtorch.interfaces.Grid`` has it):
+    ``index``, descriptors ``(n, d)`` -> cell ids ``(n,)`` long, -1 off the grid."""
+
+    def index(self, descriptors: torch.Tensor) -> torch.Tensor: ...
+
+
+class KeyedEvaluatorLike(Protocol):
+    """How the fetch calls the evaluator (``dgtorch.interfaces.KeyedEvaluator`` takes it):
+    genotypes ``(n, G)`` and int64 ``keys (n,)`` -> an ``Evaluation`` of ``n`` rows."""
+
+    def __call__(self, genotypes: torch.Tensor, /, *, keys: torch.Tensor) -> Evaluation: ...
 
 
 class SampleTable:
@@ -34,7 +52,7 @@ class SampleTable:
     -1 when it is off the grid, ``DEAD`` when the sample is invalid. Grows by rehashing,
     keeping the load of every offset in a block under 1/2."""
 
-    def __init__(self, descriptor_dim: int, capacity: int = 1024):
+    def __init__(self, descriptor_dim: int, capacity: int = 1024) -> None:
         self.d = int(descriptor_dim)
         self._allocate(max(8 * TABLE_BLOCK, 1 << (4 * max(capacity, 1) - 1).bit_length()))
 
@@ -59,7 +77,8 @@ class SampleTable:
         self.key.fill_(-1)
         self.offset_load.zero_()
 
-    def fill(self, evaluator, seed: int, grid, num_cells: int, uid, sample, genotypes, pred, base) -> None:
+    def fill(self, evaluator: KeyedEvaluatorLike, seed: int, grid: GridLike, num_cells: int, uid: torch.Tensor,
+             sample: torch.Tensor, genotypes: torch.Tensor, pred: torch.Tensor, base: torch.Tensor) -> None:
         """Evaluate the keyed samples ``(uid, sample)`` of ``genotypes`` and store them.
 
         The sums before row i's sample are ``base[i]`` (``pred[i] == -1``) or the sums
@@ -82,7 +101,8 @@ class SampleTable:
         cells = grid.index(means)
         self._add(uid, sample, fitness, descriptors, samples.valid, sums, cells, num_cells, means)
 
-    def add(self, uid, sample, fitness, descriptors, valid, sums, cells, num_cells: int) -> None:
+    def add(self, uid: torch.Tensor, sample: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
+            valid: torch.Tensor, sums: torch.Tensor, cells: torch.Tensor, num_cells: int) -> None:
         """Store rows ``(n,)``: keys new to the table, the samples' fitness and
         ``descriptors (n, d)`` (a row with a non-finite value is stored as invalid), the
         descriptor ``sums (n, d)`` after each and the cell ``cells (n,)`` of their mean
@@ -91,7 +111,9 @@ class SampleTable:
         _check_rows(uid.shape[0], self.d, sample, fitness, descriptors, valid)
         self._add(uid, sample, fitness, descriptors, valid, sums, cells, num_cells, None)
 
-    def _add(self, uid, sample, fitness, descriptors, valid, sums, cells, num_cells, means) -> None:
+    def _add(self, uid: torch.Tensor, sample: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
+             valid: torch.Tensor, sums: torch.Tensor, cells: torch.Tensor, num_cells: int,
+             means: torch.Tensor | None) -> None:
         n = uid.shape[0]
         load = max(self.offset_load.tolist()) + n  # at most: every new row on one offset
         if 2 * load * TABLE_BLOCK > self.key.numel():  # may pass 1/2: count exactly
@@ -108,7 +130,8 @@ class SampleTable:
             raise ValueError(f"the grid returned cell id {int(cells[status - 1])} for row {status - 1}{where}, "
                              f"outside [0, {num_cells}) and not -1")
 
-    def _insert(self, uid, sample, fitness, descriptors, valid, sums, cells, num_cells) -> int:
+    def _insert(self, uid: torch.Tensor, sample: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor | None,
+                valid: torch.Tensor, sums: torch.Tensor, cells: torch.Tensor, num_cells: int) -> int:
         uid, sample, valid = uid.contiguous(), sample.contiguous(), valid.to(torch.bool).contiguous()
         sums, cells = sums.to(torch.float64).contiguous(), cells.to(torch.long).contiguous()
         status = getattr(library(), f"sample_table_insert_{SUFFIX[fitness.dtype]}")(
@@ -121,7 +144,7 @@ class SampleTable:
         return status
 
 
-def _floats(fitness, descriptors):
+def _floats(fitness: torch.Tensor, descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Fitness and descriptors in one kernel dtype (float64 unless both are float32),
     contiguous."""
     if fitness.dtype != descriptors.dtype or fitness.dtype not in SUFFIX:
@@ -129,7 +152,8 @@ def _floats(fitness, descriptors):
     return fitness.contiguous(), descriptors.contiguous()
 
 
-def _check_rows(n, d, sample, fitness, descriptors, valid) -> None:
+def _check_rows(n: int, d: int, sample: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
+                valid: torch.Tensor) -> None:
     """Raise a ``ValueError`` naming the first of a batch's arrays of the wrong shape or
     dtype, with the expected and the given shape (as ``dgtorch.task.check_evaluator_output``
     does for an evaluator's output)."""
@@ -147,7 +171,7 @@ def _check_rows(n, d, sample, fitness, descriptors, valid) -> None:
 _scratch = threading.local()  # per thread: the kernels' large buffers, reused between calls
 
 
-def reused_scratch(name: str, shape: tuple, dtype: torch.dtype, fill=None) -> torch.Tensor:
+def reused_scratch(name: str, shape: tuple, dtype: torch.dtype, fill: float | None = None) -> torch.Tensor:
     """A scratch tensor kept between calls (fresh pages for megabytes each generation cost
     more than the kernel's work on them). ``fill``: its value when first made; the kernel
     leaves such a tensor as it found it (the request hash set empty, no cell flagged)."""
