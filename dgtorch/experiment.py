@@ -14,11 +14,8 @@ import contextlib
 import json
 import math
 import os
-import signal
-import sys
 import time
 from pathlib import Path
-from types import FrameType
 from typing import TYPE_CHECKING, Any, Callable, Iterator, cast
 
 import numpy as np
@@ -38,6 +35,7 @@ from dgtorch.metrics import (
     uqd_metrics,
 )
 from dgtorch.plots import colourise, plot_containers, rasterise
+from dgtorch.run_control import RunCallback, stop_requests
 from dgtorch.run_folder import (
     EVENTS,
     RunFolderError,
@@ -52,7 +50,6 @@ from dgtorch.settings import DEFAULTS, TRAJECTORY_KEYS, Settings, make_config
 if TYPE_CHECKING:
     from dgtorch.containers.base import CellContainer
     from dgtorch.interfaces import Task
-    from dgtorch.loop import MapElitesLoop
     from dgtorch.metrics import CellEstimates
 
 __all__ = ["DEFAULTS", "TRAJECTORY_KEYS", "Experiment", "Settings", "describe_summary", "make_config",
@@ -366,7 +363,7 @@ class Experiment:
         spent ``stop_after_evals``); returns the summary (also in ``summary.json``).
 
         The generations are ``MapElitesLoop.run``'s; metrics, checkpoints, the progress line
-        and stop requests happen in its callback (``_RunCallback``), between generations, so
+        and stop requests happen in its callback (``run_control.RunCallback``), between generations, so
         they never change the search. SIGINT/SIGTERM stop the run after the current
         generation with a checkpoint.
         """
@@ -387,8 +384,8 @@ class Experiment:
         bar = Progress(budget * r, label, start=int(loop.evaluations.sum()), enabled=progress)
         bar.set_clock(self.search_seconds, self.metric_seconds, int(loop.evaluations.sum()))  # the search clock's start
         limit = budget if stop_after_evals is None else min(budget, int(stop_after_evals))
-        with _stop_requests() as stop:
-            callback = _RunCallback(self, log, bar, stop)
+        with stop_requests() as stop:
+            callback = RunCallback(self, log, bar, stop)
             try:
                 loop.run(limit, callback=callback)
             except BaseException:
@@ -496,62 +493,3 @@ def _check_budget_override(path: Path, state: dict, evals: int | None) -> None:
     if int(evals) < spent:
         raise ValueError(f"checkpoint {path} has already spent {spent:,} evaluations per replication; cannot "
                          f"resume it with evals={int(evals):,} (give at least {spent:,})")
-
-
-class _RunCallback:
-    """``Experiment.run``'s callback for ``MapElitesLoop.run``: after each generation it
-    counts the generation's time as search, takes due metrics, checkpoints every
-    ``checkpoint_every`` evaluations, updates the progress line and stops the loop when a
-    stop was requested."""
-
-    def __init__(self, experiment: Experiment, log: TensorBoardLog, bar: Progress, stop: dict):
-        self.experiment, self.log, self.bar, self.stop = experiment, log, bar, stop
-        budget = experiment.config["evals"]
-        self.every = experiment.config["checkpoint_every"] or max(1, budget // 10)
-        self.next_checkpoint = (int(experiment.loop.evaluations.min()) // self.every + 1) * self.every
-        self.interrupted = False
-        self.tick = time.perf_counter()  # the search clock: restarted after each callback
-
-    def __call__(self, loop: MapElitesLoop) -> bool:
-        experiment = self.experiment
-        experiment.search_seconds += time.perf_counter() - self.tick
-        experiment.after_generation(self.log, self.bar)
-        done = int(loop.evaluations.min())
-        if done >= self.next_checkpoint:
-            experiment.save()
-            self.next_checkpoint = (done // self.every + 1) * self.every
-        count = int(loop.evaluations.sum())
-        self.bar.set_clock(experiment.search_seconds, experiment.metric_seconds, count)
-        self.bar.update(count)
-        self.interrupted = self.stop["signal"] is not None
-        self.tick = time.perf_counter()
-        return self.interrupted
-
-
-@contextlib.contextmanager
-def _stop_requests() -> Iterator[dict[str, int | None]]:
-    """SIGINT/SIGTERM, while inside, only record the signal in the yielded dict's
-    ``"signal"`` (in the main thread; elsewhere signals cannot be caught); a second one
-    raises ``KeyboardInterrupt`` where the program is (the last checkpoint is whole)."""
-    stop: dict[str, int | None] = {"signal": None}
-
-    def request(number: int, frame: FrameType | None) -> None:
-        if stop["signal"] is not None:  # the second: a hung evaluator must not keep the run alive
-            raise KeyboardInterrupt(f"second {signal.Signals(number).name}: stopped at once; the last checkpoint "
-                                    "is intact")
-        stop["signal"] = number
-        sys.stderr.write(f"\n{signal.Signals(number).name}: stopping after this generation with a checkpoint "
-                         "(send it again to stop at once)\n")
-
-    previous = {s: signal.signal(s, request) for s in (signal.SIGINT, signal.SIGTERM)} if _main_thread() else {}
-    try:
-        yield stop
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()

@@ -19,11 +19,12 @@ import torch
 
 from dgtorch.interfaces import Grid
 from dgtorch.kernels import native_form
+from dgtorch.registry import Registry
 
 INVALID_CELL = -1
 
 GridClass = TypeVar("GridClass", bound=type)
-_GRID_TYPES: dict[str, type] = {}
+GRIDS: Registry[type] = Registry("grid type")  # grid classes by the "type" of their config()
 
 
 @overload
@@ -56,22 +57,14 @@ def register_grid(type_name: str, grid_class: GridClass | None = None, *, replac
     Raises:
         ValueError: ``type_name`` is taken by another class (and ``replace`` is False).
     """
-    def register(cls: GridClass) -> GridClass:
-        if not isinstance(type_name, str) or not type_name:
-            raise TypeError(f"a grid type name must be a non-empty str, got {type_name!r}")
-        known = _GRID_TYPES.get(type_name)
-        if known is not None and known is not cls and not replace:
-            raise ValueError(f"grid type {type_name!r} is already registered for {known.__qualname__}; "
-                             f"pick another name for {cls.__qualname__} or pass replace=True")
-        _GRID_TYPES[type_name] = cls
-        return cls
-
-    return register if grid_class is None else register(grid_class)
+    if grid_class is None:
+        return GRIDS.register(type_name, replace=replace)  # type: ignore[return-value]
+    return GRIDS.register(type_name, grid_class, replace=replace)
 
 
 def registered_grids() -> dict[str, type]:
     """The registered grid types -> their classes (a copy)."""
-    return dict(_GRID_TYPES)
+    return {name: GRIDS.get(name) for name in GRIDS}
 
 
 def _check_descriptors(descriptors: torch.Tensor, dim: int) -> None:
@@ -250,10 +243,10 @@ def grid_from_config(config: dict) -> Grid:
     if not isinstance(config, dict):
         raise ValueError(f"a grid config is a dict with a 'type', got {config!r}")
     kind = config.get("type")
-    if kind not in _GRID_TYPES:
-        raise ValueError(f"unknown grid type {kind!r} (registered: {', '.join(sorted(_GRID_TYPES))}): register "
+    if kind not in GRIDS:
+        raise ValueError(f"unknown grid type {kind!r} (registered: {', '.join(sorted(GRIDS))}): register "
                          f"its class with @dgtorch.grids.register_grid({kind!r}) before rebuilding it")
-    grid_class = _GRID_TYPES[kind]
+    grid_class = GRIDS.get(str(kind))
     build: Callable | None = getattr(grid_class, "from_config", None)
     if build is not None:
         return build(config)

@@ -8,12 +8,13 @@ in-cell rule alone; metrics reuse it to re-sample cells as the variant itself wo
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
 from dgtorch.interfaces import ContainerView
 from dgtorch.kernels import native_form
+from dgtorch.registry import Registry
 
 
 @dataclass(frozen=True)
@@ -264,23 +265,19 @@ class UniformSelector(CellSelector):
         return uniform_slots(fitness_rows, counts_rows, generator, draws=draws)
 
 
-SELECTORS = {"roulette": RouletteSelector, "elite": EliteSelector, "uniform": UniformSelector}
-
-
-# The in-cell rule each container kind is used with in the paper (Table 1): the one place
-# a container's default selector is decided (a variant may name another, see variants).
-PAPER_SELECTORS = {"deep-grid": "roulette", "map-elites": "elite", "adaptive": "elite",
-                   "low-spread": "elite",  # ME-LS (Mace et al. 2023): its one elite per cell
-                   "archive-sampling": "elite"}  # Archive-Sampling: a cell's top layer
+SELECTORS: Registry[Callable[..., CellSelector]] = Registry("selector")  # in-cell selectors by name
+SELECTORS.register("roulette", RouletteSelector)
+SELECTORS.register("elite", EliteSelector)
+SELECTORS.register("uniform", UniformSelector)
 
 
 def default_selector(container: ContainerView) -> CellSelector:
-    """The paper's selector for ``container``'s kind (``PAPER_SELECTORS``; uniform for a
-    kind it does not name)."""
-    return make_selector(PAPER_SELECTORS.get(getattr(container, "kind", ""), "uniform"))
+    """The in-cell selector ``container``'s kind is used with in the paper (Table 1): the
+    name in its class's ``paper_selector`` (uniform for a kind that names none; a variant
+    may name another, see ``dgtorch.variants``)."""
+    return make_selector(getattr(container, "paper_selector", "uniform"))
 
 
 def make_selector(name: str, **options: Any) -> CellSelector:
-    if name not in SELECTORS:
-        raise ValueError(f"unknown selector {name!r}; choose from {sorted(SELECTORS)}")
-    return SELECTORS[name](**options)
+    """The selector registered as ``name`` (``SELECTORS``), built with ``options``."""
+    return SELECTORS.get(name)(**options)

@@ -21,7 +21,8 @@ from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import torch
 
-from dgtorch.selection import PAPER_SELECTORS, SELECTORS
+from dgtorch.containers import DeepGrid, MapElitesGrid
+from dgtorch.selection import SELECTORS
 from dgtorch.variants import VARIANT_NAMES, VARIANTS, SearchOptions, build_loop, variant_spec
 
 if TYPE_CHECKING:
@@ -218,8 +219,8 @@ class Settings:
     selector: str | None = setting(
         None, section="algorithm", trajectory=True, loop=True, choices=tuple(SELECTORS),
         help="in-cell selector",
-        default_help=f"the variant's; deep-grid {PAPER_SELECTORS['deep-grid']}, "
-                     f"others {PAPER_SELECTORS['map-elites']}")
+        default_help=f"the variant's; deep-grid {DeepGrid.paper_selector}, "
+                     f"others {MapElitesGrid.paper_selector}")
     fitness_noise: float = setting(_SEARCH.fitness_noise, section="algorithm", trajectory=True, loop=True,
                                    parse=non_negative,
                                    check=noise_std, help="std of the noise on normalised fitness")

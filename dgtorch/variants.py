@@ -27,9 +27,12 @@ extract-me            Extract-MAP-Elites (Flageat et al. 2025)  8      0.1      
 
 ``deep-grid-sampling`` and ``me-ls`` stand for their default N.
 
-The in-cell selector is the paper's for the variant's container
-(``dgtorch.selection.PAPER_SELECTORS``) unless a variant or ``build_loop`` names another;
-``build_loop`` is where a variant's selector is decided and handed to the loop.
+A variant names its parts by the names they are registered under (``dgtorch.registry``):
+its container kind (``dgtorch.containers.CONTAINERS``), its evaluation protocol
+(``dgtorch.protocols.PROTOCOLS``), its in-cell selector (``dgtorch.selection.SELECTORS``;
+by default the container class's ``paper_selector``, the paper's) and the loop's mutation
+(``dgtorch.variation.MUTATIONS``). ``build_loop`` looks each one up: a new container kind
+or protocol is one module plus its registration, and a variant entry here.
 """
 
 from __future__ import annotations
@@ -38,18 +41,10 @@ import re
 from dataclasses import asdict, dataclass, replace
 from typing import TYPE_CHECKING, Any
 
-from dgtorch.containers import AdaptiveGrid, ArchiveSamplingGrid, DeepGrid, LowSpreadGrid, MapElitesGrid
+from dgtorch.containers import container_class
 from dgtorch.loop import MapElitesLoop
 from dgtorch.noise import NoisyEvaluator
-from dgtorch.protocols import (
-    AdaptiveSampling,
-    ArchiveSampling,
-    ExplicitAveraging,
-    ExtractMapElites,
-    LowSpreadSampling,
-    ParallelAdaptiveSampling,
-    SingleEvaluation,
-)
+from dgtorch.protocols import PROTOCOLS
 from dgtorch.selection import default_selector, make_selector
 from dgtorch.variation import make_mutation
 
@@ -66,15 +61,14 @@ class VariantSpec:
     """Settings of one variant; any field can be overridden in ``build_loop``."""
 
     name: str
-    container: str  # "deep-grid" | "map-elites" | "adaptive" | "low-spread" | "archive-sampling"
+    container: str  # a container kind (dgtorch.containers.CONTAINERS)
     depth: int
     mutation_rate: float
+    protocol: str = "evaluate"  # an evaluation protocol (dgtorch.protocols.PROTOCOLS)
     selector: str | None = None  # in-cell selector name (dgtorch.selection); None: the paper's for the container
     noisy: bool = True
     samples: int = 1  # evaluations per offspring (explicit averaging when > 1)
     drift: bool = False  # adaptive sampling: cells follow the mean descriptor
-    adaptive_samples: bool = False  # archive-sampling: N from the archive's counts, at most ``samples`` (PAS)
-    extract: bool = False  # archive-sampling: re-sample members extracted by rank, not all (Extract-ME)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -84,22 +78,25 @@ VARIANTS = {
     "deep-grid": VariantSpec("deep-grid", "deep-grid", 50, 0.05),
     "map-elites": VariantSpec("map-elites", "map-elites", 1, 0.1),
     "noise-free": VariantSpec("noise-free", "map-elites", 1, 0.1, noisy=False),
-    "adaptive": VariantSpec("adaptive", "adaptive", 1, 0.1),
-    "adaptive-drift": VariantSpec("adaptive-drift", "adaptive", 10, 0.1, drift=True),
-    "archive-sampling": VariantSpec("archive-sampling", "archive-sampling", 2, 0.1, samples=2),
-    "pas": VariantSpec("pas", "archive-sampling", 2, 0.1, samples=8, adaptive_samples=True),
-    "extract-me": VariantSpec("extract-me", "archive-sampling", 8, 0.1, samples=2, extract=True),
+    "adaptive": VariantSpec("adaptive", "adaptive", 1, 0.1, "adaptive"),
+    "adaptive-drift": VariantSpec("adaptive-drift", "adaptive", 10, 0.1, "adaptive", drift=True),
+    "archive-sampling": VariantSpec("archive-sampling", "archive-sampling", 2, 0.1, "archive-sampling", samples=2),
+    # PAS: N from the archive's counts, at most ``samples``; Extract-ME: re-samples the
+    # members extracted by rank, not all
+    "pas": VariantSpec("pas", "archive-sampling", 2, 0.1, "pas", samples=8),
+    "extract-me": VariantSpec("extract-me", "archive-sampling", 8, 0.1, "extract-me", samples=2),
 }
 # Variants with a number of samples per offspring in their name: pattern -> (spec, default N)
 SAMPLED = {
     "naive": (VariantSpec("naive", "map-elites", 1, 0.1), None),
     # N = 8: the TEVC runs' (UQD analysis/config.py)
     "deep-grid-sampling": (VariantSpec("deep-grid-sampling", "deep-grid", 32, 0.05), 8),
-    "me-ls": (VariantSpec("me-ls", "low-spread", 1, 0.1), 32),
+    "me-ls": (VariantSpec("me-ls", "low-spread", 1, 0.1, "low-spread"), 32),
 }
 SAMPLED_NAME = re.compile(r"(naive|deep-grid-sampling|me-ls)(?:-(\d+))?$")
 VARIANT_NAMES = ("deep-grid", "map-elites", "noise-free", "naive-N", "adaptive", "adaptive-drift",
                  "deep-grid-sampling-N", "me-ls-N", "archive-sampling", "pas", "extract-me")
+VARYING_COST = ("adaptive", "pas")  # protocols whose evaluations per offspring vary (offspring_batch)
 BEYOND_THE_PAPER = ("deep-grid-sampling", "me-ls", "archive-sampling", "pas", "extract-me")
 PAPER_VARIANTS = ("noise-free", "map-elites", "naive-50", "adaptive", "adaptive-drift", "deep-grid")  # its Fig. 3
 
@@ -125,27 +122,20 @@ def variant_spec(name: str, **overrides: Any) -> VariantSpec:
     if unknown:
         raise ValueError(f"unknown variant settings: {sorted(unknown)}")
     spec = replace(spec, **overrides)
-    if spec.container in ("map-elites", "low-spread") and spec.depth != 1:
-        raise ValueError(f"{name} uses a depth-1 MAP-Elites grid; depth {spec.depth} is not possible")
+    fixed = getattr(container_class(spec.container), "fixed_depth", None)
+    if fixed is not None and spec.depth != fixed:
+        raise ValueError(f"{name} uses a {spec.container} container of depth {fixed}; depth {spec.depth} is not "
+                         "possible")
     return spec
 
 
 def build_container(spec: VariantSpec, task: Task, replications: int | None = None,
                     device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> CellContainer:
+    """An empty container of the kind ``spec`` names (``dgtorch.containers.CONTAINERS``)."""
     import torch
 
-    dtype = dtype or torch.float32
-    if spec.container == "deep-grid":
-        return DeepGrid(task.grid, spec.depth, task.genotype_dim, replications, device, dtype)
-    if spec.container == "map-elites":
-        return MapElitesGrid(task.grid, task.genotype_dim, replications, device, dtype)
-    if spec.container == "adaptive":
-        return AdaptiveGrid(task.grid, spec.depth, task.genotype_dim, replications, device, dtype, drift=spec.drift)
-    if spec.container == "low-spread":
-        return LowSpreadGrid(task.grid, task.genotype_dim, replications, device, dtype)
-    if spec.container == "archive-sampling":
-        return ArchiveSamplingGrid(task.grid, spec.depth, task.genotype_dim, replications, device, dtype)
-    raise ValueError(f"unknown container {spec.container!r}")
+    return container_class(spec.container).for_variant(spec, task.grid, task.genotype_dim, replications, device,
+                                                       dtype or torch.float32)
 
 
 def build_evaluator(spec: VariantSpec, task: Task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
@@ -156,17 +146,8 @@ def build_evaluator(spec: VariantSpec, task: Task, fitness_noise: float = 0.05, 
 
 
 def build_protocol(spec: VariantSpec, sampling_size: int | None = None) -> EvaluationProtocol:
-    if spec.container == "adaptive":
-        return AdaptiveSampling()
-    if spec.container == "low-spread":
-        return LowSpreadSampling(spec.samples)
-    if spec.container == "archive-sampling":
-        if spec.extract:
-            return ExtractMapElites(spec.samples, sampling_size=sampling_size)
-        if spec.adaptive_samples:
-            return ParallelAdaptiveSampling(spec.samples, sampling_size=sampling_size)
-        return ArchiveSampling(spec.samples, sampling_size=sampling_size)
-    return ExplicitAveraging(spec.samples) if spec.samples > 1 else SingleEvaluation()
+    """The evaluation protocol ``spec`` names (``dgtorch.protocols.PROTOCOLS``), built from it."""
+    return PROTOCOLS.get(spec.protocol)(spec, sampling_size)
 
 
 @dataclass(frozen=True)
@@ -228,9 +209,9 @@ def build_loop(name: str, task: Task, replications: int | None = None, device: t
 def offspring_batch(spec: VariantSpec, sampling_size: int) -> int:
     """The loop's offspring per generation for a sampling size (evaluations per generation):
     ``sampling_size // samples`` for a fixed number of samples per offspring; the archive
-    methods' protocols then keep what their re-evaluations leave (PAS, whose samples vary,
-    is offered ``sampling_size``); adaptive sampling, whose cost per offspring varies,
-    takes ``sampling_size`` offspring."""
-    if spec.container == "adaptive" or spec.adaptive_samples:
+    methods' protocols then keep what their re-evaluations leave; a protocol whose cost per
+    offspring varies (``VARYING_COST``: adaptive sampling, PAS, which is offered
+    ``sampling_size``) takes ``sampling_size`` offspring."""
+    if spec.protocol in VARYING_COST:
         return int(sampling_size)
     return max(1, int(sampling_size) // spec.samples)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import torch
 
 from dgtorch.interfaces import Mutation
+from dgtorch.registry import Registry
 
 
 def check_rate(rate: float, where: str = "mutation") -> float:
@@ -156,8 +158,15 @@ class GaussianMutation:
         return {"name": self.name, "sigma": self.sigma, "rate": self.rate}
 
 
+# Mutations by name: each entry builds one from the shared settings (rate, eta, sigma).
+MUTATIONS: Registry[Callable[..., Mutation]] = Registry("mutation")
+MUTATIONS.register("polynomial", lambda rate, eta, sigma: PolynomialMutation(rate, eta))
+MUTATIONS.register("gaussian", lambda rate, eta, sigma: GaussianMutation(sigma, rate))
+
+
 def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05) -> Mutation:
-    """The mutation called ``name`` (``polynomial`` or ``gaussian``) with its settings.
+    """The mutation registered as ``name`` (``MUTATIONS``: ``polynomial``, ``gaussian``) with
+    its settings.
 
     Every setting is checked, the one the other mutation uses too (``rate`` in ``[0, 1]``,
     ``eta`` and ``sigma`` finite and >= 0): a ``ValueError`` names the first one out of range.
@@ -165,8 +174,4 @@ def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05
     check_rate(rate, "make_mutation")
     check_eta(eta, "make_mutation")
     check_sigma(sigma, "make_mutation")
-    if name == "polynomial":
-        return PolynomialMutation(rate, eta)
-    if name == "gaussian":
-        return GaussianMutation(sigma, rate)
-    raise ValueError(f"unknown mutation {name!r}; choose 'polynomial' or 'gaussian'")
+    return MUTATIONS.get(name)(rate=rate, eta=eta, sigma=sigma)

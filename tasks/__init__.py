@@ -1,16 +1,24 @@
 """Benchmark tasks of the paper: Rastrigin, the redundant arm and the hexapod.
 
-``make_task(name, **options)`` builds one by name; each follows the interface described in
-``dgtorch.task``. Each task's module is imported only when it is built, so Rastrigin needs
-nothing beyond the library; the arm needs pytorch-kinematics (the ``harness`` extra) and the
-hexapod's DART backend dartpy (the ``dart`` extra).
+``make_task(name, **options)`` builds one by name (``TASKS``, a ``dgtorch.registry.Registry``:
+a task of your own is registered there with ``TASKS.register("name", build)``); each follows
+the interface described in ``dgtorch.task``. Each task's module is imported only when it is
+built, so Rastrigin needs nothing beyond the library; the arm needs pytorch-kinematics (the
+``harness`` extra) and the hexapod's DART backend dartpy (the ``dart`` extra).
 """
 
 from __future__ import annotations
 
 import importlib.util
+from typing import TYPE_CHECKING, Any, Callable
 
-TASK_NAMES = ("rastrigin", "arm", "hexapod", "uqd-arm")
+from dgtorch.registry import Registry
+
+if TYPE_CHECKING:
+    from dgtorch.interfaces import Task
+
+# Tasks by name: each entry builds one from its options, importing its module only then.
+TASKS: Registry[Callable[..., Task]] = Registry("task")
 
 
 def _missing(package: str, task: str, extra: str) -> ImportError:
@@ -18,27 +26,48 @@ def _missing(package: str, task: str, extra: str) -> ImportError:
                        f"(in a checkout: pip install -e \".[{extra}]\")")
 
 
-def make_task(name: str, **options):
-    """Build a task by name: ``rastrigin``, ``arm``, ``hexapod`` or ``uqd-arm`` (the UQD
-    benchmark's noisy arms, ``noise=`` one of ``tasks.uqd_arm.NOISE_TYPES``)."""
-    if name == "rastrigin":
-        from tasks.rastrigin import RastriginTask
-        return RastriginTask(**options)
-    if name in ("arm", "uqd-arm"):
-        try:
-            from tasks.arm import ArmTask
-            from tasks.uqd_arm import UQDArmTask
-        except ModuleNotFoundError as error:
-            if error.name is None or error.name.partition(".")[0] != "pytorch_kinematics":
-                raise
-            raise _missing("pytorch-kinematics", "the arm task", "harness") from error
-        return ArmTask(**options) if name == "arm" else UQDArmTask(**options)
-    if name == "hexapod":
-        if options.get("backend") == "dart" and importlib.util.find_spec("dartpy") is None:
-            raise _missing("dartpy", "the hexapod's DART backend", "dart")
-        from tasks.hexapod import HexapodTask
-        return HexapodTask(**options)
-    raise ValueError(f"unknown task {name!r}; choose from {TASK_NAMES}")
+@TASKS.register("rastrigin")
+def _rastrigin(**options: Any) -> Task:
+    from tasks.rastrigin import RastriginTask
+    return RastriginTask(**options)
+
+
+def _arm_module() -> Any:
+    try:
+        import tasks.arm as arm
+        import tasks.uqd_arm as uqd_arm
+    except ModuleNotFoundError as error:
+        if error.name is None or error.name.partition(".")[0] != "pytorch_kinematics":
+            raise
+        raise _missing("pytorch-kinematics", "the arm task", "harness") from error
+    return arm, uqd_arm
+
+
+@TASKS.register("arm")
+def _arm(**options: Any) -> Task:
+    return _arm_module()[0].ArmTask(**options)
+
+
+@TASKS.register("hexapod")
+def _hexapod(**options: Any) -> Task:
+    if options.get("backend") == "dart" and importlib.util.find_spec("dartpy") is None:
+        raise _missing("dartpy", "the hexapod's DART backend", "dart")
+    from tasks.hexapod import HexapodTask
+    return HexapodTask(**options)
+
+
+@TASKS.register("uqd-arm")
+def _uqd_arm(**options: Any) -> Task:
+    return _arm_module()[1].UQDArmTask(**options)
+
+
+TASK_NAMES = TASKS.names()
+
+
+def make_task(name: str, **options: Any) -> Task:
+    """Build a task by name (``TASKS``): ``rastrigin``, ``arm``, ``hexapod`` or ``uqd-arm``
+    (the UQD benchmark's noisy arms, ``noise=`` one of ``tasks.uqd_arm.NOISE_TYPES``)."""
+    return TASKS.get(name)(**options)
 
 
 def task_from_config(config: dict):

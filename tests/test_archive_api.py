@@ -316,7 +316,7 @@ def test_a_custom_container_kind_round_trips_and_kinds_are_unique():
     copy = load_container(container.state_dict())
     assert type(copy) is TaggedDeepGrid and len(copy) == len(container) > 5
     state_equal(copy, container)
-    with pytest.raises(ValueError, match="container kind 'deep-grid' is already used by "
+    with pytest.raises(ValueError, match="container kind 'deep-grid' is already registered for "
                                          "dgtorch.containers.deep_grid.DeepGrid"):
         type("Clash", (DeepGrid,), {"kind": "deep-grid"})
 
@@ -371,7 +371,7 @@ def test_grid_registry_errors():
         grid_from_config({"type": "hexagons", "size": 3})
     with pytest.raises(ValueError, match=r"cannot rebuild a 'test-stripes' grid \(StripeGrid\).*from_config"):
         grid_from_config({"type": "test-stripes", "bands": 3})
-    with pytest.raises(ValueError, match="'cartesian' is already registered for CartesianGrid"):
+    with pytest.raises(ValueError, match="'cartesian' is already registered for dgtorch.grids.CartesianGrid"):
         register_grid("cartesian", StripeGrid)
     assert register_grid("test-stripes", StripeGrid) is StripeGrid  # the same class again: fine
     assert registered_grids()["cartesian"] is CartesianGrid and registered_grids()["polar"] is PolarGrid

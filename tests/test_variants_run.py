@@ -54,12 +54,13 @@ def test_report_reads_runs_and_tests_them(tmp_path, capsys):
 @pytest.mark.parametrize("algo", ALGOS)
 @pytest.mark.parametrize("flag", [None, "roulette", "elite", "uniform"])
 def test_selector_flag_reaches_the_loop(tmp_path, algo, flag):
-    from dgtorch.selection import PAPER_SELECTORS, SELECTORS
+    from dgtorch.containers import container_class
+    from dgtorch.selection import SELECTORS
     from dgtorch.variants import variant_spec
 
     argv = ["--algo", algo] + ([] if flag is None else ["--selector", flag])
     settings = train.settings_from_args(train.parser().parse_args(argv))
     experiment = train.new_experiment(settings, tmp_path / "run")
-    expected = flag or PAPER_SELECTORS[variant_spec(algo).container]
-    assert type(experiment.loop.selector) is SELECTORS[expected]
+    expected = flag or container_class(variant_spec(algo).container).paper_selector
+    assert type(experiment.loop.selector) is SELECTORS.get(expected)
     assert experiment.config["selector"] == flag  # the config keeps what was asked (None: the variant's)

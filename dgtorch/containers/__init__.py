@@ -7,8 +7,8 @@ from dgtorch.containers.deep_grid import DeepGrid
 from dgtorch.containers.low_spread import LowSpreadGrid, SpreadMember
 from dgtorch.containers.map_elites import MapElitesGrid
 from dgtorch.containers.members import Member, SampledMember
-from dgtorch.containers.restore import container_class, load_container
+from dgtorch.containers.restore import CONTAINERS, container_class, load_container
 
-__all__ = ["AdaptiveGrid", "AddResult", "ArchiveSamplingGrid", "CellContainer", "CellStore", "DeepGrid",
+__all__ = ["CONTAINERS", "AdaptiveGrid", "AddResult", "ArchiveSamplingGrid", "CellContainer", "CellStore", "DeepGrid",
            "LowSpreadGrid", "MapElitesGrid", "Member", "SampledMember", "SampledStore", "SpreadMember",
            "container_class", "load_container"]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from dgtorch.containers.base import CellContainer, CellStore
+from dgtorch.containers.base import CellContainer, CellStore, VariantSettings
 from dgtorch.containers.members import SampledMember
 from dgtorch.interfaces import Grid
 from dgtorch.selection import uniform_filled_cells
@@ -42,6 +42,7 @@ class AdaptiveGrid(CellContainer):
     """
 
     kind = "adaptive"
+    paper_selector = "elite"  # the best member (adaptive-drift's cells hold several)
     uses_filled_list = False
     member_type = SampledMember
 
@@ -49,6 +50,11 @@ class AdaptiveGrid(CellContainer):
                  device: torch.device | str | None = None, dtype: torch.dtype = torch.float32, drift: bool = False):
         self.drift = bool(drift)
         super().__init__(grid, depth, genotype_dim, replications, device, dtype)
+
+    @classmethod
+    def for_variant(cls, spec: VariantSettings, grid: Grid, genotype_dim: int, replications: int | None = None,
+                    device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> AdaptiveGrid:
+        return cls(grid, spec.depth, genotype_dim, replications, device, dtype, drift=spec.drift)
 
     def _extra_allocate(self, device: torch.device) -> None:
         slots = self._fitness.shape[0]

@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 
 from dgtorch.containers.adaptive import AdaptiveGrid
+from dgtorch.containers.base import VariantSettings
 from dgtorch.containers.members import member_slots
 from dgtorch.grouping import rank_in_runs
 from dgtorch.interfaces import Grid
@@ -26,10 +27,17 @@ class ArchiveSamplingGrid(AdaptiveGrid):
     metrics read each cell's best member (the top layer, slot 0)."""
 
     kind = "archive-sampling"
+    paper_selector = "elite"  # a cell's top layer
 
     def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
                  device: torch.device | str | None = None, dtype: torch.dtype = torch.float32):
         super().__init__(grid, depth, genotype_dim, replications, device, dtype, drift=True)
+
+    @classmethod
+    def for_variant(cls, spec: VariantSettings, grid: Grid, genotype_dim: int, replications: int | None = None,
+                    device: torch.device | str | None = None,
+                    dtype: torch.dtype = torch.float32) -> ArchiveSamplingGrid:
+        return cls(grid, spec.depth, genotype_dim, replications, device, dtype)  # cells always drift
 
     def config(self) -> dict:
         config = super().config()

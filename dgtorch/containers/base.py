@@ -18,7 +18,7 @@ the checks of a container's arguments and ``add`` batches are
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Iterator, Protocol
 
 import torch
 
@@ -36,6 +36,16 @@ from dgtorch.grids import grid_from_config
 from dgtorch.grouping import first_of_runs
 from dgtorch.interfaces import Grid, Selector
 from dgtorch.selection import default_selector
+
+
+class VariantSettings(Protocol):
+    """What ``for_variant`` reads of a variant's spec (``dgtorch.variants.VariantSpec``)."""
+
+    @property
+    def depth(self) -> int: ...
+
+    @property
+    def drift(self) -> bool: ...
 
 GIB = 1 << 30
 
@@ -396,6 +406,16 @@ class CellContainer:
                        self.num_replications, self.num_cells)
         for name, target in own.items():
             target.copy_(tensors[name])
+
+    @classmethod
+    def for_variant(cls, spec: VariantSettings, grid: Grid, genotype_dim: int, replications: int | None = None,
+                    device: torch.device | str | None = None,
+                    dtype: torch.dtype = torch.float32) -> "CellContainer":
+        """An empty container of this kind for a variant (``dgtorch.variants.build_loop``
+        builds every kind through it): ``spec`` gives its ``depth`` (a kind with settings of
+        its own reads them in its override, e.g. ``AdaptiveGrid``'s ``drift``)."""
+        return cls(grid=grid, depth=spec.depth, genotype_dim=genotype_dim,
+                   replications=replications, device=device, dtype=dtype)
 
     @classmethod
     def from_config(cls, config: dict, device=None) -> "CellContainer":

@@ -23,6 +23,7 @@ class DeepGrid(CellContainer):
     """
 
     kind = "deep-grid"
+    paper_selector = "roulette"  # the paper's in-cell rule: fitness-proportional
 
     def _extra_allocate(self, device: torch.device) -> None:
         # "Latest writer per slot" table, at -1 between calls (each add resets what it set).

@@ -32,6 +32,8 @@ class MapElitesGrid(CellContainer):
     """
 
     kind = "map-elites"
+    paper_selector = "elite"  # a cell's one member
+    fixed_depth = 1
 
     def __init__(self, grid: Grid, genotype_dim: int, replications: int | None = None,
                  device: torch.device | str | None = None, dtype: torch.dtype = torch.float32, depth: int = 1):

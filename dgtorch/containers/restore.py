@@ -12,12 +12,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from dgtorch.registry import Registry
+
 if TYPE_CHECKING:
     import torch
 
     from dgtorch.containers.base import CellContainer
 
-_KINDS: dict[str, type[CellContainer]] = {}
+CONTAINERS: Registry[type[CellContainer]] = Registry("container kind")
 
 
 def register_container_kind(container_class: type[CellContainer]) -> type[CellContainer]:
@@ -27,13 +29,7 @@ def register_container_kind(container_class: type[CellContainer]) -> type[CellCo
     Raises:
         ValueError: another class already holds that kind.
     """
-    kind = container_class.kind
-    known = _KINDS.get(kind)
-    if known is not None and known is not container_class and _qualified(known) != _qualified(container_class):
-        raise ValueError(f"container kind {kind!r} is already used by {_qualified(known)}; "
-                         f"give {_qualified(container_class)} another kind")
-    _KINDS[kind] = container_class
-    return container_class
+    return CONTAINERS.register(container_class.kind, container_class)
 
 
 def container_class(kind: str | None) -> type[CellContainer]:
@@ -42,11 +38,11 @@ def container_class(kind: str | None) -> type[CellContainer]:
     Raises:
         ValueError: no class is registered under ``kind`` (the message lists the known ones).
     """
-    if kind not in _KINDS:
-        raise ValueError(f"unknown container kind {kind!r} (known: {', '.join(sorted(_KINDS))}); a custom "
+    if kind not in CONTAINERS:
+        raise ValueError(f"unknown container kind {kind!r} (known: {', '.join(sorted(CONTAINERS))}); a custom "
                          "container is known once its CellContainer subclass, with its own `kind`, "
                          "is defined (imported)")
-    return _KINDS[kind]
+    return CONTAINERS.get(str(kind))
 
 
 def load_container(state: dict, device: torch.device | str | None = None) -> CellContainer:
@@ -77,7 +73,3 @@ def state_config(state: object) -> dict:
     if not isinstance(state, dict) or not isinstance(state.get("config"), dict) or "tensors" not in state:
         raise ValueError("not a container state_dict (expected keys 'config' and 'tensors')")
     return state["config"]
-
-
-def _qualified(cls: type) -> str:
-    return f"{cls.__module__}.{cls.__qualname__}"

@@ -14,16 +14,17 @@ containers it accepts in its ``accepts`` class attribute; any other is refused w
 - ``adaptive``: ``AdaptiveSampling``, with and without drifting elites; its batched torch
   form runs in rounds (``dgtorch.protocols.rounds``), its native forms in C;
 - ``archive_sampling``: ``ArchiveSampling``, ``ParallelAdaptiveSampling``, ``ExtractMapElites``;
-- ``base``: what they share (``check_container``, ``evaluations_per_replication``).
+- ``base``: what they share (``PROTOCOLS``, the registry by name each module registers its
+  protocols in; ``check_container``, ``evaluations_per_replication``).
 """
 
 from dgtorch.protocols.adaptive import AdaptiveSampling
 from dgtorch.protocols.archive_sampling import ArchiveSampling, ExtractMapElites, ParallelAdaptiveSampling
 from dgtorch.protocols.averaging import ExplicitAveraging, LowSpreadSampling, mean_pairwise_distance, most_frequent
-from dgtorch.protocols.base import check_container, evaluations_per_replication
+from dgtorch.protocols.base import PROTOCOLS, check_container, evaluations_per_replication
 from dgtorch.protocols.once import SingleEvaluation
 from dgtorch.types import AdaptiveStats, OptimisticPass
 
-__all__ = ["AdaptiveSampling", "AdaptiveStats", "ArchiveSampling", "ExplicitAveraging", "ExtractMapElites",
+__all__ = ["PROTOCOLS", "AdaptiveSampling", "AdaptiveStats", "ArchiveSampling", "ExplicitAveraging", "ExtractMapElites",
            "LowSpreadSampling", "OptimisticPass", "ParallelAdaptiveSampling", "SingleEvaluation", "check_container",
            "evaluations_per_replication", "mean_pairwise_distance", "most_frequent"]

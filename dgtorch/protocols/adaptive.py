@@ -45,7 +45,7 @@ from dgtorch.containers.adaptive import AdaptiveGrid
 from dgtorch.interfaces import ContainerView, Evaluator, KeyedEvaluator
 from dgtorch.kernels import native_form
 from dgtorch.keys import key_of
-from dgtorch.protocols.base import check_container, evaluations_per_replication
+from dgtorch.protocols.base import PROTOCOLS, check_container, evaluations_per_replication
 from dgtorch.protocols.rounds import batched_rounds, evaluate_keyed
 from dgtorch.types import AdaptiveStats, Offspring
 
@@ -150,3 +150,6 @@ def _insert_with_drift(protocol: AdaptiveSampling, container: AdaptiveGrid, offs
     """Adaptive sampling with drift; on a CPU its native form runs instead (drift.c: the
     sequential program, optimistic passes first)."""
     return batched_rounds(protocol, container, offspring, replication, evaluator, seed, stats)
+
+
+PROTOCOLS.register("adaptive", lambda spec, sampling_size: AdaptiveSampling())

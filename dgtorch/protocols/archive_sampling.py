@@ -33,7 +33,7 @@ import torch
 from dgtorch.containers.archive import ArchiveSamplingGrid
 from dgtorch.grouping import rank_in_runs, unpermute
 from dgtorch.interfaces import ContainerView, Evaluator
-from dgtorch.protocols.base import check_container
+from dgtorch.protocols.base import PROTOCOLS, check_container
 from dgtorch.task import check_evaluator_output
 
 __all__ = ["ArchiveSampling", "ExtractMapElites", "ParallelAdaptiveSampling"]
@@ -247,3 +247,11 @@ class ExtractMapElites(ArchiveSampling):
         wanted = torch.isfinite(top.values) & (torch.arange(top.values.shape[1], device=keys.device) < count[:, None])
         chosen = (top.indices + torch.arange(r, device=keys.device)[:, None] * keys.shape[1])[wanted]
         return torch.sort(chosen).values
+
+
+PROTOCOLS.register("archive-sampling",
+                   lambda spec, sampling_size: ArchiveSampling(spec.samples, sampling_size=sampling_size))
+PROTOCOLS.register("pas",
+                   lambda spec, sampling_size: ParallelAdaptiveSampling(spec.samples, sampling_size=sampling_size))
+PROTOCOLS.register("extract-me",
+                   lambda spec, sampling_size: ExtractMapElites(spec.samples, sampling_size=sampling_size))

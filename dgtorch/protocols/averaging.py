@@ -10,7 +10,8 @@ import torch
 
 from dgtorch.containers.low_spread import LowSpreadGrid
 from dgtorch.interfaces import Container, ContainerView, Evaluator
-from dgtorch.protocols.base import check_container, evaluations_per_replication, insert_evaluated
+from dgtorch.protocols.base import PROTOCOLS, check_container, evaluations_per_replication, insert_evaluated
+from dgtorch.protocols.once import SingleEvaluation
 from dgtorch.task import Evaluation, check_evaluator_output
 
 
@@ -108,3 +109,9 @@ def mean_pairwise_distance(points: torch.Tensor) -> torch.Tensor:
     difference = points[:, :, None, :] - points[:, None, :, :]
     distance = difference.pow(2).sum(dim=3).sqrt()  # (B, S, S); exact zeros on the diagonal
     return distance.sum(dim=(1, 2)) / (samples * (samples - 1))
+
+
+# Every offspring evaluated ``samples`` times (once: SingleEvaluation), and ME-LS's sampling.
+PROTOCOLS.register("evaluate", lambda spec, sampling_size: (ExplicitAveraging(spec.samples) if spec.samples > 1
+                                                            else SingleEvaluation()))
+PROTOCOLS.register("low-spread", lambda spec, sampling_size: LowSpreadSampling(spec.samples))

@@ -1,5 +1,6 @@
-"""What every evaluation protocol shares: the check of the container it is handed, the
-count of evaluations per replication, and the plain insert of evaluated rows.
+"""What every evaluation protocol shares: the registry of protocols by name, the check of
+the container it is handed, the count of evaluations per replication, and the plain insert
+of evaluated rows.
 
 A protocol declares the containers it accepts as a class attribute, ``accepts``: a tuple
 of classes or runtime-checkable ``typing.Protocol``s (``dgtorch.interfaces.Container`` for
@@ -8,12 +9,19 @@ of classes or runtime-checkable ``typing.Protocol``s (``dgtorch.interfaces.Conta
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
 from dgtorch.interfaces import Container
+from dgtorch.registry import Registry
 from dgtorch.types import Evaluation
+
+# Protocols by the name a variant gives (``dgtorch.variants.VariantSpec.protocol``): each
+# entry builds one from the variant's spec (its ``samples``, ...) and the loop's sampling
+# size (evaluations per generation per replication, or None). Each protocol module
+# registers its own.
+PROTOCOLS: Registry[Callable[[Any, "int | None"], Any]] = Registry("evaluation protocol")
 
 _ACCEPTED: set[tuple[tuple[type, ...], type]] = set()  # (accepts, container class) pairs that passed
 
