@@ -111,7 +111,7 @@ def parser() -> argparse.ArgumentParser:
                             "model, effective mu 0.6, 6 sweeps, the meaning of runs made before this option; dart: "
                             "25 sweeps; dart-converged: 100 sweeps; docs/hexapod.md)")
     tasks.add_argument("--hexapod-compile", action="store_true",
-                       help="hexapod, torch backend: run the time step through torch.compile (3-4x faster, "
+                       help="hexapod, torch backend: run the time step through torch.compile (faster, "
                             "needs a C++ compiler; compiles for ~2 min the first time, ~20 s from the cache)")
     return p
 

@@ -42,7 +42,7 @@ class MapElitesLoop:
     - ``batch_size``: offspring per generation per replication (reference: 100).
     - ``init_size``: uniform random genotypes evaluated first (reference: 200).
     - ``inference_mode``: generations run under ``torch.inference_mode`` (default), which
-      skips autograd's bookkeeping: ~25 % faster at 100 offspring on CPU. An evaluator that
+      skips autograd's bookkeeping (docs/performance.md measures the gain). An evaluator that
       needs autograd inside (gradient steps, say) needs ``inference_mode=False``.
 
     ``evaluations`` ``(R,)`` counts every evaluation of the search, re-evaluations made by

@@ -50,7 +50,6 @@ class Protocol:
     n_repeat: int = 50
     task_options: dict = field(default_factory=dict)
     paper: str = ""  # the paper's protocol, where ours departs from it
-    cost: str = ""  # what it takes on this project's 2-core CPU
     paper_evals: int | None = None  # the paper's budget and replications (None: ours), for the report's caveats
     paper_replications: int | None = None
     replication_batch: int | None = None
@@ -71,17 +70,13 @@ class Protocol:
 
 
 PROTOCOLS = {
-    "rastrigin": Protocol("rastrigin", 20_000_000, 50, 400_000, paper_evals=20_000_000, paper_replications=50,
-                          cost="about 1.5 h for the six variants, adaptive-drift 38 min of it"),
+    "rastrigin": Protocol("rastrigin", 20_000_000, 50, 400_000, paper_evals=20_000_000, paper_replications=50),
     "arm": Protocol("arm", 20_000_000, 10, 400_000, paper="50 replications", paper_evals=20_000_000,
-                    paper_replications=50,
-                    cost="32-68 min per variant on one core, 4.4 h in all"),
+                    paper_replications=50),
     "hexapod": Protocol("hexapod", 500_000, 10, 250_000, replication_batch=3,
                         task_options={"backend": "native", "contact": DEFAULT_CONTACT}, paper_evals=5_000_000,
                         paper_replications=10,
-                        paper="5e6 evaluations x 10 replications, projected at ~50-85 core-h on this CPU, docs/ray.md",
-                        cost="measured under dart-pivoting, the parts one or two at a time on both cores: "
-                             "deep-grid 140 wall minutes for its 10 replications, the others 51-60, naive-50 2"),
+                        paper="5e6 evaluations x 10 replications; docs/ray.md projects its cost"),
 }
 
 
