@@ -31,11 +31,9 @@ METRICS = {"correct_bd": "correct BD (2020)", "corrected_quality": "corrected qu
            "uqd_qd_score": "corrected QD-score (TEVC)", "uqd_coverage": "corrected coverage (TEVC)",
            "fitness_reproducibility": "fitness spread (TEVC)", "descriptor_reproducibility": "descriptor spread (TEVC)"}
 PROTOCOLS = {
-    "rastrigin": Protocol("rastrigin", 1_000_000, 10, 250_000, variants=METHODS, uqd_reevals=512,
-                          cost="measured 12.5 min of one core for the eleven methods"),
-    "arm": Protocol("arm", 1_000_000, 10, 250_000, variants=METHODS, uqd_reevals=512, replication_batch=5,
-                    cost="measured 3.5 core-h (1 h 51 min with --sweep ray on 2 cores, shared with other "
-                         "jobs): 7-34 min per method, 75-90 % of it metrics"),
+    # what they cost, measured: docs/variants.md ("Beyond the paper")
+    "rastrigin": Protocol("rastrigin", 1_000_000, 10, 250_000, variants=METHODS, uqd_reevals=512),
+    "arm": Protocol("arm", 1_000_000, 10, 250_000, variants=METHODS, uqd_reevals=512, replication_batch=5),
 }
 
 
