@@ -124,8 +124,7 @@ def variant_spec(name: str, **overrides: Any) -> VariantSpec:
     spec = replace(spec, **overrides)
     fixed = getattr(container_class(spec.container), "fixed_depth", None)
     if fixed is not None and spec.depth != fixed:
-        raise ValueError(f"{name} uses a {spec.container} container of depth {fixed}; depth {spec.depth} is not "
-                         "possible")
+        raise ValueError(f"{name} uses a depth-{fixed} {spec.container} container; depth {spec.depth} is not possible")
     return spec
 
 

@@ -27,7 +27,7 @@ def test_variant_settings_follow_the_reference():
     assert variant_spec("deep-grid", depth=10).depth == 10
     with pytest.raises(ValueError, match="unknown algorithm"):
         variant_spec("cma-me")
-    with pytest.raises(ValueError, match="container of depth 1; depth 5"):
+    with pytest.raises(ValueError, match="depth-1 map-elites container; depth 5"):
         variant_spec("map-elites", depth=5)
     with pytest.raises(ValueError, match="unknown variant settings"):
         variant_spec("deep-grid", colour="red")

@@ -110,7 +110,7 @@ def test_build_loop_finds_a_new_container_kind_protocol_selector_and_mutation_by
 
 
 def test_a_fixed_depth_kind_refuses_another_depth():
-    with pytest.raises(ValueError, match="uses a map-elites container of depth 1; depth 4"):
+    with pytest.raises(ValueError, match="uses a depth-1 map-elites container; depth 4"):
         build_loop("map-elites", ReadOutTask(), depth=4)
     assert build_loop("map-elites", ReadOutTask()).container.depth == 1
     assert isinstance(build_loop("deep-grid", ReadOutTask()).container.grid, CartesianGrid)
