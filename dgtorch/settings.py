@@ -24,6 +24,7 @@ import torch
 from dgtorch.containers import DeepGrid, MapElitesGrid
 from dgtorch.selection import SELECTORS
 from dgtorch.variants import VARIANT_NAMES, VARIANTS, SearchOptions, build_loop, variant_spec
+from dgtorch.variation import MUTATIONS
 
 if TYPE_CHECKING:
     from dgtorch.interfaces import Task
@@ -207,7 +208,7 @@ class Settings:
     depth: int | None = setting(None, section="algorithm", trajectory=True, loop=True, parse=count,
                                 help="cell depth", default_help=f"the variant's; deep-grid {_DEEP_GRID.depth}")
     mutation: str = setting(_SEARCH.mutation, section="algorithm", trajectory=True, loop=True,
-                            choices=("polynomial", "gaussian"), help="mutation operator")
+                            choices=tuple(MUTATIONS), help="mutation operator")
     mutation_rate: float | None = setting(
         None, section="algorithm", trajectory=True, loop=True, parse=non_negative,
         help="per-gene mutation probability",
