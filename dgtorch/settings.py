@@ -23,7 +23,7 @@ import torch
 
 from dgtorch.containers import DeepGrid, MapElitesGrid
 from dgtorch.selection import SELECTORS
-from dgtorch.variants import VARIANT_NAMES, VARIANTS, SearchOptions, build_loop, variant_spec
+from dgtorch.variants import VARIANT_NAMES, VARIANTS, SearchOptions, VariantSpec, build_loop, field_help, variant_spec
 from dgtorch.variation import MUTATIONS
 
 if TYPE_CHECKING:
@@ -167,6 +167,19 @@ def setting(default: Any = None, *, factory: Callable[[], Any] | None = None, **
 
 
 _SEARCH = SearchOptions()  # the loop-level defaults
+
+
+def search_setting(name: str, **meta: Any) -> Any:
+    """A ``Settings`` field for search option ``name``: its default and meaning from
+    ``SearchOptions`` (described there once), the rest of its ``Setting`` from ``meta``."""
+    return setting(getattr(_SEARCH, name), help=field_help(SearchOptions, name), loop=True, trajectory=True, **meta)
+
+
+def variant_setting(name: str, **meta: Any) -> Any:
+    """A ``Settings`` field overriding ``VariantSpec.name`` (None: the variant's own), its
+    meaning from ``VariantSpec``."""
+    return setting(None, help=field_help(VariantSpec, name), loop=True, trajectory=True, **meta)
+
 _DEEP_GRID = VARIANTS["deep-grid"]
 _MAP_ELITES = VARIANTS["map-elites"]  # the mutation rate of every variant but deep-grid
 
@@ -188,48 +201,32 @@ class Settings:
                         help=f"variant: {', '.join(VARIANT_NAMES)}")
     evals: int = setting(2_000_000, section="experiment", parse=count, check=positive_int,
                          default_format=".0e", help="evaluation budget per replication")
-    seed: int = setting(_SEARCH.seed, section="experiment", trajectory=True, loop=True, parse=int, help="random seed")
+    seed: int = search_setting("seed", section="experiment", parse=int)
     replications: int = setting(1, section="experiment", trajectory=True, loop=True, parse=count,
                                 check=positive_int,
                                 help="independent runs advanced together in one batched program")
     device: str = setting("cpu", section="experiment", trajectory=True, loop=True, check=torch_device,
                           help="torch device, e.g. cpu, cuda, cuda:1")
     # -- algorithm
-    batch_size: int = setting(_SEARCH.batch_size, section="algorithm", trajectory=True, loop=True, parse=count,
-                              check=positive_int, help="offspring per generation")
-    sampling_size: int | None = setting(
-        None, section="algorithm", trajectory=True, loop=True, parse=count, check=evaluation_count,
-        help="evaluations per generation per replication (the TEVC paper's sampling size): the offspring "
-             "batch becomes what is left after the method's re-evaluations, divided by its samples per "
-             "offspring (naive-N, me-ls: SIZE // N); adaptive sampling, whose cost per offspring varies, "
-             "takes SIZE offspring", default_help="--batch-size offspring")
-    init_size: int = setting(_SEARCH.init_size, section="algorithm", trajectory=True, loop=True, parse=count,
-                             check=positive_int, help="initial random genotypes")
-    depth: int | None = setting(None, section="algorithm", trajectory=True, loop=True, parse=count,
-                                help="cell depth", default_help=f"the variant's; deep-grid {_DEEP_GRID.depth}")
-    mutation: str = setting(_SEARCH.mutation, section="algorithm", trajectory=True, loop=True,
-                            choices=tuple(MUTATIONS), help="mutation operator")
-    mutation_rate: float | None = setting(
-        None, section="algorithm", trajectory=True, loop=True, parse=non_negative,
-        help="per-gene mutation probability",
+    batch_size: int = search_setting("batch_size", section="algorithm", parse=count, check=positive_int)
+    sampling_size: int | None = search_setting("sampling_size", section="algorithm", parse=count,
+                                               check=evaluation_count, default_help="--batch-size offspring")
+    init_size: int = search_setting("init_size", section="algorithm", parse=count, check=positive_int)
+    depth: int | None = variant_setting("depth", section="algorithm", parse=count,
+                                        default_help=f"the variant's; deep-grid {_DEEP_GRID.depth}")
+    mutation: str = search_setting("mutation", section="algorithm", choices=tuple(MUTATIONS))
+    mutation_rate: float | None = variant_setting(
+        "mutation_rate", section="algorithm", parse=non_negative,
         default_help=f"the variant's; deep-grid {_DEEP_GRID.mutation_rate}, others {_MAP_ELITES.mutation_rate}")
-    eta: float = setting(_SEARCH.eta, section="algorithm", trajectory=True, loop=True, parse=non_negative,
-                         default_format="g", help="polynomial mutation eta")
-    sigma: float = setting(_SEARCH.sigma, section="algorithm", trajectory=True, loop=True, parse=non_negative,
-                           default_format="g", help="gaussian mutation sigma")
-    selector: str | None = setting(
-        None, section="algorithm", trajectory=True, loop=True, choices=tuple(SELECTORS),
-        help="in-cell selector",
-        default_help=f"the variant's; deep-grid {DeepGrid.paper_selector}, "
-                     f"others {MapElitesGrid.paper_selector}")
-    fitness_noise: float = setting(_SEARCH.fitness_noise, section="algorithm", trajectory=True, loop=True,
-                                   parse=non_negative,
-                                   check=noise_std, help="std of the noise on normalised fitness")
-    descriptor_noise: float = setting(_SEARCH.descriptor_noise, section="algorithm", trajectory=True, loop=True,
-                                      parse=non_negative, check=noise_std, help="std of the noise on descriptors")
-    out_of_range: str = setting(_SEARCH.out_of_range, section="algorithm", trajectory=True, loop=True,
-                                choices=("reject", "clip"),
-                                help="task descriptors outside [0, 1]: reject the row (counted) or clip it")
+    eta: float = search_setting("eta", section="algorithm", parse=non_negative, default_format="g")
+    sigma: float = search_setting("sigma", section="algorithm", parse=non_negative, default_format="g")
+    selector: str | None = variant_setting(
+        "selector", section="algorithm", choices=tuple(SELECTORS),
+        default_help=f"the variant's; deep-grid {DeepGrid.paper_selector}, others {MapElitesGrid.paper_selector}")
+    fitness_noise: float = search_setting("fitness_noise", section="algorithm", parse=non_negative, check=noise_std)
+    descriptor_noise: float = search_setting("descriptor_noise", section="algorithm", parse=non_negative,
+                                             check=noise_std)
+    out_of_range: str = search_setting("out_of_range", section="algorithm", choices=("reject", "clip"))
     # -- metrics and output
     metrics_every: int | None = setting(
         None, section="output", parse=count, check=evaluation_count,

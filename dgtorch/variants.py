@@ -38,7 +38,7 @@ or protocol is one module plus its registration, and a variant entry here.
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import TYPE_CHECKING, Any
 
 from dgtorch.containers import container_class
@@ -58,14 +58,17 @@ if TYPE_CHECKING:  # torch is imported where it is used (build_container)
 
 @dataclass(frozen=True)
 class VariantSpec:
-    """Settings of one variant; any field can be overridden in ``build_loop``."""
+    """Settings of one variant; any field can be overridden in ``build_loop``. The fields a
+    run's ``Settings`` may override (``depth``, ``mutation_rate``, ``selector``) say what
+    they mean here (``field_help``)."""
 
     name: str
     container: str  # a container kind (dgtorch.containers.CONTAINERS)
-    depth: int
-    mutation_rate: float
+    depth: int = field(metadata={"help": "cell depth"})
+    mutation_rate: float = field(metadata={"help": "per-gene mutation probability"})
     protocol: str = "evaluate"  # an evaluation protocol (dgtorch.protocols.PROTOCOLS)
-    selector: str | None = None  # in-cell selector name (dgtorch.selection); None: the paper's for the container
+    # in-cell selector name (dgtorch.selection.SELECTORS); None: the container's paper_selector
+    selector: str | None = field(default=None, metadata={"help": "in-cell selector"})
     noisy: bool = True
     samples: int = 1  # evaluations per offspring (explicit averaging when > 1)
     drift: bool = False  # adaptive sampling: cells follow the mean descriptor
@@ -149,21 +152,36 @@ def build_protocol(spec: VariantSpec, sampling_size: int | None = None) -> Evalu
     return PROTOCOLS.get(spec.protocol)(spec, sampling_size)
 
 
+def _option(default: Any, meaning: str) -> Any:
+    """A field with its default and what it means (its ``help``: ``--help`` shows it)."""
+    return field(default=default, metadata={"help": meaning})
+
+
 @dataclass(frozen=True)
 class SearchOptions:
-    """The search options of a loop besides its variant, with the reference's defaults
-    (``dgtorch.settings.Settings`` takes its defaults for them from here)."""
+    """The search options of a loop besides its variant, with the reference's defaults:
+    each field's default and meaning are described here once (``field_help``), and
+    ``dgtorch.settings.Settings`` derives its settings of the same names from them."""
 
-    seed: int = 0
-    batch_size: int = 100  # offspring per generation per replication
-    sampling_size: int | None = None  # or evaluations per generation per replication (offspring_batch)
-    init_size: int = 200  # initial uniform random genotypes
-    fitness_noise: float = 0.05  # std of the noise on normalised fitness
-    descriptor_noise: float = 0.01  # std of the noise on descriptors
-    out_of_range: str = "reject"  # raw task descriptors outside [0, 1]: "reject" the row or "clip" it
-    mutation: str = "polynomial"
-    eta: float = 10.0  # polynomial mutation
-    sigma: float = 0.05  # gaussian mutation
+    seed: int = _option(0, "random seed")
+    batch_size: int = _option(100, "offspring per generation")
+    sampling_size: int | None = _option(
+        None, "evaluations per generation per replication (the TEVC paper's sampling size): the offspring "
+              "batch becomes what is left after the method's re-evaluations, divided by its samples per "
+              "offspring (naive-N, me-ls: SIZE // N); adaptive sampling, whose cost per offspring varies, "
+              "takes SIZE offspring")
+    init_size: int = _option(200, "initial random genotypes")
+    fitness_noise: float = _option(0.05, "std of the noise on normalised fitness")
+    descriptor_noise: float = _option(0.01, "std of the noise on descriptors")
+    out_of_range: str = _option("reject", "task descriptors outside [0, 1]: reject the row (counted) or clip it")
+    mutation: str = _option("polynomial", "mutation operator")
+    eta: float = _option(10.0, "polynomial mutation eta")
+    sigma: float = _option(0.05, "gaussian mutation sigma")
+
+
+def field_help(record: type, name: str) -> str:
+    """What field ``name`` of ``record`` (``SearchOptions``, ``VariantSpec``) means."""
+    return next(f for f in fields(record) if f.name == name).metadata["help"]
 
 
 def build_selector(spec: VariantSpec, container: ContainerView) -> CellSelector:

@@ -114,3 +114,19 @@ def test_a_fixed_depth_kind_refuses_another_depth():
         build_loop("map-elites", ReadOutTask(), depth=4)
     assert build_loop("map-elites", ReadOutTask()).container.depth == 1
     assert isinstance(build_loop("deep-grid", ReadOutTask()).container.grid, CartesianGrid)
+
+
+def test_settings_take_each_search_option_from_its_one_description():
+    from dataclasses import fields
+
+    from dgtorch.settings import Settings
+    from dgtorch.variants import SearchOptions, VariantSpec, field_help
+
+    settings = {f.name: f for f in fields(Settings)}
+    for option in fields(SearchOptions):  # every search option is a setting, default and meaning from here
+        meta = settings[option.name].metadata["setting"]
+        assert settings[option.name].default == option.default and meta.help == field_help(SearchOptions, option.name)
+        assert meta.loop and meta.trajectory
+    for name in ("depth", "mutation_rate", "selector"):  # the variant's own unless given
+        assert settings[name].default is None
+        assert settings[name].metadata["setting"].help == field_help(VariantSpec, name)
