@@ -49,7 +49,7 @@ def periodic_signals(amplitude: torch.Tensor, phase: torch.Tensor, duty: torch.T
     square = torch.where(i < up, 1.0, -1.0) * amplitude[..., None]
     # Circular convolution: out[i] = sum_j k[j] square[(i + j) mod 100], j = -10..10 (the
     # kernel is symmetric), as windows of the wrapped-around signal (the same products,
-    # contiguous, summed in the same order as an index gather would give, 2.5x faster).
+    # contiguous, summed in the same order as an index gather would give, and faster).
     kernel = gaussian_kernel(device=amplitude.device)
     h = KERNEL_HALF_WIDTH
     wrapped = torch.cat([square[..., SAMPLES - h:], square, square[..., :h]], -1)

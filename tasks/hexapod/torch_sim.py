@@ -86,8 +86,8 @@ class TorchHexapodSimulator:
         self.model = model or HexapodModel()
         self.dt, self.duration, self.start_height = float(dt), float(duration), float(start_height)
         self.friction, self.iterations, self.passes = float(friction), int(iterations), int(passes)
-        # Compiled kernels are fastest on chunks that stay in cache (per-controller cost at
-        # 4096 is 3x that at 1024 on this CPU); eager ones on large chunks.
+        # Compiled kernels are fastest on chunks that stay in cache, eager ones on large
+        # chunks (docs/hexapod_performance.md, "Compiled step").
         chunk = chunk if chunk is not None else (COMPILED_CHUNK if compile else 4096)
         self.erp, self.max_erv, self.chunk = float(erp), float(max_erv), int(chunk)
         self.compute_dtype = compute_dtype
