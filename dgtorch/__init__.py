@@ -2,7 +2,7 @@
 
 The pieces, each usable on its own on any torch device:
 
-- grids: ``CartesianGrid``, ``PolarGrid``
+- grids: ``CartesianGrid``, ``PolarGrid``, ``CVTGrid`` (k-means centroids, any dimension)
 - containers: ``DeepGrid``, ``MapElitesGrid``, ``AdaptiveGrid``, ``LowSpreadGrid`` (ME-LS),
   ``ArchiveSamplingGrid``; their storage ``CellStore``;
   members as tables (``data()``, ``elites()``, ``to_pandas()``) or ``Member`` records;
@@ -36,6 +36,7 @@ from dgtorch.containers import (
                                 SampledMember,
                                 load_container,
 )
+from dgtorch.cvt import CVTGrid
 from dgtorch.distributed import RayEvaluationError, RayTask  # ray is imported only when a RayTask is built
 from dgtorch.grids import CartesianGrid, PolarGrid, grid_from_config, register_grid
 from dgtorch.interfaces import (
@@ -78,6 +79,7 @@ from dgtorch.variation import GaussianMutation, PolynomialMutation, gaussian_mut
 __version__ = "0.1.0"
 
 __all__ = [
+    "CVTGrid",
     "AdaptiveGrid", "AdaptiveSampling", "AskTell", "CellStore", "Member", "Request", "SampledMember", "Settings",
     "grid_from_config", "load_container", "register_grid", "RayEvaluationError", "RayTask",
     "AddResult", "CartesianGrid", "CellContainer", "Container", "ContainerView", "DeepGrid", "EliteSelector",
