@@ -176,7 +176,7 @@ class SearchOptions:
     out_of_range: str = _option("reject", "task descriptors outside [0, 1]: reject the row (counted) or clip it")
     mutation: str = _option("polynomial", "mutation operator")
     eta: float = _option(10.0, "polynomial mutation eta")
-    sigma: float = _option(0.05, "gaussian mutation sigma")
+    sigma: float = _option(0.05, "gaussian mutation sigma (iso-line: its isotropic sigma)")
 
 
 def field_help(record: type, name: str) -> str:

@@ -1,4 +1,5 @@
-"""Variation operators on genotypes in ``[0, 1]^G``, batched and generator-driven."""
+"""Variation operators on genotypes in ``[0, 1]^G``, batched and generator-driven: polynomial
+and Gaussian mutation, iso+line variation, and the registry of them by name (``MUTATIONS``)."""
 
 from __future__ import annotations
 
@@ -158,15 +159,57 @@ class GaussianMutation:
         return {"name": self.name, "sigma": self.sigma, "rate": self.rate}
 
 
+def iso_line_variation(genotypes: torch.Tensor, iso_sigma: float = 0.01, line_sigma: float = 0.2,
+                       generator: torch.Generator | None = None) -> torch.Tensor:
+    """Iso+line variation (Vassiliades & Mouret 2018): ``x' = clip(x + iso_sigma * N(0, I) +
+    line_sigma * N(0, 1) * (y - x), 0, 1)``, an isotropic Gaussian step plus a step along
+    the line to a second parent ``y``.
+
+    ``(B, G) -> (B, G)``. The second parent of row ``i`` is row ``pi(i)`` of the same batch
+    under a random permutation ``pi``: the batch holds the selected parents, so ``y`` is a
+    selected elite too. Every gene varies (no per-gene rate). Draws: the permutation, the
+    ``(B, G)`` isotropic normals, then the ``(B,)`` line normals.
+
+    Raises:
+        ValueError: ``iso_sigma`` or ``line_sigma`` not finite and >= 0.
+    """
+    check_sigma(iso_sigma, "iso_line_variation: iso")
+    check_sigma(line_sigma, "iso_line_variation: line")
+    rows = genotypes.shape[0]
+    partners = genotypes[torch.randperm(rows, generator=generator, device=genotypes.device)]
+    iso = torch.randn(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
+    line = torch.randn((rows, 1), generator=generator, device=genotypes.device, dtype=genotypes.dtype)
+    return torch.clamp(genotypes + iso_sigma * iso + line_sigma * line * (partners - genotypes), 0.0, 1.0)
+
+
+class IsoLineVariation:
+    """``iso_line_variation`` with fixed ``iso_sigma`` and ``line_sigma``, as a callable."""
+
+    name = "iso-line"
+
+    def __init__(self, iso_sigma: float = 0.01, line_sigma: float = 0.2):
+        self.iso_sigma = check_sigma(iso_sigma, "IsoLineVariation: iso")
+        self.line_sigma = check_sigma(line_sigma, "IsoLineVariation: line")
+
+    def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return iso_line_variation(genotypes, self.iso_sigma, self.line_sigma, generator)
+
+    def config(self) -> dict:
+        return {"name": self.name, "iso_sigma": self.iso_sigma, "line_sigma": self.line_sigma}
+
+
 # Mutations by name: each entry builds one from the shared settings (rate, eta, sigma).
 MUTATIONS: Registry[Callable[..., Mutation]] = Registry("mutation")
 MUTATIONS.register("polynomial", lambda rate, eta, sigma: PolynomialMutation(rate, eta))
 MUTATIONS.register("gaussian", lambda rate, eta, sigma: GaussianMutation(sigma, rate))
+# iso-line: sigma is its isotropic step, its line step the reference's 0.2; every gene varies
+# (the variant's per-gene rate does not apply to it)
+MUTATIONS.register("iso-line", lambda rate, eta, sigma: IsoLineVariation(sigma, 0.2))
 
 
 def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05) -> Mutation:
-    """The mutation registered as ``name`` (``MUTATIONS``: ``polynomial``, ``gaussian``) with
-    its settings.
+    """The mutation registered as ``name`` (``MUTATIONS``: ``polynomial``, ``gaussian``,
+    ``iso-line``) with its settings.
 
     Every setting is checked, the one the other mutation uses too (``rate`` in ``[0, 1]``,
     ``eta`` and ``sigma`` finite and >= 0): a ``ValueError`` names the first one out of range.

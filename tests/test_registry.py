@@ -60,7 +60,7 @@ def test_every_shipped_extension_is_registered():
     assert set(CONTAINERS.names()) >= {"deep-grid", "map-elites", "adaptive", "low-spread", "archive-sampling"}
     assert set(GRIDS.names()) >= {"cartesian", "polar"}
     assert set(SELECTORS.names()) == {"roulette", "elite", "uniform"}
-    assert set(MUTATIONS.names()) == {"polynomial", "gaussian"}
+    assert set(MUTATIONS.names()) == {"polynomial", "gaussian", "iso-line"}
     assert set(PROTOCOLS.names()) == {"evaluate", "low-spread", "adaptive", "archive-sampling", "pas", "extract-me"}
     for spec in VARIANTS.values():  # every variant names registered parts
         assert spec.container in CONTAINERS and spec.protocol in PROTOCOLS
