@@ -70,7 +70,8 @@ class EvaluatorCounters:
       infinite component counts too), whether or not the task marked them valid. Under
       ``"reject"`` each of them is invalid, under ``"clip"`` the finite ones were clamped;
     - ``calls``: evaluator calls so far;
-    - ``fitness_warned``: the fitness-range warning has been given.
+    - ``fitness_warned``, ``descriptors_warned``: the fitness-range and descriptor-range
+      warnings have been given.
     """
 
     def __init__(self):
@@ -79,6 +80,7 @@ class EvaluatorCounters:
         self.rows = 0
         self.calls = 0
         self.fitness_warned = False
+        self.descriptors_warned = False
 
     @property
     def out_of_range_rows(self) -> torch.Tensor:
@@ -123,7 +125,10 @@ class NoisyEvaluator:
     - ``out_of_range="clip"``: its descriptors are clamped into ``[0, 1]`` before the noise.
 
     NaN or infinite values make a row invalid under both. ``counters.out_of_range_rows``
-    counts such rows (``EvaluatorCounters``).
+    counts such rows (``EvaluatorCounters``), and the evaluator warns once with the count of
+    the first call that had any (checked on the calls the fitness check runs on). A
+    container warns the same way for rows of its own ``add`` that land in no cell (off a
+    polar disk, say), so every path (``run``, ``step``, ``AskTell.tell``, ``add``) says so.
 
     **Fitness range.** A valid row whose raw fitness falls outside the task's
     ``fitness_range`` gives one ``RuntimeWarning`` per evaluator (its normalised fitness
@@ -205,9 +210,11 @@ class NoisyEvaluator:
         descriptors, valid, ok = self._descriptor_policy(raw)
         counters = self.counters
         counters.calls += 1
-        if not counters.fitness_warned and (counters.calls <= FITNESS_CHECKS_IN_FULL
-                                            or counters.calls % FITNESS_CHECK_EVERY == 0):
+        sampled = counters.calls <= FITNESS_CHECKS_IN_FULL or counters.calls % FITNESS_CHECK_EVERY == 0
+        if not counters.fitness_warned and sampled:
             self._check_fitness_range(raw.fitness, ok)
+        if not counters.descriptors_warned and sampled:
+            self._check_descriptor_range(raw.descriptors, ok)
         fitness = (raw.fitness - self.fitness_min) / self.fitness_scale
         if keys is not None and self.noisy:
             noise = keyed_normal(keys, descriptors.shape[1] + 1, descriptors.dtype)
@@ -274,6 +281,21 @@ class NoisyEvaluator:
         clamped = torch.clamp(descriptors, 0.0, 1.0)
         self.counters.count_rows((clamped == descriptors).all(dim=1))
         return clamped, ok & finite_rows(descriptors), ok
+
+    def _check_descriptor_range(self, descriptors: torch.Tensor, ok: torch.Tensor) -> None:
+        """Warn (once per evaluator) if rows of ``ok (B,)`` have raw descriptors outside
+        ``[0, 1]^d``: rejected under ``"reject"``, clamped into the edge cells under ``"clip"``.
+        One host sync, on the calls the fitness check runs on."""
+        outside = ok & ~in_unit_box(descriptors)
+        count = int(outside.sum())
+        if not count:
+            return
+        self.counters.descriptors_warned = True
+        what = ("were rejected (pass out_of_range='clip' to clamp them into the edge cells instead)"
+                if self.out_of_range == "reject" else "were clamped into [0, 1] (out_of_range='clip')")
+        warnings.warn(f"task {self.task.name!r} returned descriptors outside [0, 1]^d: {count} of "
+                      f"{descriptors.shape[0]} rows of one call {what}; evaluator.counters.out_of_range_rows "
+                      f"counts every such row (this evaluator warns once)", RuntimeWarning, stacklevel=3)
 
     def _check_fitness_range(self, fitness: torch.Tensor, ok: torch.Tensor) -> None:
         """Warn (once per evaluator) if a row of ``ok (B,)`` has raw ``fitness (B,)``

@@ -22,7 +22,7 @@ from typing import Iterator, Protocol
 
 import torch
 
-from dgtorch.containers.input_checks import check_batch, check_float_dtype, whole_number
+from dgtorch.containers.input_checks import OffGridWarning, check_batch, check_float_dtype, whole_number
 from dgtorch.containers.members import Member, elite_slots, member_columns, member_slots, records, to_dataframe
 from dgtorch.containers.restore import container_class, register_container_kind, state_config
 from dgtorch.containers.state_checks import check_cell_state, check_config_keys, check_members
@@ -95,6 +95,7 @@ class CellContainer:
             raise ValueError(f"replications must be >= 1 or None, got {replications}")
         check_float_dtype(dtype)
         self.grid = grid
+        self.warn_off_grid = OffGridWarning(type(grid).__name__)  # add: rows in no cell, warned once
         self.depth = depth
         self.genotype_dim = genotype_dim
         self.descriptor_dim = grid.descriptor_dim

@@ -9,6 +9,7 @@ what it got; none of them changes anything. (The checks a loaded state passes ar
 from __future__ import annotations
 
 import operator
+import warnings
 from typing import Any
 
 import torch
@@ -85,3 +86,25 @@ def check_batch(genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: tor
     if bool(((replication < 0) | (replication >= replications)).any()):
         raise ValueError(f"replication indices must lie in [0, {replications})")
     return replication
+
+
+class OffGridWarning:
+    """A container's warning, once, when an add has rows with a finite fitness whose
+    descriptors are in no cell (outside the grid, or NaN): rejected and counted in
+    ``num_rejected``. ``warning(cells, fitness)`` checks the first 64 adds, then every 32nd
+    (each check a host sync)."""
+
+    def __init__(self, grid_name: str) -> None:
+        self.grid_name, self.adds, self.warned = grid_name, 0, False
+
+    def __call__(self, cells: torch.Tensor, fitness: torch.Tensor) -> None:
+        self.adds += 1
+        if self.warned or (self.adds > 64 and self.adds % 32):
+            return
+        count = int(((cells < 0) & torch.isfinite(fitness)).sum())
+        if count:
+            self.warned = True
+            warnings.warn(f"{count} of {cells.shape[0]} rows of one add had descriptors in no cell of the "
+                          f"{self.grid_name} (outside it, or NaN) and were rejected (num_rejected counts them); "
+                          "scale the descriptors into the grid, or clip them (NoisyEvaluator(out_of_range='clip')); "
+                          "this container warns once", RuntimeWarning, stacklevel=3)

@@ -82,6 +82,7 @@ class LowSpreadGrid(MapElitesGrid):
                                 else type(spread).__name__))
         spread = spread.to(device=self.device, dtype=self.dtype)
         cells = self.flat_cells(descriptors, replication)
+        self.warn_off_grid(cells, fitness)
         cells = torch.where(torch.isfinite(spread) & (spread >= 0), cells, -1)  # counted as rejected
         store = self.store
         valid = valid_rows_of(store, cells, replication, genotypes, fitness)

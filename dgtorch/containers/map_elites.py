@@ -60,6 +60,7 @@ class MapElitesGrid(CellContainer):
         """
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
         cells = self.flat_cells(descriptors, replication)
+        self.warn_off_grid(cells, fitness)
         valid, survived, cells, newly_filled = map_elites_insert(
             self.store, self._scratch, cells, replication, genotypes, fitness, descriptors)
         self._register_filled(cells, newly_filled, grouped=False)
