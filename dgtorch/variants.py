@@ -209,6 +209,12 @@ def build_loop(name: str, task: Task, replications: int | None = None, device: t
         A fresh (uninitialised) loop.
     """
     names = set(SearchOptions.__dataclass_fields__)
+    overridable = set(VariantSpec.__dataclass_fields__) - {"name"}
+    unknown = sorted(set(options) - names - overridable)
+    if unknown:
+        raise ValueError(f"unknown variant settings: {unknown}; build_loop takes "
+                         f"{', '.join(sorted(names | overridable))}")
+    check_task(task)
     search = SearchOptions(**{k: v for k, v in options.items() if k in names})
     spec = variant_spec(name, **{k: v for k, v in options.items() if k not in names})
     container = build_container(spec, task, replications, device, dtype)
@@ -221,6 +227,28 @@ def build_loop(name: str, task: Task, replications: int | None = None, device: t
         protocol=build_protocol(spec, search.sampling_size),
         batch_size=batch_size, init_size=search.init_size, seed=search.seed,
     )
+
+
+TASK_NEEDS = ("grid", "genotype_dim", "descriptor_dim", "fitness_range")  # what build_loop reads of a task
+
+
+def check_task(task: Any) -> None:
+    """Up front, in plain words: what a task given to ``build_loop`` lacks, and a grid of
+    another dimension than its descriptors.
+
+    Raises:
+        TypeError: attributes of ``TASK_NEEDS`` are missing (all named).
+        ValueError: ``task.descriptor_dim`` differs from ``task.grid.descriptor_dim``.
+    """
+    missing = [name for name in TASK_NEEDS if not hasattr(task, name)]
+    if missing:
+        raise TypeError(f"the task ({type(task).__name__}) lacks {', '.join(missing)}: build_loop needs "
+                        f"{', '.join(TASK_NEEDS)} (dgtorch.interfaces.Task; evaluate and phenotype too, unless "
+                        "AskTell answers the evaluations)")
+    grid_dim = getattr(task.grid, "descriptor_dim", None)
+    if grid_dim != task.descriptor_dim:
+        raise ValueError(f"the task's grid has descriptor_dim {grid_dim} but the task's descriptors have "
+                         f"{task.descriptor_dim} dimensions: give it a grid of {task.descriptor_dim}")
 
 
 def offspring_batch(spec: VariantSpec, sampling_size: int) -> int:

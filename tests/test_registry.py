@@ -130,3 +130,17 @@ def test_settings_take_each_search_option_from_its_one_description():
     for name in ("depth", "mutation_rate", "selector"):  # the variant's own unless given
         assert settings[name].default is None
         assert settings[name].metadata["setting"].help == field_help(VariantSpec, name)
+
+
+def test_build_loop_checks_its_task_and_settings_up_front():
+    class NoGrid:
+        genotype_dim, descriptor_dim = 3, 2
+
+    with pytest.raises(TypeError, match="lacks grid, fitness_range: build_loop needs grid, genotype_dim"):
+        build_loop("deep-grid", NoGrid())
+    task = ReadOutTask()
+    task.grid = CartesianGrid((4, 4, 4))  # 3-D cells for 2-D descriptors
+    with pytest.raises(ValueError, match="grid has descriptor_dim 3 but the task's descriptors have 2"):
+        build_loop("deep-grid", task)
+    with pytest.raises(ValueError, match=r"unknown variant settings: \['sigma0'\]; build_loop takes .*sigma"):
+        build_loop("deep-grid", ReadOutTask(), sigma0=0.1)
