@@ -412,7 +412,7 @@ def test_batch_errors_name_the_tensor_that_disagrees_with_genotypes():
                                                      "genotypes (10, 12), got int64 (9,)"),
         ((genotypes, fitness, descriptors, rep.int()), "replication must be a long tensor of shape (10,) to match "
                                                        "genotypes (10, 12), got int32 (10,)"),
-        ((genotypes, fitness, descriptors, [0] * 10), "got list"),
+        ((genotypes, fitness, descriptors, [0] * 9), "replication must be a long tensor of shape (10,)"),
         ((torch.rand(10, 11), fitness, descriptors, rep), "genotypes must have shape (10, 12)"),
         ((torch.rand(12), fitness, descriptors, rep), "genotypes must have shape (B, 12)"),
     ]

@@ -194,7 +194,7 @@ def test_bad_batches_raise_clear_errors_and_leave_the_container_unchanged():
         ((torch.rand(4, 3), torch.rand(4, 1), torch.rand(4, 2)), ValueError, "fitness must have shape"),
         ((torch.rand(4, 3), torch.rand(4), torch.rand(4, 3)), ValueError, "descriptors must have shape"),
         ((torch.rand(4, 3), torch.ones(4, dtype=torch.long), torch.rand(4, 2)), TypeError, "floating point"),
-        (([[0.0] * 3] * 4, torch.rand(4), torch.rand(4, 2)), TypeError, "torch.Tensor"),
+        (([[0.0] * 2] * 4, torch.rand(4), torch.rand(4, 2)), ValueError, r"genotypes must have shape \(4, 3\)"),
     ]
     for args, error, message in cases:
         with pytest.raises(error, match=message):

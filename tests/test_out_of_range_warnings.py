@@ -68,3 +68,26 @@ def test_a_container_warns_once_for_rows_in_no_cell_but_not_for_invalid_ones():
     assert caught(lambda: container.add(genotypes, fitness, descriptors)) == []  # once per container
     clean = DeepGrid(CartesianGrid((4, 4)), 2, 3)
     assert caught(lambda: clean.add(genotypes[:1], fitness[:1], descriptors[:1])) == []
+
+
+@pytest.mark.parametrize("kind", ["deep-grid", "map-elites"])
+def test_containers_take_numpy_as_tell_does(kind):
+    import numpy as np
+
+    from dgtorch.containers import MapElitesGrid
+
+    grid = CartesianGrid((4, 4))
+    made = DeepGrid(grid, 2, 3) if kind == "deep-grid" else MapElitesGrid(grid, 3)
+    again = DeepGrid(grid, 2, 3) if kind == "deep-grid" else MapElitesGrid(grid, 3)
+    rng = np.random.default_rng(0)
+    genotypes, fitness, descriptors = rng.random((20, 3)), rng.random(20), rng.random((20, 2))
+    made.add(genotypes, fitness, descriptors, generator=torch.Generator().manual_seed(1))
+    again.add(torch.tensor(genotypes, dtype=torch.float32), torch.tensor(fitness, dtype=torch.float32),
+              torch.tensor(descriptors, dtype=torch.float32), generator=torch.Generator().manual_seed(1))
+    assert torch.equal(made.store.counts, again.store.counts)
+    torch.testing.assert_close(made.store.fitness, again.store.fitness, rtol=0, atol=0, equal_nan=True)
+    batched = DeepGrid(grid, 2, 3, replications=2)  # replication as a list too
+    batched.add(genotypes[:4], fitness[:4], descriptors[:4], [0, 1, 1, 0])
+    assert len(batched) == 4
+    with pytest.raises(ValueError, match=r"genotypes must have shape \(20, 3\)"):
+        made.add(rng.random((20, 4)), fitness, descriptors)

@@ -18,11 +18,11 @@ the checks of a container's arguments and ``add`` batches are
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterator, Protocol
+from typing import Any, Iterator, Protocol
 
 import torch
 
-from dgtorch.containers.input_checks import OffGridWarning, check_batch, check_float_dtype, whole_number
+from dgtorch.containers.input_checks import OffGridWarning, as_tensors, check_batch, check_float_dtype, whole_number
 from dgtorch.containers.members import Member, elite_slots, member_columns, member_slots, records, to_dataframe
 from dgtorch.containers.restore import container_class, register_container_kind, state_config
 from dgtorch.containers.state_checks import check_cell_state, check_config_keys, check_members
@@ -353,6 +353,12 @@ class CellContainer:
         (``dgtorch.containers.input_checks.check_batch``)."""
         return check_batch(genotypes, fitness, descriptors, replication, genotype_dim=self.genotype_dim,
                            descriptor_dim=self.descriptor_dim, device=self.device, replications=self.replications)
+
+    def batch_tensors(self, genotypes: Any, fitness: Any, descriptors: Any, replication: Any) -> tuple[Any, ...]:
+        """An ``add`` batch given as array-likes (numpy, lists) as tensors on this container's
+        device: the values in its dtype, ``replication`` as long; tensors pass unchanged."""
+        values = as_tensors(genotypes, fitness, descriptors, dtype=self.dtype, device=self.device)
+        return (*values, *as_tensors(replication, dtype=torch.long, device=self.device))
 
     def flat_cells(self, descriptors: torch.Tensor, replication: torch.Tensor | None) -> torch.Tensor:
         """Flat cell ids ``(B,)`` of a batch's descriptors (``replication * C + cell``), -1

@@ -45,8 +45,11 @@ class DeepGrid(CellContainer):
         non-finite values, are rejected and counted in ``num_rejected``.
 
         ``replication (B,)`` gives each row's replication for a container built with
-        ``replications=R``.
+        ``replications=R``. Array-likes (numpy arrays, lists) are taken too, as tensors of
+        the container's dtype on its device (``batch_tensors``).
         """
+        genotypes, fitness, descriptors, replication = self.batch_tensors(genotypes, fitness, descriptors,
+                                                                          replication)
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
         random_slots = torch.randint(0, self.depth, (fitness.shape[0],), generator=generator, device=self.device)
         cells = self.flat_cells(descriptors, replication)

@@ -108,3 +108,11 @@ class OffGridWarning:
                           f"{self.grid_name} (outside it, or NaN) and were rejected (num_rejected counts them); "
                           "scale the descriptors into the grid, or clip them (NoisyEvaluator(out_of_range='clip')); "
                           "this container warns once", RuntimeWarning, stacklevel=3)
+
+
+def as_tensors(*values: Any, dtype: torch.dtype, device: torch.device) -> tuple[Any, ...]:
+    """Each of ``values`` that is not a tensor (a numpy array, a list) as a tensor of
+    ``dtype`` on ``device``, the way ``AskTell.tell`` takes its answers; tensors and None
+    pass unchanged (``check_batch`` then checks them as they are)."""
+    return tuple(v if v is None or isinstance(v, torch.Tensor) else torch.as_tensor(v, dtype=dtype, device=device)
+                 for v in values)

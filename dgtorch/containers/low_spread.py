@@ -75,6 +75,8 @@ class LowSpreadGrid(MapElitesGrid):
             raise TypeError("a LowSpreadGrid needs each row's spread: insert offspring with "
                             "dgtorch.protocols.LowSpreadSampling(samples)(container, genotypes, replication, "
                             "evaluator), or pass add(..., spread=(B,) tensor)")
+        genotypes, fitness, descriptors, replication = self.batch_tensors(genotypes, fitness, descriptors,
+                                                                          replication)
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
         if not isinstance(spread, torch.Tensor) or spread.shape != fitness.shape or not spread.is_floating_point():
             raise ValueError(f"spread must be a floating tensor of shape {tuple(fitness.shape)} (one per row), got "

@@ -58,6 +58,8 @@ class MapElitesGrid(CellContainer):
 
         ``generator`` is accepted for a uniform container interface and not used.
         """
+        genotypes, fitness, descriptors, replication = self.batch_tensors(genotypes, fitness, descriptors,
+                                                                          replication)
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
         cells = self.flat_cells(descriptors, replication)
         self.warn_off_grid(cells, fitness)
