@@ -1,4 +1,5 @@
-"""Cheap validity masks used on every batch."""
+"""Cheap validity masks used on every batch, and the schedule of the checks that cost a
+host sync (``sampled_check``)."""
 
 from __future__ import annotations
 
@@ -17,3 +18,13 @@ def finite(values: torch.Tensor) -> torch.Tensor:
 def finite_rows(values: torch.Tensor) -> torch.Tensor:
     """``(B, k)`` -> ``(B,)`` bool: every entry of the row is finite."""
     return ((values * 0) == 0).all(dim=1)
+
+
+CHECKS_IN_FULL = 64  # a check that costs a host sync runs on every call up to this one...
+CHECK_EVERY = 32  # ... then on every 32nd (the evaluator's range checks, a container's off-grid check)
+
+
+def sampled_check(call: int) -> bool:
+    """Whether call number ``call`` (from 1) runs a sampled check: every call up to
+    ``CHECKS_IN_FULL``, then every ``CHECK_EVERY``-th."""
+    return call <= CHECKS_IN_FULL or call % CHECK_EVERY == 0

@@ -15,7 +15,7 @@ from typing import Protocol, cast
 
 import torch
 
-from dgtorch.checks import finite, finite_rows
+from dgtorch.checks import finite, finite_rows, sampled_check
 from dgtorch.interfaces import Task
 from dgtorch.kernels import native_form
 from dgtorch.keys import SAMPLE_BITS, key_of, shift_right, splitmix64
@@ -46,8 +46,6 @@ def box_muller_inputs(keys: torch.Tensor, pairs: int) -> tuple[torch.Tensor, tor
 
 
 OUT_OF_RANGE_POLICIES = ("reject", "clip")  # what NoisyEvaluator does with descriptors outside [0, 1]
-FITNESS_CHECKS_IN_FULL = 64  # the fitness-range check runs on every call up to this one...
-FITNESS_CHECK_EVERY = 32  # ... then on every 32nd (each check: ~6 kernels and one host sync)
 
 
 def in_unit_box(descriptors: torch.Tensor) -> torch.Tensor:
@@ -132,8 +130,8 @@ class NoisyEvaluator:
 
     **Fitness range.** A valid row whose raw fitness falls outside the task's
     ``fitness_range`` gives one ``RuntimeWarning`` per evaluator (its normalised fitness
-    leaves ``[0, 1]``). The check costs a host sync, so it runs on every call up to the
-    ``FITNESS_CHECKS_IN_FULL``-th, then on every ``FITNESS_CHECK_EVERY``-th.
+    leaves ``[0, 1]``). The check costs a host sync, so it runs on the calls
+    ``dgtorch.checks.sampled_check`` picks (every one up to the 64th, then every 32nd).
 
     **Task noise.** A task whose ``evaluate`` takes ``generator=`` or ``keys=`` gets the
     call's (see ``dgtorch.task``, "Intrinsic noise"); other tasks are called as
@@ -210,7 +208,7 @@ class NoisyEvaluator:
         descriptors, valid, ok = self._descriptor_policy(raw)
         counters = self.counters
         counters.calls += 1
-        sampled = counters.calls <= FITNESS_CHECKS_IN_FULL or counters.calls % FITNESS_CHECK_EVERY == 0
+        sampled = sampled_check(counters.calls)
         if not counters.fitness_warned and sampled:
             self._check_fitness_range(raw.fitness, ok)
         if not counters.descriptors_warned and sampled:

@@ -9,11 +9,13 @@ import pytest
 import torch
 
 from dgtorch import kernels
+from dgtorch.checks import CHECK_EVERY as FITNESS_CHECK_EVERY
+from dgtorch.checks import CHECKS_IN_FULL as FITNESS_CHECKS_IN_FULL
 from dgtorch.containers import AdaptiveGrid, DeepGrid, MapElitesGrid
 from dgtorch.grids import CartesianGrid
 from dgtorch.loop import MapElitesLoop
 from dgtorch.metrics import estimate_cells
-from dgtorch.noise import FITNESS_CHECK_EVERY, FITNESS_CHECKS_IN_FULL, NoisyEvaluator, keyed_normal, splitmix64
+from dgtorch.noise import NoisyEvaluator, keyed_normal, splitmix64
 from dgtorch.protocols import AdaptiveSampling, ExplicitAveraging
 from dgtorch.selection import EliteSelector
 from dgtorch.task import Evaluation, task_noise_arguments

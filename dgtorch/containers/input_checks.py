@@ -14,6 +14,8 @@ from typing import Any
 
 import torch
 
+from dgtorch.checks import sampled_check
+
 
 def whole_number(name: str, value: Any) -> int:
     """``value`` as an int; TypeError for a float, a bool or anything not integral."""
@@ -91,15 +93,15 @@ def check_batch(genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: tor
 class OffGridWarning:
     """A container's warning, once, when an add has rows with a finite fitness whose
     descriptors are in no cell (outside the grid, or NaN): rejected and counted in
-    ``num_rejected``. ``warning(cells, fitness)`` checks the first 64 adds, then every 32nd
-    (each check a host sync)."""
+    ``num_rejected``. Called with ``(cells, fitness)`` on each add; it checks the adds
+    ``dgtorch.checks.sampled_check`` picks (each check a host sync)."""
 
     def __init__(self, grid_name: str) -> None:
         self.grid_name, self.adds, self.warned = grid_name, 0, False
 
     def __call__(self, cells: torch.Tensor, fitness: torch.Tensor) -> None:
         self.adds += 1
-        if self.warned or (self.adds > 64 and self.adds % 32):
+        if self.warned or not sampled_check(self.adds):
             return
         count = int(((cells < 0) & torch.isfinite(fitness)).sum())
         if count:

@@ -15,6 +15,14 @@ from dgtorch.protocols.once import SingleEvaluation
 from dgtorch.task import Evaluation, check_evaluator_output
 
 
+def evaluate_samples(evaluator: Evaluator, genotypes: torch.Tensor, samples: int, descriptor_dim: int,
+                     generator: torch.Generator | None) -> Evaluation:
+    """``samples`` evaluations of each of ``genotypes (B, G)`` in one evaluator call,
+    sample-major (row ``k * B + i`` is sample ``k`` of genotype ``i``), checked."""
+    repeated = genotypes.repeat(samples, 1)
+    return check_evaluator_output(evaluator(repeated, generator), evaluator, repeated.shape[0], descriptor_dim)
+
+
 class ExplicitAveraging:
     """Evaluate each offspring ``samples`` times; add it with its mean fitness and
     mean descriptor (the paper's "Naive-N"). All ``samples`` evaluations count; a row is
@@ -35,9 +43,7 @@ class ExplicitAveraging:
         check_container(self, container)
         container = cast(Container, container)  # checked
         n = genotypes.shape[0]
-        repeated = genotypes.repeat(self.samples, 1)  # (samples * B, G), sample-major
-        evaluation = check_evaluator_output(evaluator(repeated, generator), evaluator, repeated.shape[0],
-                                            container.descriptor_dim)
+        evaluation = evaluate_samples(evaluator, genotypes, self.samples, container.descriptor_dim, generator)
         fitness = evaluation.fitness.view(self.samples, n).mean(dim=0)
         descriptors = evaluation.descriptors.view(self.samples, n, -1).mean(dim=0)
         valid = evaluation.valid.view(self.samples, n).all(dim=0)
@@ -74,8 +80,7 @@ class LowSpreadSampling:
         check_container(self, container)
         container = cast(LowSpreadGrid, container)  # checked
         n, d = genotypes.shape[0], container.descriptor_dim
-        repeated = genotypes.repeat(self.samples, 1)  # (samples * B, G), sample-major
-        evaluation = check_evaluator_output(evaluator(repeated, generator), evaluator, repeated.shape[0], d)
+        evaluation = evaluate_samples(evaluator, genotypes, self.samples, d, generator)
         descriptors = evaluation.descriptors.view(self.samples, n, d).transpose(0, 1)  # (B, samples, d)
         cells = container.grid.index(descriptors.reshape(-1, d)).view(n, self.samples)
         mode = most_frequent(cells)
