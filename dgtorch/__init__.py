@@ -2,14 +2,17 @@
 
 The pieces, each usable on its own on any torch device:
 
-- grids: ``CartesianGrid``, ``PolarGrid``, ``CVTGrid`` (k-means centroids, any dimension)
+- your problem without a class: ``Problem(genotype_dim, grid, evaluate, genotype_bounds=...)``
+- grids, in your units (``ranges=``): ``CartesianGrid``, ``PolarGrid``, ``CVTGrid`` (k-means
+  centroids, any dimension); boxes: ``Bounds``
 - containers: ``DeepGrid``, ``MapElitesGrid``, ``AdaptiveGrid``, ``LowSpreadGrid`` (ME-LS),
   ``ArchiveSamplingGrid``; their storage ``CellStore``;
   members as tables (``data()``, ``elites()``, ``to_pandas()``) or ``Member`` records;
   ``load_container(state)`` restores any of them; ``register_grid`` for your own grids
 - selection: ``RouletteSelector``, ``EliteSelector``, ``UniformSelector``
-- variation: ``polynomial_mutation``, ``gaussian_mutation`` (and callables)
-- noise: ``NoisyEvaluator``; tasks return an ``Evaluation``
+- variation: ``polynomial_mutation``, ``gaussian_mutation``, ``iso_line_variation`` (and callables)
+- noise: ``NoisyEvaluator`` (no synthetic noise unless asked; the paper's is ``PAPER_NOISE``);
+  tasks return an ``Evaluation``
 - evaluation protocols: ``SingleEvaluation``, ``ExplicitAveraging``, ``AdaptiveSampling``,
   ``LowSpreadSampling``, ``ArchiveSampling``, ``ParallelAdaptiveSampling``, ``ExtractMapElites``
 - the loop: ``MapElitesLoop``; driven from outside: ``AskTell``; variants by name:
@@ -23,6 +26,7 @@ The pieces, each usable on its own on any torch device:
 """
 
 from dgtorch.ask_tell import AskTell, Request
+from dgtorch.bounds import Bounds
 from dgtorch.containers import (
                                 AdaptiveGrid,
                                 AddResult,
@@ -59,7 +63,8 @@ from dgtorch.metrics import (
                                 raw_metrics,
                                 uqd_metrics,
 )
-from dgtorch.noise import NoisyEvaluator
+from dgtorch.noise import PAPER_NOISE, NoisyEvaluator
+from dgtorch.problem import Problem
 from dgtorch.protocols import (
                                 AdaptiveSampling,
                                 ArchiveSampling,
@@ -74,7 +79,14 @@ from dgtorch.settings import Settings
 from dgtorch.sweep import SweepRun, run_sweep
 from dgtorch.task import Evaluation
 from dgtorch.variants import VARIANTS, build_loop, variant_spec
-from dgtorch.variation import GaussianMutation, PolynomialMutation, gaussian_mutation, polynomial_mutation
+from dgtorch.variation import (
+                                GaussianMutation,
+                                IsoLineVariation,
+                                PolynomialMutation,
+                                gaussian_mutation,
+                                iso_line_variation,
+                                polynomial_mutation,
+)
 
 __version__ = "0.1.0"
 
@@ -91,4 +103,5 @@ __all__ = [
     "gaussian_mutation", "polynomial_mutation", "raw_metrics", "variant_spec",
     "ArchiveSampling", "ArchiveSamplingGrid", "ExtractMapElites", "LowSpreadGrid", "LowSpreadSampling",
     "ParallelAdaptiveSampling", "SweepRun", "run_sweep", "uqd_metrics",
+    "Bounds", "IsoLineVariation", "PAPER_NOISE", "Problem", "iso_line_variation",
 ]

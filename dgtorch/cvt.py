@@ -1,9 +1,10 @@
 """A centroidal Voronoi tessellation (CVT) of the descriptor space (Vassiliades et al. 2018).
 
-``CVTGrid(cells, descriptor_dim)`` places ``cells`` centroids in ``[0, 1]^d`` by a seeded
-k-means (Lloyd's iterations) on uniform random samples of the space; a descriptor's cell is
-its nearest centroid (Euclidean distance, ties to the lowest id), ``-1`` outside ``[0, 1]^d``
-or NaN. Any dimension: the cells stay ``cells`` however many descriptors there are, where a
+``CVTGrid(cells, descriptor_dim, ranges=...)`` places ``cells`` centroids in the box
+``ranges`` (default ``[0, 1]^d``) by a seeded k-means (Lloyd's iterations) on uniform random
+samples of the box; a descriptor's cell is its nearest centroid (Euclidean distance in the
+descriptors' own units, as pyribs' CVT archive; ties to the lowest id), ``-1`` outside the
+box or NaN. Any dimension: the cells stay ``cells`` however many descriptors there are, where a
 Cartesian grid's grow as a power of ``d``.
 
 The grid holds its centroids: its ``config()`` carries them, so a checkpoint rebuilds the
@@ -17,6 +18,7 @@ from typing import Sequence
 
 import torch
 
+from dgtorch.bounds import Bounds, BoundsSpec
 from dgtorch.grids import INVALID_CELL, register_grid
 
 DISTANCE_BLOCK = 1 << 22  # distances computed at once, descriptors x centroids (memory bound)
@@ -70,26 +72,30 @@ def _assign(points: torch.Tensor, centroids: torch.Tensor) -> torch.Tensor:
 
 @register_grid("cvt")
 class CVTGrid:
-    """``cells`` Voronoi cells of ``[0, 1]^descriptor_dim`` around k-means centroids.
+    """``cells`` Voronoi cells of the box ``ranges`` around k-means centroids.
 
     Args:
         cells: the number of cells (centroids), at least 1.
         descriptor_dim: the descriptors' dimension ``d``.
+        ranges: the box, ``[(low, high), ...]`` per dimension or one ``(low, high)``
+            (``dgtorch.bounds``; default ``[0, 1]^d``). k-means samples it uniformly.
         samples: uniform samples k-means runs on (default ``max(10 * cells, 10_000)``; at
             least ``cells``).
         seed: the samples' seed: the same arguments give the same centroids.
         iterations: Lloyd's iterations at most (they stop early once nothing moves). k-means
             costs ``cells x samples x iterations`` distances: for large grids give fewer
             samples, or the ``centroids`` of an earlier run.
-        centroids: ``(cells, d)`` centroids in ``[0, 1]^d`` to use instead of running k-means
-            (how ``config()`` rebuilds the grid).
+        centroids: ``(cells, d)`` centroids inside ``ranges`` to use instead of running
+            k-means (how ``config()`` rebuilds the grid).
     """
 
     def __init__(self, cells: int, descriptor_dim: int, samples: int | None = None, seed: int = 0,
-                 iterations: int = 20, centroids: Sequence[Sequence[float]] | torch.Tensor | None = None):
+                 iterations: int = 20, centroids: Sequence[Sequence[float]] | torch.Tensor | None = None,
+                 ranges: BoundsSpec = None):
         self.num_cells, self.descriptor_dim = int(cells), int(descriptor_dim)
         if self.num_cells < 1 or self.descriptor_dim < 1:
             raise ValueError(f"a CVT grid needs cells >= 1 and descriptor_dim >= 1, got {cells} and {descriptor_dim}")
+        self.bounds = Bounds.of(ranges, self.descriptor_dim, "ranges")
         self.samples = int(samples) if samples is not None else max(10 * self.num_cells, 10_000)
         if self.samples < self.num_cells:
             raise ValueError(f"samples ({self.samples}) must be at least cells ({self.num_cells})")
@@ -97,19 +103,28 @@ class CVTGrid:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         self.seed, self.iterations = int(seed), int(iterations)
         if centroids is None:
-            self.centroids = kmeans_centroids(self.num_cells, self.descriptor_dim, self.samples, self.seed,
-                                              self.iterations)
+            unit = kmeans_centroids(self.num_cells, self.descriptor_dim, self.samples, self.seed, self.iterations)
+            self.centroids = self.bounds.from_unit(unit)  # k-means in [0, 1]^d, then scaled: the same cells
         else:
-            self.centroids = _checked_centroids(centroids, self.num_cells, self.descriptor_dim)
+            self.centroids = _checked_centroids(centroids, self.num_cells, self.bounds)
         self._by_device: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
 
+    @property
+    def ranges(self) -> list[tuple[float, float]]:
+        """``[(low, high), ...]`` per dimension, in the user's units."""
+        return self.bounds.pairs()
+
     def __repr__(self) -> str:
-        return f"CVTGrid(cells={self.num_cells}, descriptor_dim={self.descriptor_dim}, seed={self.seed})"
+        ranges = "" if self.bounds.is_unit else f", ranges={self.ranges}"
+        return f"CVTGrid(cells={self.num_cells}, descriptor_dim={self.descriptor_dim}, seed={self.seed}{ranges})"
 
     def config(self) -> dict:
-        return {"type": "cvt", "cells": self.num_cells, "descriptor_dim": self.descriptor_dim,
-                "samples": self.samples, "seed": self.seed, "iterations": self.iterations,
-                "centroids": self.centroids.tolist()}
+        config = {"type": "cvt", "cells": self.num_cells, "descriptor_dim": self.descriptor_dim,
+                  "samples": self.samples, "seed": self.seed, "iterations": self.iterations,
+                  "centroids": self.centroids.tolist()}
+        if not self.bounds.is_unit:
+            config["ranges"] = [list(pair) for pair in self.ranges]
+        return config
 
     def _centroids_on(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
         key = (device, dtype)
@@ -119,14 +134,14 @@ class CVTGrid:
 
     def index(self, descriptors: torch.Tensor) -> torch.Tensor:
         """``(B, d)`` descriptors -> ``(B,)`` the nearest centroid's id, ``-1`` for a row
-        outside ``[0, 1]^d`` or with a NaN. Distances in the descriptors' dtype (float64
+        outside ``ranges`` or with a NaN. Distances in the descriptors' dtype (float64
         for integer ones)."""
         if not isinstance(descriptors, torch.Tensor):
             raise TypeError(f"descriptors must be a torch.Tensor, got {type(descriptors).__name__}")
         if descriptors.ndim != 2 or descriptors.shape[1] != self.descriptor_dim:
             raise ValueError(f"descriptors must have shape (B, {self.descriptor_dim}), got {tuple(descriptors.shape)}")
         points = descriptors if descriptors.is_floating_point() else descriptors.to(torch.float64)
-        inside = ((points >= 0) & (points <= 1)).all(dim=1)  # False for NaN
+        inside = self.bounds.contains(points)  # False for NaN
         safe = torch.where(inside[:, None], points, torch.zeros_like(points))
         cells = nearest_centroid(safe, self._centroids_on(points.device, points.dtype))
         return torch.where(inside, cells, torch.full_like(cells, INVALID_CELL))
@@ -136,12 +151,12 @@ class CVTGrid:
         return self.centroids.to(device=device, dtype=dtype)
 
 
-def _checked_centroids(values: Sequence[Sequence[float]] | torch.Tensor, cells: int, dim: int) -> torch.Tensor:
+def _checked_centroids(values: Sequence[Sequence[float]] | torch.Tensor, cells: int, bounds: Bounds) -> torch.Tensor:
     centroids = torch.as_tensor(values, dtype=torch.float64).detach().cpu().clone()
-    if centroids.shape != (cells, dim):
-        raise ValueError(f"centroids must have shape ({cells}, {dim}), got {tuple(centroids.shape)}")
-    if not bool(torch.isfinite(centroids).all()) or bool(((centroids < 0) | (centroids > 1)).any()):
-        raise ValueError("centroids must be finite and inside [0, 1]^d")
+    if centroids.shape != (cells, bounds.dim):
+        raise ValueError(f"centroids must have shape ({cells}, {bounds.dim}), got {tuple(centroids.shape)}")
+    if not bool(bounds.contains(centroids).all()):
+        raise ValueError(f"centroids must be finite and inside the grid's ranges {bounds.describe()}")
     if math.prod(centroids.shape) and torch.unique(centroids, dim=0).shape[0] != cells:
         raise ValueError("centroids must be distinct (two equal centroids would share a cell)")
     return centroids

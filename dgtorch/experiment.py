@@ -34,7 +34,7 @@ from dgtorch.metrics import (
     raw_metrics,
     uqd_metrics,
 )
-from dgtorch.plots import colourise, plot_containers, rasterise
+from dgtorch.plots import colourise, plot_containers, rasterise, require
 from dgtorch.run_control import RunCallback, stop_requests
 from dgtorch.run_folder import (
     EVENTS,
@@ -93,7 +93,8 @@ class Experiment:
 
     def __init__(self, config: dict | Settings, task: Task, logdir: str | os.PathLike[str],
                  state: dict | LoadedCheckpoint | None = None):
-        self.settings = config if isinstance(config, Settings) else Settings.from_config(config)
+        settings = config if isinstance(config, Settings) else Settings.from_config(config)
+        self.settings = settings.for_task(task)  # the config records the noise the run adds
         self.config = self.settings.as_config()
         self.task = task
         self.logdir = Path(logdir)
@@ -298,7 +299,8 @@ class Experiment:
         values = {k: v.tolist() for k, v in measured.items()}
         panels = self._panels(estimates) if (0 in due and self.config["images"]) else None
         images = None if panels is None else {
-            name: torch.from_numpy(colourise(rasterise(self.task.grid, v))) for name, v in panels.items()}
+            name: torch.from_numpy(colourise(rasterise(self.task.grid, v), *self._colour_scale()))
+            for name, v in panels.items()}
         if panels is not None and values["evaluations"][0] >= self.config["evals"]:
             self._container_figure(panels, values["evaluations"][0])
         for r in due:
@@ -322,14 +324,17 @@ class Experiment:
         generator = make_generator(int(self.config["seed"]) ^ ELITE_PANEL_MIX, self.loop.device)
         panels = {**panels, "best_reevaluated": elite_quality(self.loop.container, self.loop.evaluator,
                                                               self.config["n_repeat"], generator)}
-        figure = plot_containers(self.task.grid, panels, self.logdir / "containers.png",
-                                 title=f"{self.task.name} / {self.config['algo']}, replication 0, "
-                                       f"{evaluations:,} evaluations")
-        import matplotlib.pyplot as plt
-
-        plt.close(figure)
+        vmin, vmax = self._colour_scale()
+        title = f"{self.task.name} / {self.config['algo']}, replication 0, {evaluations:,} evaluations"
+        figure = plot_containers(self.task.grid, panels, self.logdir / "containers.png", vmin=vmin, vmax=vmax,
+                                 label="normalised fitness" if vmin is not None else "fitness", title=title)
+        require("matplotlib.pyplot", "plotting containers").close(figure)
         arrays: dict[str, Any] = {name: v.detach().to("cpu", torch.float32).numpy() for name, v in panels.items()}
         np.savez_compressed(self.logdir / "containers.npz", grid=json.dumps(self.task.grid.config()), **arrays)
+
+    def _colour_scale(self) -> tuple[float | None, float | None]:
+        """Pictures' colour scale: [0, 1] for normalised fitness (the paper's), else the data's."""
+        return (0.0, 1.0) if getattr(self.task, "fitness_range", None) is not None else (None, None)
 
     def _panels(self, estimates: CellEstimates) -> dict[str, torch.Tensor]:
         """Replication 0's container views ``(C,)`` each, as in the paper's container figures:

@@ -1,8 +1,11 @@
 """Discretisations of the descriptor space into cells.
 
-A grid maps a batch of descriptors ``(B, d)`` in ``[0, 1]^d`` to cell ids ``(B,)``
-(``torch.long``), with ``-1`` for a descriptor that belongs to no cell (NaN, outside
-``[0, 1]^d``, outside the polar disk). Grids hold no tensors: they work on whatever
+A grid maps a batch of descriptors ``(B, d)`` in the user's units to cell ids ``(B,)``
+(``torch.long``), with ``-1`` for a descriptor that belongs to no cell (NaN, outside the
+grid's ``ranges``, outside the polar disk). Each grid covers a box, its ``bounds``
+(``dgtorch.bounds.Bounds``): ``CartesianGrid(shape, ranges=[(-256, 256), (-256, 256)])``,
+``PolarGrid(centre=(x, y), radius=r)``; the default is ``[0, 1]^d``, the paper's. Grids
+hold no tensors of their own beyond small per-device tables: they work on whatever
 device and dtype the descriptors come in.
 
 A grid's ``config()`` names its type (``{"type": "cartesian", ...}``); ``grid_from_config``
@@ -17,11 +20,13 @@ from typing import Callable, Sequence, TypeVar, overload
 
 import torch
 
+from dgtorch.bounds import Bounds, BoundsSpec
 from dgtorch.interfaces import Grid
 from dgtorch.kernels import native_form
 from dgtorch.registry import Registry
 
 INVALID_CELL = -1
+_REFERENCE_RADIUS = 0.5  # the reference polar grid's disk, centred at (0.5, 0.5)
 
 GridClass = TypeVar("GridClass", bound=type)
 GRIDS: Registry[type] = Registry("grid type")  # grid classes by the "type" of their config()
@@ -99,7 +104,12 @@ def cartesian_index(descriptors: torch.Tensor, scale: torch.Tensor, last: torch.
 
 @register_grid("cartesian")
 class CartesianGrid:
-    """A regular grid over ``[0, 1]^d``; cells are numbered in row-major (C) order.
+    """A regular grid over the box ``ranges`` (default ``[0, 1]^d``); cells are numbered in
+    row-major (C) order.
+
+    ``ranges``: ``[(low, high), ...]`` one pair per axis, or one ``(low, high)`` for every
+    axis (``dgtorch.bounds``). The rules below are stated on ``[0, 1]``: a descriptor
+    ``x`` is binned as ``bd = (x - low) / (high - low)``.
 
     ``binning="round"`` is the reference's rule ``index = round(bd * (n - 1))``: cells are
     centred on the grid nodes ``k / (n - 1)`` and the two edge cells of each axis are half
@@ -107,7 +117,7 @@ class CartesianGrid:
     equal-width cells centred at ``(k + 0.5) / n``.
     """
 
-    def __init__(self, shape: Sequence[int], binning: str = "round"):
+    def __init__(self, shape: Sequence[int], binning: str = "round", ranges: BoundsSpec = None):
         shape = tuple(int(s) for s in shape)
         if not shape or any(s < 1 for s in shape):
             raise ValueError(f"grid shape must be a non-empty sequence of positive ints, got {shape}")
@@ -118,6 +128,7 @@ class CartesianGrid:
         self.shape = shape
         self.binning = binning
         self.descriptor_dim = len(shape)
+        self.bounds = Bounds.of(ranges, len(shape), "ranges")
         self.num_cells = math.prod(shape)
         strides = [math.prod(shape[i + 1:]) for i in range(len(shape))]
         self._strides = tuple(strides)
@@ -132,47 +143,68 @@ class CartesianGrid:
             self._table_cache[key] = (scale, sizes - 1, torch.tensor(self._strides, device=device))
         return self._table_cache[key]
 
+    @property
+    def ranges(self) -> list[tuple[float, float]]:
+        """``[(low, high), ...]`` per axis, in the user's units."""
+        return self.bounds.pairs()
+
     def __repr__(self) -> str:
-        return f"CartesianGrid(shape={self.shape}, binning={self.binning!r})"
+        ranges = "" if self.bounds.is_unit else f", ranges={self.ranges}"
+        return f"CartesianGrid(shape={self.shape}, binning={self.binning!r}{ranges})"
 
     def config(self) -> dict:
-        return {"type": "cartesian", "shape": list(self.shape), "binning": self.binning}
+        config = {"type": "cartesian", "shape": list(self.shape), "binning": self.binning}
+        if not self.bounds.is_unit:  # a unit grid's config is what it was before grids had ranges
+            config["ranges"] = [list(pair) for pair in self.ranges]
+        return config
 
     def index(self, descriptors: torch.Tensor) -> torch.Tensor:
-        """``(B, d)`` descriptors -> ``(B,)`` cell ids, ``-1`` outside ``[0, 1]^d`` or NaN."""
+        """``(B, d)`` descriptors -> ``(B,)`` cell ids, ``-1`` outside ``ranges`` or NaN."""
         _check_descriptors(descriptors, self.descriptor_dim)
         scale, last, strides = self._tables(descriptors.device, descriptors.dtype)
-        return cartesian_index(descriptors, scale, last, strides, self.binning == "round")
+        return cartesian_index(self.bounds.to_unit(descriptors), scale, last, strides, self.binning == "round")
 
     def centers(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """``(C, d)`` descriptor at the centre of each cell."""
+        """``(C, d)`` descriptor at the centre of each cell, in the grid's units."""
         axes = []
         for n in self.shape:
             k = torch.arange(n, dtype=torch.float64)
             axes.append(k / (n - 1) if self.binning == "round" else (k + 0.5) / n)
         mesh = torch.meshgrid(*axes, indexing="ij")
-        return torch.stack([m.reshape(-1) for m in mesh], dim=1).to(device=device, dtype=dtype)
+        unit = torch.stack([m.reshape(-1) for m in mesh], dim=1)
+        return self.bounds.from_unit(unit).to(device=device, dtype=dtype)
 
 
 @register_grid("polar")
 class PolarGrid:
-    """The reference's polar grid on the disk of radius 0.5 centred at (0.5, 0.5).
+    """The reference's polar grid on the disk of radius ``radius`` (0.5) centred at
+    ``centre`` ((0.5, 0.5)); its ``bounds`` are the disk's bounding box.
 
-    ``rings`` rings of width ``0.5 / (rings - 0.5)``; ring ``k`` holds
+    The rules below are stated for the reference's disk: another disk is its image under
+    ``x -> centre + (x - (0.5, 0.5)) * radius / 0.5``. ``rings`` rings of width
+    ``0.5 / (rings - 0.5)``; ring ``k`` holds
     ``round(sectors_outer * (k + 0.5) / (rings - 0.5))`` sectors. The defaults (57 rings,
     350 outer sectors) give the paper's 10062 cells. A descriptor farther than 0.5 from
     the centre is invalid. Cells are numbered ring by ring outwards, sectors
     counter-clockwise from the +x axis.
     """
 
-    def __init__(self, rings: int = 57, outer_sectors: int = 350):
+    def __init__(self, rings: int = 57, outer_sectors: int = 350, centre: Sequence[float] = (0.5, 0.5),
+                 radius: float = 0.5):
         if rings < 1 or outer_sectors < 1:
             raise ValueError("rings and outer_sectors must be positive")
+        centre = tuple(float(x) for x in centre)
+        if len(centre) != 2 or not all(math.isfinite(x) for x in centre):
+            raise ValueError(f"centre must be a finite (x, y), got {centre}")
+        if not (math.isfinite(radius) and radius > 0):
+            raise ValueError(f"radius must be finite and > 0, got {radius}")
         self.rings = int(rings)
         self.outer_sectors = int(outer_sectors)
         self.descriptor_dim = 2
-        self.radius = 0.5
-        self.ring_width = self.radius / (self.rings - 0.5)
+        self.centre, self.radius = centre, float(radius)
+        self.bounds = Bounds(tuple(x - radius for x in centre), tuple(x + radius for x in centre))
+        self._reference_disk = centre == (0.5, 0.5) and radius == 0.5
+        self.ring_width = _REFERENCE_RADIUS / (self.rings - 0.5)  # on the reference disk
         self.sectors_per_ring = tuple(
             max(1, int(math.floor(self.outer_sectors * (k + 0.5) / (self.rings - 0.5) + 0.5)))
             for k in range(self.rings)
@@ -194,21 +226,38 @@ class PolarGrid:
         return self._table_cache[device]
 
     def __repr__(self) -> str:
-        return f"PolarGrid(rings={self.rings}, outer_sectors={self.outer_sectors})"
+        disk = "" if self._reference_disk else f", centre={self.centre}, radius={self.radius}"
+        return f"PolarGrid(rings={self.rings}, outer_sectors={self.outer_sectors}{disk})"
 
     def config(self) -> dict:
-        return {"type": "polar", "rings": self.rings, "outer_sectors": self.outer_sectors}
+        config = {"type": "polar", "rings": self.rings, "outer_sectors": self.outer_sectors}
+        if not self._reference_disk:  # the reference disk's config is what it was before disks moved
+            config.update(centre=list(self.centre), radius=self.radius)
+        return config
+
+    def _to_reference(self, points: torch.Tensor) -> torch.Tensor:
+        """``(B, 2)`` points of this disk -> the reference disk's (the points themselves there)."""
+        if self._reference_disk:
+            return points
+        centre = torch.tensor(self.centre, device=points.device, dtype=points.dtype)
+        return (points - centre) * (0.5 / self.radius) + 0.5
+
+    def _from_reference(self, points: torch.Tensor) -> torch.Tensor:
+        if self._reference_disk:
+            return points
+        centre = torch.tensor(self.centre, device=points.device, dtype=points.dtype)
+        return (points - 0.5) * (self.radius / 0.5) + centre
 
     def index(self, descriptors: torch.Tensor) -> torch.Tensor:
         """``(B, 2)`` descriptors -> ``(B,)`` cell ids, ``-1`` off the disk or NaN."""
         _check_descriptors(descriptors, 2)
         dev = descriptors.device
-        offset = descriptors - 0.5
+        offset = self._to_reference(descriptors) - 0.5
         r = torch.linalg.vector_norm(offset, dim=1)
         t = torch.atan2(offset[:, 1], offset[:, 0])
         t = torch.where(t < 0, t + 2 * math.pi, t)
         ring = torch.clamp(_round_half_up(r / self.ring_width), max=self.rings - 1)
-        valid = r <= self.radius  # False for NaN
+        valid = r <= _REFERENCE_RADIUS  # False for NaN
         ring = torch.where(valid, ring, torch.zeros_like(ring)).long()
         sectors_table, offsets_table = self._tables(dev)
         sectors = sectors_table.index_select(0, ring)
@@ -229,7 +278,7 @@ class PolarGrid:
             angles.append(torch.arange(s, dtype=torch.float64) * (2 * math.pi / s))
         r, a = torch.cat(radii), torch.cat(angles)
         xy = torch.stack([0.5 + r * torch.cos(a), 0.5 + r * torch.sin(a)], dim=1)
-        return xy.to(device=device, dtype=dtype)
+        return self._from_reference(xy).to(device=device, dtype=dtype)
 
 
 def grid_from_config(config: dict) -> Grid:

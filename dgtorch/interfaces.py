@@ -39,16 +39,19 @@ __all__ = ["Container", "ContainerView", "EvaluationProtocol", "Evaluator", "Gri
 
 @runtime_checkable
 class Grid(Protocol):
-    """A discretisation of the descriptor space ``[0, 1]^d`` into ``num_cells`` cells.
+    """A discretisation of the descriptor space into ``num_cells`` cells.
 
     ``index``: descriptors ``(B, d)`` (floating point) -> cell ids ``(B,)`` long in
-    ``[0, num_cells)``, ``-1`` for a descriptor in no cell (NaN, outside ``[0, 1]^d``,
-    outside a polar disk). A grid holds no tensors of its own state: it works on whatever
-    device and dtype the descriptors come in. ``config()`` is a JSON-able dict naming its
+    ``[0, num_cells)``, ``-1`` for a descriptor in no cell (NaN, outside the grid's box,
+    outside a polar disk). Optional ``bounds`` (a ``dgtorch.bounds.Bounds``) is the box the
+    grid covers, in the descriptors' units: the evaluator's out-of-range policy and noise
+    clamp and the pictures read it; a grid without one covers ``[0, 1]^d``. A grid holds
+    no tensors of its own state: it works on whatever device and dtype the descriptors
+    come in. ``config()`` is a JSON-able dict naming its
     ``type``, from which ``dgtorch.grids.grid_from_config`` rebuilds it (checkpoints store
     it); a grid of your own is rebuilt once its class is registered with
     ``@dgtorch.grids.register_grid("type")``.
-    Implementations: ``CartesianGrid``, ``PolarGrid``.
+    Implementations: ``CartesianGrid``, ``PolarGrid``, ``CVTGrid``.
     """
 
     descriptor_dim: int
@@ -72,20 +75,22 @@ class Task(Protocol):
     """A problem to illuminate (``dgtorch.task``; the paper's are in ``tasks/``).
 
     - ``name``: short identifier used in logs and checkpoints;
-    - ``genotype_dim``: ``G``, genotypes live in ``[0, 1]^G``;
+    - ``genotype_dim``: ``G``; genotypes live in the task's optional ``genotype_bounds``
+      (default ``[0, 1]^G``);
     - ``descriptor_dim``: ``d``;
     - ``fitness_range``: ``(min, max)`` of the raw fitness, ``max > min``, used to
-      normalise it to ``[0, 1]``;
-    - ``grid``: the ``Grid`` its descriptors are binned on;
-    - ``phenotype``: genotypes ``(B, G)`` in ``[0, 1]`` -> phenotypes ``(B, P)``;
+      normalise it to ``[0, 1]``; None (or absent, for ``build_loop``): kept raw;
+    - ``grid``: the ``Grid`` its descriptors are binned on, in its ``ranges``;
+    - ``phenotype``: genotypes ``(B, G)`` -> phenotypes ``(B, P)``;
     - ``evaluate``: phenotypes ``(B, P)`` -> ``Evaluation`` of raw fitness ``(B,)``,
-      descriptors ``(B, d)`` in ``[0, 1]`` and validity ``(B,)`` bool. A row may be
-      invalid (``valid`` False), non-finite or have descriptors outside ``[0, 1]``: it is
+      descriptors ``(B, d)`` in the grid's ranges and validity ``(B,)`` bool. A row may be
+      invalid (``valid`` False), non-finite or have descriptors outside the ranges: it is
       then rejected and counted, not an error (``NoisyEvaluator(out_of_range="clip")``
       clamps such descriptors instead); a wrong type or shape is
       (``dgtorch.task.check_task_output``).
 
-    The paper's noise is the evaluator's (``NoisyEvaluator``). A task with noise of its own
+    The paper's synthetic noise is the evaluator's (``NoisyEvaluator``), added when the task
+    declares it (``synthetic_noise``, as the paper's tasks do) or the caller asks. A task with noise of its own
     takes it from the call by declaring keyword arguments, ``evaluate(phenotypes, *,
     generator=None)`` (the loop's generator: a run stays reproducible from its seed) and/or
     ``evaluate(phenotypes, *, keys=None)`` (the int64 keys ``(B,)`` of a keyed call, as
@@ -103,11 +108,11 @@ class Task(Protocol):
     name: str
     genotype_dim: int
     descriptor_dim: int
-    fitness_range: tuple[float, float]
+    fitness_range: tuple[float, float] | None
     grid: Grid
 
     def phenotype(self, genotypes: torch.Tensor) -> torch.Tensor:
-        """``(B, G)`` genotypes in ``[0, 1]`` -> ``(B, P)`` phenotypes."""
+        """``(B, G)`` genotypes -> ``(B, P)`` phenotypes."""
         ...
 
     def evaluate(self, phenotypes: torch.Tensor) -> Evaluation:
@@ -242,9 +247,9 @@ class Evaluator(Protocol):
     """Evaluates genotypes for the search and the metrics (``dgtorch.noise.NoisyEvaluator``).
 
     ``evaluator(genotypes (B, G), generator)`` -> ``Evaluation`` of normalised (possibly
-    noisy) fitness ``(B,)``, descriptors ``(B, d)`` in ``[0, 1]`` and validity ``(B,)``;
+    noisy) fitness ``(B,)``, descriptors ``(B, d)`` in the grid's ranges and validity ``(B,)``;
     rows the task marks invalid or returns non-finite values for have ``valid`` False
-    (``NoisyEvaluator`` also those whose descriptors leave ``[0, 1]``, by default).
+    (``NoisyEvaluator`` also those whose descriptors leave the grid's ranges, by default).
     Every call counts ``B`` evaluations against the budget. Noise comes from
     ``generator`` only. The library checks what an evaluator returns where it calls one
     (``dgtorch.task.check_evaluator_output``): anything but a ``dgtorch.Evaluation`` of
@@ -272,8 +277,8 @@ class KeyedEvaluator(Evaluator, Protocol):
 @runtime_checkable
 class Mutation(Protocol):
     """A variation operator (``dgtorch.variation``): ``mutation(genotypes (B, G),
-    generator)`` -> offspring ``(B, G)`` in ``[0, 1]``, a new tensor (parents unchanged),
-    same device and dtype. Implementations: ``PolynomialMutation``, ``GaussianMutation``."""
+    generator)`` -> offspring ``(B, G)`` in the genotype bounds, a new tensor (parents unchanged),
+    same device and dtype. Implementations: ``PolynomialMutation``, ``GaussianMutation``, ``IsoLineVariation``."""
 
     def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """``(B, G)`` parents -> ``(B, G)`` offspring."""

@@ -109,8 +109,12 @@ class MapElitesLoop:
         return torch.arange(self.num_replications, device=self.device).repeat_interleave(per_replication)
 
     def _random_genotypes(self, n: int) -> torch.Tensor:
-        return torch.rand(n, self.container.genotype_dim, generator=self.generator,
-                          device=self.device, dtype=self.container.dtype)
+        """``(n, G)`` uniform genotypes in the container's ``genotype_bounds`` (``[0, 1]^G``
+        for a container without)."""
+        uniform = torch.rand(n, self.container.genotype_dim, generator=self.generator,
+                             device=self.device, dtype=self.container.dtype)
+        bounds = getattr(self.container, "genotype_bounds", None)
+        return uniform if bounds is None else bounds.from_unit(uniform)
 
     def initialise(self) -> None:
         """Evaluate ``init_size`` uniform genotypes per replication and insert them (the

@@ -1,5 +1,9 @@
 """The paper's noise model: fitness normalisation, then Gaussian descriptor and fitness noise.
 
+The noise is the paper's benchmark's, not a user's problem's: ``NoisyEvaluator`` adds none
+unless asked, and the paper's tasks declare theirs (``synthetic_noise``, ``PAPER_NOISE``),
+which ``build_loop`` applies when the caller does not say otherwise.
+
 Noise comes from a ``torch.Generator`` (the usual case), or from integer keys: a keyed
 draw is a fixed function of its key (a counter-based generator, splitmix64 + Box-Muller),
 so the same (individual, sample number) always gets the same noise, whatever order the
@@ -15,14 +19,41 @@ from typing import Protocol, cast
 
 import torch
 
+from dgtorch.bounds import Bounds, bounds_of
 from dgtorch.checks import finite, finite_rows, sampled_check
 from dgtorch.interfaces import Task
 from dgtorch.kernels import native_form
 from dgtorch.keys import SAMPLE_BITS, key_of, shift_right, splitmix64
 from dgtorch.task import Evaluation, check_task_output, task_noise_arguments
 
-__all__ = ["EvaluatorCounters", "NoisyEvaluator", "OUT_OF_RANGE_POLICIES", "SAMPLE_BITS", "key_of",
-           "keyed_normal", "splitmix64"]
+__all__ = ["EvaluatorCounters", "NoisyEvaluator", "OUT_OF_RANGE_POLICIES", "PAPER_NOISE", "SAMPLE_BITS",
+           "SyntheticNoise", "key_of", "keyed_normal", "splitmix64", "synthetic_noise_of"]
+
+
+class SyntheticNoise(tuple):
+    """``(fitness, descriptors)``: the standard deviations of the Gaussian noise added to
+    normalised fitness and to descriptors (a task's ``synthetic_noise``)."""
+
+    def __new__(cls, fitness: float, descriptors: float) -> "SyntheticNoise":
+        return super().__new__(cls, (float(fitness), float(descriptors)))
+
+    @property
+    def fitness(self) -> float:
+        return self[0]
+
+    @property
+    def descriptors(self) -> float:
+        return self[1]
+
+
+PAPER_NOISE = SyntheticNoise(fitness=0.05, descriptors=0.01)  # the paper's benchmark (Flageat & Cully 2020)
+
+
+def synthetic_noise_of(task: object) -> SyntheticNoise:
+    """The noise ``task`` declares (its ``synthetic_noise``: the paper's tasks, ``PAPER_NOISE``),
+    none for a task that declares none (a user's problem, noisy or not, is evaluated as it is)."""
+    declared = getattr(task, "synthetic_noise", None)
+    return SyntheticNoise(0.0, 0.0) if declared is None else SyntheticNoise(*declared)
 
 
 def keyed_normal(keys: torch.Tensor, count: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -45,15 +76,7 @@ def box_muller_inputs(keys: torch.Tensor, pairs: int) -> tuple[torch.Tensor, tor
     return 1.0 - uniform[:, 0::2], (2 * math.pi) * uniform[:, 1::2]
 
 
-OUT_OF_RANGE_POLICIES = ("reject", "clip")  # what NoisyEvaluator does with descriptors outside [0, 1]
-
-
-def in_unit_box(descriptors: torch.Tensor) -> torch.Tensor:
-    """``(B, d)`` -> ``(B,)`` bool: every component lies in ``[0, 1]``; False for NaN and
-    +-inf, so it also says the row is finite. (Clamping changes exactly the components
-    outside ``[0, 1]`` and NaN never equals itself: two kernels and a row reduction, fewer
-    than ``>= 0`` and ``<= 1``.)"""
-    return (torch.clamp(descriptors, 0.0, 1.0) == descriptors).all(dim=1)
+OUT_OF_RANGE_POLICIES = ("reject", "clip")  # what NoisyEvaluator does with descriptors outside the grid's ranges
 
 
 class EvaluatorCounters:
@@ -62,9 +85,9 @@ class EvaluatorCounters:
     - ``rows``: rows evaluated (an int);
     - ``in_range_rows``: 0-dim long tensor on the device of the latest call, updated in
       place (two small kernels a call, no host sync): rows whose raw descriptors all lay
-      in ``[0, 1]``;
+      in the grid's ranges;
     - ``out_of_range_rows``: ``rows - in_range_rows`` (a 0-dim tensor; read it with
-      ``int(...)``): rows whose raw task descriptors were not all in ``[0, 1]`` (a NaN or
+      ``int(...)``): rows whose raw task descriptors were not all in the ranges (a NaN or
       infinite component counts too), whether or not the task marked them valid. Under
       ``"reject"`` each of them is invalid, under ``"clip"`` the finite ones were clamped;
     - ``calls``: evaluator calls so far;
@@ -85,7 +108,7 @@ class EvaluatorCounters:
         return self.rows - self.in_range_rows
 
     def count_rows(self, in_range: torch.Tensor) -> None:
-        """Count a call's rows, ``in_range (B,)`` bool those in ``[0, 1]`` (tensor ops only)."""
+        """Count a call's rows, ``in_range (B,)`` bool those in range (tensor ops only)."""
         self.rows += in_range.shape[0]
         count = torch.count_nonzero(in_range)
         if count.device != self.in_range_rows.device:  # the first call on another device
@@ -107,20 +130,26 @@ class _GeneratorTask(Protocol):
 
 
 class NoisyEvaluator:
-    """Evaluates genotypes on a task with normalised fitness and the paper's noise.
+    """Evaluates genotypes on a task: normalised fitness, the descriptor policy and, when
+    asked, the paper's synthetic noise.
 
-    ``f_n = (f - min) / (max - min)`` with the task's ``fitness_range``; then
-    ``bd = clip(bd + N(0, descriptor_noise^2), 0, 1)``; then ``f_n += N(0, fitness_noise^2)``
-    (both figures are standard deviations). With both noises at 0 it is the noise-free
-    evaluator. The random draws come from the ``generator`` passed to each call, so a
-    run is reproducible from its seed.
+    ``f_n = (f - min) / (max - min)`` with the task's ``fitness_range`` (a task without one,
+    or with ``fitness_range=None``, keeps its raw fitness); then
+    ``bd = clip(bd + N(0, descriptor_noise^2), low, high)`` within the grid's ranges
+    (``task.grid.bounds``, default ``[0, 1]^d``); then ``f_n += N(0, fitness_noise^2)`` (both
+    figures are standard deviations, the descriptors' in the grid's units). The defaults add
+    no noise: the paper's figures are ``PAPER_NOISE``, which its tasks declare and
+    ``build_loop`` applies. The random draws come from the ``generator`` passed to each call,
+    so a run is reproducible from its seed.
 
-    **Descriptors outside [0, 1]** (the task's raw descriptors, before the noise; one policy
-    for every path, with or without noise, by generator or by keys, search or metrics):
+    **Descriptors outside the grid's ranges** (the task's raw descriptors, before the noise;
+    one policy for every path, with or without noise, by generator or by keys, search or
+    metrics):
 
     - ``out_of_range="reject"`` (default): the row is invalid, so the containers reject
       and count it (as the grid would without noise);
-    - ``out_of_range="clip"``: its descriptors are clamped into ``[0, 1]`` before the noise.
+    - ``out_of_range="clip"``: its descriptors are clamped into the ranges before the noise
+      (into the edge cells, as pyribs does).
 
     NaN or infinite values make a row invalid under both. ``counters.out_of_range_rows``
     counts such rows (``EvaluatorCounters``), and the evaluator warns once with the count of
@@ -130,7 +159,7 @@ class NoisyEvaluator:
 
     **Fitness range.** A valid row whose raw fitness falls outside the task's
     ``fitness_range`` gives one ``RuntimeWarning`` per evaluator (its normalised fitness
-    leaves ``[0, 1]``). The check costs a host sync, so it runs on the calls
+    leaves ``[0, 1]``; the fitness is kept as it is). The check costs a host sync, so it runs on the calls
     ``dgtorch.checks.sampled_check`` picks (every one up to the 64th, then every 32nd).
 
     **Task noise.** A task whose ``evaluate`` takes ``generator=`` or ``keys=`` gets the
@@ -139,26 +168,31 @@ class NoisyEvaluator:
 
     Args:
         task: the task (``interfaces.Task``).
-        fitness_noise: standard deviation of the noise on normalised fitness, >= 0.
-        descriptor_noise: standard deviation of the noise on descriptors, >= 0.
+        fitness_noise: standard deviation of the noise on normalised fitness, >= 0
+            (default 0).
+        descriptor_noise: standard deviation of the noise on descriptors, >= 0 (default 0).
         out_of_range: ``"reject"`` or ``"clip"`` (above).
     """
 
-    def __init__(self, task: Task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
+    def __init__(self, task: Task, fitness_noise: float = 0.0, descriptor_noise: float = 0.0,
                  out_of_range: str = "reject"):
         if fitness_noise < 0 or descriptor_noise < 0:
             raise ValueError("noise standard deviations must be >= 0")
         if out_of_range not in OUT_OF_RANGE_POLICIES:
             raise ValueError(f"out_of_range must be one of {OUT_OF_RANGE_POLICIES}, got {out_of_range!r}")
-        lo, hi = task.fitness_range
+        fitness_range = getattr(task, "fitness_range", None)
+        lo, hi = (0.0, math.inf) if fitness_range is None else fitness_range
         if not hi > lo:
             raise ValueError(f"task fitness_range must be (min, max) with max > min, got {task.fitness_range}")
         self.task = task
+        self.normalises = fitness_range is not None
+        # the box the descriptors must lie in, and are clamped into: the grid's ranges
+        self.descriptor_bounds: Bounds = bounds_of(getattr(task, "grid", None), task.descriptor_dim)
         self.fitness_noise = float(fitness_noise)
         self.descriptor_noise = float(descriptor_noise)
         self.out_of_range = out_of_range
-        self.fitness_min, self.fitness_scale = float(lo), float(hi - lo)
-        self.fitness_max = float(hi)
+        self.fitness_min, self.fitness_scale = float(lo), float(hi - lo) if self.normalises else 1.0
+        self.fitness_max = float(hi) if self.normalises else math.inf
         self.task_takes_generator, self.task_takes_keys = task_noise_arguments(task)
         self._plain_task = not (self.task_takes_generator or self.task_takes_keys)
         # A deterministic task is asked for each distinct phenotype of a call once.
@@ -189,8 +223,8 @@ class NoisyEvaluator:
                  keys: torch.Tensor | None = None) -> Evaluation:
         """``(B, G)`` genotypes -> ``Evaluation`` with normalised, noisy fitness ``(B,)`` and
         noisy descriptors ``(B, d)``. Rows the task marks invalid, returns non-finite
-        values for or (under ``"reject"``) descriptors outside ``[0, 1]`` for have ``valid``
-        False.
+        values for or (under ``"reject"``) descriptors outside the grid's ranges for have
+        ``valid`` False.
 
         With ``keys (B,)`` (int64) the noise of each row is ``keyed_normal(keys)`` and the
         generator is not used."""
@@ -209,19 +243,19 @@ class NoisyEvaluator:
         counters = self.counters
         counters.calls += 1
         sampled = sampled_check(counters.calls)
-        if not counters.fitness_warned and sampled:
+        if not counters.fitness_warned and sampled and self.normalises:
             self._check_fitness_range(raw.fitness, ok)
         if not counters.descriptors_warned and sampled:
             self._check_descriptor_range(raw.descriptors, ok)
-        fitness = (raw.fitness - self.fitness_min) / self.fitness_scale
+        fitness = (raw.fitness - self.fitness_min) / self.fitness_scale if self.normalises else raw.fitness
         if keys is not None and self.noisy:
             noise = keyed_normal(keys, descriptors.shape[1] + 1, descriptors.dtype)
-            descriptors = torch.clamp(descriptors + self.descriptor_noise * noise[:, 1:], 0.0, 1.0)
+            descriptors = self.descriptor_bounds.clamp(descriptors + self.descriptor_noise * noise[:, 1:])
             return Evaluation(fitness + self.fitness_noise * noise[:, 0], descriptors, valid)
         if self.descriptor_noise > 0:
             noise = torch.randn(descriptors.shape, generator=generator, device=descriptors.device,
                                 dtype=descriptors.dtype)
-            descriptors = torch.clamp(descriptors + self.descriptor_noise * noise, 0.0, 1.0)
+            descriptors = self.descriptor_bounds.clamp(descriptors + self.descriptor_noise * noise)
         if self.fitness_noise > 0:
             noise = torch.randn(fitness.shape, generator=generator, device=fitness.device,
                                 dtype=fitness.dtype)
@@ -273,25 +307,26 @@ class NoisyEvaluator:
         ok = raw.valid & finite(raw.fitness)
         descriptors = raw.descriptors
         if self.out_of_range == "reject":
-            in_range = in_unit_box(descriptors)  # in [0, 1] implies finite
+            in_range = self.descriptor_bounds.contains(descriptors)  # in range implies finite
             self.counters.count_rows(in_range)
             return descriptors, ok & in_range, ok
-        clamped = torch.clamp(descriptors, 0.0, 1.0)
+        clamped = self.descriptor_bounds.clamp(descriptors)
         self.counters.count_rows((clamped == descriptors).all(dim=1))
         return clamped, ok & finite_rows(descriptors), ok
 
     def _check_descriptor_range(self, descriptors: torch.Tensor, ok: torch.Tensor) -> None:
-        """Warn (once per evaluator) if rows of ``ok (B,)`` have raw descriptors outside
-        ``[0, 1]^d``: rejected under ``"reject"``, clamped into the edge cells under ``"clip"``.
+        """Warn (once per evaluator) if rows of ``ok (B,)`` have raw descriptors outside the
+        grid's ranges: rejected under ``"reject"``, clamped into the edge cells under ``"clip"``.
         One host sync, on the calls the fitness check runs on."""
-        outside = ok & ~in_unit_box(descriptors)
+        outside = ok & ~self.descriptor_bounds.contains(descriptors)
         count = int(outside.sum())
         if not count:
             return
         self.counters.descriptors_warned = True
+        box = self.descriptor_bounds.describe()
         what = ("were rejected (pass out_of_range='clip' to clamp them into the edge cells instead)"
-                if self.out_of_range == "reject" else "were clamped into [0, 1] (out_of_range='clip')")
-        warnings.warn(f"task {self.task.name!r} returned descriptors outside [0, 1]^d: {count} of "
+                if self.out_of_range == "reject" else f"were clamped into {box} (out_of_range='clip')")
+        warnings.warn(f"task {self.task.name!r} returned descriptors outside the grid's ranges {box}: {count} of "
                       f"{descriptors.shape[0]} rows of one call {what}; evaluator.counters.out_of_range_rows "
                       f"counts every such row (this evaluator warns once)", RuntimeWarning, stacklevel=3)
 

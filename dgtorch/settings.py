@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import torch
 
 from dgtorch.containers import DeepGrid, MapElitesGrid
+from dgtorch.noise import synthetic_noise_of
 from dgtorch.selection import SELECTORS
 from dgtorch.variants import VARIANT_NAMES, VARIANTS, SearchOptions, VariantSpec, build_loop, field_help, variant_spec
 from dgtorch.variation import MUTATIONS
@@ -87,7 +88,9 @@ def evaluation_count(name: str, value: Any) -> int | None:
 
 
 def noise_std(name: str, value: Any) -> Any:
-    # Checked, not converted: the config keeps the number as given.
+    # Checked, not converted: the config keeps the number as given (None: the task's own).
+    if value is None:
+        return None
     if not (float(value) >= 0 and math.isfinite(float(value))):
         raise ValueError(f"{name} must be a finite number >= 0, got {value}")
     return value
@@ -223,9 +226,10 @@ class Settings:
     selector: str | None = variant_setting(
         "selector", section="algorithm", choices=tuple(SELECTORS),
         default_help=f"the variant's; deep-grid {DeepGrid.paper_selector}, others {MapElitesGrid.paper_selector}")
-    fitness_noise: float = search_setting("fitness_noise", section="algorithm", parse=non_negative, check=noise_std)
-    descriptor_noise: float = search_setting("descriptor_noise", section="algorithm", parse=non_negative,
-                                             check=noise_std)
+    fitness_noise: float | None = search_setting("fitness_noise", section="algorithm", parse=non_negative,
+                                                 check=noise_std, default_help="the task's; the paper's tasks 0.05")
+    descriptor_noise: float | None = search_setting("descriptor_noise", section="algorithm", parse=non_negative,
+                                                    check=noise_std, default_help="the task's; the paper's tasks 0.01")
     out_of_range: str = search_setting("out_of_range", section="algorithm", choices=("reject", "clip"))
     # -- metrics and output
     metrics_every: int | None = setting(
@@ -270,6 +274,15 @@ class Settings:
     def as_config(self) -> dict:
         """The plain dict written to ``config.json`` and checkpoints."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def for_task(self, task: object) -> "Settings":
+        """These settings with the synthetic noise left to the task (None) made the task's
+        own (``dgtorch.noise.synthetic_noise_of``), so that a run's config records the figures
+        it ran with."""
+        declared = synthetic_noise_of(task)
+        return replace(self, fitness_noise=declared.fitness if self.fitness_noise is None else self.fitness_noise,
+                       descriptor_noise=declared.descriptors if self.descriptor_noise is None
+                       else self.descriptor_noise)
 
     def loop_options(self) -> dict:
         """The settings that ``build_loop`` takes, by name."""

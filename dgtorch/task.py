@@ -1,18 +1,28 @@
 """What the library expects of a task, and the checks applied to what a task returns.
 
-A task is any object with these attributes (see ``tasks/`` for the benchmark tasks):
+A task is any object with these attributes (see ``tasks/`` for the benchmark tasks, and
+``dgtorch.problem.Problem`` to declare one without writing a class):
 
 - ``name``: short identifier used in logs and checkpoints.
-- ``genotype_dim``: G, genotypes live in ``[0, 1]^G``.
+- ``genotype_dim``: G.
+- ``genotype_bounds`` (optional): the genes' box, ``(low, high)`` or one pair per gene
+  (``dgtorch.bounds``); default ``[0, 1]^G``. Initial genotypes are uniform in it, the
+  mutations ``build_loop`` builds keep offspring in it, and its container refuses rows
+  outside it.
 - ``descriptor_dim``: d.
-- ``fitness_range``: ``(min, max)`` of the raw fitness, used to normalise it to ``[0, 1]``
-  (``NoisyEvaluator`` warns once when a valid row's raw fitness falls outside it).
-- ``grid``: the grid (``CartesianGrid``/``PolarGrid``) its descriptors are binned on.
-- ``phenotype(genotypes)``: ``(B, G)`` genotypes in ``[0, 1]`` -> ``(B, P)`` phenotypes.
+- ``fitness_range`` (optional): ``(min, max)`` of the raw fitness, used to normalise it to
+  ``[0, 1]`` (``NoisyEvaluator`` warns once when a valid row's raw fitness falls outside
+  it); without one (or None) the fitness is kept raw.
+- ``synthetic_noise`` (optional): ``(fitness std, descriptor std)`` of the synthetic noise
+  ``build_loop`` adds by default (the paper's tasks: ``dgtorch.noise.PAPER_NOISE``); none
+  without one.
+- ``grid``: the grid (``CartesianGrid``/``PolarGrid``/``CVTGrid``) its descriptors are
+  binned on; its ``ranges`` are the descriptors' units.
+- ``phenotype(genotypes)``: ``(B, G)`` genotypes -> ``(B, P)`` phenotypes.
 - ``evaluate(phenotypes)``: ``(B, P)`` -> ``Evaluation`` of raw fitness ``(B,)``,
-  descriptors ``(B, d)`` in ``[0, 1]`` and validity ``(B,)``. A row whose descriptors
-  leave ``[0, 1]`` is rejected by default (``NoisyEvaluator(out_of_range="reject")``; with
-  ``"clip"`` it is clamped into ``[0, 1]`` instead).
+  descriptors ``(B, d)`` in the grid's ranges and validity ``(B,)``. A row whose
+  descriptors leave the ranges is rejected by default
+  (``NoisyEvaluator(out_of_range="reject")``; with ``"clip"`` it is clamped into them).
 
 **Intrinsic noise.** A task with noise of its own declares where it draws it from by
 taking keyword arguments in ``evaluate`` (``NoisyEvaluator`` looks at the signature once,

@@ -41,9 +41,10 @@ import re
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import TYPE_CHECKING, Any
 
+from dgtorch.bounds import Bounds
 from dgtorch.containers import container_class
 from dgtorch.loop import MapElitesLoop
-from dgtorch.noise import NoisyEvaluator
+from dgtorch.noise import NoisyEvaluator, synthetic_noise_of
 from dgtorch.protocols import PROTOCOLS
 from dgtorch.selection import default_selector, make_selector
 from dgtorch.variation import make_mutation
@@ -133,18 +134,34 @@ def variant_spec(name: str, **overrides: Any) -> VariantSpec:
 
 def build_container(spec: VariantSpec, task: Task, replications: int | None = None,
                     device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> CellContainer:
-    """An empty container of the kind ``spec`` names (``dgtorch.containers.CONTAINERS``)."""
+    """An empty container of the kind ``spec`` names (``dgtorch.containers.CONTAINERS``), with
+    the task's ``genotype_bounds`` when it declares some."""
     import torch
 
+    bounds = task_genotype_bounds(task)
+    options = {} if bounds is None else {"genotype_bounds": bounds}
     return container_class(spec.container).for_variant(spec, task.grid, task.genotype_dim, replications, device,
-                                                       dtype or torch.float32)
+                                                       dtype or torch.float32, **options)
 
 
-def build_evaluator(spec: VariantSpec, task: Task, fitness_noise: float = 0.05, descriptor_noise: float = 0.01,
-                    out_of_range: str = "reject") -> NoisyEvaluator:
+def task_genotype_bounds(task: Any) -> Bounds | None:
+    """The genotype box ``task`` declares (its ``genotype_bounds``), or None (``[0, 1]^G``,
+    the paper's tasks)."""
+    declared = getattr(task, "genotype_bounds", None)
+    return None if declared is None else Bounds.of(declared, task.genotype_dim, "the task's genotype_bounds")
+
+
+def build_evaluator(spec: VariantSpec, task: Task, fitness_noise: float | None = None,
+                    descriptor_noise: float | None = None, out_of_range: str = "reject") -> NoisyEvaluator:
+    """The variant's evaluator on ``task``: the noise given, or (None) the task's declared
+    ``synthetic_noise`` (the paper's tasks: ``dgtorch.noise.PAPER_NOISE``; none for a task that
+    declares none); a noise-free variant adds none."""
     if not spec.noisy:
         return NoisyEvaluator(task, 0.0, 0.0, out_of_range=out_of_range)
-    return NoisyEvaluator(task, fitness_noise, descriptor_noise, out_of_range=out_of_range)
+    declared = synthetic_noise_of(task)
+    return NoisyEvaluator(task, declared.fitness if fitness_noise is None else fitness_noise,
+                          declared.descriptors if descriptor_noise is None else descriptor_noise,
+                          out_of_range=out_of_range)
 
 
 def build_protocol(spec: VariantSpec, sampling_size: int | None = None) -> EvaluationProtocol:
@@ -163,20 +180,38 @@ class SearchOptions:
     each field's default and meaning are described here once (``field_help``), and
     ``dgtorch.settings.Settings`` derives its settings of the same names from them."""
 
-    seed: int = _option(0, "random seed")
+    seed: int = _option(0, "random seed: a run is reproducible from it")
     batch_size: int = _option(100, "offspring per generation")
     sampling_size: int | None = _option(
         None, "evaluations per generation per replication (the TEVC paper's sampling size): the offspring "
               "batch becomes what is left after the method's re-evaluations, divided by its samples per "
               "offspring (naive-N, me-ls: SIZE // N); adaptive sampling, whose cost per offspring varies, "
               "takes SIZE offspring")
-    init_size: int = _option(200, "initial random genotypes")
-    fitness_noise: float = _option(0.05, "std of the noise on normalised fitness")
-    descriptor_noise: float = _option(0.01, "std of the noise on descriptors")
-    out_of_range: str = _option("reject", "task descriptors outside [0, 1]: reject the row (counted) or clip it")
-    mutation: str = _option("polynomial", "mutation operator")
+    init_size: int = _option(200, "initial random genotypes, uniform in the genotype bounds")
+    fitness_noise: float | None = _option(
+        None, "std of the synthetic Gaussian noise added to normalised fitness; default: the task's own "
+              "(the paper's tasks: 0.05), none for a task that declares none")
+    descriptor_noise: float | None = _option(
+        None, "std of the synthetic Gaussian noise added to descriptors, in the grid's units; default: the "
+              "task's own (the paper's tasks: 0.01), none for a task that declares none")
+    out_of_range: str = _option("reject", "task descriptors outside the grid's ranges: reject the row (counted) "
+                                          "or clip it into the edge cells")
+    mutation: str = _option("polynomial", "mutation operator: polynomial, gaussian or iso-line")
     eta: float = _option(10.0, "polynomial mutation eta")
-    sigma: float = _option(0.05, "gaussian mutation sigma (iso-line: its isotropic sigma)")
+    sigma: float = _option(0.05, "gaussian mutation sigma, in the genes' units (iso-line: its isotropic sigma)")
+
+
+def options_table() -> str:
+    """The markdown table of ``build_loop``'s settings: each ``SearchOptions`` field and
+    each ``VariantSpec`` field with a meaning, with its default and what it means (what
+    docs/pyribs.md shows; a test keeps the two equal)."""
+    rows = ["| setting | default | meaning |", "|---|---|---|"]
+    for record in (SearchOptions, VariantSpec):
+        for entry in fields(record):
+            if "help" in entry.metadata:
+                default = "the variant's" if record is VariantSpec else repr(entry.default)
+                rows.append(f"| `{entry.name}` | {default} | {entry.metadata['help']} |")
+    return "\n".join(rows)
 
 
 def field_help(record: type, name: str) -> str:
@@ -222,14 +257,15 @@ def build_loop(name: str, task: Task, replications: int | None = None, device: t
     return MapElitesLoop(
         container=container,
         evaluator=build_evaluator(spec, task, search.fitness_noise, search.descriptor_noise, search.out_of_range),
-        mutation=make_mutation(search.mutation, spec.mutation_rate, eta=search.eta, sigma=search.sigma),
+        mutation=make_mutation(search.mutation, spec.mutation_rate, eta=search.eta, sigma=search.sigma,
+                               bounds=task_genotype_bounds(task)),
         selector=build_selector(spec, container),
         protocol=build_protocol(spec, search.sampling_size),
         batch_size=batch_size, init_size=search.init_size, seed=search.seed,
     )
 
 
-TASK_NEEDS = ("grid", "genotype_dim", "descriptor_dim", "fitness_range")  # what build_loop reads of a task
+TASK_NEEDS = ("grid", "genotype_dim", "descriptor_dim")  # what build_loop reads of a task (fitness_range: optional)
 
 
 def check_task(task: Any) -> None:

@@ -1,5 +1,10 @@
-"""Variation operators on genotypes in ``[0, 1]^G``, batched and generator-driven: polynomial
-and Gaussian mutation, iso+line variation, and the registry of them by name (``MUTATIONS``)."""
+"""Variation operators on genotypes in a box, batched and generator-driven: polynomial
+and Gaussian mutation, iso+line variation, and the registry of them by name (``MUTATIONS``).
+
+Each operator keeps genotypes inside its ``bounds`` (``dgtorch.bounds.Bounds``; None, the
+default, is the paper's ``[0, 1]^G``): polynomial mutation's step is a fraction of each
+gene's width, as in Deb's operator; Gaussian and iso+line steps are in the genes' own
+units, as in pyribs; every result is clipped into the bounds."""
 
 from __future__ import annotations
 
@@ -8,6 +13,7 @@ from typing import Callable
 
 import torch
 
+from dgtorch.bounds import Bounds
 from dgtorch.interfaces import Mutation
 from dgtorch.registry import Registry
 
@@ -34,13 +40,18 @@ def check_sigma(sigma: float, where: str = "gaussian mutation") -> float:
     return float(sigma)
 
 
+def _clip(genotypes: torch.Tensor, bounds: Bounds | None) -> torch.Tensor:
+    """``genotypes (B, G)`` clipped into ``bounds`` (None: ``[0, 1]``)."""
+    return torch.clamp(genotypes, 0.0, 1.0) if bounds is None else bounds.clamp(genotypes)
+
+
 def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+                        generator: torch.Generator | None = None, bounds: Bounds | None = None) -> torch.Tensor:
     """The reference's polynomial mutation, gene by gene with probability ``rate``.
 
     ``(B, G) -> (B, G)``. For a mutated gene, ``u ~ U[0, 1)`` and
     ``delta = (2u)^(1/(eta+1)) - 1`` if ``u < 0.5`` else ``1 - (2(1-u))^(1/(eta+1))``;
-    ``g = clip(g + delta, 0, 1)``.
+    ``g = clip(g + delta * (high - low), low, high)`` (on ``[0, 1]``: ``clip(g + delta, 0, 1)``).
 
     Draws: in general the ``(B, G)`` mutation mask uniforms, then ``(B, G)`` uniforms ``u``.
     Large CPU batches at a low rate (``B*G >= 8192``, ``rate <= 0.25``, as in the paper)
@@ -49,27 +60,39 @@ def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
     (torch's CPU generator costs ~3.5 ns per number, most of a large batch's mutation).
 
     Args:
-        genotypes: ``(B, G)`` in ``[0, 1]``.
+        genotypes: ``(B, G)`` in ``bounds``.
         rate: per-gene mutation probability in ``[0, 1]``.
         eta: distribution index, finite and >= 0.
         generator: the source of every draw.
+        bounds: the genes' box (None: ``[0, 1]^G``).
 
     Raises:
         ValueError: ``rate`` or ``eta`` out of range (named with its value).
     """
     check_rate(rate, "polynomial_mutation")
     check_eta(eta, "polynomial_mutation")
+    if bounds is not None and bounds.is_unit:
+        bounds = None  # the paper's arithmetic, exactly
     numel = genotypes.numel()
     if numel >= _SPARSE_FROM and 0.0 < rate <= _SPARSE_MAX_RATE and genotypes.device.type == "cpu":
         flat = bernoulli_positions(numel, rate, generator, genotypes.device)
         u = torch.rand(flat.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
         out = genotypes.clone().view(-1)
-        out.index_copy_(0, flat, torch.clamp(out.index_select(0, flat) + _delta(u, eta), 0.0, 1.0))
+        if bounds is None:
+            out.index_copy_(0, flat, torch.clamp(out.index_select(0, flat) + _delta(u, eta), 0.0, 1.0))
+        else:
+            low, high, width = (t.index_select(0, flat % genotypes.shape[1])
+                                for t in bounds.tensors(genotypes.device, genotypes.dtype))
+            moved = out.index_select(0, flat) + _delta(u, eta) * width
+            out.index_copy_(0, flat, torch.maximum(torch.minimum(moved, high), low))
         return out.view(genotypes.shape)
     mask = torch.rand(genotypes.shape, generator=generator, device=genotypes.device,
                       dtype=genotypes.dtype) < rate
     u = torch.rand(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
-    return torch.clamp(genotypes + _delta(u, eta) * mask, 0.0, 1.0)
+    if bounds is None:
+        return torch.clamp(genotypes + _delta(u, eta) * mask, 0.0, 1.0)
+    width = bounds.tensors(genotypes.device, genotypes.dtype)[2]
+    return bounds.clamp(genotypes + _delta(u, eta) * mask * width)
 
 
 _SPARSE_FROM = 8192
@@ -113,8 +136,9 @@ def _delta(u: torch.Tensor, eta: float) -> torch.Tensor:
 
 
 def gaussian_mutation(genotypes: torch.Tensor, sigma: float, rate: float = 1.0,
-                      generator: torch.Generator | None = None) -> torch.Tensor:
-    """Add ``N(0, sigma^2)`` to each gene with probability ``rate``, then clip to [0, 1].
+                      generator: torch.Generator | None = None, bounds: Bounds | None = None) -> torch.Tensor:
+    """Add ``N(0, sigma^2)`` to each gene with probability ``rate``, then clip into ``bounds``
+    (None: ``[0, 1]``); ``sigma`` is in the genes' units.
 
     ``(B, G) -> (B, G)``. Draws: the ``(B, G)`` mask uniforms, then the ``(B, G)`` normals.
 
@@ -126,44 +150,47 @@ def gaussian_mutation(genotypes: torch.Tensor, sigma: float, rate: float = 1.0,
     mask = torch.rand(genotypes.shape, generator=generator, device=genotypes.device,
                       dtype=genotypes.dtype) < rate
     noise = torch.randn(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
-    return torch.where(mask, torch.clamp(genotypes + sigma * noise, 0.0, 1.0), genotypes)
+    return torch.where(mask, _clip(genotypes + sigma * noise, bounds), genotypes)
 
 
 class PolynomialMutation:
-    """``polynomial_mutation`` with fixed ``rate`` and ``eta``, as a callable."""
+    """``polynomial_mutation`` with fixed ``rate``, ``eta`` and ``bounds``, as a callable."""
 
     name = "polynomial"
 
-    def __init__(self, rate: float, eta: float = 10.0):
+    def __init__(self, rate: float, eta: float = 10.0, bounds: Bounds | None = None):
         self.rate, self.eta = check_rate(rate, "PolynomialMutation"), check_eta(eta, "PolynomialMutation")
+        self.bounds = bounds
 
     def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        return polynomial_mutation(genotypes, self.rate, self.eta, generator)
+        return polynomial_mutation(genotypes, self.rate, self.eta, generator, self.bounds)
 
     def config(self) -> dict:
         return {"name": self.name, "rate": self.rate, "eta": self.eta}
 
 
 class GaussianMutation:
-    """``gaussian_mutation`` with fixed ``sigma`` and ``rate``, as a callable."""
+    """``gaussian_mutation`` with fixed ``sigma``, ``rate`` and ``bounds``, as a callable."""
 
     name = "gaussian"
 
-    def __init__(self, sigma: float, rate: float = 1.0):
+    def __init__(self, sigma: float, rate: float = 1.0, bounds: Bounds | None = None):
         self.sigma, self.rate = check_sigma(sigma, "GaussianMutation"), check_rate(rate, "GaussianMutation")
+        self.bounds = bounds
 
     def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        return gaussian_mutation(genotypes, self.sigma, self.rate, generator)
+        return gaussian_mutation(genotypes, self.sigma, self.rate, generator, self.bounds)
 
     def config(self) -> dict:
         return {"name": self.name, "sigma": self.sigma, "rate": self.rate}
 
 
 def iso_line_variation(genotypes: torch.Tensor, iso_sigma: float = 0.01, line_sigma: float = 0.2,
-                       generator: torch.Generator | None = None) -> torch.Tensor:
+                       generator: torch.Generator | None = None, bounds: Bounds | None = None) -> torch.Tensor:
     """Iso+line variation (Vassiliades & Mouret 2018): ``x' = clip(x + iso_sigma * N(0, I) +
-    line_sigma * N(0, 1) * (y - x), 0, 1)``, an isotropic Gaussian step plus a step along
-    the line to a second parent ``y``.
+    line_sigma * N(0, 1) * (y - x))`` into ``bounds`` (None: ``[0, 1]``), an isotropic
+    Gaussian step (``iso_sigma`` in the genes' units) plus a step along the line to a
+    second parent ``y``.
 
     ``(B, G) -> (B, G)``. The second parent of row ``i`` is row ``pi(i)`` of the same batch
     under a random permutation ``pi``: the batch holds the selected parents, so ``y`` is a
@@ -179,37 +206,41 @@ def iso_line_variation(genotypes: torch.Tensor, iso_sigma: float = 0.01, line_si
     partners = genotypes[torch.randperm(rows, generator=generator, device=genotypes.device)]
     iso = torch.randn(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
     line = torch.randn((rows, 1), generator=generator, device=genotypes.device, dtype=genotypes.dtype)
-    return torch.clamp(genotypes + iso_sigma * iso + line_sigma * line * (partners - genotypes), 0.0, 1.0)
+    return _clip(genotypes + iso_sigma * iso + line_sigma * line * (partners - genotypes), bounds)
 
 
 class IsoLineVariation:
-    """``iso_line_variation`` with fixed ``iso_sigma`` and ``line_sigma``, as a callable."""
+    """``iso_line_variation`` with fixed ``iso_sigma``, ``line_sigma`` and ``bounds``, as a callable."""
 
     name = "iso-line"
 
-    def __init__(self, iso_sigma: float = 0.01, line_sigma: float = 0.2):
+    def __init__(self, iso_sigma: float = 0.01, line_sigma: float = 0.2, bounds: Bounds | None = None):
         self.iso_sigma = check_sigma(iso_sigma, "IsoLineVariation: iso")
         self.line_sigma = check_sigma(line_sigma, "IsoLineVariation: line")
+        self.bounds = bounds
 
     def __call__(self, genotypes: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        return iso_line_variation(genotypes, self.iso_sigma, self.line_sigma, generator)
+        return iso_line_variation(genotypes, self.iso_sigma, self.line_sigma, generator, self.bounds)
 
     def config(self) -> dict:
         return {"name": self.name, "iso_sigma": self.iso_sigma, "line_sigma": self.line_sigma}
 
 
-# Mutations by name: each entry builds one from the shared settings (rate, eta, sigma).
+# Mutations by name: each entry builds one from the shared settings (rate, eta, sigma) and,
+# for a problem with genotype bounds, ``bounds=``.
 MUTATIONS: Registry[Callable[..., Mutation]] = Registry("mutation")
-MUTATIONS.register("polynomial", lambda rate, eta, sigma: PolynomialMutation(rate, eta))
-MUTATIONS.register("gaussian", lambda rate, eta, sigma: GaussianMutation(sigma, rate))
+MUTATIONS.register("polynomial", lambda rate, eta, sigma, bounds=None: PolynomialMutation(rate, eta, bounds))
+MUTATIONS.register("gaussian", lambda rate, eta, sigma, bounds=None: GaussianMutation(sigma, rate, bounds))
 # iso-line: sigma is its isotropic step, its line step the reference's 0.2; every gene varies
 # (the variant's per-gene rate does not apply to it)
-MUTATIONS.register("iso-line", lambda rate, eta, sigma: IsoLineVariation(sigma, 0.2))
+MUTATIONS.register("iso-line", lambda rate, eta, sigma, bounds=None: IsoLineVariation(sigma, 0.2, bounds))
 
 
-def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05) -> Mutation:
+def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05,
+                  bounds: Bounds | None = None) -> Mutation:
     """The mutation registered as ``name`` (``MUTATIONS``: ``polynomial``, ``gaussian``,
-    ``iso-line``) with its settings.
+    ``iso-line``) with its settings, keeping genotypes inside ``bounds`` (None: ``[0, 1]^G``;
+    a registered factory is given ``bounds=`` only when there are some).
 
     Every setting is checked, the one the other mutation uses too (``rate`` in ``[0, 1]``,
     ``eta`` and ``sigma`` finite and >= 0): a ``ValueError`` names the first one out of range.
@@ -217,4 +248,5 @@ def make_mutation(name: str, rate: float, eta: float = 10.0, sigma: float = 0.05
     check_rate(rate, "make_mutation")
     check_eta(eta, "make_mutation")
     check_sigma(sigma, "make_mutation")
-    return MUTATIONS.get(name)(rate=rate, eta=eta, sigma=sigma)
+    extra = {} if bounds is None or bounds.is_unit else {"bounds": bounds}
+    return MUTATIONS.get(name)(rate=rate, eta=eta, sigma=sigma, **extra)

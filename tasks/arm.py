@@ -33,6 +33,7 @@ import torch
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
 from dgtorch.grids import PolarGrid
+from dgtorch.noise import PAPER_NOISE
 from dgtorch.task import Evaluation
 
 SUPPORTED_DTYPES = (torch.float32, torch.float64)
@@ -284,6 +285,8 @@ class ArmTask:
 
     name = "arm"
     deterministic = True  # a configuration's outcome depends on it alone (eager; see __init__)
+
+    synthetic_noise = PAPER_NOISE  # the paper's benchmark noise, added by the evaluator
 
     def __init__(self, dof: int | None = None, device=None, dtype: torch.dtype = torch.float32, *,
                  link_lengths=None, urdf: str | None = None, end_link: str | None = None,

@@ -7,6 +7,7 @@ import math
 import torch
 
 from dgtorch.grids import CartesianGrid
+from dgtorch.noise import PAPER_NOISE
 from dgtorch.task import Evaluation
 
 
@@ -20,6 +21,7 @@ class RastriginTask:
     """
 
     name = "rastrigin"
+    synthetic_noise = PAPER_NOISE  # the paper's benchmark noise, added by the evaluator
 
     def __init__(self, dim: int = 6, shift: float = 2.048, bound: float = 5.12,
                  grid_shape: tuple[int, int] = (100, 100)):

@@ -38,7 +38,7 @@ import torch
 
 from dgtorch.grids import CartesianGrid
 from dgtorch.keys import splitmix64
-from dgtorch.noise import keyed_normal
+from dgtorch.noise import PAPER_NOISE, keyed_normal
 from dgtorch.task import Evaluation
 from tasks.arm import ArmTask
 
@@ -51,6 +51,8 @@ NOISY_JOINT = 6
 
 class UQDArmTask:
     """The benchmark arm with intrinsic noise ``noise`` (``NOISE_TYPES``); ``dof`` 8."""
+
+    synthetic_noise = PAPER_NOISE  # the paper's benchmark noise, added by the evaluator
 
     def __init__(self, noise: str = "gaussian_fit", dof: int = 8, device=None):
         if noise not in NOISE_TYPES:

@@ -55,7 +55,7 @@ def run_both(grid, depth, drift, generations, batch, replications=None, seed=0, 
              spread=(0.5, 0.5), evaluator=None, protocol=None, device="cpu"):
     """The batched protocol on ``device`` against the oracle, generation by generation."""
     evaluator = evaluator or scripted(grid)
-    container = AdaptiveGrid(grid, depth, 3, replications=replications, drift=drift, device=device)
+    container = AdaptiveGrid(grid, 3, depth=depth, replications=replications, drift=drift, device=device)
     protocol = protocol or AdaptiveSampling(max_burst=8)
     r = replications or 1
     oracles = [AdaptiveOracle(grid, depth, drift, None) for _ in range(r)]
@@ -124,7 +124,7 @@ def test_members_that_turn_invalid_are_dropped(drift, depth):
 
 def test_a_newcomer_to_an_empty_cell_ends_with_two_evaluations():
     grid = CartesianGrid((4, 4), "floor")
-    container = AdaptiveGrid(grid, 1, 3)
+    container = AdaptiveGrid(grid, 3, depth=1)
     evaluations = AdaptiveSampling()(container, torch.tensor([[0.1, 0.1, 0.5]]), None, scripted(grid, 0, 0),
                                      torch.Generator().manual_seed(0))
     assert evaluations.tolist() == [2]
@@ -135,7 +135,7 @@ def test_elites_accumulate_samples_as_the_protocol_says():
     # Noise-free: an elite of quality 0.5 faces worse challengers; each challenger is
     # re-evaluated up to the elite's count, and every challenge re-samples the elite once.
     grid = CartesianGrid((4, 4), "floor")
-    container = AdaptiveGrid(grid, 1, 3)
+    container = AdaptiveGrid(grid, 3, depth=1)
     protocol = AdaptiveSampling()
     evaluator = scripted(grid, 0, 0)
     g = torch.Generator().manual_seed(0)
@@ -152,7 +152,7 @@ def test_elites_accumulate_samples_as_the_protocol_says():
 
 def test_adaptive_grid_is_a_view_only_and_checks_its_state():
     grid = CartesianGrid((4, 4), "floor")
-    container = AdaptiveGrid(grid, 2, 3, drift=True)
+    container = AdaptiveGrid(grid, 3, depth=2, drift=True)
     # it fills through the protocol's re-evaluations: no add, not an inserting Container
     assert isinstance(container, ContainerView) and not isinstance(container, Container)
     assert not hasattr(container, "add")

@@ -45,14 +45,14 @@ def build(kind: str, replications=None, grid=GRID, dtype=torch.float32, generati
     r = replications or 1
     if kind.startswith("adaptive"):
         drift = kind == "adaptive-drift"
-        container = AdaptiveGrid(grid, 3 if drift else 1, 3, replications, dtype=dtype, drift=drift)
+        container = AdaptiveGrid(grid, 3, depth=3 if drift else 1, replications=replications, dtype=dtype, drift=drift)
         task = ReadOutTask()
         task.grid = grid
         evaluator, protocol = NoisyEvaluator(task, 0.1, 0.05), AdaptiveSampling(max_burst=8)
     elif kind == "deep-grid":
-        container = DeepGrid(grid, 3, 3, replications, dtype=dtype)
+        container = DeepGrid(grid, 3, depth=3, replications=replications, dtype=dtype)
     else:
-        container = MapElitesGrid(grid, 3, replications, dtype=dtype)
+        container = MapElitesGrid(grid, 3, replications=replications, dtype=dtype)
     keep = torch.tensor([i not in empty for i in range(r)])
     for _ in range(generations):
         rep = torch.arange(r).repeat_interleave(12)
@@ -153,7 +153,7 @@ def test_elites_agree_with_best_members(kind):
 
 
 def test_elites_break_ties_on_the_lowest_slot():
-    container = DeepGrid(GRID, 3, 1)
+    container = DeepGrid(GRID, 1, depth=3)
     container.add(torch.tensor([[1.0], [2.0], [3.0]]), torch.tensor([0.5, 0.9, 0.9]), torch.full((3, 2), 0.1))
     elite = container.elites()
     assert elite["slot"].tolist() == [1] and elite["genotypes"].tolist() == [[2.0]]
@@ -309,7 +309,7 @@ class TaggedDeepGrid(DeepGrid):
 
 
 def test_a_custom_container_kind_round_trips_and_kinds_are_unique():
-    container = TaggedDeepGrid(GRID, 2, 3, replications=2)
+    container = TaggedDeepGrid(GRID, 3, depth=2, replications=2)
     g = torch.Generator().manual_seed(1)
     x = torch.rand(30, 3, generator=g)
     container.add(x, x[:, 2].clone(), x[:, :2].clone(), torch.randint(0, 2, (30,), generator=g), generator=g)
@@ -375,7 +375,7 @@ def test_grid_registry_errors():
         register_grid("cartesian", StripeGrid)
     assert register_grid("test-stripes", StripeGrid) is StripeGrid  # the same class again: fine
     assert registered_grids()["cartesian"] is CartesianGrid and registered_grids()["polar"] is PolarGrid
-    container = DeepGrid(StripeGrid(3), 2, 1)
+    container = DeepGrid(StripeGrid(3), 1, depth=2)
     state = container.state_dict()
     state["config"]["grid"] = {"type": "unregistered-grid"}
     with pytest.raises(ValueError, match="unknown grid type 'unregistered-grid'"):
@@ -394,11 +394,11 @@ def test_non_integer_sizes_are_type_errors(arguments, name, given):
     if name != "depth":
         with pytest.raises(TypeError, match=re.escape(f"{name} must be an int, got {given}")):
             MapElitesGrid(GRID, **{"genotype_dim": 3, **arguments})
-    assert DeepGrid(GRID, torch.tensor(2), 3).depth == 2  # integral values are fine
+    assert DeepGrid(GRID, 3, depth=torch.tensor(2)).depth == 2  # integral values are fine
 
 
 def test_batch_errors_name_the_tensor_that_disagrees_with_genotypes():
-    container = DeepGrid(GRID, 2, 12, replications=2)
+    container = DeepGrid(GRID, 12, depth=2, replications=2)
     genotypes, fitness, descriptors = torch.rand(10, 12), torch.rand(10), torch.rand(10, 2)
     rep = torch.zeros(10, dtype=torch.long)
     cases = [
@@ -428,7 +428,7 @@ def test_an_impossible_allocation_fails_fast_and_names_the_sizes():
     assert grid.num_cells == 10 ** 9
     assert all(not isinstance(v, torch.Tensor) or v.numel() <= 3 for v in vars(grid).values())
     with pytest.raises(MemoryError) as raised:
-        DeepGrid(grid, 50, 6)
+        DeepGrid(grid, 6, depth=50)
     assert time.perf_counter() - start < 1.0
     message = str(raised.value)
     needed = (10 ** 9 * 50 + 1) * 4 * (6 + 1 + 3 + 1) + (10 ** 9 + 1) * 16 + 16  # floats, writer, counts, lists
@@ -436,7 +436,7 @@ def test_an_impossible_allocation_fails_fast_and_names_the_sizes():
                  f"needs {needed / 2 ** 30:.2f} GiB", "GiB free on cpu"):
         assert part in message, (part, message)
     with pytest.raises(MemoryError, match=r"x 4 replication\(s\)"):
-        AdaptiveGrid(grid, 10, 6, replications=4, drift=True)
+        AdaptiveGrid(grid, 6, depth=10, replications=4, drift=True)
 
 
 def test_free_gpu_memory_is_the_limit_on_cuda(monkeypatch):

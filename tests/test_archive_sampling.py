@@ -115,7 +115,7 @@ def run_against_the_oracle(protocol, depth, samples_of, kept_of, generations=12,
                            extracted_of=None, device="cpu", quantum=None):
     """Generations of ``protocol`` on a grid on ``device`` (its draws from a generator there),
     each checked against ``oracle_generation`` fed the samples it made."""
-    container = ArchiveSamplingGrid(GRID, depth, 3, replications=r, device=device)
+    container = ArchiveSamplingGrid(GRID, 3, depth=depth, replications=r, device=device)
     evaluator = Recording(quantum=quantum)
     g = torch.Generator(device).manual_seed(depth)
     state = {rep: [] for rep in range(r)}
@@ -172,11 +172,12 @@ def check_pas(cap, size):
 
 
 def test_the_container_is_rebuilt_only_through_the_protocol_and_round_trips():
-    container = ArchiveSamplingGrid(GRID, 2, 3, replications=2)
+    container = ArchiveSamplingGrid(GRID, 3, depth=2, replications=2)
     assert isinstance(container, ContainerView) and not isinstance(container, Container)
     assert not hasattr(container, "add")
     with pytest.raises(TypeError, match=r"ArchiveSampling accepts ArchiveSamplingGrid .*; got AdaptiveGrid"):
-        ArchiveSampling()(AdaptiveGrid(GRID, 2, 3), torch.rand(2, 3), torch.zeros(2, dtype=torch.long), Recording())
+        ArchiveSampling()(AdaptiveGrid(GRID, 3, depth=2), torch.rand(2, 3), torch.zeros(2, dtype=torch.long),
+                          Recording())
     evaluator = Recording()
     ArchiveSampling()(container, torch.rand(40, 3), torch.arange(2).repeat_interleave(20), evaluator,
                       torch.Generator().manual_seed(0))
@@ -226,7 +227,7 @@ def test_ties_in_mean_fitness_go_to_the_staying_member_then_the_earlier_arrival(
 
 def test_extraction_draws_without_replacement_in_proportion_to_exp_minus_rank():
     # one cell holds three members (ranks 0, 1, 2), another one: weights 1, e^-1, e^-2, 1
-    container = ArchiveSamplingGrid(GRID, 3, 3)
+    container = ArchiveSamplingGrid(GRID, 3, depth=3)
     genotypes = torch.tensor([[0.1, 0.1, 0.9], [0.1, 0.1, 0.5], [0.1, 0.1, 0.2], [0.9, 0.9, 0.4]])
     ArchiveSampling(samples=1)(container, genotypes, torch.zeros(4, dtype=torch.long), NoisyEvaluator(
         ReadOutTask(), 0.0, 0.0), torch.Generator())

@@ -20,6 +20,7 @@ class TaskSpec:
         self.name, self.grid = task.name, task.grid
         self.genotype_dim, self.descriptor_dim = task.genotype_dim, task.descriptor_dim
         self.fitness_range = task.fitness_range
+        self.synthetic_noise = task.synthetic_noise  # the paper's noise, added by the evaluator
 
     def phenotype(self, genotypes):
         raise AssertionError("ask/tell must not call the task's phenotype map")

@@ -37,7 +37,7 @@ def add_items(container, cells, items, generator, replication=None):
 @pytest.mark.parametrize("depth", [1, 2, 3, 50])
 def test_batched_add_equals_sequential_with_the_same_draws(depth):
     g = torch.Generator().manual_seed(depth)
-    container = DeepGrid(GRID, depth, genotype_dim=3)
+    container = DeepGrid(GRID, depth=depth, genotype_dim=3)
     state, item = {}, 0
     for batch in range(30):
         n = int(torch.randint(1, 3 * depth + 8, (1,), generator=g))
@@ -73,7 +73,7 @@ def enumerate_final_states(initial, arrivals, depth):
 def sample_final_states(initial, arrivals, depth, replications, seed):
     """Run the same scenario in ``replications`` replications in one batched add."""
     g = torch.Generator().manual_seed(seed)
-    container = DeepGrid(GRID, depth, genotype_dim=1, replications=replications)
+    container = DeepGrid(GRID, depth=depth, genotype_dim=1, replications=replications)
     reps = torch.arange(replications)
     if initial:
         k = len(initial)
@@ -153,7 +153,7 @@ def test_depth_50_survivors_match_the_exact_distribution():
 def test_rules_that_must_hold_in_every_batch():
     g = torch.Generator().manual_seed(11)
     depth = 3
-    container = DeepGrid(GRID, depth, genotype_dim=1)
+    container = DeepGrid(GRID, depth=depth, genotype_dim=1)
     add_items(container, [0, 0], [1, 2], g)  # cell 0 has a free slot
     # Nothing is overwritten while a slot is free: the first newcomer takes slot 2.
     add_items(container, [0], [3], g)
@@ -169,7 +169,7 @@ def test_rules_that_must_hold_in_every_batch():
 
 def test_invalid_rows_are_rejected_counted_and_never_written():
     g = torch.Generator().manual_seed(5)
-    container = DeepGrid(GRID, 2, genotype_dim=2)
+    container = DeepGrid(GRID, depth=2, genotype_dim=2)
     geno = torch.rand(6, 2, generator=g)
     fitness = torch.tensor([0.1, float("nan"), 0.3, float("inf"), 0.5, 0.6])
     bd = torch.tensor([[0.1, 0.1], [0.1, 0.1], [1.5, 0.1], [0.1, 0.1], [0.1, float("nan")], [0.1, 0.1]])
@@ -185,7 +185,7 @@ def test_invalid_rows_are_rejected_counted_and_never_written():
 
 
 def test_bad_batches_raise_clear_errors_and_leave_the_container_unchanged():
-    container = DeepGrid(GRID, 2, genotype_dim=3)
+    container = DeepGrid(GRID, depth=2, genotype_dim=3)
     good = (torch.rand(4, 3), torch.rand(4), torch.rand(4, 2))
     container.add(*good)
     state = container.state_dict()
@@ -201,7 +201,7 @@ def test_bad_batches_raise_clear_errors_and_leave_the_container_unchanged():
             container.add(*args)
     with pytest.raises(ValueError, match="replication"):
         container.add(*good, replication=torch.zeros(4, dtype=torch.long))
-    batched = DeepGrid(GRID, 2, genotype_dim=3, replications=2)
+    batched = DeepGrid(GRID, depth=2, genotype_dim=3, replications=2)
     with pytest.raises(ValueError, match="replication"):
         batched.add(*good)
     with pytest.raises(ValueError, match=r"\[0, 2\)"):
@@ -214,7 +214,7 @@ def test_bad_batches_raise_clear_errors_and_leave_the_container_unchanged():
 
 def test_replications_are_isolated():
     g = torch.Generator().manual_seed(2)
-    container = DeepGrid(GRID, 3, genotype_dim=1, replications=3)
+    container = DeepGrid(GRID, depth=3, genotype_dim=1, replications=3)
     add_items(container, [0, 1, 2, 0], [1, 2, 3, 4], g, replication=torch.tensor([0, 0, 0, 2]))
     assert container.counts[1].sum() == 0
     assert contents(container, 0, 0) == [1] and contents(container, 0, 2) == [4]
@@ -223,7 +223,7 @@ def test_replications_are_isolated():
 
 def test_state_dict_round_trip_and_refusals():
     g = torch.Generator().manual_seed(4)
-    container = DeepGrid(GRID, 3, genotype_dim=2, replications=2)
+    container = DeepGrid(GRID, depth=3, genotype_dim=2, replications=2)
     for _ in range(5):
         container.add(torch.rand(20, 2, generator=g), torch.rand(20, generator=g), torch.rand(20, 2, generator=g),
                       torch.randint(0, 2, (20,), generator=g), generator=g)
@@ -232,7 +232,7 @@ def test_state_dict_round_trip_and_refusals():
     for name, tensor in state["tensors"].items():
         assert identical(tensor, copy.state_dict()["tensors"][name])
     with pytest.raises(ValueError, match="does not match"):
-        DeepGrid(GRID, 4, genotype_dim=2, replications=2).load_state_dict(state)
+        DeepGrid(GRID, depth=4, genotype_dim=2, replications=2).load_state_dict(state)
     broken = {"config": state["config"], "tensors": dict(state["tensors"])}
     broken["tensors"]["counts"] = state["tensors"]["counts"].clone()
     broken["tensors"]["counts"][0] = 9
@@ -247,7 +247,7 @@ def test_state_dict_round_trip_and_refusals():
 
 
 def test_views_best_and_mean():
-    container = DeepGrid(GRID, 3, genotype_dim=1)
+    container = DeepGrid(GRID, depth=3, genotype_dim=1)
     g = torch.Generator().manual_seed(0)
     add_items(container, [5, 5, 5, 6], [1, 4, 2, 7], g)
     best = container.best_fitness()
@@ -260,7 +260,7 @@ def test_views_best_and_mean():
 
 
 def test_state_with_stale_values_in_empty_slots_is_refused():
-    container = DeepGrid(GRID, 3, genotype_dim=1)
+    container = DeepGrid(GRID, depth=3, genotype_dim=1)
     add_items(container, [0], [1], torch.Generator().manual_seed(0))
     state = container.state_dict()
     state["tensors"]["fitness"] = state["tensors"]["fitness"].clone()
@@ -270,7 +270,7 @@ def test_state_with_stale_values_in_empty_slots_is_refused():
 
 
 def test_a_batch_on_another_device_is_refused():
-    container = DeepGrid(GRID, 2, genotype_dim=3)
+    container = DeepGrid(GRID, depth=2, genotype_dim=3)
     meta = torch.device("meta")
     with pytest.raises(ValueError, match="is on meta but the container is on cpu"):
         container.add(torch.zeros(4, 3, device=meta), torch.zeros(4), torch.zeros(4, 2))

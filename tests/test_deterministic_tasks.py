@@ -54,7 +54,7 @@ def test_the_arm_promises_it_only_in_eager_mode(compile_fk):
 def test_arm_metrics_are_the_same_with_the_distinct_rows_only():
     task = ArmTask()
     g = torch.Generator().manual_seed(2)
-    container = DeepGrid(task.grid, 8, task.genotype_dim)
+    container = DeepGrid(task.grid, task.genotype_dim, depth=8)
     evaluator = NoisyEvaluator(task, 0.05, 0.01)
     for _ in range(4):
         genotypes = torch.rand(500, task.genotype_dim, generator=g)

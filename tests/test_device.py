@@ -58,7 +58,7 @@ def centres(cells, device) -> torch.Tensor:
 @pytest.mark.parametrize("depth", [1, 3, 50])
 def test_deep_grid_add_equals_the_sequential_rule_with_the_devices_draws(depth, device):
     g = torch.Generator(device).manual_seed(depth)
-    container = DeepGrid(GRID, depth, genotype_dim=3, device=device)
+    container = DeepGrid(GRID, depth=depth, genotype_dim=3, device=device)
     state, item = {}, 0
     for _ in range(30):
         n = int(torch.randint(1, 3 * depth + 8, (1,), generator=g, device=device))

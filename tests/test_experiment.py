@@ -315,7 +315,7 @@ def test_crashed_run_resumes_from_its_last_checkpoint(tmp_path):
 LEGACY_DEFAULTS = {
     "task": {"name": "rastrigin"}, "algo": "deep-grid", "evals": 2_000_000, "seed": 0, "replications": 1,
     "device": "cpu", "batch_size": 100, "init_size": 200, "metrics_every": None, "checkpoint_every": None,
-    "n_repeat": 50, "fitness_noise": 0.05, "descriptor_noise": 0.01, "mutation": "polynomial", "eta": 10.0,
+    "n_repeat": 50, "fitness_noise": None, "descriptor_noise": None, "mutation": "polynomial", "eta": 10.0,
     "sigma": 0.05, "depth": None, "mutation_rate": None, "selector": None, "images": True,
     "out_of_range": "reject",  # added after the first checkpoints: those resume at this default
     "uqd_reevals": 0, "sampling_size": None,  # added later still, the same way
@@ -338,6 +338,9 @@ def test_settings_defaults_and_trajectory_keys_are_the_legacy_ones():
 
     assert DEFAULTS == LEGACY_DEFAULTS
     assert make_config() == LEGACY_DEFAULTS and Settings().as_config() == LEGACY_DEFAULTS
+    # the noise left to the task (None) is, on the paper's tasks, the figures older configs spell out
+    paper = {**LEGACY_DEFAULTS, "fitness_noise": 0.05, "descriptor_noise": 0.01}
+    assert Settings().for_task(RastriginTask()).as_config() == paper
     assert set(TRAJECTORY_KEYS) == LEGACY_TRAJECTORY_KEYS
     assert set(CHANGED) == set(DEFAULTS)
     # every setting that reaches the loop shapes the search
@@ -441,7 +444,7 @@ def test_an_experiment_accepts_settings_or_their_config():
     settings = Settings(**SMALL, algo="adaptive")
     a = Experiment(settings, RastriginTask(), "/nonexistent/a")
     b = Experiment(settings.as_config(), RastriginTask(), "/nonexistent/b")
-    assert a.config == b.config == make_config(**SMALL, algo="adaptive")
+    assert a.config == b.config == make_config(**SMALL, algo="adaptive", fitness_noise=0.05, descriptor_noise=0.01)
     with pytest.raises(ValueError, match="unknown experiment settings"):
         Experiment({**SMALL, "budget": 3}, RastriginTask(), "/nonexistent/c")
 

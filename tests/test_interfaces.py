@@ -44,14 +44,15 @@ def test_grids_are_grids(grid):
     assert isinstance(grid, Grid)
 
 
-@pytest.mark.parametrize("container", [DeepGrid(GRID, 3, 2), DeepGrid(GRID, 3, 2, replications=2),
+@pytest.mark.parametrize("container", [DeepGrid(GRID, 2, depth=3), DeepGrid(GRID, 2, depth=3, replications=2),
                                        MapElitesGrid(GRID, 2), LowSpreadGrid(GRID, 2)], ids=repr)
 def test_containers_are_containers(container):
     assert isinstance(container, Container) and isinstance(container, ContainerView)
 
 
-@pytest.mark.parametrize("container", [AdaptiveGrid(GRID, 1, 2), AdaptiveGrid(GRID, 4, 2, replications=3, drift=True),
-                                       ArchiveSamplingGrid(GRID, 2, 2)], ids=repr)
+@pytest.mark.parametrize("container", [AdaptiveGrid(GRID, 2, depth=1),
+                                       AdaptiveGrid(GRID, 2, depth=4, replications=3, drift=True),
+                                       ArchiveSamplingGrid(GRID, 2, depth=2)], ids=repr)
 def test_containers_filled_by_their_protocols_are_views_only(container):
     assert isinstance(container, ContainerView) and not isinstance(container, Container)
 
@@ -85,9 +86,9 @@ def test_evaluation_protocols_are_protocols(protocol):
 
 
 @pytest.mark.parametrize("protocol,container", [
-    (SingleEvaluation(), AdaptiveGrid(GRID, 1, 2)), (ExplicitAveraging(3), ArchiveSamplingGrid(GRID, 2, 2)),
-    (LowSpreadSampling(4), DeepGrid(GRID, 3, 2)), (AdaptiveSampling(), MapElitesGrid(GRID, 2)),
-    (ArchiveSampling(), AdaptiveGrid(GRID, 1, 2))], ids=lambda x: type(x).__name__)
+    (SingleEvaluation(), AdaptiveGrid(GRID, 2, depth=1)), (ExplicitAveraging(3), ArchiveSamplingGrid(GRID, 2, depth=2)),
+    (LowSpreadSampling(4), DeepGrid(GRID, 2, depth=3)), (AdaptiveSampling(), MapElitesGrid(GRID, 2)),
+    (ArchiveSampling(), AdaptiveGrid(GRID, 2, depth=1))], ids=lambda x: type(x).__name__)
 def test_a_protocol_refuses_a_container_it_does_not_accept(protocol, container):
     """Before evaluating anything, naming itself, the container and those it accepts."""
     accepted = " or ".join(kind.__name__ for kind in protocol.accepts)
@@ -165,7 +166,7 @@ def test_missing_members_fail_the_other_protocols():
 
     assert not isinstance(IndexOnly(), Grid)  # no centers, no config
     assert not isinstance(GRID, Container)
-    assert not isinstance(DeepGrid(GRID, 2, 2), Grid)
+    assert not isinstance(DeepGrid(GRID, 2, depth=2), Grid)
     assert not isinstance(lambda container, n, generator=None: None, Selector)  # no in-cell rule
     assert not isinstance(object(), Mutation)
 

@@ -55,9 +55,9 @@ def test_the_loop_draws_parents_with_the_selector_build_loop_gave_it():
     assert not identical(final(None), final("uniform"))
 
 
-@pytest.mark.parametrize("container,selector", [(DeepGrid(TASK.grid, 3, 6), RouletteSelector),
+@pytest.mark.parametrize("container,selector", [(DeepGrid(TASK.grid, 6, depth=3), RouletteSelector),
                                                 (MapElitesGrid(TASK.grid, 6), EliteSelector),
-                                                (AdaptiveGrid(TASK.grid, 2, 6), EliteSelector)])
+                                                (AdaptiveGrid(TASK.grid, 6, depth=2), EliteSelector)])
 def test_a_bare_loop_takes_the_papers_selector_for_its_container(container, selector):
     loop = MapElitesLoop(container, NoisyEvaluator(TASK), PolynomialMutation(0.1))
     assert type(loop.selector) is selector
@@ -71,8 +71,9 @@ def test_build_loop_defaults_are_the_settings():
     settings = Settings()
     loop = build_loop("deep-grid", TASK)
     assert (loop.batch_size, loop.init_size, loop.seed) == (settings.batch_size, settings.init_size, settings.seed)
-    assert (loop.evaluator.fitness_noise, loop.evaluator.descriptor_noise) == (settings.fitness_noise,
-                                                                               settings.descriptor_noise)
+    paper = settings.for_task(TASK)  # the noise left to the task: the paper's, which its tasks declare
+    assert (loop.evaluator.fitness_noise, loop.evaluator.descriptor_noise) == (paper.fitness_noise,
+                                                                               paper.descriptor_noise) == (0.05, 0.01)
     assert (loop.mutation.eta, loop.mutation.rate) == (settings.eta, 0.05)
     tuned = build_loop("map-elites", TASK, batch_size=7, mutation="gaussian", sigma=0.2, mutation_rate=0.3)
     assert tuned.batch_size == 7 and (tuned.mutation.sigma, tuned.mutation.rate) == (0.2, 0.3)
@@ -212,7 +213,7 @@ def test_empty_containers_draw_random_genotypes():
             ev = super().evaluate(x)
             return type(ev)(ev.fitness, ev.descriptors, torch.zeros_like(ev.valid))
 
-    loop = MapElitesLoop(DeepGrid(task.grid, 3, 3), NoisyEvaluator(Dead(), 0, 0), PolynomialMutation(0.1),
+    loop = MapElitesLoop(DeepGrid(task.grid, 3, depth=3), NoisyEvaluator(Dead(), 0, 0), PolynomialMutation(0.1),
                          batch_size=10, init_size=10)
     loop.run(budget=100)
     assert loop.evaluations.item() == 100
@@ -220,7 +221,7 @@ def test_empty_containers_draw_random_genotypes():
 
 
 def test_loop_argument_errors():
-    container = DeepGrid(TASK.grid, 3, 6)
+    container = DeepGrid(TASK.grid, 6, depth=3)
     with pytest.raises(ValueError, match="batch_size"):
         MapElitesLoop(container, NoisyEvaluator(TASK), PolynomialMutation(0.1), batch_size=0)
     loop = MapElitesLoop(container, NoisyEvaluator(TASK), PolynomialMutation(0.1))
@@ -231,7 +232,7 @@ def test_loop_argument_errors():
 
 
 def test_mixed_up_loop_parts_get_errors_that_say_what_to_do():
-    container = DeepGrid(TASK.grid, 3, 6)
+    container = DeepGrid(TASK.grid, 6, depth=3)
     with pytest.raises(TypeError, match=r"RastriginTask looks like a task: wrap it as NoisyEvaluator\(task\)"):
         MapElitesLoop(container, TASK, PolynomialMutation(0.1))
     with pytest.raises(TypeError, match="evaluator must be a callable .* got int"):

@@ -55,7 +55,7 @@ def test_corrected_metrics_on_a_known_container(cls, selector):
 
 
 def test_deep_grid_cell_estimates_average_the_roulette_draws():
-    container = DeepGrid(TASK.grid, 4, genotype_dim=3)
+    container = DeepGrid(TASK.grid, depth=4, genotype_dim=3)
     a = CENTRE[3]
     # stored fitness 0, 1, 3 -> roulette probabilities 0, 1/4, 3/4 on true qualities 0.2, 0.4, 0.8
     place(container, 3, [[*a, 0.2], [*a, 0.4], [*a, 0.8]], [0.0, 1.0, 3.0])
@@ -75,7 +75,7 @@ def test_noisy_re_evaluation_moves_borderline_cells():
 
 
 def test_metrics_per_replication():
-    container = DeepGrid(TASK.grid, 2, genotype_dim=3, replications=3)
+    container = DeepGrid(TASK.grid, depth=2, genotype_dim=3, replications=3)
     place(container, 0, [[*CENTRE[0], 0.3]], [0.3], replication=0)
     place(container, 6, [[*CENTRE[6], 0.8]], [0.8], replication=2)
     place(container, 7, [[*CENTRE[6], 0.5]], [0.5], replication=2)

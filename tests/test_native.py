@@ -410,7 +410,7 @@ def _adaptive_pair(depth, replications, dtype, evaluator_kind, drift=False, grid
                                     evaluation.valid)
         return evaluation
 
-    containers = [AdaptiveGrid(grid, depth, 3, replications=replications, dtype=dtype, drift=drift)
+    containers = [AdaptiveGrid(grid, 3, depth=depth, replications=replications, dtype=dtype, drift=drift)
                   for _ in range(2)]
     return containers, evaluator, AdaptiveSampling(max_burst=8)
 

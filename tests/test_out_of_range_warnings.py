@@ -36,7 +36,7 @@ def caught(run) -> list[str]:
 def test_a_loop_warns_once_with_the_count(policy, verb):
     loop = build_loop("deep-grid", Stretched(), batch_size=32, init_size=64, out_of_range=policy)
     messages = caught(lambda: loop.run(640))
-    assert len(messages) == 1 and verb in messages[0] and "outside [0, 1]^d" in messages[0]
+    assert len(messages) == 1 and verb in messages[0] and "outside the grid's ranges [0, 1]^2" in messages[0]
     count = int(messages[0].split(": ")[1].split(" of ")[0])
     assert 0 < count <= 64  # the first call: the initial batch
     assert int(loop.evaluator.counters.out_of_range_rows) > count  # every row counted, warned once
@@ -58,7 +58,7 @@ def test_ask_tell_warns_when_the_told_descriptors_leave_the_grid():
 
 
 def test_a_container_warns_once_for_rows_in_no_cell_but_not_for_invalid_ones():
-    container = DeepGrid(CartesianGrid((4, 4)), 2, 3)
+    container = DeepGrid(CartesianGrid((4, 4)), 3, depth=2)
     genotypes = torch.rand(6, 3, generator=torch.Generator().manual_seed(0))
     descriptors = torch.tensor([[0.5, 0.5], [1.5, 0.5], [0.2, -0.1], [float("nan"), 0.3], [2.0, 2.0], [0.1, 0.9]])
     fitness = torch.tensor([0.5, 0.5, 0.5, 0.5, float("nan"), 0.5])  # row 4 is invalid anyway
@@ -66,7 +66,7 @@ def test_a_container_warns_once_for_rows_in_no_cell_but_not_for_invalid_ones():
     assert len(messages) == 1 and messages[0].startswith("3 of 6 rows of one add") and "CartesianGrid" in messages[0]
     assert container.num_rejected == 4
     assert caught(lambda: container.add(genotypes, fitness, descriptors)) == []  # once per container
-    clean = DeepGrid(CartesianGrid((4, 4)), 2, 3)
+    clean = DeepGrid(CartesianGrid((4, 4)), 3, depth=2)
     assert caught(lambda: clean.add(genotypes[:1], fitness[:1], descriptors[:1])) == []
 
 
@@ -77,8 +77,8 @@ def test_containers_take_numpy_as_tell_does(kind):
     from dgtorch.containers import MapElitesGrid
 
     grid = CartesianGrid((4, 4))
-    made = DeepGrid(grid, 2, 3) if kind == "deep-grid" else MapElitesGrid(grid, 3)
-    again = DeepGrid(grid, 2, 3) if kind == "deep-grid" else MapElitesGrid(grid, 3)
+    made = DeepGrid(grid, 3, depth=2) if kind == "deep-grid" else MapElitesGrid(grid, 3)
+    again = DeepGrid(grid, 3, depth=2) if kind == "deep-grid" else MapElitesGrid(grid, 3)
     rng = np.random.default_rng(0)
     genotypes, fitness, descriptors = rng.random((20, 3)), rng.random(20), rng.random((20, 2))
     made.add(genotypes, fitness, descriptors, generator=torch.Generator().manual_seed(1))
@@ -86,7 +86,7 @@ def test_containers_take_numpy_as_tell_does(kind):
               torch.tensor(descriptors, dtype=torch.float32), generator=torch.Generator().manual_seed(1))
     assert torch.equal(made.store.counts, again.store.counts)
     torch.testing.assert_close(made.store.fitness, again.store.fitness, rtol=0, atol=0, equal_nan=True)
-    batched = DeepGrid(grid, 2, 3, replications=2)  # replication as a list too
+    batched = DeepGrid(grid, 3, depth=2, replications=2)  # replication as a list too
     batched.add(genotypes[:4], fitness[:4], descriptors[:4], [0, 1, 1, 0])
     assert len(batched) == 4
     with pytest.raises(ValueError, match=r"genotypes must have shape \(20, 3\)"):

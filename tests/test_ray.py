@@ -180,7 +180,7 @@ class DiesOnceAfterACheckpoint:
 
     def __init__(self, config: dict, root: str):
         self.inner, self.root = task_from_config(config), Path(root)
-        for name in ("name", "genotype_dim", "descriptor_dim", "fitness_range", "grid"):
+        for name in ("name", "genotype_dim", "descriptor_dim", "fitness_range", "grid", "synthetic_noise"):
             setattr(self, name, getattr(self.inner, name))
 
     def phenotype(self, genotypes):

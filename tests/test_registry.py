@@ -136,7 +136,7 @@ def test_build_loop_checks_its_task_and_settings_up_front():
     class NoGrid:
         genotype_dim, descriptor_dim = 3, 2
 
-    with pytest.raises(TypeError, match="lacks grid, fitness_range: build_loop needs grid, genotype_dim"):
+    with pytest.raises(TypeError, match="lacks grid: build_loop needs grid, genotype_dim"):
         build_loop("deep-grid", NoGrid())
     task = ReadOutTask()
     task.grid = CartesianGrid((4, 4, 4))  # 3-D cells for 2-D descriptors

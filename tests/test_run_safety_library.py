@@ -199,7 +199,8 @@ def test_empty_slots_may_hold_anything_but_fitness():
 def test_a_config_with_keys_the_constructor_does_not_take_is_refused(extra):
     state = DeepGrid(CartesianGrid((4, 4)), depth=2, genotype_dim=3).state_dict()
     bad = {"config": {**state["config"], **extra}, "tensors": state["tensors"]}
-    accepted = r"it accepts \['kind', 'grid', 'dtype', 'depth', 'genotype_dim', 'replications'\]"
+    accepted = (r"it accepts \['kind', 'grid', 'dtype', 'genotype_dim', 'depth', 'replications', 'genotype_bounds', "
+                r"'out_of_bounds'\]")
     unknown = re.escape(str(sorted(extra)))
     with pytest.raises(ValueError, match=rf"DeepGrid config has unknown keys {unknown}.*; {accepted}"):
         load_container(bad)
@@ -209,7 +210,7 @@ def test_a_config_with_keys_the_constructor_does_not_take_is_refused(extra):
 
 def test_accepted_config_keys_follow_each_constructor():
     adaptive = filled("adaptive").config()
-    with pytest.raises(ValueError, match=r"AdaptiveGrid config has unknown keys \['bogus'\].*'drift'\]"):
+    with pytest.raises(ValueError, match=r"AdaptiveGrid config has unknown keys \['bogus'\].*'drift', .*\]"):
         type(filled("adaptive")).from_config({**adaptive, "bogus": 0})
     archive = filled("archive-sampling").config()
     with pytest.raises(ValueError, match=r"ArchiveSamplingGrid config has unknown keys \['drift'\]"):

@@ -59,7 +59,7 @@ def test_containers_keep_empty_slots_at_nan():
     # roulette_slots relies on it: the slots past a cell's count are NaN.
     grid = CartesianGrid((2, 2), binning="floor")
     g = torch.Generator().manual_seed(0)
-    container = DeepGrid(grid, 4, genotype_dim=1)
+    container = DeepGrid(grid, depth=4, genotype_dim=1)
     for _ in range(20):
         container.add(torch.rand(3, 1, generator=g), torch.rand(3, generator=g), torch.rand(3, 2, generator=g),
                       generator=g)
@@ -87,7 +87,7 @@ def test_uniform_filled_cells_is_uniform_over_filled_cells():
 
 def test_container_filled_list_draws_uniformly():
     grid = CartesianGrid((10, 10), binning="floor")
-    container = DeepGrid(grid, 3, genotype_dim=1)
+    container = DeepGrid(grid, depth=3, genotype_dim=1)
     g = torch.Generator().manual_seed(1)
     bd = torch.rand(40, 2, generator=g) * torch.tensor([0.3, 1.0])  # 30 cells reachable
     for _ in range(3):  # cells hit several times: some fuller than others
@@ -103,7 +103,7 @@ def test_container_filled_list_draws_uniformly():
 def test_selectors_on_containers():
     grid = CartesianGrid((2, 2), binning="floor")
     g = torch.Generator().manual_seed(2)
-    deep = DeepGrid(grid, 3, genotype_dim=1, replications=2)
+    deep = DeepGrid(grid, depth=3, genotype_dim=1, replications=2)
     bd = torch.tensor([[0.1, 0.1]] * 3)
     deep.add(torch.tensor([[1.0], [2.0], [3.0]]), torch.tensor([0.0, 1.0, 3.0]), bd,
              torch.zeros(3, dtype=torch.long), generator=g)

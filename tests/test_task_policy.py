@@ -232,7 +232,7 @@ def out_of_range(descriptors):
 @pytest.mark.parametrize("noise", [(0.05, 0.01), (0.0, 0.0)])
 def test_out_of_range_rows_are_rejected_with_or_without_noise(noise):
     task = Wide()
-    loop = MapElitesLoop(DeepGrid(task.grid, 3, 3), NoisyEvaluator(task, *noise), PolynomialMutation(0.3),
+    loop = MapElitesLoop(DeepGrid(task.grid, 3, depth=3), NoisyEvaluator(task, *noise), PolynomialMutation(0.3),
                          batch_size=50, init_size=100, seed=4)
     loop.run(2000)
     evaluated = torch.cat(task.batches)
@@ -278,7 +278,7 @@ def test_clip_clamps_the_raw_descriptors_before_the_noise():
 
 def test_clip_keeps_the_loop_rejection_free():
     task = Wide()
-    loop = MapElitesLoop(DeepGrid(task.grid, 3, 3), NoisyEvaluator(task, out_of_range="clip"),
+    loop = MapElitesLoop(DeepGrid(task.grid, 3, depth=3), NoisyEvaluator(task, out_of_range="clip"),
                          PolynomialMutation(0.3), batch_size=50, init_size=100, seed=4)
     loop.run(1000)
     assert loop.container.num_rejected.item() == 0
@@ -436,14 +436,14 @@ BAD_OUTPUTS = [
 def test_bad_evaluator_outputs_are_named_by_every_protocol(make, error, message):
     task = RastriginTask()
     for protocol in (None, ExplicitAveraging(3)):
-        loop = MapElitesLoop(DeepGrid(task.grid, 3, 6), Returns(make), PolynomialMutation(0.1), protocol=protocol,
+        loop = MapElitesLoop(DeepGrid(task.grid, 6, depth=3), Returns(make), PolynomialMutation(0.1), protocol=protocol,
                              batch_size=10, init_size=10)
         with pytest.raises(error, match=message):
             loop.initialise()
     small = RastriginTask(grid_shape=(2, 2))  # offspring share cells: they need later samples
     for use_native in (True, False):  # the first sample, then the later ones (rounds or fetches)
         for after in (0, 1):
-            loop = MapElitesLoop(AdaptiveGrid(small.grid, 3, 6), Returns(make, after), PolynomialMutation(0.1),
+            loop = MapElitesLoop(AdaptiveGrid(small.grid, 6, depth=3), Returns(make, after), PolynomialMutation(0.1),
                                  protocol=AdaptiveSampling(), batch_size=10, init_size=10)
             with kernels.native_switched(use_native), pytest.raises(error, match=message):
                 loop.initialise()
@@ -453,7 +453,7 @@ def test_a_function_evaluator_is_named_and_metrics_check_too():
     def tuple_evaluator(genotypes, generator=None):
         return genotypes[:, 0], genotypes[:, :2]
 
-    loop = MapElitesLoop(DeepGrid(RastriginTask().grid, 3, 6), tuple_evaluator, PolynomialMutation(0.1))
+    loop = MapElitesLoop(DeepGrid(RastriginTask().grid, 6, depth=3), tuple_evaluator, PolynomialMutation(0.1))
     with pytest.raises(TypeError, match=r"the evaluator \(function .*tuple_evaluator\) returned tuple"):
         loop.step()
     good = build_loop("deep-grid", RastriginTask(), seed=0)

@@ -11,9 +11,11 @@ has no ``add`` and is a ``dgtorch.interfaces.ContainerView``, not an inserting `
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
+from dgtorch.bounds import BoundsSpec
 from dgtorch.containers.base import CellContainer, CellStore, VariantSettings
 from dgtorch.containers.members import SampledMember
 from dgtorch.interfaces import Grid
@@ -46,15 +48,19 @@ class AdaptiveGrid(CellContainer):
     uses_filled_list = False
     member_type = SampledMember
 
-    def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
-                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32, drift: bool = False):
+    def __init__(self, grid: Grid, genotype_dim: int, *, depth: int = 1, replications: int | None = None,
+                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32, drift: bool = False,
+                 genotype_bounds: BoundsSpec = None, out_of_bounds: str = "reject"):
         self.drift = bool(drift)
-        super().__init__(grid, depth, genotype_dim, replications, device, dtype)
+        super().__init__(grid, genotype_dim, depth=depth, replications=replications, device=device, dtype=dtype,
+                         genotype_bounds=genotype_bounds, out_of_bounds=out_of_bounds)
 
     @classmethod
     def for_variant(cls, spec: VariantSettings, grid: Grid, genotype_dim: int, replications: int | None = None,
-                    device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> AdaptiveGrid:
-        return cls(grid, spec.depth, genotype_dim, replications, device, dtype, drift=spec.drift)
+                    device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
+                    **genotype_options: Any) -> AdaptiveGrid:
+        return cls(grid, genotype_dim, depth=spec.depth, replications=replications, device=device, dtype=dtype,
+                   drift=spec.drift, **genotype_options)
 
     def _extra_allocate(self, device: torch.device) -> None:
         slots = self._fitness.shape[0]

@@ -13,8 +13,11 @@ fittest, best first (ties: the earlier). Offspring enter through the protocols o
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
+from dgtorch.bounds import BoundsSpec
 from dgtorch.containers.adaptive import AdaptiveGrid
 from dgtorch.containers.base import VariantSettings
 from dgtorch.containers.members import member_slots
@@ -29,15 +32,18 @@ class ArchiveSamplingGrid(AdaptiveGrid):
     kind = "archive-sampling"
     paper_selector = "elite"  # a cell's top layer
 
-    def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
-                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32):
-        super().__init__(grid, depth, genotype_dim, replications, device, dtype, drift=True)
+    def __init__(self, grid: Grid, genotype_dim: int, *, depth: int, replications: int | None = None,
+                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
+                 genotype_bounds: BoundsSpec = None, out_of_bounds: str = "reject"):
+        super().__init__(grid, genotype_dim, depth=depth, replications=replications, device=device, dtype=dtype,
+                         drift=True, genotype_bounds=genotype_bounds, out_of_bounds=out_of_bounds)
 
     @classmethod
     def for_variant(cls, spec: VariantSettings, grid: Grid, genotype_dim: int, replications: int | None = None,
-                    device: torch.device | str | None = None,
-                    dtype: torch.dtype = torch.float32) -> ArchiveSamplingGrid:
-        return cls(grid, spec.depth, genotype_dim, replications, device, dtype)  # cells always drift
+                    device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
+                    **genotype_options: Any) -> ArchiveSamplingGrid:
+        return cls(grid, genotype_dim, depth=spec.depth, replications=replications, device=device, dtype=dtype,
+                   **genotype_options)  # cells always drift
 
     def config(self) -> dict:
         config = super().config()

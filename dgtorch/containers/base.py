@@ -7,12 +7,9 @@ Every container stores, for ``R`` replications of ``C`` cells of depth ``D``:
 - ``descriptors`` ``(C, D, d)``
 - ``counts``      ``(C,)``  members per cell; slots ``0 .. counts-1`` are occupied.
 
-The public tensors are views of flat buffers with one extra "scratch" row at the end,
-where batched inserts aim the rows that must not land. Those buffers (``CellStore``), the
-row helpers of the insert rules (``valid_rows_of``, ``write_rows``) and the memory probe
-(``device_memory_bytes``) are ``dgtorch.containers.store``'s, importable from here too;
-the checks of a container's arguments and ``add`` batches are
-``dgtorch.containers.input_checks``'s.
+The public tensors are views of flat buffers (``dgtorch.containers.store``) with one extra
+"scratch" row where batched inserts aim the rows that must not land; the checks of a
+container's arguments and ``add`` batches are ``dgtorch.containers.input_checks``'s.
 """
 
 from __future__ import annotations
@@ -22,17 +19,24 @@ from typing import Any, Iterator, Protocol
 
 import torch
 
-from dgtorch.containers.input_checks import OffGridWarning, as_tensors, check_batch, check_float_dtype, whole_number
+from dgtorch.bounds import Bounds, BoundsSpec
+from dgtorch.containers.input_checks import (
+    GenotypeBounds,
+    OffGridWarning,
+    as_tensors,
+    check_batch,
+    check_float_dtype,
+    whole_number,
+)
 from dgtorch.containers.members import Member, elite_slots, member_columns, member_slots, records, to_dataframe
-from dgtorch.containers.restore import container_class, register_container_kind, state_config
-from dgtorch.containers.state_checks import check_cell_state, check_config_keys, check_members
+from dgtorch.containers.restore import build_from_config, register_container_kind, restore_as, state_config
+from dgtorch.containers.state_checks import check_cell_state, check_members
 from dgtorch.containers.store import CellStore, free_memory_below
 
 # re-exported (``x as x``): importable from here, as before the storage had its own module
 from dgtorch.containers.store import device_memory_bytes as device_memory_bytes
 from dgtorch.containers.store import valid_rows_of as valid_rows_of
 from dgtorch.containers.store import write_rows as write_rows
-from dgtorch.grids import grid_from_config
 from dgtorch.grouping import first_of_runs
 from dgtorch.interfaces import Grid, Selector
 from dgtorch.selection import default_selector
@@ -82,8 +86,9 @@ class CellContainer:
         if "kind" in cls.__dict__:
             register_container_kind(cls)
 
-    def __init__(self, grid: Grid, depth: int, genotype_dim: int, replications: int | None = None,
-                 device=None, dtype: torch.dtype = torch.float32):
+    def __init__(self, grid: Grid, genotype_dim: int, *, depth: int, replications: int | None = None,
+                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
+                 genotype_bounds: BoundsSpec = None, out_of_bounds: str = "reject"):
         depth = whole_number("depth", depth)
         genotype_dim = whole_number("genotype_dim", genotype_dim)
         replications = None if replications is None else whole_number("replications", replications)
@@ -98,6 +103,9 @@ class CellContainer:
         self.warn_off_grid = OffGridWarning(type(grid).__name__)  # add: rows in no cell, warned once
         self.depth = depth
         self.genotype_dim = genotype_dim
+        self.genotype_bounds = None if genotype_bounds is None else Bounds.of(genotype_bounds, genotype_dim,
+                                                                              "genotype_bounds")
+        self.genotype_check = GenotypeBounds(self.genotype_bounds, out_of_bounds)  # add: refused or clipped
         self.descriptor_dim = grid.descriptor_dim
         self.replications = replications
         self.num_replications = 1 if replications is None else replications
@@ -360,6 +368,16 @@ class CellContainer:
         values = as_tensors(genotypes, fitness, descriptors, dtype=self.dtype, device=self.device)
         return (*values, *as_tensors(replication, dtype=torch.long, device=self.device))
 
+    def insert_cells(self, genotypes: torch.Tensor, fitness: torch.Tensor, descriptors: torch.Tensor,
+                     replication: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """What an ``add`` inserts: the batch's ``genotypes (B, G)`` (clipped into the
+        genotype bounds under ``out_of_bounds="clip"``) and flat cells ``(B,)``, -1 (rejected)
+        where the descriptor has no cell or, under ``"reject"``, the genotype leaves the
+        bounds; each case warned once with its count."""
+        cells = self.flat_cells(descriptors, replication)
+        self.warn_off_grid(cells, fitness)
+        return self.genotype_check.apply(genotypes, cells)
+
     def flat_cells(self, descriptors: torch.Tensor, replication: torch.Tensor | None) -> torch.Tensor:
         """Flat cell ids ``(B,)`` of a batch's descriptors (``replication * C + cell``), -1
         where the descriptor has no cell."""
@@ -370,9 +388,10 @@ class CellContainer:
 
     # -------------------------------------------------------- serialisation
     def config(self) -> dict:
+        # the unit genotype box and the default policy are left out: a config says what it said before they existed
         return {"kind": self.kind, "grid": self.grid.config(), "depth": self.depth,
                 "genotype_dim": self.genotype_dim, "replications": self.replications,
-                "dtype": str(self.dtype).removeprefix("torch.")}
+                "dtype": str(self.dtype).removeprefix("torch."), **self.genotype_check.config()}
 
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         """The tensors that make up the state, as views (without the scratch rows)."""
@@ -416,55 +435,37 @@ class CellContainer:
 
     @classmethod
     def for_variant(cls, spec: VariantSettings, grid: Grid, genotype_dim: int, replications: int | None = None,
-                    device: torch.device | str | None = None,
-                    dtype: torch.dtype = torch.float32) -> "CellContainer":
+                    device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
+                    **genotype_options: Any) -> "CellContainer":
         """An empty container of this kind for a variant (``dgtorch.variants.build_loop``
         builds every kind through it): ``spec`` gives its ``depth`` (a kind with settings of
-        its own reads them in its override, e.g. ``AdaptiveGrid``'s ``drift``)."""
-        return cls(grid=grid, depth=spec.depth, genotype_dim=genotype_dim,
-                   replications=replications, device=device, dtype=dtype)
+        its own reads them in its override, e.g. ``AdaptiveGrid``'s ``drift``);
+        ``genotype_options``: ``genotype_bounds`` and ``out_of_bounds``."""
+        return cls(grid, genotype_dim, depth=spec.depth, replications=replications, device=device, dtype=dtype,
+                   **genotype_options)
 
     @classmethod
-    def from_config(cls, config: dict, device=None) -> "CellContainer":
-        """An empty container built from ``config()``: the grid from ``config["grid"]``
-        (``grid_from_config``), the dtype from its name, every other key but ``kind`` as a
-        keyword argument of the constructor (a subclass whose config adds keys takes them
-        so, as ``AdaptiveGrid``'s ``drift``, or overrides this).
+    def from_config(cls, config: dict, device: torch.device | str | None = None) -> "CellContainer":
+        """An empty container built from ``config()`` (``dgtorch.containers.restore.build_from_config``:
+        the grid from ``config["grid"]``, every other key but ``kind`` and ``dtype`` a keyword
+        argument of the constructor).
 
         Raises:
             ValueError: the config is of another kind, has an unknown dtype, or has keys
-                the constructor does not take (or lacks ones it needs); the message lists
-                the keys it accepts.
+                the constructor does not take (or lacks ones it needs).
         """
-        if config.get("kind") != cls.kind:
-            raise ValueError(f"the config is of a {config.get('kind')!r} container, {cls.__name__} is {cls.kind!r}")
-        check_config_keys(cls, config)
-        dtype = getattr(torch, str(config.get("dtype")), None)
-        if not isinstance(dtype, torch.dtype):
-            raise ValueError(f"container config has an unknown dtype {config.get('dtype')!r}")
-        arguments = {k: v for k, v in config.items() if k not in ("kind", "grid", "dtype")}
-        return cls(grid_from_config(config["grid"]), **arguments, device=device, dtype=dtype)
+        return build_from_config(cls, config, device)
 
     @classmethod
-    def from_state_dict(cls, state: dict, device=None) -> "CellContainer":
-        """Build a container from ``state_dict()`` and load it (``load_container`` does the
-        same for any kind).
-
-        ``CellContainer.from_state_dict`` builds the kind the state names; a subclass builds
-        itself when it has that kind, else the class registered for the kind if that class
-        is one of its subclasses.
+    def from_state_dict(cls, state: dict, device: torch.device | str | None = None) -> "CellContainer":
+        """Build a container from ``state_dict()`` and load it: this class when it has the
+        state's kind, else the class registered for the kind if it is a subclass of this one
+        (``load_container`` does the same for any kind).
 
         Raises:
             ValueError: the state holds another kind of container, or is not a valid state.
         """
-        kind = state_config(state).get("kind")
-        target = cls if cls.kind == kind else container_class(kind)
-        if not issubclass(target, cls):
-            raise ValueError(f"the state holds a {kind!r} container ({target.__name__}), not a {cls.__name__}: "
-                             "restore it with dgtorch.containers.load_container(state)")
-        container = target.from_config(state["config"], device=device)
-        container.load_state_dict(state)
-        return container
+        return restore_as(cls, state, device)
 
     def to(self, device=None, dtype: torch.dtype | None = None) -> "CellContainer":
         """Move the storage to ``device`` and/or convert its floating storage (genotypes,
@@ -494,6 +495,6 @@ class CellContainer:
 
     def __repr__(self) -> str:
         reps = "" if self.replications is None else f", replications={self.replications}"
-        return (f"{type(self).__name__}({self.grid!r}, depth={self.depth}, "
-                f"genotype_dim={self.genotype_dim}{reps}, device={self.device})")
+        return (f"{type(self).__name__}({self.grid!r}, genotype_dim={self.genotype_dim}, depth={self.depth}"
+                f"{reps}, device={self.device})")
 

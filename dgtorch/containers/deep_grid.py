@@ -52,8 +52,7 @@ class DeepGrid(CellContainer):
                                                                           replication)
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
         random_slots = torch.randint(0, self.depth, (fitness.shape[0],), generator=generator, device=self.device)
-        cells = self.flat_cells(descriptors, replication)
-        self.warn_off_grid(cells, fitness)
+        genotypes, cells = self.insert_cells(genotypes, fitness, descriptors, replication)
         valid, survived, opened, opened_flags = deep_grid_insert(
             self.store, self._writer, cells, replication, random_slots, genotypes, fitness, descriptors)
         self._register_filled(opened, opened_flags, grouped=True)

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import operator
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from dgtorch.checks import sampled_check
+
+if TYPE_CHECKING:
+    from dgtorch.bounds import Bounds
 
 
 def whole_number(name: str, value: Any) -> int:
@@ -109,7 +112,7 @@ class OffGridWarning:
             warnings.warn(f"{count} of {cells.shape[0]} rows of one add had descriptors in no cell of the "
                           f"{self.grid_name} (outside it, or NaN) and were rejected (num_rejected counts them); "
                           "scale the descriptors into the grid, or clip them (NoisyEvaluator(out_of_range='clip')); "
-                          "this container warns once", RuntimeWarning, stacklevel=3)
+                          "this container warns once", RuntimeWarning, stacklevel=4)
 
 
 def as_tensors(*values: Any, dtype: torch.dtype, device: torch.device) -> tuple[Any, ...]:
@@ -118,3 +121,65 @@ def as_tensors(*values: Any, dtype: torch.dtype, device: torch.device) -> tuple[
     pass unchanged (``check_batch`` then checks them as they are)."""
     return tuple(v if v is None or isinstance(v, torch.Tensor) else torch.as_tensor(v, dtype=dtype, device=device)
                  for v in values)
+
+
+OUT_OF_BOUNDS_POLICIES = ("reject", "clip")  # what a container's add does with genotypes outside its bounds
+
+
+class GenotypeBounds:
+    """A container's genotype box (``dgtorch.bounds.Bounds``; None, the default: any finite
+    genotype, as before bounds existed) and what its ``add`` does with a row whose genotype
+    leaves the box:
+
+    - ``"reject"`` (default): the row is refused and counted in ``num_rejected``, like a row
+      in no cell;
+    - ``"clip"``: each gene is clamped into its bounds and the row inserted.
+
+    NaN genes are refused under both. The first add that had such rows warns once with
+    their count (checked on the adds ``dgtorch.checks.sampled_check`` picks; the rule itself
+    applies to every row of every add). The library's own operators (uniform initial
+    genotypes, the mutations ``build_loop`` builds) keep genotypes inside the task's
+    bounds, so in such a loop neither happens.
+    """
+
+    def __init__(self, bounds: "Bounds | None", policy: str = "reject") -> None:
+        if policy not in OUT_OF_BOUNDS_POLICIES:
+            raise ValueError(f"out_of_bounds must be one of {OUT_OF_BOUNDS_POLICIES}, got {policy!r}")
+        self.bounds, self.policy = bounds, policy
+        self.adds, self.warned = 0, False
+
+    def config(self) -> dict:
+        """The container config's keys for these bounds: none without bounds under the
+        default policy, so that a config says what it said before bounds existed."""
+        config: dict = {}
+        if self.bounds is not None:
+            pairs = [list(pair) for pair in self.bounds.pairs()]
+            config["genotype_bounds"] = pairs[0] if all(p == pairs[0] for p in pairs) else pairs
+        if self.policy != "reject":
+            config["out_of_bounds"] = self.policy
+        return config
+
+    def apply(self, genotypes: torch.Tensor, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``genotypes (B, G)`` and flat ``cells (B,)`` as the insert must take them: clipped,
+        or with ``cells`` at -1 for the rows outside (``"reject"``); unchanged without bounds."""
+        if self.bounds is None:
+            return genotypes, cells
+        inside = self.bounds.contains(genotypes)  # False for NaN
+        self.adds += 1
+        if not self.warned and sampled_check(self.adds):
+            self._warn(inside, cells, genotypes)
+        if self.policy == "clip":
+            return self.bounds.clamp(genotypes), cells
+        return genotypes, torch.where(inside, cells, -1)
+
+    def _warn(self, inside: torch.Tensor, cells: torch.Tensor, genotypes: torch.Tensor) -> None:
+        assert self.bounds is not None  # apply() checks
+        count = int(((~inside) & (cells >= 0) & ~torch.isnan(genotypes).any(dim=1)).sum())
+        if not count:
+            return
+        self.warned = True
+        what = ("were rejected (num_rejected counts them; out_of_bounds='clip' clamps them into the bounds instead)"
+                if self.policy == "reject" else "were clamped into them (out_of_bounds='clip')")
+        warnings.warn(f"{count} of {genotypes.shape[0]} rows of one add had genotypes outside the container's "
+                      f"genotype_bounds {self.bounds.describe()} and {what}; this container warns once",
+                      RuntimeWarning, stacklevel=5)

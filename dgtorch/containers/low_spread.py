@@ -83,8 +83,7 @@ class LowSpreadGrid(MapElitesGrid):
                              + (f"{spread.dtype} of shape {tuple(spread.shape)}" if isinstance(spread, torch.Tensor)
                                 else type(spread).__name__))
         spread = spread.to(device=self.device, dtype=self.dtype)
-        cells = self.flat_cells(descriptors, replication)
-        self.warn_off_grid(cells, fitness)
+        genotypes, cells = self.insert_cells(genotypes, fitness, descriptors, replication)
         cells = torch.where(torch.isfinite(spread) & (spread >= 0), cells, -1)  # counted as rejected
         store = self.store
         valid = valid_rows_of(store, cells, replication, genotypes, fitness)

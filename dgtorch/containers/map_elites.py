@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dgtorch.bounds import BoundsSpec
 from dgtorch.containers.base import AddResult, CellContainer, CellStore, valid_rows_of, write_rows
 from dgtorch.interfaces import Grid
 from dgtorch.kernels import native_form
@@ -35,11 +36,13 @@ class MapElitesGrid(CellContainer):
     paper_selector = "elite"  # a cell's one member
     fixed_depth = 1
 
-    def __init__(self, grid: Grid, genotype_dim: int, replications: int | None = None,
-                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32, depth: int = 1):
+    def __init__(self, grid: Grid, genotype_dim: int, *, depth: int = 1, replications: int | None = None,
+                 device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
+                 genotype_bounds: BoundsSpec = None, out_of_bounds: str = "reject"):
         if depth != 1:
-            raise ValueError("MapElitesGrid has depth 1")
-        super().__init__(grid, 1, genotype_dim, replications, device, dtype)
+            raise ValueError(f"{type(self).__name__} has depth 1, got depth={depth}")
+        super().__init__(grid, genotype_dim, depth=1, replications=replications, device=device, dtype=dtype,
+                         genotype_bounds=genotype_bounds, out_of_bounds=out_of_bounds)
 
     def _extra_allocate(self, device: torch.device) -> None:
         cells = self._counts.shape[0]
@@ -61,8 +64,7 @@ class MapElitesGrid(CellContainer):
         genotypes, fitness, descriptors, replication = self.batch_tensors(genotypes, fitness, descriptors,
                                                                           replication)
         replication = self._check_batch(genotypes, fitness, descriptors, replication)
-        cells = self.flat_cells(descriptors, replication)
-        self.warn_off_grid(cells, fitness)
+        genotypes, cells = self.insert_cells(genotypes, fitness, descriptors, replication)
         valid, survived, cells, newly_filled = map_elites_insert(
             self.store, self._scratch, cells, replication, genotypes, fitness, descriptors)
         self._register_filled(cells, newly_filled, grouped=False)

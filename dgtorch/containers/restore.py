@@ -73,3 +73,36 @@ def state_config(state: object) -> dict:
     if not isinstance(state, dict) or not isinstance(state.get("config"), dict) or "tensors" not in state:
         raise ValueError("not a container state_dict (expected keys 'config' and 'tensors')")
     return state["config"]
+
+
+def build_from_config(cls: type[CellContainer], config: dict, device: torch.device | str | None) -> CellContainer:
+    """``cls.from_config``: an empty ``cls`` from its ``config()``. The grid comes from
+    ``config["grid"]`` (``grid_from_config``), the dtype from its name, and every other key but
+    ``kind`` is a keyword argument of the constructor (a subclass whose config adds keys takes
+    them so, as ``AdaptiveGrid``'s ``drift``, or overrides ``from_config``)."""
+    import torch
+
+    from dgtorch.containers.state_checks import check_config_keys
+    from dgtorch.grids import grid_from_config
+
+    if config.get("kind") != cls.kind:
+        raise ValueError(f"the config is of a {config.get('kind')!r} container, {cls.__name__} is {cls.kind!r}")
+    check_config_keys(cls, config)
+    dtype = getattr(torch, str(config.get("dtype")), None)
+    if not isinstance(dtype, torch.dtype):
+        raise ValueError(f"container config has an unknown dtype {config.get('dtype')!r}")
+    arguments = {k: v for k, v in config.items() if k not in ("kind", "grid", "dtype")}
+    return cls(grid_from_config(config["grid"]), **arguments, device=device, dtype=dtype)
+
+
+def restore_as(cls: type[CellContainer], state: dict, device: torch.device | str | None) -> CellContainer:
+    """``cls.from_state_dict``: ``cls`` itself when it has the state's kind, else the class
+    registered for the kind provided it is a subclass of ``cls``, built and loaded."""
+    kind = state_config(state).get("kind")
+    target = cls if cls.kind == kind else container_class(kind)
+    if not issubclass(target, cls):
+        raise ValueError(f"the state holds a {kind!r} container ({target.__name__}), not a {cls.__name__}: "
+                         "restore it with dgtorch.containers.load_container(state)")
+    container = target.from_config(state["config"], device=device)
+    container.load_state_dict(state)
+    return container

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from dgtorch.grids import PolarGrid
+from dgtorch.noise import PAPER_NOISE
 from dgtorch.task import Evaluation
 from tasks.hexapod.contact import DEFAULT_CONTACT, contact_settings
 from tasks.hexapod.controller import GENOTYPE_DIM, check_params, round_genes
@@ -83,6 +84,7 @@ class HexapodTask:
     genotype_dim = GENOTYPE_DIM
     descriptor_dim = 2
     fitness_range = (-4.2, 0.0)
+    synthetic_noise = PAPER_NOISE  # the paper's benchmark noise, added by the evaluator
     # Default metric points over a run (train.py --metrics-every overrides): one point
     # re-evaluates every filled cell 50 times, ~10^5 simulations once the grid fills.
     metric_points = 4
