@@ -57,6 +57,7 @@ nav:
       - Replications and metrics: tutorials/replications.md
       - A figure of the paper: tutorials/paper_figure.md
       - Ask and tell: tutorials/ask_tell.md
+      - Your problem, in your units: tutorials/your_units.md
   - API:
       - Containers: api/containers.md
       - Grids: api/grids.md
@@ -73,6 +74,7 @@ nav:
   - Notes:
       - Running experiments: running.md
       - The library at a glance: library.md
+      - Coming from pyribs: pyribs.md
       - Architecture: architecture.md
       - Variants: variants.md
       - The arm: arm.md
