@@ -38,13 +38,17 @@ def nearest_centroid(points: torch.Tensor, centroids: torch.Tensor) -> torch.Ten
     return out
 
 
-def kmeans_centroids(cells: int, descriptor_dim: int, samples: int, seed: int, iterations: int) -> torch.Tensor:
-    """``(cells, d)`` float64 centroids: Lloyd's k-means on ``samples`` uniform points of
-    ``[0, 1]^d`` drawn from a generator seeded with ``seed`` (CPU, float64), started from the
-    first ``cells`` samples, at most ``iterations`` times (it stops once no centroid moves);
-    a centroid whose cluster empties keeps its place."""
+def kmeans_centroids(cells: int, descriptor_dim: int, samples: int, seed: int, iterations: int,
+                     bounds: Bounds | None = None) -> torch.Tensor:
+    """``(cells, d)`` float64 centroids: Lloyd's k-means on ``samples`` uniform points of the
+    box ``bounds`` (None: ``[0, 1]^d``) drawn from a generator seeded with ``seed`` (CPU,
+    float64), started from the first ``cells`` samples, at most ``iterations`` times (it stops
+    once no centroid moves); a centroid whose cluster empties keeps its place. Distances are
+    the box's own (its units), as the cells' are."""
     generator = torch.Generator().manual_seed(int(seed))
     points = torch.rand(samples, descriptor_dim, generator=generator, dtype=torch.float64)
+    if bounds is not None:
+        points = bounds.from_unit(points)
     centroids = points[:cells].clone()
     for _ in range(iterations):
         owner = _assign(points, centroids)
@@ -103,8 +107,8 @@ class CVTGrid:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         self.seed, self.iterations = int(seed), int(iterations)
         if centroids is None:
-            unit = kmeans_centroids(self.num_cells, self.descriptor_dim, self.samples, self.seed, self.iterations)
-            self.centroids = self.bounds.from_unit(unit)  # k-means in [0, 1]^d, then scaled: the same cells
+            self.centroids = kmeans_centroids(self.num_cells, self.descriptor_dim, self.samples, self.seed,
+                                              self.iterations, self.bounds)
         else:
             self.centroids = _checked_centroids(centroids, self.num_cells, self.bounds)
         self._by_device: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}

@@ -82,11 +82,15 @@ def test_a_polar_grid_on_another_disk_is_the_reference_grid_moved():
     assert set(PolarGrid().config()) == {"type", "rings", "outer_sectors"}
 
 
-def test_a_cvt_grid_with_ranges_is_the_unit_one_scaled():
+def test_a_cvt_grid_with_ranges_runs_k_means_in_its_units():
+    unit = CVTGrid(40, 3, samples=2000, seed=3)
+    square = CVTGrid(40, 3, samples=2000, seed=3, ranges=(-4.0, 6.0))  # a similarity: the same cells, scaled
+    torch.testing.assert_close(square.centroids, Bounds.of((-4.0, 6.0), 3).from_unit(unit.centroids))
     ranges = [(-5.0, 5.0), (0.0, 100.0), (1.0, 2.0)]
-    grid, unit = CVTGrid(40, 3, samples=2000, seed=3, ranges=ranges), CVTGrid(40, 3, samples=2000, seed=3)
-    box = Bounds.of(ranges, 3)
-    torch.testing.assert_close(grid.centroids, box.from_unit(unit.centroids))
+    grid, box = CVTGrid(40, 3, samples=2000, seed=3, ranges=ranges), Bounds.of(ranges, 3)
+    assert bool(box.contains(grid.centroids).all())
+    spread = grid.centroids.std(dim=0) / torch.tensor([10.0, 100.0, 1.0], dtype=torch.float64)
+    assert float(spread[1]) > float(spread[2])  # the long axis gets more cells across it
     g = torch.Generator().manual_seed(2)
     points = box.from_unit(torch.rand(500, 3, generator=g, dtype=torch.float64) * 1.1 - 0.05)
     inside = box.contains(points)
