@@ -297,6 +297,12 @@ class EvaluationProtocol(Protocol):
     ``LowSpreadSampling`` (ME-LS), ``AdaptiveSampling`` (which needs a ``KeyedEvaluator`` and an
     ``AdaptiveGrid``), ``ArchiveSampling``, ``ParallelAdaptiveSampling`` and
     ``ExtractMapElites`` (an ``ArchiveSamplingGrid``).
+
+    Each of those is written as a generator of evaluation requests, ``requests(container,
+    genotypes, replication, generator)`` (``dgtorch.protocols.base.RequestProtocol``,
+    ``dgtorch.requests``), which ``__call__`` drives with the evaluator; the loop's
+    ``step()`` and ``AskTell`` drive ``requests`` themselves. A protocol with only a
+    ``__call__`` satisfies this contract too, and runs in ``step()`` but not under ``AskTell``.
     """
 
     def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,

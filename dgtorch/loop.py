@@ -15,6 +15,8 @@ import torch
 from dgtorch.interfaces import ContainerView, EvaluationProtocol, Evaluator, Mutation, Selector
 from dgtorch.memory import check_fits, evaluation_rows_bytes
 from dgtorch.protocols import SingleEvaluation, evaluations_per_replication
+from dgtorch.protocols.base import protocol_requests
+from dgtorch.requests import Requests, drive, evaluator_answer, immediate_answer
 from dgtorch.selection import default_selector
 
 SEED_MIX = 0x9E3779B97F4A7C15  # decorrelates the metrics stream from the search stream
@@ -48,11 +50,13 @@ class MapElitesLoop:
     ``evaluations`` ``(R,)`` counts every evaluation of the search, re-evaluations made by
     a protocol included (metric re-evaluations are not counted).
 
-    While a generation runs (``in_flight`` is not None), ``step``, ``run``, ``initialise``,
-    ``state_dict`` and ``load_state_dict`` raise a RuntimeError at once: a call made from
-    inside the generation (its evaluator, say) or, for a loop driven by ``AskTell``, from
-    the caller's thread while a request is pending would otherwise re-enter the loop, wait
-    forever or capture a half-applied state.
+    A generation is one generator of evaluation requests (``generation_requests``, built
+    on the protocol's, ``dgtorch.requests``): ``step()`` answers each request with the
+    evaluator, ``AskTell`` hands them out. While a generation runs (``in_flight`` is not
+    None), ``step``, ``run``, ``initialise``, ``state_dict`` and ``load_state_dict`` raise a
+    RuntimeError at once: a call made from inside the generation (its evaluator, say) or,
+    for a loop driven by ``AskTell``, while a request is pending would otherwise re-enter
+    the loop or capture a half-applied state.
     """
 
     _in_flight: str | None = None  # who runs the generation in flight (see ``in_flight``)
@@ -120,43 +124,62 @@ class MapElitesLoop:
             raise RuntimeError("the loop is already initialised")
         self.step()
 
-    def _initialise(self) -> None:
-        with torch.inference_mode(self.inference_mode):
-            genotypes = self._random_genotypes(self.num_replications * self.init_size)
-            replication = self._replication_ids(self.init_size)
-            self.evaluations += self.protocol(self.container, genotypes, replication, self.evaluator,
-                                              self.generator)
-        self.generation = 1
-
     def step(self, active: torch.Tensor | None = None, *, driver: str | None = None) -> None:
         """One generation: ``batch_size`` offspring per replication (the first one evaluates
-        the initial population).
+        the initial population), each evaluation request answered by the evaluator.
 
         ``active (R,)`` bool restricts the generation to some replications (the others
         draw nothing and spend nothing); by default all take part. A replication whose
         container is empty draws uniform random genotypes instead of parents.
 
         ``driver`` names who runs the generation, for ``in_flight`` and the error a call
-        made meanwhile raises (``"this loop is {driver} before calling state_dict()"``): a
-        driver that runs ``step`` on another thread, as ``AskTell`` does, says there how to
-        end the generation. Default: this ``step()`` itself.
+        made meanwhile raises (``"this loop is {driver} before calling state_dict()"``).
+        Default: this ``step()`` itself.
 
         Raises:
             RuntimeError: a generation is already in flight.
         """
         self._refuse_in_flight("step()")
+        requests = self.generation_requests(active, driver=driver)
+        with torch.inference_mode(self.inference_mode):
+            drive(requests, evaluator_answer(self.evaluator, self.generator, self.container))
+
+    def generation_requests(self, active: torch.Tensor | None = None, *,
+                            driver: str | None = None) -> Requests[torch.Tensor]:
+        """The generation ``step(active)`` runs, as a generator of its evaluation requests
+        (``dgtorch.requests``: yields each ``Request``, is sent its ``Evaluation``) that
+        returns the ``(R,)`` evaluations it spent; the container, ``evaluations`` and
+        ``generation`` are updated as it goes and when it ends. From its start to its end
+        (or until it is closed) the loop is in flight (``driver`` names who runs it).
+        Whoever drives it runs each resumption under
+        ``torch.inference_mode(loop.inference_mode)``, as ``step()`` does (a generator
+        cannot hold that mode across its yields without leaking it to its driver), and
+        inside ``dgtorch.requests.answering`` (its answer, or None).
+
+        A protocol without a ``requests`` generator (one of your own with only a
+        ``__call__``) is called with the loop's evaluator: only a driver that answers at
+        once (``step()``) can run it.
+
+        Raises:
+            RuntimeError: a generation is already in flight (when it starts).
+        """
+        self._refuse_in_flight("generation_requests()")
         self._in_flight = _OWN_STEP if driver is None else driver
         try:
             if self.generation == 0:
-                self._initialise()
-                return
-            with torch.inference_mode(self.inference_mode):
-                self._generation(active)
+                genotypes = self._random_genotypes(self.num_replications * self.init_size)
+                replication = self._replication_ids(self.init_size)
+            else:
+                genotypes, replication = self._offspring(active)
+            spent = yield from self._protocol_requests(genotypes, replication)
+            self.evaluations += spent
             self.generation += 1
+            return spent
         finally:
             self._in_flight = None
 
-    def _generation(self, active: torch.Tensor | None) -> None:
+    def _offspring(self, active: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A generation's offspring ``(B, G)`` and their replications ``(B,)``."""
         selection = self.selector(self.container, self.batch_size, self.generator)
         offspring = self.mutation(selection.genotypes, self.generator)
         if not bool(selection.valid.all()):  # rare: some replication has an empty container
@@ -166,8 +189,18 @@ class MapElitesLoop:
         if active is not None and not bool(active.all()):
             keep = active[replication]
             offspring, replication = offspring[keep], replication[keep]
-        self.evaluations += self.protocol(self.container, offspring, replication, self.evaluator,
-                                          self.generator)
+        return offspring, replication
+
+    def _protocol_requests(self, genotypes: torch.Tensor, replication: torch.Tensor) -> Requests[torch.Tensor]:
+        """The protocol on ``genotypes (B, G)``: its requests, or a call of it (``(R,)``
+        evaluations spent)."""
+        requests = protocol_requests(self.protocol)
+        if requests is not None:
+            return (yield from requests(self.container, genotypes, replication, self.generator))
+        if immediate_answer() is None:
+            raise RuntimeError(f"the loop's protocol ({type(self.protocol).__name__}) has no requests() generator, "
+                               f"so only step() can run it, not a driver that answers its requests later (AskTell)")
+        return self.protocol(self.container, genotypes, replication, self.evaluator, self.generator)
 
     def run(self, budget: int, callback: Callable[[MapElitesLoop], object] | None = None) -> bool:
         """Step until every replication has spent ``budget`` evaluations.

@@ -2,11 +2,12 @@
 
 ``adaptive_advance`` and ``adaptive_drift_run`` take the arguments of the torch rounds they
 stand in for (``dgtorch.protocols.adaptive``: the protocol, the container, the offspring
-after their first sample, their replications, the evaluator, the call's noise seed and the
-``AdaptiveStats`` record the call fills) and give the same container, counts and random
-streams, bit for bit, for any grid: the kernels hold no grid arithmetic. They read their
-samples from a ``SampleTable`` (``dgtorch/native/sample_table.py``), which the grid's cell
-of each running mean is stored in. Each kernel's arguments are one record
+after their first sample, their replications, the call's noise seed and the
+``AdaptiveStats`` record the call fills), are generators of evaluation requests as those
+are (``dgtorch.requests``) and give the same container, counts and random streams, bit for
+bit, for any grid: the kernels hold no grid arithmetic. They read their samples from a
+``SampleTable`` (``dgtorch/native/sample_table.py``), which the grid's cell of each running
+mean is stored in. Each kernel's arguments are one record
 (``dgtorch/native/kernel_arguments.py``), built here.
 """
 
@@ -31,14 +32,14 @@ from dgtorch.native.kernel_arguments import (
     kernel_values,
 )
 from dgtorch.native.loader import FETCH, SUFFIX, library
-from dgtorch.native.sample_table import SampleTable, forget_scratch, reused_scratch, reused_table
+from dgtorch.native.sample_table import SampleTable, Scratch
+from dgtorch.requests import Answer, Requests, drive, immediate_answer
 from dgtorch.types import AdaptiveStats, Offspring, OptimisticPass
 
 if TYPE_CHECKING:
     import _ctypes
 
     from dgtorch.native.kernel_arguments import AdaptiveContainerLike
-    from dgtorch.native.sample_table import KeyedEvaluatorLike
 
 HEDGE = 2  # samples asked per miss after the first pass
 
@@ -87,14 +88,14 @@ def advance_arguments(protocol: Settings, container: AdaptiveContainerLike, offs
 
 
 def adaptive_advance(protocol: Settings, container: AdaptiveContainerLike, offspring: Offspring,
-                     replication: torch.Tensor, evaluator: KeyedEvaluatorLike, seed: int,
-                     stats: AdaptiveStats) -> torch.Tensor:
+                     replication: torch.Tensor, seed: int, stats: AdaptiveStats) -> Requests[torch.Tensor]:
     """Adaptive sampling without drift (adaptive.c): lanes of one cell's offspring in
-    arrival order, run as far as the table's samples go; the lanes' requests are then
-    evaluated in one call, and the lanes go on, until every lane has finished. Returns
-    the evaluations ``(R,)`` after the first ones (``stats.rounds``: the calls)."""
+    arrival order, run as far as the table's samples go; the lanes' samples are then asked
+    for in one request, and the lanes go on, until every lane has finished. Returns the
+    evaluations ``(R,)`` after the first ones (``stats.rounds``: the kernel calls)."""
     store, dtype = container.store, container.dtype
-    table = reused_table(container.descriptor_dim, capacity=8 * replication.shape[0])
+    scratch = Scratch()
+    table = scratch.sample_table(container.descriptor_dim, capacity=8 * replication.shape[0])
     arguments = advance_arguments(protocol, container, offspring, replication, table)
     kernel = getattr(library(), f"adaptive_advance_{SUFFIX[dtype]}")
     values = kernel_values(arguments)  # made once (a call per round): only the table's storage can change
@@ -112,27 +113,32 @@ def adaptive_advance(protocol: Settings, container: AdaptiveContainerLike, offsp
         rows = torch.empty(wanted, container.genotype_dim, dtype=dtype)
         rows[own] = arguments.x_geno[source[own]]
         rows[~own] = store.genotypes[-source[~own] - 1]
-        table.fill(evaluator, seed, container.grid, container.num_cells, arguments.req_uid[:wanted],
-                   arguments.req_k[:wanted], rows, arguments.req_pred[:wanted], arguments.req_base[:wanted])
+        yield from table.fill_requests(seed, container.grid, container.num_cells, arguments.req_uid[:wanted],
+                                       arguments.req_k[:wanted], rows, arguments.req_pred[:wanted],
+                                       arguments.req_base[:wanted])
+    scratch.give_back()
     store.rejected.add_(arguments.rejected)
     stats.rounds = rounds
     return arguments.evals
 
 
 class Fetcher:
-    """The drift kernel's sample callback (``callback``, a ctypes ``FETCH``): evaluates the
-    kernel's first ``count`` requests into the table and refreshes ``state (5,)``, the
-    table's pointers and mask the kernel re-reads, when the table grew. An error is kept
-    in ``errors`` (the kernel stops; it is raised once the kernel returns); ``calls``
-    counts the fetches."""
+    """The drift kernel's fetches: ``fetch(count)`` asks for the kernel's first ``count``
+    requested samples (one request) into the table and refreshes ``state (5,)``, the
+    table's pointers and mask the kernel re-reads, when the table grew; ``calls`` counts
+    the fetches. ``callback`` (a ctypes ``FETCH``) is the exact run's: it runs a fetch
+    inside the kernel, so it cannot yield, and has it answered at once by ``answer`` (the
+    driver's, ``dgtorch.requests.immediate_answer``). An error is kept in ``errors`` (the
+    kernel stops; it is raised once the kernel returns)."""
 
-    def __init__(self, table: SampleTable, evaluator: KeyedEvaluatorLike, seed: int, container: AdaptiveContainerLike,
+    def __init__(self, table: SampleTable, seed: int, container: AdaptiveContainerLike,
                  requests: DriftRequests) -> None:
-        self.table, self.evaluator, self.seed, self.container = table, evaluator, seed, container
+        self.table, self.seed, self.container = table, seed, container
         self.requests = requests
         self.state = torch.zeros(5, dtype=torch.long)
         self.errors: list[BaseException] = []
         self.calls = 0
+        self.answer: Answer | None = None  # the exact run's
         self.refresh()
         self.callback = FETCH(self)
 
@@ -141,79 +147,91 @@ class Fetcher:
         self.state.copy_(torch.tensor([table.key.data_ptr(), table.fitness.data_ptr(), table.sums.data_ptr(),
                                        table.code.data_ptr(), table.mask]))
 
+    def fetch(self, count: int) -> Requests[None]:
+        self.calls += 1
+        slots = self.table.key.numel()
+        r = self.requests  # views: consumed before the next fetch
+        yield from self.table.fill_requests(self.seed, self.container.grid, self.container.num_cells,
+                                            r.uid[:count], r.k[:count], r.genotypes[:count], r.pred[:count],
+                                            r.base[:count])
+        if self.table.key.numel() != slots:  # the table grew: new storage
+            self.refresh()
+
     def __call__(self, count: int) -> int:
         try:
-            self.calls += 1
-            slots = self.table.key.numel()
-            r = self.requests  # views: consumed before the next fetch
-            self.table.fill(self.evaluator, self.seed, self.container.grid, self.container.num_cells, r.uid[:count],
-                            r.k[:count], r.genotypes[:count], r.pred[:count], r.base[:count])
-            if self.table.key.numel() != slots:  # the table grew: new storage
-                self.refresh()
+            if self.answer is None:
+                raise RuntimeError("adaptive sampling kernel: a fetch inside the exact run without an answer")
+            drive(self.fetch(count), self.answer)
             return 0
         except BaseException as error:  # reported after the kernel returns
             self.errors.append(error)
             return 1
 
 
-def drift_requests(protocol: Settings, container: AdaptiveContainerLike, n: int) -> DriftRequests:
+def drift_requests(protocol: Settings, container: AdaptiveContainerLike, n: int, scratch: Scratch,
+                   passes: bool) -> DriftRequests:
     """Request buffers for ``n`` offspring: room for the samples of ``lookahead + 1``
-    offspring (or, with optimistic passes, ``16 n + 1024``), kept between calls."""
+    offspring (or, with optimistic ``passes``, ``16 n + 1024``), kept between calls."""
     g, d, depth = container.genotype_dim, container.descriptor_dim, container.depth
     capacity = (protocol.lookahead + 1) * (protocol.max_burst + 2 * depth)
-    if protocol.optimistic_passes:
+    if passes:
         capacity = max(capacity, 16 * n + 1024)
-    seen = reused_scratch("seen", (1 << (2 * capacity - 1).bit_length(),), torch.long, fill=-1)
-    return DriftRequests(capacity, reused_scratch("req_uid", (capacity,), torch.long),
-                         reused_scratch("req_k", (capacity,), torch.long),
-                         reused_scratch("req_geno", (capacity, g), container.dtype),
-                         reused_scratch("req_pred", (capacity,), torch.long),
-                         reused_scratch("req_base", (capacity, d), torch.float64), seen, seen.numel() - 1,
-                         reused_scratch("seen_slot", (capacity,), torch.long),
-                         reused_scratch("seen_row", seen.shape, torch.long))
+    kept = scratch.tensor
+    seen = kept("seen", (1 << (2 * capacity - 1).bit_length(),), torch.long, fill=-1)
+    return DriftRequests(capacity, kept("req_uid", (capacity,), torch.long), kept("req_k", (capacity,), torch.long),
+                         kept("req_geno", (capacity, g), container.dtype), kept("req_pred", (capacity,), torch.long),
+                         kept("req_base", (capacity, d), torch.float64), seen, seen.numel() - 1,
+                         kept("seen_slot", (capacity,), torch.long), kept("seen_row", seen.shape, torch.long))
 
 
 def adaptive_drift_run(protocol: Settings, container: AdaptiveContainerLike, offspring: Offspring,
-                       replication: torch.Tensor, evaluator: KeyedEvaluatorLike, seed: int,
-                       stats: AdaptiveStats) -> torch.Tensor:
+                       replication: torch.Tensor, seed: int, stats: AdaptiveStats) -> Requests[torch.Tensor]:
     """Adaptive sampling with drift (drift.c): the sequential program, one replication's
     offspring after another in arrival order, in place.
 
     First up to ``protocol.optimistic_passes`` optimistic passes: the program runs with
     every missing sample replaced by a guess (the individual's running means) and
     requested (after the first pass with the individual's next sample); all its requests
-    are then fetched in one call. Until its first miss a pass is the exact run: what it
+    are then fetched in one request. Until its first miss a pass is the exact run: what it
     did up to the last offspring boundary before that miss is kept (the next pass starts
     there), the rest is undone from a backup of every cell it edited. A pass that meets no
     missing sample is kept whole. The passes stop once they miss few samples (at most
     ``max(4, n / 16)`` for ``n`` offspring); the exact run then goes on from where the
     last pass stopped being exact, fetching each missing sample when it needs it (with
-    those it will likely ask for next: ``protocol.lookahead`` offspring ahead).
+    those it will likely ask for next: ``protocol.lookahead`` offspring ahead). Those
+    fetches happen inside the kernel, which cannot yield: they are answered at once by the
+    driver's answer (``dgtorch.requests.immediate_answer``: ``step()``, the protocol's
+    ``__call__``). Under a driver that answers later (``AskTell``) there is no exact run:
+    the passes go on, without the stopping rule, until one meets no missing sample (each
+    pass gets further, its first miss being fetched), which gives the same container and
+    counts through other requests.
+
     ``protocol.backup_cells``: how many cells a pass may edit after its first miss
     (None: ``2 n + 64``; a pass that needs more is cut short). Fills ``stats.passes``
-    (one ``OptimisticPass`` per pass) and ``stats.rounds`` (evaluator calls). Returns the
+    (one ``OptimisticPass`` per pass) and ``stats.rounds`` (fetches). Returns the
     evaluations ``(R,)`` after the first ones.
 
     Raises what the evaluator raised, at once: the container is then a valid container,
     but the offspring in progress and the drifted members waiting for their re-add are
     lost (a run that stops there resumes from its last checkpoint)."""
     n = replication.shape[0]
+    answer = immediate_answer()
     start, end, queue = _lanes(replication)  # by replication, then arrival
     lanes = Lanes(start, end, queue, replication[queue][start].contiguous())
     totals = tuple(torch.zeros(container.num_replications, dtype=torch.long) for _ in range(2))  # evals, rejected
-    table = reused_table(container.descriptor_dim, capacity=8 * n)
-    fetcher = Fetcher(table, evaluator, seed, container, drift_requests(protocol, container, n))
+    scratch = Scratch()
+    table = scratch.sample_table(container.descriptor_dim, capacity=8 * n)
+    passes = protocol.optimistic_passes > 0 or answer is None
+    fetcher = Fetcher(table, seed, container, drift_requests(protocol, container, n, scratch, passes))
+    fetcher.answer = answer
     arguments = DriftArguments(
         start.shape[0], container.depth, container.genotype_dim, container.descriptor_dim, container.num_cells,
         protocol.max_burst, protocol.first_burst, protocol.lookahead, 1, int(protocol.speculate_challenges), lanes,
         OffspringArrays.of(offspring), totals[0], totals[1], StoreArrays.of(container.store), fetcher.state,
         fetcher.requests, fetcher.callback, CellScratch.new(container))
     kernel = getattr(library(), f"adaptive_drift_run_{SUFFIX[container.dtype]}")
-    try:
-        stats.passes = _drift_passes(kernel, arguments, fetcher, container, n, protocol)
-    except BaseException:
-        forget_scratch()
-        raise
+    stats.passes = yield from _drift_passes(kernel, arguments, fetcher, container, n, protocol, scratch)
+    scratch.give_back()  # not after an error: the kept tensors may not be as the kernel expects them
     container.store.rejected.add_(totals[1])
     stats.rounds = fetcher.calls
     return totals[0]
@@ -234,18 +252,22 @@ def _run_drift(kernel: _ctypes.CFuncPtr, arguments: DriftArguments, fetcher: Fet
 
 
 def _drift_passes(kernel: _ctypes.CFuncPtr, arguments: DriftArguments, fetcher: Fetcher,
-                  container: AdaptiveContainerLike, n: int, protocol: Settings) -> list[OptimisticPass]:
-    """The optimistic passes, then (unless one was exact) the exact run; see
+                  container: AdaptiveContainerLike, n: int, protocol: Settings,
+                  scratch: Scratch) -> Requests[list[OptimisticPass]]:
+    """The optimistic passes, then (unless one was exact) the exact run, or without an
+    answer at once (``fetcher.answer``) passes until one is exact; see
     ``adaptive_drift_run``. ``arguments``: the exact run's, counting into the call's
     evaluations and rejections ``(R,)``."""
     total_evals, total_rejected, lanes = arguments.evals, arguments.rejected, arguments.lanes
     passes: list[OptimisticPass] = []
-    if protocol.optimistic_passes:
+    exact_run = fetcher.answer is not None  # the kernel can fetch from inside: an exact run may end the passes
+    if protocol.optimistic_passes or not exact_run:
         kept_evals, kept_rejected = torch.zeros_like(total_evals), torch.zeros_like(total_rejected)
         backup = 2 * n + 64 if protocol.backup_cells is None else protocol.backup_cells
-        undo, _buffers = undo_buffers(container, backup, kept_evals, kept_rejected)
+        undo, _buffers = undo_buffers(container, backup, kept_evals, kept_rejected, scratch)
         pass_stats = torch.zeros(5, dtype=torch.long)
-        for attempt in range(protocol.optimistic_passes):
+        attempt = 0
+        while attempt < protocol.optimistic_passes or not exact_run:
             # The pass counts into scratch; the kernel copies the counts of the part it keeps.
             evals, rejected = torch.zeros_like(total_evals), torch.zeros_like(total_rejected)
             kept_evals.zero_()
@@ -263,16 +285,19 @@ def _drift_passes(kernel: _ctypes.CFuncPtr, arguments: DriftArguments, fetcher: 
             if not full and misses == 0:  # met no missing sample: it was the exact run
                 return passes
             lanes = lanes.after(lane, position)
-            if requests and fetcher(requests):
-                raise fetcher.errors[0]
-            if full or requests == 0 or misses <= max(4, n // 16):
+            if requests:
+                yield from fetcher.fetch(requests)
+            elif not exact_run:  # the first miss is always requested: a bug if reached (rather than loop)
+                raise RuntimeError("adaptive sampling kernel: an optimistic pass missed samples but asked for none")
+            if exact_run and (full or requests == 0 or misses <= max(4, n // 16)):
                 break
+            attempt += 1
     _run_drift(kernel, arguments.for_pass(lanes, total_evals, total_rejected), fetcher)
     return passes
 
 
 def undo_buffers(container: AdaptiveContainerLike, capacity: int, kept_evals: torch.Tensor,
-                 kept_rejected: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+                 kept_rejected: torch.Tensor, scratch: Scratch) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """Backup of the cells an optimistic pass edits: a flag per cell, the list of edited
     cells, and each one's count and members (room for ``capacity`` cells); then where the
     kernel writes the evaluations and rejections ``(R,)`` of the part of the pass it kept.
@@ -286,7 +311,7 @@ def undo_buffers(container: AdaptiveContainerLike, capacity: int, kept_evals: to
               "b_fit": ((cap * depth,), c.dtype), "b_desc": ((cap * depth * d,), c.dtype),
               "b_uid": ((cap * depth,), torch.long), "b_n": ((cap * depth,), torch.long),
               "b_sumf": ((cap * depth,), torch.float64), "b_sumbd": ((cap * depth * d,), torch.float64)}
-    tensors = [reused_scratch(name, shape, dtype, fill=0 if name == "touched" else None)
+    tensors = [scratch.tensor(name, shape, dtype, fill=0 if name == "touched" else None)
                for name, (shape, dtype) in shapes.items()]
     tensors += [kept_evals, kept_rejected]
     pointers = [t.data_ptr() for t in tensors[:2]] + [cap] + [t.data_ptr() for t in tensors[2:]]

@@ -3,14 +3,16 @@
 
 A sample is keyed by (uid, sample number). When a kernel asks for sample k of an
 individual it hands over the individual's descriptor sums before it (or links the request
-to the one of the sample before, made in the same fetch); the fetch (``SampleTable.fill``)
-evaluates the samples, forms the running sums in the kernels' order, divides by k + 1 as
-they do and asks the container's grid for the cell of each mean, which it stores with the
+to the one of the sample before, made in the same fetch); the fetch
+(``SampleTable.fill_requests``, one keyed evaluation request: ``dgtorch.requests``) has the
+samples evaluated, forms the running sums in the kernels' order, divides by k + 1 as they
+do and asks the container's grid for the cell of each mean, which it stores with the
 sample. The kernels read the cell (or -1: off the grid) from the table.
 
 Large buffers (the sample table, the drift kernel's request and backup arrays) are kept
-per thread between calls (``reused_table``, ``reused_scratch``): fresh pages for megabytes
-each generation cost more than the kernels' work on them.
+per thread between calls (``Scratch``): fresh pages for megabytes each generation cost more
+than the kernels' work on them. A call holds them while it runs, so that one suspended at a
+request (an ask/tell generation waiting for ``tell()``) keeps its own.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch
 
 from dgtorch.keys import SAMPLE_BITS, key_of
 from dgtorch.native.loader import SUFFIX, TABLE_BLOCK, library, ptr
-from dgtorch.task import check_evaluator_output
+from dgtorch.requests import Request, Requests, drive, evaluator_answer
 
 if TYPE_CHECKING:
     from dgtorch.types import Evaluation
@@ -64,6 +66,11 @@ class SampleTable:
         self.offset_load = torch.zeros(TABLE_BLOCK, dtype=torch.long)  # samples at each offset of a block
 
     @property
+    def descriptor_dim(self) -> int:
+        """``d``, what an answer's descriptors are checked against."""
+        return self.d
+
+    @property
     def mask(self) -> int:
         return self.key.numel() - 1
 
@@ -79,7 +86,14 @@ class SampleTable:
 
     def fill(self, evaluator: KeyedEvaluatorLike, seed: int, grid: GridLike, num_cells: int, uid: torch.Tensor,
              sample: torch.Tensor, genotypes: torch.Tensor, pred: torch.Tensor, base: torch.Tensor) -> None:
-        """Evaluate the keyed samples ``(uid, sample)`` of ``genotypes`` and store them.
+        """``fill_requests`` with its request answered by ``evaluator`` (its output checked)."""
+        drive(self.fill_requests(seed, grid, num_cells, uid, sample, genotypes, pred, base),
+              evaluator_answer(evaluator, None, self))
+
+    def fill_requests(self, seed: int, grid: GridLike, num_cells: int, uid: torch.Tensor, sample: torch.Tensor,
+                      genotypes: torch.Tensor, pred: torch.Tensor, base: torch.Tensor) -> Requests[None]:
+        """Have the keyed samples ``(uid, sample)`` (``(n,)`` each) of ``genotypes (n, G)``
+        evaluated (one request) and store them.
 
         The sums before row i's sample are ``base[i]`` (``pred[i] == -1``) or the sums
         row ``pred[i]`` (an earlier row: the individual's previous sample) leads to; each
@@ -87,7 +101,7 @@ class SampleTable:
         add, and ``grid.index`` gives the cell of each mean ``sums / (sample + 1)``
         (ids in ``[0, num_cells)``, or -1)."""
         n = uid.shape[0]
-        samples = check_evaluator_output(evaluator(genotypes, keys=key_of(seed, uid, sample)), evaluator, n, self.d)
+        samples = yield Request(genotypes, key_of(seed, uid, sample))
         fitness, descriptors = _floats(samples.fitness, samples.descriptors)
         _check_rows(n, self.d, sample, fitness, descriptors, samples.valid)
         pred, base = pred.contiguous(), base.contiguous()
@@ -168,41 +182,50 @@ def _check_rows(n: int, d: int, sample: torch.Tensor, fitness: torch.Tensor, des
                              f"tensor of shape {tuple(array.shape)}")
 
 
-_scratch = threading.local()  # per thread: the kernels' large buffers, reused between calls
+_scratch = threading.local()  # per thread: the kernels' large buffers, kept between calls
 
 
-def reused_scratch(name: str, shape: tuple, dtype: torch.dtype, fill: float | None = None) -> torch.Tensor:
-    """A scratch tensor kept between calls (fresh pages for megabytes each generation cost
-    more than the kernel's work on them). ``fill``: its value when first made; the kernel
-    leaves such a tensor as it found it (the request hash set empty, no cell flagged)."""
-    cache = _scratch.__dict__.setdefault("tensors", {})
-    tensor = cache.get(name)
-    if tensor is None or tuple(tensor.shape) != tuple(shape) or tensor.dtype != dtype or _stale(tensor):
-        tensor = torch.empty(shape, dtype=dtype) if fill is None else torch.full(shape, fill, dtype=dtype)
-        cache[name] = tensor
-    return tensor
+class Scratch:
+    """This thread's kept buffers (the sample table, the kernels' large scratch tensors),
+    held by one call for as long as it runs: taken out of the thread's keeping when it
+    starts, handed back by ``give_back`` when it ends. A call suspended at a request (an
+    ask/tell generation waiting for ``tell()``) so keeps its buffers while another call on
+    the thread makes its own; a call that fails or is abandoned does not hand them back
+    (they may not be as the kernels expect them)."""
+
+    def __init__(self) -> None:
+        kept = _scratch.__dict__
+        self.tensors: dict[str, torch.Tensor] = kept.pop("tensors", {})
+        self.table: SampleTable | None = kept.pop("table", None)
+
+    def give_back(self) -> None:
+        """Hand the buffers back to the thread, for its next call."""
+        _scratch.tensors, _scratch.table = self.tensors, self.table
+
+    def tensor(self, name: str, shape: tuple, dtype: torch.dtype, fill: float | None = None) -> torch.Tensor:
+        """A scratch tensor kept between calls (fresh pages for megabytes each generation
+        cost more than the kernel's work on them). ``fill``: its value when first made; the
+        kernel leaves such a tensor as it found it (the request hash set empty, no cell
+        flagged)."""
+        tensor = self.tensors.get(name)
+        if tensor is None or tuple(tensor.shape) != tuple(shape) or tensor.dtype != dtype or _stale(tensor):
+            tensor = torch.empty(shape, dtype=dtype) if fill is None else torch.full(shape, fill, dtype=dtype)
+            self.tensors[name] = tensor
+        return tensor
+
+    def sample_table(self, descriptor_dim: int, capacity: int) -> SampleTable:
+        """An empty ``SampleTable`` for at least ``capacity`` samples: the kept one emptied
+        when it is large enough (emptying costs less than fresh pages), else a new one."""
+        table = self.table
+        if table is None or table.d != descriptor_dim or table.key.numel() < 4 * capacity or _stale(table.key):
+            table = SampleTable(descriptor_dim, capacity)
+            self.table = table
+        else:
+            table.clear()
+        return table
 
 
 def _stale(tensor: torch.Tensor) -> bool:
     """A tensor made under ``torch.inference_mode`` cannot be written outside it: a loop
     run with ``inference_mode=False`` after one run with it needs fresh scratch."""
     return tensor.is_inference() and not torch.is_inference_mode_enabled()
-
-
-def reused_table(descriptor_dim: int, capacity: int) -> SampleTable:
-    """An empty ``SampleTable`` for at least ``capacity`` samples: this thread's previous
-    one emptied when it is large enough (emptying costs less than fresh pages), else new."""
-    table = _scratch.__dict__.get("table")
-    if table is None or table.d != descriptor_dim or table.key.numel() < 4 * capacity or _stale(table.key):
-        table = SampleTable(descriptor_dim, capacity)
-        _scratch.table = table
-    else:
-        table.clear()
-    return table
-
-
-def forget_scratch() -> None:
-    """After a failed call: the kept tensors may not be as the kernel expects them."""
-    _scratch.__dict__.pop("tensors", None)
-    _scratch.__dict__.pop("table", None)
-

@@ -42,15 +42,16 @@ from typing import cast
 import torch
 
 from dgtorch.containers.adaptive import AdaptiveGrid
-from dgtorch.interfaces import ContainerView, Evaluator, KeyedEvaluator
+from dgtorch.interfaces import ContainerView
 from dgtorch.kernels import native_form
 from dgtorch.keys import key_of
-from dgtorch.protocols.base import PROTOCOLS, check_container, evaluations_per_replication
+from dgtorch.protocols.base import PROTOCOLS, RequestProtocol, check_container, evaluations_per_replication
 from dgtorch.protocols.rounds import batched_rounds, evaluate_keyed
+from dgtorch.requests import Requests
 from dgtorch.types import AdaptiveStats, Offspring
 
 
-class AdaptiveSampling:
+class AdaptiveSampling(RequestProtocol):
     """The insertion protocol of adaptive sampling; ``container`` is an ``AdaptiveGrid``
     (its ``drift`` flag selects the drifting-elites variant).
 
@@ -65,7 +66,8 @@ class AdaptiveSampling:
     fewer, larger steps; the result is the same either way.
 
     A call's diagnostics (rounds, optimistic passes) go into the ``AdaptiveStats`` record
-    passed as ``stats``, if any; the protocol keeps nothing of a call.
+    passed as ``stats``, if any; the protocol keeps nothing of a call. Its requests are
+    keyed: called, it needs a ``KeyedEvaluator`` (one taking ``keys``).
     """
 
     name = "adaptive-sampling"
@@ -90,34 +92,34 @@ class AdaptiveSampling:
                 "speculate_challenges": self.speculate_challenges, "lookahead": self.lookahead,
                 "optimistic_passes": self.optimistic_passes}
 
-    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor | None,
-                 evaluator: Evaluator, generator: torch.Generator | None = None, *,
-                 stats: AdaptiveStats | None = None) -> torch.Tensor:
+    def requests(self, container: ContainerView, genotypes: torch.Tensor,
+                 replication: torch.Tensor | None, generator: torch.Generator | None = None, *,
+                 stats: AdaptiveStats | None = None) -> Requests[torch.Tensor]:
         """Insert ``genotypes (n, G)`` (``replication (n,)``, or None for a container
-        without replications) -> ``(R,)`` evaluations spent; ``evaluator`` must take
-        ``keys`` (a ``KeyedEvaluator``); ``stats`` (optional) receives the call's diagnostics."""
+        without replications), yielding keyed requests (the first samples, then the
+        re-evaluations) -> ``(R,)`` evaluations spent; ``stats`` (optional) receives the
+        call's diagnostics."""
         check_container(self, container)
         grid = cast(AdaptiveGrid, container)  # checked
-        keyed = cast(KeyedEvaluator, evaluator)
         if replication is None:
             replication = torch.zeros(genotypes.shape[0], dtype=torch.long, device=grid.device)
         stats = AdaptiveStats() if stats is None else stats
         stats.rounds, stats.passes = 0, []
         seed = int(torch.randint(-(2 ** 62), 2 ** 62, (1,), generator=generator, device=grid.device).item())
-        offspring = first_samples(grid, genotypes, replication, keyed, seed)
+        offspring = yield from first_samples(grid, genotypes, replication, seed)
         evals = evaluations_per_replication(replication, 1, grid.num_replications)
         insert = _insert_with_drift if grid.drift else _insert_without_drift
-        return evals + insert(self, grid, offspring, replication, keyed, seed, stats)
+        return evals + (yield from insert(self, grid, offspring, replication, seed, stats))
 
 
 def first_samples(container: AdaptiveGrid, genotypes: torch.Tensor, replication: torch.Tensor,
-                  evaluator: KeyedEvaluator, seed: int) -> Offspring:
+                  seed: int) -> Requests[Offspring]:
     """The offspring ``genotypes (n, G)`` after their first sample (sample 0 of fresh
-    uids), with the flat cell of their first descriptor. Raises a ``ValueError`` for a
-    cell id the grid should not return."""
+    uids, one request), with the flat cell of their first descriptor. Raises a
+    ``ValueError`` for a cell id the grid should not return."""
     n, device = genotypes.shape[0], container.device
     uids = container.allocate_uids(n)
-    first = evaluate_keyed(evaluator, genotypes, key_of(seed, uids, 0), container.descriptor_dim)
+    first = yield from evaluate_keyed(genotypes, key_of(seed, uids, 0))
     mean_bd = first.descriptors.to(torch.float64)
     local = container.grid.index(mean_bd)
     off = (local < -1) | (local >= container.num_cells)
@@ -136,20 +138,18 @@ def _reads(protocol, container: AdaptiveGrid, *rest) -> tuple[torch.Tensor, ...]
 
 @native_form("adaptive_advance", reads=_reads)
 def _insert_without_drift(protocol: AdaptiveSampling, container: AdaptiveGrid, offspring: Offspring,
-                          replication: torch.Tensor, evaluator: KeyedEvaluator, seed: int,
-                          stats: AdaptiveStats) -> torch.Tensor:
+                          replication: torch.Tensor, seed: int, stats: AdaptiveStats) -> Requests[torch.Tensor]:
     """Adaptive sampling without drift; on a CPU its native form runs instead (adaptive.c:
-    lanes of one cell's offspring, samples fetched in batches as the lanes ask for them)."""
-    return batched_rounds(protocol, container, offspring, replication, evaluator, seed, stats)
+    lanes of one cell's offspring, samples requested in batches as the lanes ask for them)."""
+    return (yield from batched_rounds(protocol, container, offspring, replication, seed, stats))
 
 
 @native_form("adaptive_drift_run", reads=_reads)
 def _insert_with_drift(protocol: AdaptiveSampling, container: AdaptiveGrid, offspring: Offspring,
-                       replication: torch.Tensor, evaluator: KeyedEvaluator, seed: int,
-                       stats: AdaptiveStats) -> torch.Tensor:
+                       replication: torch.Tensor, seed: int, stats: AdaptiveStats) -> Requests[torch.Tensor]:
     """Adaptive sampling with drift; on a CPU its native form runs instead (drift.c: the
     sequential program, optimistic passes first)."""
-    return batched_rounds(protocol, container, offspring, replication, evaluator, seed, stats)
+    return (yield from batched_rounds(protocol, container, offspring, replication, seed, stats))
 
 
 PROTOCOLS.register("adaptive", lambda spec, sampling_size: AdaptiveSampling())

@@ -32,14 +32,14 @@ import torch
 
 from dgtorch.containers.archive import ArchiveSamplingGrid
 from dgtorch.grouping import rank_in_runs, unpermute
-from dgtorch.interfaces import ContainerView, Evaluator
-from dgtorch.protocols.base import PROTOCOLS, check_container
-from dgtorch.task import check_evaluator_output
+from dgtorch.interfaces import ContainerView
+from dgtorch.protocols.base import PROTOCOLS, RequestProtocol, check_container
+from dgtorch.requests import Request, Requests
 
 __all__ = ["ArchiveSampling", "ExtractMapElites", "ParallelAdaptiveSampling"]
 
 
-class ArchiveSampling:
+class ArchiveSampling(RequestProtocol):
     """Archive-Sampling's generation (module docstring); ``samples`` per offspring
     (default 2, the authors' README), ``archive_samples`` per member and generation.
 
@@ -90,10 +90,10 @@ class ArchiveSampling:
         offspring evaluations ``offspring (R,)``."""
         return container.occupied_slots(taking_part)
 
-    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
-                 evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One generation: re-sample the archive, evaluate the offspring ``genotypes (B, G)``
-        (``replication (B,)``), rebuild -> ``(R,)`` evaluations spent."""
+    def requests(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
+                 generator: torch.Generator | None = None) -> Requests[torch.Tensor]:
+        """One generation: re-sample the archive and evaluate the offspring ``genotypes (B,
+        G)`` (``replication (B,)``) in one request, rebuild -> ``(R,)`` evaluations spent."""
         check_container(self, container)
         container = cast(ArchiveSamplingGrid, container)  # checked
         r, device = container.num_replications, genotypes.device
@@ -114,8 +114,7 @@ class ArchiveSampling:
                              offspring_samples])
         row_of = torch.repeat_interleave(torch.arange(m + b, device=device), per_row)  # samples row by row
         batch = torch.cat([members["genotypes"], genotypes]).index_select(0, row_of)
-        evaluation = check_evaluator_output(evaluator(batch, generator), evaluator, batch.shape[0],
-                                            container.descriptor_dim)
+        evaluation = yield Request(batch)
         sums = _sums(evaluation, row_of, m + b)
         ok = sums["valid"]
         container.store.rejected.index_add_(0, replication, (~ok[m:]).long())

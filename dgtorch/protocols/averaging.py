@@ -9,21 +9,26 @@ from typing import cast
 import torch
 
 from dgtorch.containers.low_spread import LowSpreadGrid
-from dgtorch.interfaces import Container, ContainerView, Evaluator
-from dgtorch.protocols.base import PROTOCOLS, check_container, evaluations_per_replication, insert_evaluated
+from dgtorch.interfaces import Container, ContainerView
+from dgtorch.protocols.base import (
+    PROTOCOLS,
+    RequestProtocol,
+    check_container,
+    evaluations_per_replication,
+    insert_evaluated,
+)
 from dgtorch.protocols.once import SingleEvaluation
-from dgtorch.task import Evaluation, check_evaluator_output
+from dgtorch.requests import Request, Requests
+from dgtorch.task import Evaluation
 
 
-def evaluate_samples(evaluator: Evaluator, genotypes: torch.Tensor, samples: int, descriptor_dim: int,
-                     generator: torch.Generator | None) -> Evaluation:
-    """``samples`` evaluations of each of ``genotypes (B, G)`` in one evaluator call,
-    sample-major (row ``k * B + i`` is sample ``k`` of genotype ``i``), checked."""
-    repeated = genotypes.repeat(samples, 1)
-    return check_evaluator_output(evaluator(repeated, generator), evaluator, repeated.shape[0], descriptor_dim)
+def evaluate_samples(genotypes: torch.Tensor, samples: int) -> Requests[Evaluation]:
+    """``samples`` evaluations of each of ``genotypes (B, G)`` in one request, sample-major
+    (row ``k * B + i`` is sample ``k`` of genotype ``i``)."""
+    return (yield Request(genotypes.repeat(samples, 1)))
 
 
-class ExplicitAveraging:
+class ExplicitAveraging(RequestProtocol):
     """Evaluate each offspring ``samples`` times; add it with its mean fitness and
     mean descriptor (the paper's "Naive-N"). All ``samples`` evaluations count; a row is
     invalid if any of its evaluations is. Any container with an ``add``."""
@@ -36,14 +41,14 @@ class ExplicitAveraging:
             raise ValueError(f"samples must be >= 1, got {samples}")
         self.samples = int(samples)
 
-    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
-                 evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Evaluate ``genotypes (B, G)`` ``samples`` times and add their means -> ``(R,)``
-        evaluations spent."""
+    def requests(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
+                 generator: torch.Generator | None = None) -> Requests[torch.Tensor]:
+        """Evaluate ``genotypes (B, G)`` ``samples`` times (one request) and add their means
+        -> ``(R,)`` evaluations spent."""
         check_container(self, container)
         container = cast(Container, container)  # checked
         n = genotypes.shape[0]
-        evaluation = evaluate_samples(evaluator, genotypes, self.samples, container.descriptor_dim, generator)
+        evaluation = yield from evaluate_samples(genotypes, self.samples)
         fitness = evaluation.fitness.view(self.samples, n).mean(dim=0)
         descriptors = evaluation.descriptors.view(self.samples, n, -1).mean(dim=0)
         valid = evaluation.valid.view(self.samples, n).all(dim=0)
@@ -54,7 +59,7 @@ class ExplicitAveraging:
         return {"name": self.name, "samples": self.samples}
 
 
-class LowSpreadSampling:
+class LowSpreadSampling(RequestProtocol):
     """MAP-Elites Low-Spread's evaluation (Mace et al., GECCO 2023; QDax's
     ``MELSRepertoire.add`` and ``multi_sample_scoring_function``): evaluate each offspring
     ``samples`` times (default 32); its cell is the most frequent of its samples' cells
@@ -73,14 +78,14 @@ class LowSpreadSampling:
             raise ValueError(f"samples must be >= 1, got {samples}")
         self.samples = int(samples)
 
-    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
-                 evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Evaluate ``genotypes (B, G)`` ``samples`` times and offer them with their spread
-        -> ``(R,)`` evaluations spent."""
+    def requests(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
+                 generator: torch.Generator | None = None) -> Requests[torch.Tensor]:
+        """Evaluate ``genotypes (B, G)`` ``samples`` times (one request) and offer them with
+        their spread -> ``(R,)`` evaluations spent."""
         check_container(self, container)
         container = cast(LowSpreadGrid, container)  # checked
         n, d = genotypes.shape[0], container.descriptor_dim
-        evaluation = evaluate_samples(evaluator, genotypes, self.samples, d, generator)
+        evaluation = yield from evaluate_samples(genotypes, self.samples)
         descriptors = evaluation.descriptors.view(self.samples, n, d).transpose(0, 1)  # (B, samples, d)
         cells = container.grid.index(descriptors.reshape(-1, d)).view(n, self.samples)
         mode = most_frequent(cells)

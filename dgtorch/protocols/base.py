@@ -1,6 +1,15 @@
-"""What every evaluation protocol shares: the registry of protocols by name, the check of
-the container it is handed, the count of evaluations per replication, and the plain insert
-of evaluated rows.
+"""What every evaluation protocol shares: the registry of protocols by name, the base of
+the protocols written as request generators, the check of the container it is handed, the
+count of evaluations per replication, and the plain insert of evaluated rows.
+
+A protocol is written once, as a generator (``dgtorch.requests``):
+``requests(container, genotypes, replication, generator)`` yields each evaluation it needs
+as a ``Request`` and is sent the ``Evaluation`` back; it returns the ``(R,)`` evaluations
+it spent. ``RequestProtocol`` gives it the callable form every protocol has,
+``protocol(container, genotypes, replication, evaluator, generator)``, which drives that
+generator with the evaluator. The loop's ``step()`` and ``AskTell`` drive ``requests``
+themselves (``protocol_requests`` finds it); a protocol of your own that has only a
+``__call__`` still runs in ``step()``, which calls it, but ``AskTell`` refuses it.
 
 A protocol declares the containers it accepts as a class attribute, ``accepts``: a tuple
 of classes or runtime-checkable ``typing.Protocol``s (``dgtorch.interfaces.Container`` for
@@ -13,8 +22,9 @@ from typing import Any, Callable
 
 import torch
 
-from dgtorch.interfaces import Container
+from dgtorch.interfaces import Container, ContainerView, Evaluator
 from dgtorch.registry import Registry
+from dgtorch.requests import Requests, drive, evaluator_answer
 from dgtorch.types import Evaluation
 
 # Protocols by the name a variant gives (``dgtorch.variants.VariantSpec.protocol``): each
@@ -24,6 +34,43 @@ from dgtorch.types import Evaluation
 PROTOCOLS: Registry[Callable[[Any, "int | None"], Any]] = Registry("evaluation protocol")
 
 _ACCEPTED: set[tuple[tuple[type, ...], type]] = set()  # (accepts, container class) pairs that passed
+_DRIVEN: dict[type, bool] = {}  # protocol class -> whether its requests() is the protocol
+
+
+class RequestProtocol:
+    """Base of the protocols written as request generators: ``requests`` is the protocol,
+    ``__call__`` drives it with an evaluator."""
+
+    def requests(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
+                 generator: torch.Generator | None = None) -> Requests[torch.Tensor]:
+        """Evaluate and insert ``genotypes (B, G)`` (``replication (B,)``), yielding each
+        evaluation request; returns the ``(R,)`` evaluations spent."""
+        raise NotImplementedError
+
+    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
+                 evaluator: Evaluator, generator: torch.Generator | None = None, **options: Any) -> torch.Tensor:
+        """``requests(...)`` run to its end, each request answered by ``evaluator`` (called
+        with ``generator``, or with the request's keys) -> ``(R,)`` evaluations spent.
+        ``options``: the protocol's own keyword arguments of ``requests`` (``stats=``)."""
+        return drive(self.requests(container, genotypes, replication, generator, **options),
+                     evaluator_answer(evaluator, generator, container))
+
+
+def protocol_requests(protocol: object) -> Callable[..., Requests[torch.Tensor]] | None:
+    """``protocol.requests``, the generator form of the protocol, or None when it has none
+    or its class overrides ``__call__`` below the class that defines ``requests`` (then
+    ``__call__`` is what the protocol does: it is called, not driven)."""
+    kind = type(protocol)
+    driven = _DRIVEN.get(kind)
+    if driven is None:
+        mro = kind.__mro__
+
+        def definer(name: str) -> int:  # how far up the class hierarchy ``name`` is defined
+            return next((depth for depth, cls in enumerate(mro) if name in vars(cls)), len(mro))
+
+        driven = callable(getattr(kind, "requests", None)) and definer("requests") <= definer("__call__")
+        _DRIVEN[kind] = driven
+    return getattr(protocol, "requests") if driven else None
 
 
 def check_container(protocol: Any, container: object) -> None:

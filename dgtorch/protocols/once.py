@@ -6,25 +6,25 @@ from typing import cast
 
 import torch
 
-from dgtorch.interfaces import Container, ContainerView, Evaluator
-from dgtorch.protocols.base import check_container, evaluations_per_replication, insert_evaluated
-from dgtorch.task import check_evaluator_output
+from dgtorch.interfaces import Container, ContainerView
+from dgtorch.protocols.base import RequestProtocol, check_container, evaluations_per_replication, insert_evaluated
+from dgtorch.requests import Request, Requests
 
 
-class SingleEvaluation:
+class SingleEvaluation(RequestProtocol):
     """Evaluate each offspring once and add it (MAP-Elites, Deep-Grid); any container with
     an ``add`` (``dgtorch.interfaces.Container``)."""
 
     name = "single"
     accepts: tuple[type, ...] = (Container,)
 
-    def __call__(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
-                 evaluator: Evaluator, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Evaluate and add ``genotypes (B, G)`` -> ``(R,)`` evaluations spent (1 per row)."""
+    def requests(self, container: ContainerView, genotypes: torch.Tensor, replication: torch.Tensor,
+                 generator: torch.Generator | None = None) -> Requests[torch.Tensor]:
+        """Evaluate (one request) and add ``genotypes (B, G)`` -> ``(R,)`` evaluations spent
+        (1 per row)."""
         check_container(self, container)
         container = cast(Container, container)  # checked
-        evaluation = check_evaluator_output(evaluator(genotypes, generator), evaluator, genotypes.shape[0],
-                                            container.descriptor_dim)
+        evaluation = yield Request(genotypes)
         insert_evaluated(container, genotypes, evaluation, replication, generator)
         return evaluations_per_replication(replication, 1, container.num_replications)
 

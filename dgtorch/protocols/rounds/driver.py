@@ -14,18 +14,18 @@ import torch
 
 from dgtorch.containers.adaptive import AdaptiveGrid
 from dgtorch.grouping import first_of_runs, rank_in_runs
-from dgtorch.interfaces import KeyedEvaluator
 from dgtorch.protocols.base import evaluations_per_replication
 from dgtorch.protocols.rounds.state import BurstSettings, Round, new_round
 from dgtorch.protocols.rounds.step import run_round
+from dgtorch.requests import Requests
 from dgtorch.types import AdaptiveStats, Offspring
 
 
 def batched_rounds(settings: BurstSettings, container: AdaptiveGrid, offspring: Offspring,
-                   replication: torch.Tensor, evaluator: KeyedEvaluator, seed: int,
-                   stats: AdaptiveStats) -> torch.Tensor:
-    """Insert ``offspring`` (``n`` rows, ``replication (n,)``) in rounds. Returns the
-    evaluations ``(R,)`` after the first ones; ``stats.rounds``: the rounds run."""
+                   replication: torch.Tensor, seed: int, stats: AdaptiveStats) -> Requests[torch.Tensor]:
+    """Insert ``offspring`` (``n`` rows, ``replication (n,)``) in rounds, yielding each
+    micro-step's request. Returns the evaluations ``(R,)`` after the first ones;
+    ``stats.rounds``: the rounds run."""
     device = container.device
     n = replication.shape[0]
     pending = torch.arange(n, device=device)
@@ -37,8 +37,8 @@ def batched_rounds(settings: BurstSettings, container: AdaptiveGrid, offspring: 
     while pending.numel():
         rounds += 1
         active = active_jobs(container, offspring, replication, pending, window)
-        rnd = new_round(container, evaluator, seed, settings, offspring.rows(active), replication[active])
-        run_round(rnd)
+        rnd = new_round(container, seed, settings, offspring.rows(active), replication[active])
+        yield from run_round(rnd)
         committed = committable(rnd)
         commit(rnd, committed)
         committed_replication = replication[active][committed]

@@ -1,5 +1,5 @@
-"""Keyed samples for adaptive sampling: the checked keyed evaluation, slices of an
-evaluation, and the samples one micro-step of a round asks for in one evaluator call.
+"""Keyed samples for adaptive sampling: the keyed request, slices of an evaluation, and
+the samples one micro-step of a round asks for in one request.
 
 Every sample is keyed by (individual, sample number) (``dgtorch.noise.key_of``), so a
 sample drawn again, in another batch or order, is the same sample."""
@@ -9,18 +9,16 @@ from __future__ import annotations
 import torch
 
 from dgtorch.checks import finite, finite_rows
-from dgtorch.interfaces import KeyedEvaluator
 from dgtorch.keys import key_of
 from dgtorch.protocols.rounds.state import Plan, Round, Step
-from dgtorch.task import Evaluation, check_evaluator_output
+from dgtorch.requests import Request, Requests
+from dgtorch.task import Evaluation
 
 
-def evaluate_keyed(evaluator: KeyedEvaluator, genotypes: torch.Tensor, keys: torch.Tensor,
-                   descriptor_dim: int) -> Evaluation:
-    """Keyed evaluation of ``genotypes (n, G)`` with ``keys (n,)``, its output checked
-    (``check_evaluator_output``); non-finite values make a sample invalid."""
-    evaluation = check_evaluator_output(evaluator(genotypes, keys=keys), evaluator, genotypes.shape[0],
-                                        descriptor_dim)
+def evaluate_keyed(genotypes: torch.Tensor, keys: torch.Tensor) -> Requests[Evaluation]:
+    """Keyed evaluation of ``genotypes (n, G)`` with ``keys (n,)``, in one request (its
+    driver checks the answer); non-finite values make a sample invalid."""
+    evaluation = yield Request(genotypes, keys)
     valid = evaluation.valid & finite(evaluation.fitness) & finite_rows(evaluation.descriptors)
     return Evaluation(evaluation.fitness, evaluation.descriptors, valid)
 
@@ -34,8 +32,9 @@ def slice_evaluation(evaluation: Evaluation, start: int, stop: int, keep: torch.
     return Evaluation(*parts)
 
 
-def evaluate_samples(rnd: Round, step: Step, plan: Plan) -> tuple[Evaluation | None, Evaluation | None]:
-    """The samples of a micro-step, in one call: ``plan.samples`` next samples of each
+def evaluate_samples(rnd: Round, step: Step,
+                     plan: Plan) -> Requests[tuple[Evaluation | None, Evaluation | None]]:
+    """The samples of a micro-step, in one request: ``plan.samples`` next samples of each
     bursting individual (``plan.b_ids``), and the next sample of every member of the cells
     of ``plan.m_ids``. Returns both evaluations (None where nobody asked)."""
     setup, col = rnd.setup, rnd.setup.col
@@ -55,8 +54,7 @@ def evaluate_samples(rnd: Round, step: Step, plan: Plan) -> tuple[Evaluation | N
         keys.append(key_of(setup.seed, rows[:, col.uid].long(), rows[:, col.n].long()))
     if not genotypes:
         return None, None
-    evaluation = evaluate_keyed(setup.evaluator, torch.cat(genotypes).to(setup.container.dtype), torch.cat(keys),
-                                setup.container.descriptor_dim)
+    evaluation = yield from evaluate_keyed(torch.cat(genotypes).to(setup.container.dtype), torch.cat(keys))
     split = genotypes[0].shape[0] if b_ids.numel() else 0
     total = evaluation.fitness.shape[0]
     return (slice_evaluation(evaluation, 0, split) if b_ids.numel() else None,

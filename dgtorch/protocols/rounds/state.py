@@ -4,8 +4,8 @@ functions that build, grow and load it (``dgtorch.protocols.rounds``).
 A round runs ``J`` offspring ("jobs") side by side, each on a private workspace of cells.
 Every individual in play is one packed float64 row (``Layout``). The records:
 
-- ``RoundSetup`` (frozen): what a round never changes: the container, the evaluator and
-  the call's seed, the protocol's burst settings, each job's replication ``(J,)``;
+- ``RoundSetup`` (frozen): what a round never changes: the container and the call's
+  seed, the protocol's burst settings, each job's replication ``(J,)``;
 - ``Frames``: per job a stack of ``S`` frames ``rows (J, S, P)``, the individuals being
   added (the offspring, then drifted members re-added on top), and ``top (J,)``, the top
   frame (-1 once the job is done);
@@ -33,7 +33,6 @@ from dgtorch.types import Offspring
 
 if TYPE_CHECKING:
     from dgtorch.containers.adaptive import AdaptiveGrid
-    from dgtorch.interfaces import KeyedEvaluator
 
 START, LOOP, CHALLENGE, AFTER = range(4)  # protocol phases of a frame
 
@@ -76,13 +75,12 @@ def layout(g: int, d: int) -> Layout:
 
 @dataclass(frozen=True)
 class RoundSetup:
-    """What a round never changes: the ``AdaptiveGrid``, the keyed evaluator, the call's
-    noise ``seed``, the protocol's ``max_burst``, ``first_burst`` and ``speculate``
-    (sample a full cell's members with a burst into it), each job's ``replication (J,)``,
-    the row ``col`` layout and ``arange_d (D,)``."""
+    """What a round never changes: the ``AdaptiveGrid``, the call's noise ``seed``, the
+    protocol's ``max_burst``, ``first_burst`` and ``speculate`` (sample a full cell's
+    members with a burst into it), each job's ``replication (J,)``, the row ``col`` layout
+    and ``arange_d (D,)``."""
 
     container: AdaptiveGrid
-    evaluator: KeyedEvaluator
     seed: int
     max_burst: int
     first_burst: int
@@ -202,13 +200,13 @@ class Plan:
     m_ids: torch.Tensor
 
 
-def new_round(container: AdaptiveGrid, evaluator: KeyedEvaluator, seed: int, settings: BurstSettings,
-              offspring: Offspring, replication: torch.Tensor) -> Round:
+def new_round(container: AdaptiveGrid, seed: int, settings: BurstSettings, offspring: Offspring,
+              replication: torch.Tensor) -> Round:
     """A round of ``offspring`` (``J`` jobs, ``replication (J,)``), one frame each, with an
     empty workspace."""
     device, j, depth = container.device, replication.shape[0], container.depth
     col = layout(container.genotype_dim, container.descriptor_dim)
-    setup = RoundSetup(container, evaluator, seed, settings.max_burst, settings.first_burst,
+    setup = RoundSetup(container, seed, settings.max_burst, settings.first_burst,
                        settings.speculate_challenges, replication, col, torch.arange(depth, device=device))
     tallies = Tallies(torch.zeros(j, dtype=torch.long, device=device), torch.zeros(j, dtype=torch.long, device=device))
     rows = torch.zeros(j, 1, col.frame, dtype=torch.float64, device=device)

@@ -2,7 +2,7 @@
 through as many protocol phases as it can with at most one evaluation call.
 
 A step reads each job's top frame (``open_step``), settles the phases that need no
-sample (START, AFTER), plans the samples (``plan_loop``), draws them in one call, applies
+sample (START, AFTER), plans the samples (``plan_loop``), asks for them in one request, applies
 the bursts (``dgtorch.protocols.rounds.bursts``) and challenges
 (``dgtorch.protocols.rounds.challenges``), inserts the individuals that go in and writes
 everything back into the round (``close_step``)."""
@@ -26,23 +26,24 @@ from dgtorch.protocols.rounds.state import (
     target_cells,
     workspace_slots,
 )
+from dgtorch.requests import Requests
 
 
-def run_round(rnd: Round) -> None:
-    """Micro-steps until every job of the round is done."""
+def run_round(rnd: Round) -> Requests[None]:
+    """Micro-steps until every job of the round is done (a request each, at most)."""
     while True:
         running = torch.nonzero(rnd.frames.top >= 0).squeeze(1)
         if running.numel() == 0:
             return
-        micro_step(rnd, running)
+        yield from micro_step(rnd, running)
 
 
-def micro_step(rnd: Round, jobs: torch.Tensor) -> None:
+def micro_step(rnd: Round, jobs: torch.Tensor) -> Requests[None]:
     """One micro-step of ``jobs (k,)``, those with a frame left."""
     step, phase = open_step(rnd, jobs)
     phase = after_phase(step, phase)
     plan = plan_loop(rnd, step, phase)
-    bursts, members = evaluate_samples(rnd, step, plan)
+    bursts, members = yield from evaluate_samples(rnd, step, plan)
     if bursts is not None:  # there are bursts (plan.b_ids)
         apply_bursts(rnd, step, plan, bursts)
     push = run_challenges(rnd, step, plan, members)
