@@ -204,6 +204,16 @@ class NoisyEvaluator:
             raw = self.task.evaluate(phenotypes)
         else:
             raw = self._task_evaluation(phenotypes, generator, keys)
+        return self.finish(genotypes, raw, generator, keys)
+
+    def finish(self, genotypes: torch.Tensor, raw: Evaluation, generator: torch.Generator | None = None,
+               keys: torch.Tensor | None = None) -> Evaluation:
+        """What the evaluator does after the task: the task's ``raw`` output for
+        ``genotypes (B, G)`` (raw fitness ``(B,)``, descriptors ``(B, d)``, valid ``(B,)``)
+        checked, then the out-of-range policy, the counters and warnings, the fitness
+        normalisation and the noise (``keyed_normal(keys)`` for ``keys (B,)``, else drawn
+        from ``generator``) -> the ``Evaluation`` ``__call__`` returns. ``AskTell.tell``
+        hands it the raw outputs it is told."""
         check_task_output(raw, genotypes.shape[0], self.task.descriptor_dim, source=self.task.name)
         descriptors, valid, ok = self._descriptor_policy(raw)
         counters = self.counters
@@ -293,7 +303,7 @@ class NoisyEvaluator:
                 if self.out_of_range == "reject" else "were clamped into [0, 1] (out_of_range='clip')")
         warnings.warn(f"task {self.task.name!r} returned descriptors outside [0, 1]^d: {count} of "
                       f"{descriptors.shape[0]} rows of one call {what}; evaluator.counters.out_of_range_rows "
-                      f"counts every such row (this evaluator warns once)", RuntimeWarning, stacklevel=3)
+                      f"counts every such row (this evaluator warns once)", RuntimeWarning, stacklevel=4)
 
     def _check_fitness_range(self, fitness: torch.Tensor, ok: torch.Tensor) -> None:
         """Warn (once per evaluator) if a row of ``ok (B,)`` has raw ``fitness (B,)``
@@ -307,4 +317,4 @@ class NoisyEvaluator:
         warnings.warn(f"task {self.task.name!r} returned raw fitness outside its fitness_range "
                       f"({self.fitness_min:g}, {self.fitness_max:g}): {count} of {fitness.shape[0]} rows of "
                       f"one call, e.g. {example:g}; their normalised fitness leaves [0, 1] (widen the task's "
-                      f"fitness_range; this evaluator warns once)", RuntimeWarning, stacklevel=3)
+                      f"fitness_range; this evaluator warns once)", RuntimeWarning, stacklevel=4)
