@@ -292,13 +292,14 @@ def suite_hexapod(args) -> None:
 
 
 
-def _window_rate(loop, seconds: float) -> float:
-    """Evaluations per second of ``loop.step`` over one window of ~``seconds`` (after one
-    step that is not timed)."""
-    loop.step()
+def _window_rate(loop, seconds: float, generation=None) -> float:
+    """Evaluations per second of ``generation()`` (default ``loop.step``, one generation of
+    ``loop``) over one window of ~``seconds`` (after one generation that is not timed)."""
+    generation = generation or loop.step
+    generation()
     before, start = int(loop.evaluations.sum()), time.perf_counter()
     while time.perf_counter() - start < seconds:
-        loop.step()
+        generation()
     return (int(loop.evaluations.sum()) - before) / (time.perf_counter() - start)
 
 
@@ -344,31 +345,53 @@ def suite_kernels(args) -> None:
         gains = "  ".join(f"{rates['all on'] / rates[n]:>15.2f}x" for n in names)
         print(f"  {f'{task_name} {algo}, batch {batch}':<32} {format_count(rates['all on']):>9}  {gains}")
 
-def suite_ask_tell(args) -> None:
-    """The cost of driving a loop by ask/tell (the task answered by the caller, through
-    the worker-thread hand-off) against ``step()`` with the built-in evaluator."""
+ASK_TELL_CASES = (("deep-grid", 100), ("deep-grid", 4096), ("map-elites", 100), ("map-elites", 4096),
+                  ("adaptive", 100), ("adaptive", 4096), ("adaptive-drift", 100))
+
+
+def ask_tell_rates(algo: str, batch: int, seconds: float, repeats: int) -> dict[str, float]:
+    """Evaluations per second of one warm loop run by ``step()`` and by ``AskTell`` with
+    the task answered in Python (its raw outputs told), the task run as the caller runs
+    it and under ``torch.inference_mode`` (as ``step()`` runs it): best of ``repeats``
+    rounds of windows taken in turn on the same loop."""
     from dgtorch import AskTell
 
-    print("ask-tell: ask/tell loop with the task's raw outputs told / step() (ratio: same loop, same run)")
     task = _rastrigin()
-    for algo in ("deep-grid", "adaptive"):
-        for batch in (100, 4096):
-            loop = build_loop(algo, task, seed=0, batch_size=batch)
-            while int(loop.evaluations.min()) < 200_000:
-                loop.step()
-            driver = AskTell(loop)
+    loop = build_loop(algo, task, seed=0, batch_size=batch)
+    while int(loop.evaluations.min()) < 200_000:
+        loop.step()
+    driver = AskTell(loop)
 
-            def ask_tell_generation():
-                generation = loop.generation
-                while loop.generation == generation:
-                    genotypes = driver.ask()
-                    raw = task.evaluate(task.phenotype(genotypes))
-                    driver.tell(raw.fitness, raw.descriptors, raw.valid)
+    def ask_tell_generation(inference: bool) -> None:
+        generation = loop.generation
+        while loop.generation == generation:
+            genotypes = driver.ask()
+            with torch.inference_mode(inference):
+                raw = task.evaluate(task.phenotype(genotypes))
+            driver.tell(raw.fitness, raw.descriptors, raw.valid)
 
-            spent = lambda: int(loop.evaluations.sum())  # noqa: E731
-            step = best_rate(loop.step, None, args.seconds, args.repeats, spent=spent)
-            asked = best_rate(ask_tell_generation, None, args.seconds, args.repeats, spent=spent)
-            print(_row(f"{algo} ask/tell, batch {batch}", asked, step, f"step() {format_count(step)}"))
+    settings = {"step()": None, "ask/tell": lambda: ask_tell_generation(False),
+                "ask/tell, task in inference mode": lambda: ask_tell_generation(True)}
+    best = dict.fromkeys(settings, 0.0)
+    for _ in range(repeats):
+        for label, generation in settings.items():
+            best[label] = max(best[label], _window_rate(loop, seconds, generation))
+    return best
+
+
+def suite_ask_tell(args) -> None:
+    """The cost of driving a loop by ask/tell (each request handed out, the task answered
+    by the caller in Python, its raw outputs told) against ``step()`` with the built-in
+    evaluator, on the same warm loop in the same run."""
+    print("ask-tell: ask/tell rate / step() rate, same warm loop, windows taken in turn (best of --repeats)")
+    print("  (task answered in Python on the handed-out genotypes, its raw outputs told; 'inference':")
+    print("   the caller runs the task under torch.inference_mode, as step() runs its evaluator)")
+    print(f"  {'loop':<36} {'step() evals/s':>15} {'ask/tell':>10} {'ratio':>7} {'inference':>10} {'ratio':>7}")
+    for algo, batch in ASK_TELL_CASES:
+        rates = ask_tell_rates(algo, batch, args.seconds, args.repeats)
+        step, plain, inference = rates.values()
+        print(f"  {f'rastrigin {algo}, batch {batch}':<36} {format_count(step):>15} {format_count(plain):>10} "
+              f"{plain / step:>6.2f}x {format_count(inference):>10} {inference / step:>6.2f}x", flush=True)
 
 
 def suite_ray(args) -> None:
