@@ -346,7 +346,8 @@ def suite_kernels(args) -> None:
         print(f"  {f'{task_name} {algo}, batch {batch}':<32} {format_count(rates['all on']):>9}  {gains}")
 
 ASK_TELL_CASES = (("deep-grid", 100), ("deep-grid", 4096), ("map-elites", 100), ("map-elites", 4096),
-                  ("adaptive", 100), ("adaptive", 4096), ("adaptive-drift", 100))
+                  ("adaptive", 100), ("adaptive", 4096), ("adaptive-drift", 100), ("adaptive-drift", 4096))
+ASK_TELL_GOAL = 0.9  # ask/tell rate / step() rate for deep-grid at batch 100, the task answered in Python
 
 
 def ask_tell_rates(algo: str, batch: int, seconds: float, repeats: int) -> dict[str, float]:
@@ -387,11 +388,17 @@ def suite_ask_tell(args) -> None:
     print("  (task answered in Python on the handed-out genotypes, its raw outputs told; 'inference':")
     print("   the caller runs the task under torch.inference_mode, as step() runs its evaluator)")
     print(f"  {'loop':<36} {'step() evals/s':>15} {'ask/tell':>10} {'ratio':>7} {'inference':>10} {'ratio':>7}")
+    goal = None
     for algo, batch in ASK_TELL_CASES:
         rates = ask_tell_rates(algo, batch, args.seconds, args.repeats)
         step, plain, inference = rates.values()
         print(f"  {f'rastrigin {algo}, batch {batch}':<36} {format_count(step):>15} {format_count(plain):>10} "
               f"{plain / step:>6.2f}x {format_count(inference):>10} {inference / step:>6.2f}x", flush=True)
+        if (algo, batch) == ("deep-grid", 100):
+            goal = plain / step
+    if goal is not None:
+        verdict = "met" if goal >= ASK_TELL_GOAL else "NOT met"
+        print(f"  goal: deep-grid at batch 100, ask/tell >= {ASK_TELL_GOAL}x step(): {goal:.2f}x, {verdict}")
 
 
 def suite_ray(args) -> None:
