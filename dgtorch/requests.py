@@ -70,8 +70,8 @@ def immediate_answer() -> Answer | None:
 class answering:  # lower case: used as a function, ``with answering(answer):``
     """Make ``answer`` (or None: "requests are answered later") what ``immediate_answer()``
     returns inside the block. A driver wraps each resumption of its generator in it, so a
-    generation resumed inside another driver's never sees that driver's answer. (A class,
-    not a ``contextlib`` generator: it wraps every request, and costs a third as much.)"""
+    generation resumed inside another driver's never sees that driver's answer. (A class
+    rather than a ``contextlib`` generator: it wraps every request, so its cost counts.)"""
 
     __slots__ = ("answer", "token")
 

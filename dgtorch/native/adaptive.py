@@ -148,6 +148,7 @@ class Fetcher:
                                        table.code.data_ptr(), table.mask]))
 
     def fetch(self, count: int) -> Requests[None]:
+        """The kernel's first ``count`` requested samples asked for (one request) and stored."""
         self.calls += 1
         slots = self.table.key.numel()
         r = self.requests  # views: consumed before the next fetch
