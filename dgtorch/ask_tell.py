@@ -12,8 +12,9 @@ Two modes, chosen from the loop's evaluator:
 
 - a ``NoisyEvaluator`` (what ``build_loop`` makes): ``tell`` takes the task's raw outputs;
   the evaluator still does everything after the task (``NoisyEvaluator.finish``: output
-  checks, descriptor policy, counters and warnings, fitness normalisation, the paper's
-  noise from the loop's generator or from the request's keys);
+  checks, descriptor policy, counters and warnings, fitness normalisation, and synthetic
+  noise if the loop adds any (the paper's tasks declare theirs; a task of your own gets
+  none unless asked), from the loop's generator or from the request's keys);
 - any other evaluator: ``tell`` takes the evaluation itself (normalised, noisy as the
   protocol expects); a keyed protocol's keys are in ``pending.keys``.
 

@@ -46,7 +46,7 @@ T = TypeVar("T")
 
 @dataclass(frozen=True)
 class Request:
-    """One evaluation request: ``genotypes (B, G)`` in ``[0, 1]``, and the int64 ``keys
+    """One evaluation request: ``genotypes (B, G)`` in the genotype bounds, and the int64 ``keys
     (B,)`` of a keyed request (adaptive sampling: each row's noise is a fixed function of
     its key) or None (the noise comes from the loop's generator)."""
 
