@@ -9,15 +9,17 @@ import torch
 def finite(values: torch.Tensor) -> torch.Tensor:
     """``(B,)`` -> ``(B,)`` bool: not NaN and not +-inf.
 
-    ``x * 0 == 0`` holds exactly for finite ``x`` and is NaN otherwise: two kernels where
-    ``torch.isfinite`` dispatches five.
+    ``x - x`` is exactly 0 for finite ``x`` and NaN otherwise, and only NaN differs from
+    itself: two kernels where ``torch.isfinite`` dispatches five, with no Python number
+    to convert (``dgtorch.scalars``).
     """
-    return (values * 0) == 0
+    zero = values - values
+    return zero == zero
 
 
 def finite_rows(values: torch.Tensor) -> torch.Tensor:
     """``(B, k)`` -> ``(B,)`` bool: every entry of the row is finite."""
-    return ((values * 0) == 0).all(dim=1)
+    return finite(values).all(dim=1)
 
 
 CHECKS_IN_FULL = 64  # a check that costs a host sync runs on every call up to this one...

@@ -15,6 +15,7 @@ import torch
 from dgtorch.interfaces import ContainerView
 from dgtorch.kernels import native_form
 from dgtorch.registry import Registry
+from dgtorch.scalars import constant
 
 
 @dataclass(frozen=True)
@@ -54,20 +55,6 @@ def uniform_filled_cells(counts: torch.Tensor, n: int,
     return (index + offsets).reshape(-1), valid.reshape(-1)
 
 
-class _Zero:
-    """A zero per device and dtype, for torch.nextafter (which takes no Python scalar)."""
-
-    def __init__(self) -> None:
-        self.cache: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
-
-    def get(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-        key = (device, dtype)
-        if key not in self.cache:
-            self.cache[key] = torch.zeros((), dtype=dtype, device=device)
-        return self.cache[key]
-
-
-_ZERO = _Zero()
 _REPLICATION_IDS: dict[tuple[int, int, torch.device], torch.Tensor] = {}
 
 
@@ -126,7 +113,7 @@ def roulette_slots(fitness_rows: torch.Tensor, counts_rows: torch.Tensor,
             u = uniforms.to(cdf.dtype).reshape(n, k)
         # x < total always (u * total can round up to total), so the first cdf entry above
         # x belongs to a member of positive weight.
-        x = torch.minimum(u * total, torch.nextafter(total, _ZERO.get(cdf.device, cdf.dtype)))
+        x = torch.minimum(u * total, torch.nextafter(total, constant(0.0, cdf.device, cdf.dtype)))
         slots = torch.searchsorted(cdf, x, right=True)
         if cdf.device.type != "cpu" or bool(flat.any()):
             slots = torch.where(flat, (u * counts_rows[:, None]).long(), slots)

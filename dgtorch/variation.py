@@ -16,6 +16,7 @@ import torch
 from dgtorch.bounds import Bounds
 from dgtorch.interfaces import Mutation
 from dgtorch.registry import Registry
+from dgtorch.scalars import scalar
 
 
 def check_rate(rate: float, where: str = "mutation") -> float:
@@ -86,13 +87,15 @@ def polynomial_mutation(genotypes: torch.Tensor, rate: float, eta: float = 10.0,
             moved = out.index_select(0, flat) + _delta(u, eta) * width
             out.index_copy_(0, flat, torch.maximum(torch.minimum(moved, high), low))
         return out.view(genotypes.shape)
+    # The mask as 1.0 / 0.0 in the genes' dtype (``lt_`` in place), the values a bool mask
+    # takes in ``delta * mask``; the sums run in place on this call's own temporaries.
     mask = torch.rand(genotypes.shape, generator=generator, device=genotypes.device,
-                      dtype=genotypes.dtype) < rate
+                      dtype=genotypes.dtype).lt_(scalar(rate, genotypes))
     u = torch.rand(genotypes.shape, generator=generator, device=genotypes.device, dtype=genotypes.dtype)
     if bounds is None:
-        return torch.clamp(genotypes + _delta(u, eta) * mask, 0.0, 1.0)
+        return _delta(u, eta).mul_(mask).add_(genotypes).clamp_(0.0, 1.0)
     width = bounds.tensors(genotypes.device, genotypes.dtype)[2]
-    return bounds.clamp(genotypes + _delta(u, eta) * mask * width)
+    return bounds.clamp(_delta(u, eta).mul_(mask).mul_(width).add_(genotypes))
 
 
 _SPARSE_FROM = 8192
@@ -131,8 +134,9 @@ def _delta(u: torch.Tensor, eta: float) -> torch.Tensor:
     """The polynomial perturbation of uniforms ``u`` (any shape), both branches at once:
     with a = 2u - 1, 2u = 1 - |a| below 0.5 and 2(1 - u) = 1 - |a| above, so
     delta = sign(a) * (1 - (1 - |a|)^(1/(eta+1)))."""
-    a = u * 2.0 - 1.0
-    return torch.copysign(torch.rsub(torch.rsub(a.abs(), 1.0).pow_(1.0 / (eta + 1.0)), 1.0), a)
+    one = scalar(1.0, u)
+    a = (u * scalar(2.0, u)).sub_(one)
+    return torch.copysign(torch.rsub(torch.rsub(a.abs(), one).pow_(1.0 / (eta + 1.0)), one), a)
 
 
 def gaussian_mutation(genotypes: torch.Tensor, sigma: float, rate: float = 1.0,
