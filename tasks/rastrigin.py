@@ -8,6 +8,7 @@ import torch
 
 from dgtorch.grids import CartesianGrid
 from dgtorch.noise import PAPER_NOISE
+from dgtorch.scalars import scalar
 from dgtorch.task import Evaluation
 
 
@@ -38,14 +39,19 @@ class RastriginTask:
         return {"name": self.name, "dim": self.genotype_dim, "shift": self.shift,
                 "bound": self.bound, "grid": self.grid.config()}
 
+    # The arithmetic below is ``-bound + g * (2 bound)``, ``-10 n - sum(z^2 - 10 cos(2 pi z))``
+    # and ``clamp(x / bound + 0.5, 0, 1)``, operand for operand: the numbers enter as cached
+    # 0-dim tensors (``dgtorch.scalars``) and the temporaries are updated in place, which
+    # changes the cost of a small batch, not a bit of the result.
     def phenotype(self, genotypes: torch.Tensor) -> torch.Tensor:
         """``(B, n)`` genotypes in [0, 1] -> ``(B, n)`` points in ``[-bound, bound]``."""
-        return -self.bound + genotypes * (2 * self.bound)
+        return (genotypes * scalar(2 * self.bound, genotypes)).add_(scalar(-self.bound, genotypes))
 
     def evaluate(self, x: torch.Tensor) -> Evaluation:
         """``(B, n)`` points -> raw fitness ``(B,)``, descriptors ``(B, 2)``, all valid."""
-        z = x - self.shift
-        fitness = -10.0 * self.genotype_dim - (z * z - 10.0 * torch.cos(2 * math.pi * z)).sum(dim=1)
-        descriptors = torch.clamp(x[:, :2] / self.bound + 0.5, 0.0, 1.0)
+        z = x - scalar(self.shift, x)
+        waves = (z * scalar(2 * math.pi, x)).cos_().mul_(scalar(10.0, x))
+        fitness = torch.rsub((z * z).sub_(waves).sum(dim=1), scalar(-10.0 * self.genotype_dim, x))
+        descriptors = (x[:, :2] / scalar(self.bound, x)).add_(scalar(0.5, x)).clamp_(0.0, 1.0)
         valid = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
         return Evaluation(fitness, descriptors, valid)
