@@ -450,11 +450,13 @@ def test_free_gpu_memory_is_the_limit_on_cuda(monkeypatch):
 def test_nbytes_counts_every_tensor_the_container_holds(kind):
     for replications in (None, 3):
         container = build(kind, replications, generations=1)
-        held = 0
+        storages = {}  # each storage once: views (the store record, the flat views) allocate nothing
         for value in vars(container).values():
-            tensors = dataclasses.astuple(value) if dataclasses.is_dataclass(value) else (value,)
-            held += sum(t.nbytes for t in tensors if isinstance(t, torch.Tensor))
-        assert container.nbytes == held
+            fields = dataclasses.fields(value) if dataclasses.is_dataclass(value) else ()
+            for t in [getattr(value, f.name) for f in fields] if fields else [value]:
+                if isinstance(t, torch.Tensor):
+                    storages[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+        assert container.nbytes == sum(storages.values())
 
 
 def test_sampling_an_empty_replication_is_an_error():

@@ -20,6 +20,7 @@ from typing import Any, Iterator, Protocol
 import torch
 
 from dgtorch.bounds import Bounds, BoundsSpec
+from dgtorch.containers.filled import draw_filled, register_filled
 from dgtorch.containers.input_checks import (
     GenotypeBounds,
     OffGridWarning,
@@ -37,7 +38,6 @@ from dgtorch.containers.store import CellStore, free_memory_below
 from dgtorch.containers.store import device_memory_bytes as device_memory_bytes
 from dgtorch.containers.store import valid_rows_of as valid_rows_of
 from dgtorch.containers.store import write_rows as write_rows
-from dgtorch.grouping import first_of_runs
 from dgtorch.interfaces import Grid, Selector
 from dgtorch.selection import default_selector
 
@@ -127,6 +127,12 @@ class CellContainer:
         self._filled_list = torch.zeros(cells, device=device, dtype=torch.long)
         self.num_filled = torch.zeros(self.num_replications, device=device, dtype=torch.long)
         self.num_rejected = torch.zeros(self.num_replications, device=device, dtype=torch.long)
+        # The views every generation reads, built once here rather than on each read.
+        self._store = CellStore(self._genotypes, self._fitness, self._descriptors, self._counts, self.num_rejected,
+                                self.depth, self.num_cells)
+        self._flat_fitness, self._flat_counts = self._fitness[:-1].view(-1, self.depth), self._counts[:-1]
+        self._filled_rows = self._filled_list[:-1].view(self.num_replications, self.num_cells)
+        self._filled_column = self.num_filled[:, None]  # (R, 1)
         self._extra_allocate(device)
 
     def _extra_allocate(self, device: torch.device) -> None:
@@ -171,8 +177,7 @@ class CellContainer:
     @property
     def store(self) -> CellStore:
         """The flat storage (see ``CellStore``)."""
-        return CellStore(self._genotypes, self._fitness, self._descriptors, self._counts, self.num_rejected,
-                         self.depth, self.num_cells)
+        return self._store
 
     @property
     def scratch_cell(self) -> int:
@@ -209,12 +214,12 @@ class CellContainer:
     @property
     def flat_fitness(self) -> torch.Tensor:
         """``(R*C, D)``."""
-        return self._fitness[:-1].view(-1, self.depth)
+        return self._flat_fitness
 
     @property
     def flat_counts(self) -> torch.Tensor:
         """``(R*C,)``."""
-        return self._counts[:-1]
+        return self._flat_counts
 
     def flat_genotypes(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         """Genotypes ``(N, G)`` at flat ``cells (N,)`` and ``slots (N,)``."""
@@ -250,39 +255,13 @@ class CellContainer:
         Draws from the list of filled cells, so the cost does not grow with the grid.
         ``valid`` is False for a replication with no filled cell.
         """
-        r, c = self.num_replications, self.num_cells
-        u = torch.rand(r, n, generator=generator, device=self.device, dtype=torch.float64)
-        k = (u * self.num_filled[:, None]).long()  # truncation == floor for u >= 0
-        cells = torch.gather(self._filled_list[:-1].view(r, c), 1, k.clamp_(max=c - 1))
-        if r > 1:
-            cells += torch.arange(0, r * c, c, device=self.device)[:, None]
-        valid = (self.num_filled > 0)[:, None].expand(r, n)
-        return cells.view(-1), valid.reshape(-1)
+        return draw_filled(self._filled_rows, self._filled_column, n, generator)
 
     def _register_filled(self, cells: torch.Tensor, new: torch.Tensor, grouped: bool) -> None:
         """Append flat ``cells (B,)`` flagged ``new`` (newly filled, each cell once) to the
-        filled lists. ``grouped``: rows are already ordered by replication."""
-        if self.device.type == "cpu" and not bool(new.any()):
-            return  # the common case once the grid has filled up: skip the bookkeeping
-        c = self.num_cells
-        new_long = new.long()
-        before = torch.cumsum(new_long, 0) - new_long  # new cells earlier in the batch
-        if self.num_replications == 1:
-            target = torch.where(new, before + self.num_filled, self.scratch_cell)
-            self._filled_list.index_copy_(0, target, cells)
-            self.num_filled += new_long.sum()
-            return
-        replication = torch.div(cells, c, rounding_mode="floor").clamp_(max=self.num_replications - 1)
-        if not grouped:
-            order = torch.argsort(replication, stable=True)
-            cells, new, replication = cells[order], new[order], replication[order]
-            new_long = new.long()
-            before = torch.cumsum(new_long, 0) - new_long
-        start = torch.where(first_of_runs(replication), before, 0).cummax(dim=0).values
-        position = replication * c + self.num_filled[replication] + (before - start)
-        target = torch.where(new, position, self.scratch_cell)
-        self._filled_list.index_copy_(0, target, cells - replication * c)
-        self.num_filled.index_add_(0, replication, new_long)
+        filled lists (``dgtorch.containers.filled``). ``grouped``: rows are already ordered by
+        replication."""
+        register_filled(self._filled_list, self.num_filled, cells, new, grouped)
 
     # ------------------------------------------------------------------ views
     def occupied(self) -> torch.Tensor:

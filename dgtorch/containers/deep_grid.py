@@ -55,7 +55,8 @@ class DeepGrid(CellContainer):
         genotypes, cells = self.insert_cells(genotypes, fitness, descriptors, replication)
         valid, survived, opened, opened_flags = deep_grid_insert(
             self.store, self._writer, cells, replication, random_slots, genotypes, fitness, descriptors)
-        self._register_filled(opened, opened_flags, grouped=True)
+        if opened.numel():  # once a grid has filled, most batches open no cell
+            self._register_filled(opened, opened_flags, grouped=True)
         return AddResult(inserted=valid, survived=survived, rejected=~valid)
 
 

@@ -80,7 +80,8 @@ def map_elites_insert(store: CellStore, scratch: EliteScratch, cells: torch.Tens
 
     Returns ``valid (B,)``, ``survived (B,)`` (the row is its cell's elite afterwards) and
     ``(cells (B,), newly_filled (B,))``: the rows' flat cells and which of them the batch
-    filled for the first time.
+    filled for the first time (the cells of the others are not read: the native form
+    leaves -1 where this rule puts the scratch cell).
     """
     valid = valid_rows_of(store, cells, replication, genotypes, fitness)
     cells = cells.masked_fill(~valid, store.scratch_cell)

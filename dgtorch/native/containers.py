@@ -24,7 +24,7 @@ def _check_store(store: CellStore) -> None:
     dtype = store.fitness.dtype
     require(dtype in SUFFIX, f"container dtype must be float32 or float64, got {dtype}")
     for tensor in (store.genotypes, store.fitness, store.descriptors, store.counts, store.rejected):
-        require(tensor.is_contiguous() and tensor.device.type == "cpu",
+        require(tensor.is_contiguous() and tensor.is_cpu,
                 "container storage must be contiguous CPU tensors")
     require(store.genotypes.dtype == dtype and store.descriptors.dtype == dtype, "mixed container dtypes")
     require(store.counts.dtype == torch.long and store.rejected.dtype == torch.long, "counts must be int64")
@@ -80,7 +80,9 @@ def deep_grid_insert(store: CellStore, writer: torch.Tensor, cells: torch.Tensor
         ptr(valid), ptr(store.rejected), ptr(survived), ptr(first_arrival))
     _check_status(status, cells, store.counts.numel() - 1)
     # The torch rule lists newly filled cells in ascending order (and most batches have none).
-    opened = cells[first_arrival].sort().values if bool(first_arrival.any()) else cells[:0]
+    if not bool(first_arrival.any()):
+        return valid, survived, cells[:0], first_arrival[:0]
+    opened = cells[first_arrival].sort().values
     return valid, survived, opened, torch.ones_like(opened, dtype=torch.bool)
 
 
@@ -104,7 +106,7 @@ def map_elites_insert(store: CellStore, scratch: EliteScratch, cells: torch.Tens
         ptr(store.counts), ptr(writer), ptr(store.genotypes), ptr(store.fitness), ptr(store.descriptors),
         ptr(valid), ptr(store.rejected), ptr(survived), ptr(newly_filled))
     _check_status(status, cells, store.counts.numel() - 1)
-    return valid, survived, cells.clamp(min=0), newly_filled
+    return valid, survived, cells, newly_filled  # cells of the rows not flagged may be -1
 
 
 def roulette(cells: torch.Tensor, uniforms: torch.Tensor, fitness: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:

@@ -314,8 +314,10 @@ def library() -> ctypes.CDLL | None:
 def usable(*tensors: torch.Tensor) -> bool:
     """Whether the kernels can serve these tensors: on the CPU, float32/float64 where
     floating point, kernels built (other dtypes and devices take the torch path)."""
-    return all(t.device.type == "cpu" and (not t.is_floating_point() or t.dtype in SUFFIX)
-               for t in tensors) and library() is not None
+    for t in tensors:
+        if not t.is_cpu or (t.is_floating_point() and t.dtype not in SUFFIX):
+            return False
+    return library() is not None
 
 
 
