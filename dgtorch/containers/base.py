@@ -225,10 +225,10 @@ class CellContainer:
         """Genotypes ``(N, G)`` at flat ``cells (N,)`` and ``slots (N,)``."""
         if self.depth == 1:  # the only slot: slots are all 0
             return self._genotypes.index_select(0, cells)
-        return self._genotypes.index_select(0, cells * self.depth + slots)
+        return self._genotypes.index_select(0, slots.add(cells, alpha=self.depth))  # cells * depth + slots
 
     def flat_descriptors(self, cells: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
-        return self._descriptors.index_select(0, cells * self.depth + slots)
+        return self._descriptors.index_select(0, slots.add(cells, alpha=self.depth))
 
     # -------------------------------------------------------------- sampling
     def sample(self, n: int, generator: torch.Generator | None = None, selector: Selector | None = None):

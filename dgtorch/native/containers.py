@@ -49,9 +49,14 @@ def _insert_rows(store: CellStore, cells: torch.Tensor, replication: torch.Tenso
     if replication is not None:
         require(replication.dtype == torch.long, "replication must be int64")
         replication = replication.contiguous()
-    rows = (genotypes.to(dtype=dtype).contiguous(), fitness.to(dtype=dtype).contiguous(),
-            descriptors.to(dtype=dtype).contiguous())
+    rows = (_in_dtype(genotypes, dtype), _in_dtype(fitness, dtype), _in_dtype(descriptors, dtype))
     return cells.contiguous(), replication, *rows
+
+
+def _in_dtype(rows: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``rows`` contiguous in ``dtype`` (a conversion only where needed: ``.to`` costs a
+    dispatch even when it has nothing to do)."""
+    return (rows if rows.dtype == dtype else rows.to(dtype=dtype)).contiguous()
 
 
 def deep_grid_insert(store: CellStore, writer: torch.Tensor, cells: torch.Tensor, replication: torch.Tensor | None,
