@@ -344,6 +344,10 @@ class CellContainer:
     def batch_tensors(self, genotypes: Any, fitness: Any, descriptors: Any, replication: Any) -> tuple[Any, ...]:
         """An ``add`` batch given as array-likes (numpy, lists) as tensors on this container's
         device: the values in its dtype, ``replication`` as long; tensors pass unchanged."""
+        tensor = torch.Tensor
+        if (isinstance(genotypes, tensor) and isinstance(fitness, tensor) and isinstance(descriptors, tensor)
+                and (replication is None or isinstance(replication, tensor))):
+            return genotypes, fitness, descriptors, replication  # the loop's case, on every generation
         values = as_tensors(genotypes, fitness, descriptors, dtype=self.dtype, device=self.device)
         return (*values, *as_tensors(replication, dtype=torch.long, device=self.device))
 
