@@ -1,8 +1,9 @@
 """The one seam between the algorithms and their native CPU forms.
 
-A rule with a hot loop (an insert, the roulette, a grid's cell index, the keyed noise's
-integer half, an adaptive-sampling protocol) is written once, in torch, where it belongs
-(the container, selector, grid or protocol module), and marked with ``@native_form(NAME)``.
+A rule with a hot loop (an insert, the roulette, the draw of filled cells, a grid's cell
+index, the keyed noise's integer half, an adaptive-sampling protocol) is written once, in
+torch, where it belongs (the container, selector, grid or protocol module), and marked
+with ``@native_form(NAME)``.
 That torch code is the rule: it runs on every device and dtype. Where
 ``dgtorch.native`` has a C loop of the same rule under ``NAME`` (same arguments, same
 results bit for bit, tested in tests/test_native.py), a call with CPU tensors it can serve

@@ -140,6 +140,26 @@ def test_roulette_parents_are_bit_identical(depth, replications, dtype):
         assert not bool(picks[0].valid.all())  # the last replication is empty: drawn as invalid rows
 
 
+@pytest.mark.parametrize("replications,batches", [(None, 1), (None, 30), (4, 30)])
+def test_filled_cell_draws_are_bit_identical(replications, batches):
+    """The uniform draw of filled cells through each path: same cells and validity (the last
+    replication is empty: its rows are invalid), same generator state afterwards; a negative
+    count is refused by both."""
+    container = filled_deep_grid(3, replications, batches=batches)
+    for n in (0, 1, 7, 1000):
+        generators = [torch.Generator().manual_seed(n) for _ in range(2)]
+        draws = [through(use, lambda g=g: container.random_filled_cells(n, g))
+                 for use, g in zip((True, False), generators)]
+        assert torch.equal(draws[0][0], draws[1][0]) and torch.equal(draws[0][1], draws[1][1])
+        assert torch.equal(generators[0].get_state(), generators[1].get_state())
+    if replications is not None:
+        assert not bool(draws[0][1].all()) and bool(draws[0][1][:n].all())
+    container.num_filled[0] = -2
+    for use in (True, False):
+        with pytest.raises(RuntimeError):
+            through(use, lambda: container.random_filled_cells(5, torch.Generator().manual_seed(0)))
+
+
 def test_roulette_covers_flat_single_member_and_extreme_cells():
     """Hand-made cells: one member, all tied, a huge spread, a zero-weight worst member."""
     grid = CartesianGrid((2, 2), binning="floor")

@@ -12,8 +12,10 @@ from __future__ import annotations
 import torch
 
 from dgtorch.grouping import first_of_runs
+from dgtorch.kernels import native_form
 
 
+@native_form("draw_filled", reads=lambda filled_rows, *rest, **options: (filled_rows,))
 def draw_filled(filled_rows: torch.Tensor, filled_column: torch.Tensor, n: int,
                 generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``n`` filled cells per replication, uniformly -> flat ids ``(R*n,)``, valid ``(R*n,)``.

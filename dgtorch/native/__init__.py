@@ -1,5 +1,5 @@
 """Native CPU forms of the hot rules: inserts, roulette, Cartesian cell ids, adaptive
-sampling, the integer half of the keyed noise.
+sampling, the integer half of the keyed noise, the uniform draw of filled cells.
 
 Only ``dgtorch.kernels`` (the seam) calls these, under the name of the torch rule each one
 stands in for; the torch rules are the reference and run everywhere else. The C sources
@@ -18,10 +18,10 @@ run's results, only its speed.
 """
 
 from dgtorch.native.adaptive import adaptive_advance, adaptive_drift_run
-from dgtorch.native.containers import cartesian_index, deep_grid_insert, map_elites_insert, roulette
+from dgtorch.native.containers import cartesian_index, deep_grid_insert, draw_filled, map_elites_insert, roulette
 from dgtorch.native.loader import library, set_enabled, switched, usable
 from dgtorch.native.noise import keyed_box_muller_inputs
 
-__all__ = ["adaptive_advance", "adaptive_drift_run", "cartesian_index", "deep_grid_insert",
+__all__ = ["adaptive_advance", "adaptive_drift_run", "cartesian_index", "deep_grid_insert", "draw_filled",
            "keyed_box_muller_inputs", "library", "map_elites_insert", "roulette", "set_enabled", "switched",
            "usable"]

@@ -1,5 +1,6 @@
 /* dgtorch's native CPU kernels for the containers: the Deep-Grid and MAP-Elites inserts,
- * Deep-Grid's in-cell roulette and the Cartesian grid's cell index.
+ * Deep-Grid's in-cell roulette, the uniform draw of filled cells and the Cartesian grid's
+ * cell index.
  *
  * Each kernel is the sequential rule itself, one row after another, on the containers'
  * own storage. The torch code in dgtorch/containers and dgtorch/selection computes the
@@ -208,6 +209,28 @@ static int finite_row(const void *row, int64_t width, int is_double) {
             }                                                                              \
         }                                                                                  \
     }
+
+/* The uniform draw of filled cells (dgtorch.containers.filled.draw_filled): row i of
+ * replication r takes k = (int64)(u[r * n + i] * filled[r]) (truncation == floor, u >= 0),
+ * at most num_cells - 1, and cells[r * n + i] = r * num_cells + rows[r * num_cells + k];
+ * valid[r * n + i]: replication r holds a filled cell. A negative k (a negative count, which
+ * torch's gather refuses) returns its row + 1 before any write; 0 means done. */
+int64_t draw_filled(int64_t replications, int64_t num_cells, int64_t n, const int64_t *rows,
+                    const int64_t *filled, const double *u, int64_t *cells, uint8_t *valid) {
+    for (int64_t r = 0; r < replications; r++)
+        for (int64_t i = 0; i < n; i++)
+            if ((int64_t)(u[r * n + i] * (double)filled[r]) < 0) return r * n + i + 1;
+    for (int64_t r = 0; r < replications; r++) {
+        double count = (double)filled[r];
+        for (int64_t i = 0; i < n; i++) {
+            int64_t k = (int64_t)(u[r * n + i] * count);
+            if (k > num_cells - 1) k = num_cells - 1;
+            cells[r * n + i] = r * num_cells + rows[r * num_cells + k];
+            valid[r * n + i] = filled[r] > 0;
+        }
+    }
+    return 0;
+}
 
 /* CartesianGrid.index, row by row (grid.h). */
 #define CARTESIAN_INDEX(NAME, T)                                                           \

@@ -1,5 +1,6 @@
 """Native forms of the container rules (containers.c): the Deep-Grid and MAP-Elites
-inserts, Deep-Grid's in-cell roulette and the Cartesian cell index.
+inserts, Deep-Grid's in-cell roulette, the uniform draw of filled cells and the Cartesian
+cell index.
 
 Each function takes the arguments of the torch rule it stands in for (named below) and
 returns the same values; it checks what its loop assumes (dtypes, contiguity, sizes) and
@@ -131,6 +132,26 @@ def roulette(cells: torch.Tensor, uniforms: torch.Tensor, fitness: torch.Tensor,
     getattr(lib, f"roulette_{SUFFIX[dtype]}")(
         cells.shape[0], depth, ptr(cells), ptr(fitness), ptr(counts), ptr(uniforms), ptr(slots), ptr(work))
     return slots
+
+
+def draw_filled(filled_rows: torch.Tensor, filled_column: torch.Tensor, n: int,
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``dgtorch.containers.filled.draw_filled`` in one loop, from the same float64
+    uniforms (drawn here with torch, from ``generator``). Returns cells ``(R*n,)`` long and
+    valid ``(R*n,)`` bool."""
+    r, c = filled_rows.shape
+    u = torch.rand(r, n, generator=generator, device=filled_rows.device, dtype=torch.float64)
+    require(filled_rows.dtype == torch.long and filled_column.dtype == torch.long, "filled lists must be int64")
+    require(filled_rows.is_contiguous() and filled_column.is_contiguous() and filled_column.numel() == r,
+            "filled lists must be contiguous, one count per replication")
+    cells, valid = torch.empty(r * n, dtype=torch.long), torch.empty(r * n, dtype=torch.bool)
+    status = cast(ctypes.CDLL, library()).draw_filled(
+        r, c, n, ptr(filled_rows), ptr(filled_column), ptr(u), ptr(cells), ptr(valid))
+    if status:  # as torch's gather would: a negative count draws a negative index
+        replication = (status - 1) // n
+        raise RuntimeError(f"draw_filled: replication {replication} has a negative count of filled cells "
+                           f"({int(filled_column.view(-1)[replication])})")
+    return cells, valid
 
 
 def cartesian_index(descriptors: torch.Tensor, scale: torch.Tensor, last: torch.Tensor, strides: torch.Tensor,

@@ -287,6 +287,7 @@ _SIGNATURES = {
     "map_elites_insert": (True, "iiii" + "p" * 14, True),
     "roulette": (False, "ii" + "p" * 6, True),
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
+    "draw_filled": (True, "iii" + "p" * 5, False),
     "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 11, True),
     "sample_table_insert": (True, "iiii" + "p" * 12, True),
     "running_sums": (True, "ii" + "p" * 6, True),
