@@ -4,7 +4,8 @@
     python -m benchmarks.bench --suite all --threads 1
     python -m benchmarks.bench --suite paper --full  # time a whole paper-configuration replication
 
-Suites: ``kernels`` (each native form's gain in the whole loop), ``ask-tell`` (ask/tell
+Suites: ``generation`` (where a batch-100 generation's microseconds go, stage by stage,
+``benchmarks/generation_bench.py``), ``kernels`` (each native form's gain in the whole loop), ``ask-tell`` (ask/tell
 against ``step()``), ``core`` (deep-grid and map-elites on noisy 6-D Rastrigin at batch 100 and 4096,
 against a bare vectorised torch MAP-Elites loop and, when installed, pyribs), ``replications``
 (R runs in one batched program against R lone runs), ``metrics`` (one corrected-metrics
@@ -377,7 +378,17 @@ def suite_ray(args) -> None:
     ray_bench.main()
 
 
-SUITES = {"kernels": suite_kernels, "ask-tell": suite_ask_tell, "core": suite_core, "replications": suite_replications,
+def suite_generation(args) -> None:
+    """Where a batch-100 generation's microseconds go, stage by stage (benchmarks/generation_bench.py)."""
+    from benchmarks import generation_bench
+
+    print("generation: us per stage of real generations at batch 100 (perf_counter around each stage; "
+          "best window of thread CPU time)")
+    generation_bench.report(windows=max(5, 8 * args.repeats), generations=max(50, int(300 * args.seconds)))
+
+
+SUITES = {"generation": suite_generation, "kernels": suite_kernels, "ask-tell": suite_ask_tell, "core": suite_core,
+          "replications": suite_replications,
           "metrics": suite_metrics, "paper": suite_paper, "variants": suite_variants, "arm": suite_arm,
           "hexapod": suite_hexapod, "ray": suite_ray}
 
