@@ -1,5 +1,6 @@
 """Native forms of the container rules (containers.c): the Deep-Grid and MAP-Elites
-inserts, Deep-Grid's in-cell roulette and the Cartesian cell index.
+inserts, Deep-Grid's in-cell roulette, the uniform draw of filled cells and the Cartesian
+cell index.
 
 Each function takes the arguments of the torch rule it stands in for (named below) and
 returns the same values; it checks what its loop assumes (dtypes, contiguity, sizes) and
@@ -24,7 +25,7 @@ def _check_store(store: CellStore) -> None:
     dtype = store.fitness.dtype
     require(dtype in SUFFIX, f"container dtype must be float32 or float64, got {dtype}")
     for tensor in (store.genotypes, store.fitness, store.descriptors, store.counts, store.rejected):
-        require(tensor.is_contiguous() and tensor.device.type == "cpu",
+        require(tensor.is_contiguous() and tensor.is_cpu,
                 "container storage must be contiguous CPU tensors")
     require(store.genotypes.dtype == dtype and store.descriptors.dtype == dtype, "mixed container dtypes")
     require(store.counts.dtype == torch.long and store.rejected.dtype == torch.long, "counts must be int64")
@@ -49,9 +50,14 @@ def _insert_rows(store: CellStore, cells: torch.Tensor, replication: torch.Tenso
     if replication is not None:
         require(replication.dtype == torch.long, "replication must be int64")
         replication = replication.contiguous()
-    rows = (genotypes.to(dtype=dtype).contiguous(), fitness.to(dtype=dtype).contiguous(),
-            descriptors.to(dtype=dtype).contiguous())
+    rows = (_in_dtype(genotypes, dtype), _in_dtype(fitness, dtype), _in_dtype(descriptors, dtype))
     return cells.contiguous(), replication, *rows
+
+
+def _in_dtype(rows: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``rows`` contiguous in ``dtype`` (a conversion only where needed: ``.to`` costs a
+    dispatch even when it has nothing to do)."""
+    return (rows if rows.dtype == dtype else rows.to(dtype=dtype)).contiguous()
 
 
 def deep_grid_insert(store: CellStore, writer: torch.Tensor, cells: torch.Tensor, replication: torch.Tensor | None,
@@ -80,7 +86,9 @@ def deep_grid_insert(store: CellStore, writer: torch.Tensor, cells: torch.Tensor
         ptr(valid), ptr(store.rejected), ptr(survived), ptr(first_arrival))
     _check_status(status, cells, store.counts.numel() - 1)
     # The torch rule lists newly filled cells in ascending order (and most batches have none).
-    opened = cells[first_arrival].sort().values if bool(first_arrival.any()) else cells[:0]
+    if not bool(first_arrival.any()):
+        return valid, survived, cells[:0], first_arrival[:0]
+    opened = cells[first_arrival].sort().values
     return valid, survived, opened, torch.ones_like(opened, dtype=torch.bool)
 
 
@@ -104,7 +112,7 @@ def map_elites_insert(store: CellStore, scratch: EliteScratch, cells: torch.Tens
         ptr(store.counts), ptr(writer), ptr(store.genotypes), ptr(store.fitness), ptr(store.descriptors),
         ptr(valid), ptr(store.rejected), ptr(survived), ptr(newly_filled))
     _check_status(status, cells, store.counts.numel() - 1)
-    return valid, survived, cells.clamp(min=0), newly_filled
+    return valid, survived, cells, newly_filled  # cells of the rows not flagged may be -1
 
 
 def roulette(cells: torch.Tensor, uniforms: torch.Tensor, fitness: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
@@ -124,6 +132,26 @@ def roulette(cells: torch.Tensor, uniforms: torch.Tensor, fitness: torch.Tensor,
     getattr(lib, f"roulette_{SUFFIX[dtype]}")(
         cells.shape[0], depth, ptr(cells), ptr(fitness), ptr(counts), ptr(uniforms), ptr(slots), ptr(work))
     return slots
+
+
+def draw_filled(filled_rows: torch.Tensor, filled_column: torch.Tensor, n: int,
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``dgtorch.containers.filled.draw_filled`` in one loop, from the same float64
+    uniforms (drawn here with torch, from ``generator``). Returns cells ``(R*n,)`` long and
+    valid ``(R*n,)`` bool."""
+    r, c = filled_rows.shape
+    u = torch.rand(r, n, generator=generator, device=filled_rows.device, dtype=torch.float64)
+    require(filled_rows.dtype == torch.long and filled_column.dtype == torch.long, "filled lists must be int64")
+    require(filled_rows.is_contiguous() and filled_column.is_contiguous() and filled_column.numel() == r,
+            "filled lists must be contiguous, one count per replication")
+    cells, valid = torch.empty(r * n, dtype=torch.long), torch.empty(r * n, dtype=torch.bool)
+    status = cast(ctypes.CDLL, library()).draw_filled(
+        r, c, n, ptr(filled_rows), ptr(filled_column), ptr(u), ptr(cells), ptr(valid))
+    if status:  # as torch's gather would: a negative count draws a negative index
+        replication = (status - 1) // n
+        raise RuntimeError(f"draw_filled: replication {replication} has a negative count of filled cells "
+                           f"({int(filled_column.view(-1)[replication])})")
+    return cells, valid
 
 
 def cartesian_index(descriptors: torch.Tensor, scale: torch.Tensor, last: torch.Tensor, strides: torch.Tensor,

@@ -287,6 +287,7 @@ _SIGNATURES = {
     "map_elites_insert": (True, "iiii" + "p" * 14, True),
     "roulette": (False, "ii" + "p" * 6, True),
     "cartesian_index": (False, "ii" + "p" * 4 + "i" + "p", True),
+    "draw_filled": (True, "iii" + "p" * 5, False),
     "adaptive_advance": (True, "iiiiii" + "p" * 24 + "i" + "p" * 4 + "i" + "p" * 11, True),
     "sample_table_insert": (True, "iiii" + "p" * 12, True),
     "running_sums": (True, "ii" + "p" * 6, True),
@@ -314,8 +315,10 @@ def library() -> ctypes.CDLL | None:
 def usable(*tensors: torch.Tensor) -> bool:
     """Whether the kernels can serve these tensors: on the CPU, float32/float64 where
     floating point, kernels built (other dtypes and devices take the torch path)."""
-    return all(t.device.type == "cpu" and (not t.is_floating_point() or t.dtype in SUFFIX)
-               for t in tensors) and library() is not None
+    for t in tensors:
+        if not t.is_cpu or (t.is_floating_point() and t.dtype not in SUFFIX):
+            return False
+    return library() is not None
 
 
 
