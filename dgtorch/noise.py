@@ -24,6 +24,7 @@ from dgtorch.checks import finite, finite_rows, sampled_check
 from dgtorch.interfaces import Task
 from dgtorch.kernels import native_form
 from dgtorch.keys import SAMPLE_BITS, key_of, shift_right, splitmix64
+from dgtorch.scalars import scalar
 from dgtorch.task import Evaluation, check_task_output, task_noise_arguments
 
 __all__ = ["EvaluatorCounters", "NoisyEvaluator", "OUT_OF_RANGE_POLICIES", "PAPER_NOISE", "SAMPLE_BITS",
@@ -257,19 +258,22 @@ class NoisyEvaluator:
             self._check_fitness_range(raw.fitness, ok)
         if not counters.descriptors_warned and sampled:
             self._check_descriptor_range(raw.descriptors, ok)
-        fitness = (raw.fitness - self.fitness_min) / self.fitness_scale if self.normalises else raw.fitness
+        fitness = raw.fitness
+        if self.normalises:  # (f - min) / scale, with the numbers as cached 0-dim tensors (dgtorch.scalars)
+            fitness = torch.sub(fitness, scalar(self.fitness_min, fitness)).div_(scalar(self.fitness_scale, fitness))
         if keys is not None and self.noisy:
             noise = keyed_normal(keys, descriptors.shape[1] + 1, descriptors.dtype)
             descriptors = self.descriptor_bounds.clamp(descriptors + self.descriptor_noise * noise[:, 1:])
             return Evaluation(fitness + self.fitness_noise * noise[:, 0], descriptors, valid)
         if self.descriptor_noise > 0:
             noise = torch.randn(descriptors.shape, generator=generator, device=descriptors.device,
-                                dtype=descriptors.dtype)
-            descriptors = self.descriptor_bounds.clamp(descriptors + self.descriptor_noise * noise)
+                                dtype=descriptors.dtype)  # sd * noise + descriptors: the sum, in place
+            noise.mul_(scalar(self.descriptor_noise, noise)).add_(descriptors)
+            descriptors = self.descriptor_bounds.clamp(noise)
         if self.fitness_noise > 0:
             noise = torch.randn(fitness.shape, generator=generator, device=fitness.device,
                                 dtype=fitness.dtype)
-            fitness = fitness + self.fitness_noise * noise
+            fitness = noise.mul_(scalar(self.fitness_noise, noise)).add_(fitness)
         return Evaluation(fitness, descriptors, valid)
 
     def _distinct_evaluation(self, phenotypes: torch.Tensor) -> Evaluation:

@@ -18,6 +18,7 @@ of classes or runtime-checkable ``typing.Protocol``s (``dgtorch.interfaces.Conta
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable
 
 import torch
@@ -25,6 +26,7 @@ import torch
 from dgtorch.interfaces import Container, ContainerView, Evaluator
 from dgtorch.registry import Registry
 from dgtorch.requests import Requests, drive, evaluator_answer
+from dgtorch.scalars import scalar
 from dgtorch.types import Evaluation
 
 # Protocols by the name a variant gives (``dgtorch.variants.VariantSpec.protocol``): each
@@ -106,7 +108,7 @@ def insert_evaluated(container: Container, genotypes: torch.Tensor, evaluation: 
     """``container.add`` of ``genotypes (B, G)`` with their evaluation (invalid rows get NaN
     fitness, which the container rejects and counts); ``replication (B,)`` is passed on
     only to a container built with replications."""
-    fitness = evaluation.fitness.masked_fill(~evaluation.valid, float("nan"))
+    fitness = torch.where(evaluation.valid, evaluation.fitness, scalar(math.nan, evaluation.fitness))
     rep = replication if container.replications is not None else None
     container.add(genotypes, fitness, evaluation.descriptors, rep, generator=generator)
 
