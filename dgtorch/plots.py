@@ -102,7 +102,8 @@ def plot_containers(grid: Grid, panels: dict[str, torch.Tensor], path: str | os.
     on the descriptor axes ``dims``, the highest values drawn on top.
 
     Args:
-        vmin, vmax: the colour scale; None (default): the data's finite range.
+        vmin: the colour scale's low end; None (default): the data's smallest finite value.
+        vmax: its high end; None (default): the data's largest finite value.
         label: the colour bar's label.
         dims: the two descriptor axes of a scatter (grids of more than 2 dimensions).
 
