@@ -139,7 +139,9 @@ class GenotypeBounds:
     their count (checked on the adds ``dgtorch.checks.sampled_check`` picks; the rule itself
     applies to every row of every add). The library's own operators (uniform initial
     genotypes, the mutations ``build_loop`` builds) keep genotypes inside the task's
-    bounds, so in such a loop neither happens.
+    bounds, so in such a loop neither happens. The containers that only their protocols
+    fill (``AdaptiveGrid``, ``ArchiveSamplingGrid``: no ``add``) take the loop's offspring
+    as they come and do not check them.
     """
 
     def __init__(self, bounds: "Bounds | None", policy: str = "reject") -> None:
