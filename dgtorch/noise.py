@@ -50,11 +50,15 @@ class SyntheticNoise(tuple):
 PAPER_NOISE = SyntheticNoise(fitness=0.05, descriptors=0.01)  # the paper's benchmark (Flageat & Cully 2020)
 
 
-def synthetic_noise_of(task: object) -> SyntheticNoise:
-    """The noise ``task`` declares (its ``synthetic_noise``: the paper's tasks, ``PAPER_NOISE``),
-    none for a task that declares none (a user's problem, noisy or not, is evaluated as it is)."""
+def synthetic_noise_of(task: object, fitness: float | None = None, descriptors: float | None = None
+                       ) -> SyntheticNoise:
+    """The noise to add on ``task``: each figure given, else the task's declared one (its
+    ``synthetic_noise``: the paper's tasks, ``PAPER_NOISE``), none for a task that declares
+    none (a user's problem, noisy or not, is evaluated as it is)."""
     declared = getattr(task, "synthetic_noise", None)
-    return SyntheticNoise(0.0, 0.0) if declared is None else SyntheticNoise(*declared)
+    own = SyntheticNoise(0.0, 0.0) if declared is None else SyntheticNoise(*declared)
+    return SyntheticNoise(own.fitness if fitness is None else fitness,
+                          own.descriptors if descriptors is None else descriptors)
 
 
 def keyed_normal(keys: torch.Tensor, count: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -250,14 +254,14 @@ class NoisyEvaluator:
         from ``generator``) -> the ``Evaluation`` ``__call__`` returns. ``AskTell.tell``
         hands it the raw outputs it is told."""
         check_task_output(raw, genotypes.shape[0], self.task.descriptor_dim, source=self.task.name)
-        descriptors, valid, ok = self._descriptor_policy(raw)
+        descriptors, valid, ok, in_range = self._descriptor_policy(raw)
         counters = self.counters
         counters.calls += 1
         sampled = sampled_check(counters.calls)
         if not counters.fitness_warned and sampled and self.normalises:
             self._check_fitness_range(raw.fitness, ok)
         if not counters.descriptors_warned and sampled:
-            self._check_descriptor_range(raw.descriptors, ok)
+            self._check_descriptor_range(in_range, ok)
         fitness = raw.fitness
         if self.normalises:  # (f - min) / scale, with the numbers as cached 0-dim tensors (dgtorch.scalars)
             fitness = torch.sub(fitness, scalar(self.fitness_min, fitness)).div_(scalar(self.fitness_scale, fitness))
@@ -310,29 +314,31 @@ class NoisyEvaluator:
             return cast(_KeyedTask, self.task).evaluate(phenotypes, keys=drawn)
         return self.task.evaluate(phenotypes)
 
-    def _descriptor_policy(self, raw: Evaluation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _descriptor_policy(self, raw: Evaluation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The out-of-range policy on the task's raw rows.
 
         Returns:
             descriptors ``(B, d)`` (clamped under ``"clip"``), valid ``(B,)`` (the task's
-            validity, finite values, and under ``"reject"`` descriptors in ``[0, 1]``) and
-            ``ok (B,)``: the task's validity with finite fitness.
+            validity, finite values, and under ``"reject"`` descriptors in the ranges),
+            ``ok (B,)`` (the task's validity with finite fitness) and ``in_range (B,)`` (the
+            raw descriptors lay in the grid's ranges, finite: what the counters count).
         """
         ok = raw.valid & finite(raw.fitness)
         descriptors = raw.descriptors
         if self.out_of_range == "reject":
             in_range = self.descriptor_bounds.contains(descriptors)  # in range implies finite
             self.counters.count_rows(in_range)
-            return descriptors, ok & in_range, ok
+            return descriptors, ok & in_range, ok, in_range
         clamped = self.descriptor_bounds.clamp(descriptors)
-        self.counters.count_rows((clamped == descriptors).all(dim=1))
-        return clamped, ok & finite_rows(descriptors), ok
+        in_range = (clamped == descriptors).all(dim=1)  # the clamp changed nothing (NaN: never equal)
+        self.counters.count_rows(in_range)
+        return clamped, ok & finite_rows(descriptors), ok, in_range
 
-    def _check_descriptor_range(self, descriptors: torch.Tensor, ok: torch.Tensor) -> None:
-        """Warn (once per evaluator) if rows of ``ok (B,)`` have raw descriptors outside the
-        grid's ranges: rejected under ``"reject"``, clamped into the edge cells under ``"clip"``.
-        One host sync, on the calls the fitness check runs on."""
-        outside = ok & ~self.descriptor_bounds.contains(descriptors)
+    def _check_descriptor_range(self, in_range: torch.Tensor, ok: torch.Tensor) -> None:
+        """Warn (once per evaluator) if rows of ``ok (B,)`` had raw descriptors outside the
+        grid's ranges (``in_range (B,)`` False): rejected under ``"reject"``, clamped into the
+        edge cells under ``"clip"``. One host sync, on the calls the fitness check runs on."""
+        outside = ok & ~in_range
         count = int(outside.sum())
         if not count:
             return
@@ -341,7 +347,7 @@ class NoisyEvaluator:
         what = ("were rejected (pass out_of_range='clip' to clamp them into the edge cells instead)"
                 if self.out_of_range == "reject" else f"were clamped into {box} (out_of_range='clip')")
         warnings.warn(f"task {self.task.name!r} returned descriptors outside the grid's ranges {box}: {count} of "
-                      f"{descriptors.shape[0]} rows of one call {what}; evaluator.counters.out_of_range_rows "
+                      f"{in_range.shape[0]} rows of one call {what}; evaluator.counters.out_of_range_rows "
                       f"counts every such row (this evaluator warns once)", RuntimeWarning, stacklevel=4)
 
     def _check_fitness_range(self, fitness: torch.Tensor, ok: torch.Tensor) -> None:

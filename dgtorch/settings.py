@@ -278,7 +278,7 @@ class Settings:
     def for_task(self, task: object) -> "Settings":
         """These settings with the synthetic noise left to the task (None) made the task's
         own (``dgtorch.noise.synthetic_noise_of``), so that a run's config records the figures
-        it ran with."""
+        it ran with. A figure given stays as it was given (the config keeps numbers as given)."""
         declared = synthetic_noise_of(task)
         return replace(self, fitness_noise=declared.fitness if self.fitness_noise is None else self.fitness_noise,
                        descriptor_noise=declared.descriptors if self.descriptor_noise is None

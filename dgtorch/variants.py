@@ -158,10 +158,8 @@ def build_evaluator(spec: VariantSpec, task: Task, fitness_noise: float | None =
     declares none); a noise-free variant adds none."""
     if not spec.noisy:
         return NoisyEvaluator(task, 0.0, 0.0, out_of_range=out_of_range)
-    declared = synthetic_noise_of(task)
-    return NoisyEvaluator(task, declared.fitness if fitness_noise is None else fitness_noise,
-                          declared.descriptors if descriptor_noise is None else descriptor_noise,
-                          out_of_range=out_of_range)
+    noise = synthetic_noise_of(task, fitness_noise, descriptor_noise)
+    return NoisyEvaluator(task, noise.fitness, noise.descriptors, out_of_range=out_of_range)
 
 
 def build_protocol(spec: VariantSpec, sampling_size: int | None = None) -> EvaluationProtocol:
